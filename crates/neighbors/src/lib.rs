@@ -1,0 +1,376 @@
+//! Fixed-radius neighbour search.
+//!
+//! This crate owns the cell-list search that the SPH solver and the continuous
+//! convolutions use: points are bucketed into cubic cells of side `radius`, sorted by
+//! the Morton code of their cell (so that particles close in space are close in memory,
+//! as CompactNSearch in SPlisHSPlasH does), and each query scans the 27 cells around it.
+//! Queries run in parallel with rayon and produce compressed (CSR) neighbour lists.
+//!
+//! Hand-written because the tree-based kNN crates (kiddo) answer one query at a time
+//! and are several times slower than a cell list for the dense, uniform, fixed-radius
+//! queries of SPH, where every particle has 30–60 neighbours.
+
+use glam::Vec3;
+use rayon::prelude::*;
+use rustc_hash::FxHashMap;
+
+/// Bits per axis in a cell key; cells span ±2^20 cells around the origin.
+const AXIS_BITS: u32 = 21;
+const AXIS_OFFSET: i64 = 1 << (AXIS_BITS - 1);
+/// Queries handled per rayon task.
+const CHUNK: usize = 512;
+
+/// Spreads the low 21 bits of `v` so that there are two zero bits between each.
+fn spread_bits(v: u64) -> u64 {
+    let mut x = v & 0x1f_ffff;
+    x = (x | (x << 32)) & 0x1f00000000ffff;
+    x = (x | (x << 16)) & 0x1f0000ff0000ff;
+    x = (x | (x << 8)) & 0x100f00f00f00f00f;
+    x = (x | (x << 4)) & 0x10c30c30c30c30c3;
+    x = (x | (x << 2)) & 0x1249249249249249;
+    x
+}
+
+/// Cell coordinates of a point. Points outside the representable range are clamped to
+/// the outermost cells, which keeps the search correct (only slower) for stray points.
+fn cell_of(p: Vec3, inv_cell: f32) -> [i64; 3] {
+    let c = |x: f32| {
+        let v = (x * inv_cell).floor();
+        (v as i64).clamp(-AXIS_OFFSET + 1, AXIS_OFFSET - 2)
+    };
+    [c(p.x), c(p.y), c(p.z)]
+}
+
+/// The Morton code of a cell: the sort key that gives spatial locality.
+fn cell_key(c: [i64; 3]) -> u64 {
+    let u = |v: i64| (v + AXIS_OFFSET) as u64;
+    spread_bits(u(c[0])) | (spread_bits(u(c[1])) << 1) | (spread_bits(u(c[2])) << 2)
+}
+
+/// Returns the permutation that sorts `points` by the Morton code of their cell of side
+/// `cell_size`. Reordering particle arrays by it keeps neighbours close in memory.
+pub fn locality_order(points: &[Vec3], cell_size: f32) -> Vec<u32> {
+    let inv = 1.0 / cell_size;
+    let keys: Vec<u64> = points
+        .par_iter()
+        .map(|&p| cell_key(cell_of(p, inv)))
+        .collect();
+    let mut order: Vec<u32> = (0..points.len() as u32).collect();
+    order.par_sort_by_key(|&i| (keys[i as usize], i));
+    order
+}
+
+/// Neighbour lists in compressed sparse row form: the neighbours of query `i` are
+/// `indices[offsets[i]..offsets[i + 1]]`, as indices into the indexed point set.
+#[derive(Clone, Debug, Default)]
+pub struct NeighborLists {
+    pub offsets: Vec<u32>,
+    pub indices: Vec<u32>,
+}
+
+impl NeighborLists {
+    /// The neighbours of query `i`.
+    #[inline]
+    pub fn of(&self, i: usize) -> &[u32] {
+        &self.indices[self.offsets[i] as usize..self.offsets[i + 1] as usize]
+    }
+
+    /// The number of queries.
+    pub fn len(&self) -> usize {
+        self.offsets.len().saturating_sub(1)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The total number of (query, neighbour) pairs.
+    pub fn pair_count(&self) -> usize {
+        self.indices.len()
+    }
+
+    /// The mean number of neighbours per query.
+    pub fn mean_count(&self) -> f64 {
+        if self.is_empty() {
+            0.0
+        } else {
+            self.pair_count() as f64 / self.len() as f64
+        }
+    }
+}
+
+/// A cell list over a fixed point set, for radius queries up to `radius`.
+#[derive(Clone, Debug)]
+pub struct CellList {
+    radius: f32,
+    inv_cell: f32,
+    /// The points, sorted by cell.
+    sorted: Vec<Vec3>,
+    /// `sorted[k]` is point `original[k]` of the input.
+    original: Vec<u32>,
+    /// Cell key to the range of `sorted` it holds.
+    cells: FxHashMap<u64, (u32, u32)>,
+}
+
+impl CellList {
+    /// Builds the cell list of `points` for queries of radius at most `radius`.
+    ///
+    /// # Panics
+    /// If `radius` is not positive and finite (a programming error: callers validate
+    /// user-supplied radii first).
+    pub fn new(points: &[Vec3], radius: f32) -> Self {
+        assert!(
+            radius.is_finite() && radius > 0.0,
+            "search radius must be positive"
+        );
+        assert!(points.len() < u32::MAX as usize, "too many points");
+        let inv_cell = 1.0 / radius;
+        let keys: Vec<u64> = points
+            .par_iter()
+            .map(|&p| cell_key(cell_of(p, inv_cell)))
+            .collect();
+        let mut original: Vec<u32> = (0..points.len() as u32).collect();
+        original.par_sort_by_key(|&i| (keys[i as usize], i));
+        let sorted: Vec<Vec3> = original.iter().map(|&i| points[i as usize]).collect();
+        let mut cells = FxHashMap::default();
+        let mut start = 0usize;
+        while start < original.len() {
+            let key = keys[original[start] as usize];
+            let mut end = start + 1;
+            while end < original.len() && keys[original[end] as usize] == key {
+                end += 1;
+            }
+            cells.insert(key, (start as u32, end as u32));
+            start = end;
+        }
+        Self {
+            radius,
+            inv_cell,
+            sorted,
+            original,
+            cells,
+        }
+    }
+
+    pub fn radius(&self) -> f32 {
+        self.radius
+    }
+
+    pub fn len(&self) -> usize {
+        self.sorted.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.sorted.is_empty()
+    }
+
+    /// The ranges of `sorted` for the 27 cells around `cell`.
+    fn ranges_around(&self, cell: [i64; 3], out: &mut Vec<(u32, u32)>) {
+        out.clear();
+        for dz in -1..=1 {
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let key = cell_key([cell[0] + dx, cell[1] + dy, cell[2] + dz]);
+                    if let Some(&r) = self.cells.get(&key) {
+                        out.push(r);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Appends to `out` the indices of all points within `radius` of `p` (distance
+    /// strictly less than `radius`, which must not exceed the list's radius).
+    pub fn query(&self, p: Vec3, radius: f32, out: &mut Vec<u32>) {
+        debug_assert!(radius <= self.radius);
+        let mut ranges = Vec::with_capacity(27);
+        self.ranges_around(cell_of(p, self.inv_cell), &mut ranges);
+        let r2 = radius * radius;
+        for &(s, e) in &ranges {
+            for k in s as usize..e as usize {
+                if (self.sorted[k] - p).length_squared() < r2 {
+                    out.push(self.original[k]);
+                }
+            }
+        }
+    }
+
+    /// The neighbours within `radius` of every query point, in parallel.
+    ///
+    /// With `exclude` set, query `i` does not list point `i` (for a set searched against
+    /// itself). Queries sorted by [`locality_order`] run fastest, because consecutive
+    /// queries then reuse the same 27 cells.
+    pub fn neighbors(&self, queries: &[Vec3], radius: f32, exclude_self: bool) -> NeighborLists {
+        assert!(radius <= self.radius * (1.0 + 1e-6));
+        let r2 = radius * radius;
+        let chunks: Vec<(Vec<u32>, Vec<u32>)> = queries
+            .par_chunks(CHUNK)
+            .enumerate()
+            .map(|(c, chunk)| {
+                let mut counts = Vec::with_capacity(chunk.len());
+                let mut indices = Vec::with_capacity(chunk.len() * 48);
+                let mut ranges = Vec::with_capacity(27);
+                let mut last_cell = None;
+                for (k, &p) in chunk.iter().enumerate() {
+                    let qi = (c * CHUNK + k) as u32;
+                    let cell = cell_of(p, self.inv_cell);
+                    if last_cell != Some(cell) {
+                        self.ranges_around(cell, &mut ranges);
+                        last_cell = Some(cell);
+                    }
+                    let before = indices.len();
+                    for &(s, e) in &ranges {
+                        for j in s as usize..e as usize {
+                            if (self.sorted[j] - p).length_squared() < r2 {
+                                let o = self.original[j];
+                                if !(exclude_self && o == qi) {
+                                    indices.push(o);
+                                }
+                            }
+                        }
+                    }
+                    counts.push((indices.len() - before) as u32);
+                }
+                (counts, indices)
+            })
+            .collect();
+        let total: usize = chunks.iter().map(|(_, i)| i.len()).sum();
+        let mut offsets = Vec::with_capacity(queries.len() + 1);
+        let mut indices = Vec::with_capacity(total);
+        offsets.push(0u32);
+        let mut acc = 0u32;
+        for (counts, idx) in chunks {
+            for c in counts {
+                acc += c;
+                offsets.push(acc);
+            }
+            indices.extend_from_slice(&idx);
+        }
+        NeighborLists { offsets, indices }
+    }
+}
+
+/// Brute-force O(n·m) search with the same semantics as [`CellList::neighbors`], as the
+/// reference for tests.
+pub fn brute_force_neighbors(
+    points: &[Vec3],
+    queries: &[Vec3],
+    radius: f32,
+    exclude_self: bool,
+) -> NeighborLists {
+    let r2 = radius * radius;
+    let mut offsets = vec![0u32];
+    let mut indices = Vec::new();
+    for (i, &q) in queries.iter().enumerate() {
+        for (j, &p) in points.iter().enumerate() {
+            if exclude_self && i == j {
+                continue;
+            }
+            if (p - q).length_squared() < r2 {
+                indices.push(j as u32);
+            }
+        }
+        offsets.push(indices.len() as u32);
+    }
+    NeighborLists { offsets, indices }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn sorted_lists(n: &NeighborLists) -> Vec<Vec<u32>> {
+        (0..n.len())
+            .map(|i| {
+                let mut v = n.of(i).to_vec();
+                v.sort_unstable();
+                v
+            })
+            .collect()
+    }
+
+    fn arb_points(max: usize, extent: f32) -> impl Strategy<Value = Vec<Vec3>> {
+        prop::collection::vec(
+            (-extent..extent, -extent..extent, -extent..extent).prop_map(|(x, y, z)| Vec3::new(x, y, z)),
+            0..max,
+        )
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn self_search_matches_brute_force(points in arb_points(400, 0.5), radius in 0.01f32..0.3) {
+            let list = CellList::new(&points, radius);
+            let fast = list.neighbors(&points, radius, true);
+            let slow = brute_force_neighbors(&points, &points, radius, true);
+            prop_assert_eq!(sorted_lists(&fast), sorted_lists(&slow));
+        }
+
+        #[test]
+        fn cross_search_matches_brute_force(
+            points in arb_points(300, 1.0),
+            queries in arb_points(300, 1.2),
+            radius in 0.05f32..0.5,
+            shrink in 0.5f32..1.0,
+        ) {
+            // A query radius below the cell size must also be exact.
+            let list = CellList::new(&points, radius);
+            let fast = list.neighbors(&queries, radius * shrink, false);
+            let slow = brute_force_neighbors(&points, &queries, radius * shrink, false);
+            prop_assert_eq!(sorted_lists(&fast), sorted_lists(&slow));
+            for (i, &q) in queries.iter().enumerate().take(20) {
+                let mut one = Vec::new();
+                list.query(q, radius * shrink, &mut one);
+                one.sort_unstable();
+                prop_assert_eq!(&one, &sorted_lists(&slow)[i]);
+            }
+        }
+    }
+
+    #[test]
+    fn far_away_and_negative_points_are_found() {
+        let points = vec![
+            Vec3::new(-1e3, 5.0, -7.0),
+            Vec3::new(-1e3 + 0.01, 5.0, -7.0),
+            Vec3::new(1e9, 0.0, 0.0),
+            Vec3::ZERO,
+        ];
+        let list = CellList::new(&points, 0.1);
+        let n = list.neighbors(&points, 0.1, true);
+        assert_eq!(n.of(0), &[1]);
+        assert_eq!(n.of(1), &[0]);
+        assert!(n.of(2).is_empty());
+        assert!(n.of(3).is_empty());
+    }
+
+    #[test]
+    fn locality_order_is_a_permutation_grouping_cells() {
+        let points: Vec<Vec3> = (0..1000)
+            .map(|i| {
+                let f = i as f32;
+                Vec3::new((f * 0.37).sin(), (f * 0.11).cos(), (f * 0.07).sin())
+            })
+            .collect();
+        let order = locality_order(&points, 0.2);
+        let mut seen = order.clone();
+        seen.sort_unstable();
+        assert_eq!(seen, (0..1000).collect::<Vec<u32>>());
+        // Points of one cell are contiguous in the order.
+        let cells: Vec<[i64; 3]> = order.iter().map(|&i| cell_of(points[i as usize], 5.0)).collect();
+        let mut finished = std::collections::HashSet::new();
+        for w in cells.windows(2) {
+            if w[0] != w[1] {
+                assert!(finished.insert(w[0]), "cell {:?} appears twice", w[0]);
+                assert!(!finished.contains(&w[1]));
+            }
+        }
+    }
+
+    #[test]
+    fn morton_spreads_bits() {
+        assert_eq!(spread_bits(0b111), 0b1001001);
+        assert_eq!(cell_key([-AXIS_OFFSET, -AXIS_OFFSET, -AXIS_OFFSET]), 0);
+    }
+}

@@ -1,0 +1,27 @@
+//! Particle sets and their file formats.
+//!
+//! This crate owns the in-memory particle set ([`ParticleSet`]) that every other stage
+//! passes around, and reading and writing it in the formats graphics and simulation
+//! people use:
+//!
+//! - PLY (binary little-endian write; binary and ASCII read), vertex `x y z`, optional
+//!   `vx vy vz`, `density`, `viscosity`;
+//! - VTK XML `.vtu` frames plus a `.pvd` series for ParaView;
+//! - Houdini BGEO (partio's uncompressed or gzipped BGEO v5, big-endian), read and write;
+//! - SPlisHSPlasH's legacy binary big-endian `.vtk` exports (read).
+//!
+//! Readers of SPlisHSPlasH exports sort particles by their `id` attribute, because
+//! SPlisHSPlasH reorders particles every frame.
+//!
+//! All writers go through [`atomic_write`], so an interrupted write never leaves a
+//! half-written file in place of a good one.
+
+pub mod atomic;
+pub mod error;
+pub mod formats;
+mod set;
+
+pub use atomic::atomic_write;
+pub use error::FormatError;
+pub use formats::{read_particles, FrameFormat, FrameWriter};
+pub use set::ParticleSet;

@@ -1,0 +1,732 @@
+//! One DFSPH time step, following SPlisHSPlasH's `TimeStepDFSPH::step`:
+//!
+//! 1. neighbour search (fluid–fluid and fluid–boundary);
+//! 2. densities and the DFSPH factor α (Bender & Koschier 2017, eq. 11);
+//! 3. the divergence solve on v (making the velocity field divergence-free);
+//! 4. non-pressure accelerations (gravity, viscosity) and the CFL time step;
+//! 5. the density solve on v* (constant density);
+//! 6. `x ← x + dt·v`.
+//!
+//! Boundaries are Akinci et al. 2012 particles: each has a volume `V_b = 1/Σ_k W_bk` over
+//! its boundary neighbours, and contributes `ρ0_i V_b W_ib` to the density of fluid
+//! particle i. Everything is scaled by a reference density (masses and densities are in
+//! units of `rest_density`), which keeps the numbers near one in `f32`.
+
+use glam::Vec3;
+use rayon::prelude::*;
+use rivulet_neighbors::{locality_order, CellList, NeighborLists};
+
+use crate::kernel::CubicSpline;
+use crate::viscosity::ViscosityOperator;
+
+/// The fraction of last step's stiffness that warm-starts the solvers.
+const WARM_START: f32 = 0.5;
+
+/// How viscosity is integrated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ViscosityMethod {
+    /// No viscosity.
+    None,
+    /// Weiler 2018's operator, integrated explicitly (SPlisHSPlasH's "Standard").
+    /// Cheap, but unstable for large `ν·dt/h²`.
+    Explicit,
+    /// Weiler 2018, implicit, solved by conjugate gradients. Stable for any viscosity.
+    Implicit,
+}
+
+/// Solver settings. The defaults are the Liquid3D settings of DESIGN.md §3 except
+/// `max_error_pct`, which is SPlisHSPlasH's default of 0.05 %.
+#[derive(Clone, Debug, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SolverSettings {
+    pub particle_radius: f32,
+    /// Reference rest density (kg/m³) of particles that do not bring their own.
+    pub rest_density: f32,
+    pub gravity: [f32; 3],
+    /// Density solver tolerance: average compression, in percent (SPlisHSPlasH maxError).
+    pub max_error_pct: f32,
+    /// Divergence solver tolerance, in percent per step (SPlisHSPlasH maxErrorV).
+    pub max_error_v_pct: f32,
+    pub max_iterations: usize,
+    pub max_iterations_v: usize,
+    pub divergence_solver: bool,
+    pub cfl_factor: f32,
+    pub max_time_step: f32,
+    pub min_time_step: f32,
+    pub viscosity_method: ViscosityMethod,
+    /// Relative residual at which the implicit viscosity solve stops.
+    pub viscosity_tolerance: f32,
+    pub viscosity_max_iterations: usize,
+    /// A particle faster than this (m/s) is taken as a blow-up.
+    pub max_speed: f32,
+    /// Particles are re-sorted for memory locality every this many steps.
+    pub reorder_every: usize,
+    /// Particle volume as a fraction of (2r)³. SPlisHSPlasH uses 0.8 ("mass is slightly
+    /// reduced to prevent pressure at the beginning of the simulation", FluidModel.cpp):
+    /// a lattice at spacing 2r then starts 20 % below rest density, so the fluid settles
+    /// instead of exploding off Akinci walls, whose single layer over-counts density.
+    pub particle_volume_factor: f32,
+}
+
+impl Default for SolverSettings {
+    fn default() -> Self {
+        Self {
+            particle_radius: 0.025,
+            rest_density: 1000.0,
+            gravity: [0.0, -9.81, 0.0],
+            max_error_pct: 0.05,
+            max_error_v_pct: 0.1,
+            max_iterations: 100,
+            max_iterations_v: 100,
+            divergence_solver: true,
+            cfl_factor: 0.5,
+            max_time_step: 0.005,
+            min_time_step: 1e-5,
+            viscosity_method: ViscosityMethod::Implicit,
+            viscosity_tolerance: 1e-2,
+            viscosity_max_iterations: 100,
+            max_speed: 200.0,
+            reorder_every: 8,
+            particle_volume_factor: 0.8,
+        }
+    }
+}
+
+impl SolverSettings {
+    /// Checks that every setting is in range; the message names the setting.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = |name: &str, v: f32| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(format!("{name} must be positive and finite, got {v}"))
+            }
+        };
+        positive("particle_radius", self.particle_radius)?;
+        positive("rest_density", self.rest_density)?;
+        positive("max_error_pct", self.max_error_pct)?;
+        positive("max_error_v_pct", self.max_error_v_pct)?;
+        positive("cfl_factor", self.cfl_factor)?;
+        positive("max_time_step", self.max_time_step)?;
+        positive("min_time_step", self.min_time_step)?;
+        positive("viscosity_tolerance", self.viscosity_tolerance)?;
+        positive("max_speed", self.max_speed)?;
+        positive("particle_volume_factor", self.particle_volume_factor)?;
+        if self.min_time_step > self.max_time_step {
+            return Err("min_time_step exceeds max_time_step".into());
+        }
+        if self.gravity.iter().any(|g| !g.is_finite()) {
+            return Err("gravity must be finite".into());
+        }
+        if self.max_iterations == 0 || self.max_iterations_v == 0 {
+            return Err("max_iterations and max_iterations_v must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    pub fn support_radius(&self) -> f32 {
+        4.0 * self.particle_radius
+    }
+
+    /// The volume of one fluid particle, `particle_volume_factor · (2r)³`.
+    pub fn particle_volume(&self) -> f32 {
+        self.particle_volume_factor * (2.0 * self.particle_radius).powi(3)
+    }
+}
+
+/// The initial fluid state. All vectors have one entry per particle.
+#[derive(Clone, Debug, Default)]
+pub struct FluidInit {
+    pub positions: Vec<Vec3>,
+    pub velocities: Vec<Vec3>,
+    /// Rest density per particle (kg/m³).
+    pub rest_density: Vec<f32>,
+    /// Kinematic viscosity per particle (m²/s).
+    pub viscosity: Vec<f32>,
+}
+
+/// Why the solver stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum SolverError {
+    #[error("invalid solver input: {0}")]
+    Invalid(String),
+    #[error("simulation blew up at t = {time:.4} s (step {step}): {reason}")]
+    BlowUp {
+        time: f64,
+        step: u64,
+        reason: String,
+    },
+}
+
+/// What one step did.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepStats {
+    pub dt: f32,
+    pub pressure_iterations: usize,
+    pub divergence_iterations: usize,
+    pub viscosity_iterations: usize,
+    /// Mean of max(ρ/ρ0 − 1, 0) over particles at the start of the step.
+    pub density_error_avg: f64,
+    /// Max of max(ρ/ρ0 − 1, 0) over particles at the start of the step.
+    pub density_error_max: f64,
+    pub max_speed: f32,
+    pub mean_neighbors: f64,
+}
+
+/// The DFSPH solver state. Particles are kept in a locality order that changes over
+/// time; [`Dfsph::ids`] maps them back to the order they were given in.
+pub struct Dfsph {
+    settings: SolverSettings,
+    kernel: CubicSpline,
+    time: f64,
+    steps: u64,
+    dt: f32,
+    // Fluid, in locality order.
+    x: Vec<Vec3>,
+    v: Vec<Vec3>,
+    id: Vec<u32>,
+    /// Rest density / reference density.
+    rho0: Vec<f32>,
+    /// Mass / (reference density), i.e. `rho0 · V`.
+    mass: Vec<f32>,
+    nu: Vec<f32>,
+    /// Density / reference density, at the start of the step.
+    rho: Vec<f32>,
+    alpha: Vec<f32>,
+    /// Σ_b V_b ∇W_ib per particle (static boundary: the boundary sums reduce to this).
+    grad_boundary: Vec<Vec3>,
+    boundary_count: Vec<u32>,
+    /// Warm starts: the stiffnesses κ and κv accumulated over the previous step's
+    /// iterations. Stored as κ (not κ·dt² as SPlisHSPlasH does) so that a change of dt
+    /// between steps does not scale the warm-start velocity change by (dt_old/dt_new)².
+    kappa_warm: Vec<f32>,
+    kappa_v_warm: Vec<f32>,
+    // Boundary.
+    boundary_x: Vec<Vec3>,
+    boundary_volume: Vec<f32>,
+    boundary_cells: Option<CellList>,
+    // Per step pair data.
+    fluid_pairs: NeighborLists,
+    pair_owner: Vec<u32>,
+    pair_grad: Vec<Vec3>,
+    any_viscosity: bool,
+}
+
+impl Dfsph {
+    /// Sets up the solver for `fluid` against static boundary particles `boundary`.
+    pub fn new(
+        settings: SolverSettings,
+        fluid: FluidInit,
+        boundary: &[Vec3],
+    ) -> Result<Self, SolverError> {
+        settings.validate().map_err(SolverError::Invalid)?;
+        let n = fluid.positions.len();
+        if n == 0 {
+            return Err(SolverError::Invalid("no fluid particles".into()));
+        }
+        if fluid.velocities.len() != n || fluid.rest_density.len() != n || fluid.viscosity.len() != n {
+            return Err(SolverError::Invalid(
+                "fluid attribute arrays differ in length".into(),
+            ));
+        }
+        let finite = |v: &Vec3| v.is_finite();
+        if !fluid.positions.iter().all(finite) || !fluid.velocities.iter().all(finite) {
+            return Err(SolverError::Invalid("non-finite fluid position or velocity".into()));
+        }
+        if !boundary.iter().all(finite) {
+            return Err(SolverError::Invalid("non-finite boundary position".into()));
+        }
+        if let Some(d) = fluid.rest_density.iter().find(|d| !(d.is_finite() && **d > 0.0)) {
+            return Err(SolverError::Invalid(format!("rest density must be positive, got {d}")));
+        }
+        if let Some(nu) = fluid.viscosity.iter().find(|d| !(d.is_finite() && **d >= 0.0)) {
+            return Err(SolverError::Invalid(format!("viscosity must be non-negative, got {nu}")));
+        }
+        let h = settings.support_radius();
+        let kernel = CubicSpline::new(h);
+        let volume = settings.particle_volume();
+        let rho0: Vec<f32> = fluid
+            .rest_density
+            .iter()
+            .map(|d| d / settings.rest_density)
+            .collect();
+        let mass = rho0.iter().map(|r| r * volume).collect();
+        let any_viscosity = settings.viscosity_method != ViscosityMethod::None
+            && fluid.viscosity.iter().any(|&nu| nu > 0.0);
+
+        // Akinci 2012: V_b = 1 / Σ_k W(x_b − x_k) over boundary neighbours k, itself included.
+        let (boundary_cells, boundary_volume) = if boundary.is_empty() {
+            (None, Vec::new())
+        } else {
+            let cells = CellList::new(boundary, h);
+            let nb = cells.neighbors(boundary, h, true);
+            let vol = (0..boundary.len())
+                .into_par_iter()
+                .map(|b| {
+                    let mut sum = kernel.w_zero();
+                    for &k in nb.of(b) {
+                        sum += kernel.w((boundary[b] - boundary[k as usize]).length());
+                    }
+                    1.0 / sum
+                })
+                .collect();
+            (Some(cells), vol)
+        };
+
+        let mut solver = Self {
+            kernel,
+            time: 0.0,
+            steps: 0,
+            dt: settings.max_time_step.min(0.001).max(settings.min_time_step),
+            x: fluid.positions,
+            v: fluid.velocities,
+            id: (0..n as u32).collect(),
+            rho0,
+            mass,
+            nu: fluid.viscosity,
+            rho: vec![0.0; n],
+            alpha: vec![0.0; n],
+            grad_boundary: vec![Vec3::ZERO; n],
+            boundary_count: vec![0; n],
+            kappa_warm: vec![0.0; n],
+            kappa_v_warm: vec![0.0; n],
+            boundary_x: boundary.to_vec(),
+            boundary_volume,
+            boundary_cells,
+            fluid_pairs: NeighborLists::default(),
+            pair_owner: Vec::new(),
+            pair_grad: Vec::new(),
+            any_viscosity,
+            settings,
+        };
+        solver.reorder();
+        Ok(solver)
+    }
+
+    pub fn settings(&self) -> &SolverSettings {
+        &self.settings
+    }
+
+    /// Simulated time in seconds.
+    pub fn time(&self) -> f64 {
+        self.time
+    }
+
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    pub fn fluid_count(&self) -> usize {
+        self.x.len()
+    }
+
+    pub fn boundary_count(&self) -> usize {
+        self.boundary_x.len()
+    }
+
+    /// The boundary particle volumes V_b (Akinci 2012).
+    pub fn boundary_volumes(&self) -> &[f32] {
+        &self.boundary_volume
+    }
+
+    /// The original index of each particle, in the solver's current order.
+    pub fn ids(&self) -> &[u32] {
+        &self.id
+    }
+
+    /// Positions in the order the particles were given.
+    pub fn positions(&self) -> Vec<Vec3> {
+        self.in_original_order(&self.x)
+    }
+
+    /// Velocities in the order the particles were given.
+    pub fn velocities(&self) -> Vec<Vec3> {
+        self.in_original_order(&self.v)
+    }
+
+    /// Densities (kg/m³) at the start of the last step, in the order the particles were
+    /// given. Zero before the first step.
+    pub fn densities(&self) -> Vec<f32> {
+        let scaled: Vec<f32> = self.rho.iter().map(|r| r * self.settings.rest_density).collect();
+        self.in_original_order(&scaled)
+    }
+
+    fn in_original_order<T: Copy + Default>(&self, values: &[T]) -> Vec<T> {
+        let mut out = vec![T::default(); values.len()];
+        for (k, &i) in self.id.iter().enumerate() {
+            out[i as usize] = values[k];
+        }
+        out
+    }
+
+    /// Sorts the particles by cell Morton code so neighbours are close in memory.
+    fn reorder(&mut self) {
+        let order = locality_order(&self.x, self.kernel.support_radius());
+        fn apply<T: Copy>(v: &mut Vec<T>, order: &[u32]) {
+            *v = order.iter().map(|&i| v[i as usize]).collect();
+        }
+        apply(&mut self.x, &order);
+        apply(&mut self.v, &order);
+        apply(&mut self.id, &order);
+        apply(&mut self.rho0, &order);
+        apply(&mut self.mass, &order);
+        apply(&mut self.nu, &order);
+        apply(&mut self.kappa_warm, &order);
+        apply(&mut self.kappa_v_warm, &order);
+    }
+
+    /// Step 1–2: neighbours, densities, the DFSPH factor and the boundary sums.
+    fn compute_density_and_factor(&mut self) -> (f64, f64, f64) {
+        let h = self.kernel.support_radius();
+        let n = self.x.len();
+        let fluid_cells = CellList::new(&self.x, h);
+        self.fluid_pairs = fluid_cells.neighbors(&self.x, h, true);
+        let pairs = &self.fluid_pairs;
+        self.pair_owner.resize(pairs.pair_count(), 0);
+        // The owner of each pair, for pair-parallel loops.
+        let mut owner = std::mem::take(&mut self.pair_owner);
+        owner
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(p, o)| *o = pairs.offsets.partition_point(|&off| off as usize <= p) as u32 - 1);
+        self.pair_owner = owner;
+        let kernel = self.kernel;
+        let x = &self.x;
+        let mut grads = std::mem::take(&mut self.pair_grad);
+        grads.resize(pairs.pair_count(), Vec3::ZERO);
+        grads
+            .par_iter_mut()
+            .zip(self.pair_owner.par_iter().zip(pairs.indices.par_iter()))
+            .for_each(|(g, (&i, &j))| *g = kernel.grad_w(x[i as usize] - x[j as usize]));
+        self.pair_grad = grads;
+
+        // Boundary sums.
+        if let Some(cells) = &self.boundary_cells {
+            let nb = cells.neighbors(&self.x, h, false);
+            let bx = &self.boundary_x;
+            let bv = &self.boundary_volume;
+            let results: Vec<(f32, Vec3, u32)> = (0..n)
+                .into_par_iter()
+                .map(|i| {
+                    let mut w = 0.0;
+                    let mut g = Vec3::ZERO;
+                    for &b in nb.of(i) {
+                        let d = x[i] - bx[b as usize];
+                        let vb = bv[b as usize];
+                        w += vb * kernel.w(d.length());
+                        g += kernel.grad_w(d) * vb;
+                    }
+                    (w, g, nb.of(i).len() as u32)
+                })
+                .collect();
+            for (i, (w, g, c)) in results.into_iter().enumerate() {
+                self.rho[i] = w; // boundary part, completed below
+                self.grad_boundary[i] = g;
+                self.boundary_count[i] = c;
+            }
+        } else {
+            self.rho.iter_mut().for_each(|r| *r = 0.0);
+            self.grad_boundary.iter_mut().for_each(|g| *g = Vec3::ZERO);
+            self.boundary_count.iter_mut().for_each(|c| *c = 0);
+        }
+
+        let mass = &self.mass;
+        let rho0 = &self.rho0;
+        let grad = &self.pair_grad;
+        let gb = &self.grad_boundary;
+        let w0 = kernel.w_zero();
+        let (err_sum, err_max) = self
+            .rho
+            .par_iter_mut()
+            .zip(self.alpha.par_iter_mut())
+            .enumerate()
+            .map(|(i, (rho, alpha))| {
+                let mut density = mass[i] * w0 + rho0[i] * *rho;
+                let mut g = gb[i] * rho0[i];
+                let mut sum_sq = 0.0f32;
+                for p in pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize {
+                    let j = pairs.indices[p] as usize;
+                    density += mass[j] * kernel.w((x[i] - x[j]).length());
+                    let gj = grad[p] * mass[j];
+                    g += gj;
+                    sum_sq += gj.length_squared();
+                }
+                *rho = density;
+                let denom = g.length_squared() + sum_sq;
+                // eq. 11 of Bender & Koschier 2017; α = 0 for isolated particles.
+                *alpha = if denom > 1e-6 { density / denom } else { 0.0 };
+                let e = ((density / rho0[i]) - 1.0).max(0.0) as f64;
+                (e, e)
+            })
+            .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1.max(b.1)));
+        (err_sum / n as f64, err_max, self.fluid_pairs.mean_count())
+    }
+
+    /// The rate of density change Dρ/Dt (scaled) of every particle, from the current v.
+    fn density_change(&self, out: &mut [f32]) {
+        let pairs = &self.fluid_pairs;
+        let (v, mass, grad, gb, rho0) = (&self.v, &self.mass, &self.pair_grad, &self.grad_boundary, &self.rho0);
+        out.par_iter_mut().enumerate().for_each(|(i, o)| {
+            let vi = v[i];
+            let mut d = rho0[i] * vi.dot(gb[i]);
+            for p in pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize {
+                let j = pairs.indices[p] as usize;
+                d += mass[j] * (vi - v[j]).dot(grad[p]);
+            }
+            *o = d;
+        });
+    }
+
+    /// `v_i −= dt Σ_j m_j (κ_i/ρ_i + κ_j/ρ_j) ∇W_ij + dt ρ0_i (κ_i/ρ_i) Σ_b V_b ∇W_ib`,
+    /// where `k_i = κ_i/ρ_i` is given.
+    fn apply_pressure(&mut self, k_over_rho: &[f32], dt: f32) {
+        let pairs = &self.fluid_pairs;
+        let (mass, grad, gb, rho0) = (&self.mass, &self.pair_grad, &self.grad_boundary, &self.rho0);
+        self.v.par_iter_mut().enumerate().for_each(|(i, vi)| {
+            let ki = k_over_rho[i];
+            let mut dv = gb[i] * (rho0[i] * ki);
+            for p in pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize {
+                let j = pairs.indices[p] as usize;
+                let s = ki + k_over_rho[j];
+                if s != 0.0 {
+                    dv += grad[p] * (mass[j] * s);
+                }
+            }
+            *vi -= dv * dt;
+        });
+    }
+
+    /// Step 3: make the velocity field divergence-free (DFSPH's divergence solver).
+    fn divergence_solve(&mut self, dt: f32) -> usize {
+        let n = self.x.len();
+        let mut d = vec![0.0f32; n];
+        let mut k = vec![0.0f32; n];
+        // Particles with fewer than 20 neighbours are not corrected, as in SPlisHSPlasH:
+        // near a free surface the estimate of Dρ/Dt is unreliable.
+        let deficient: Vec<bool> = (0..n)
+            .map(|i| self.fluid_pairs.of(i).len() + (self.boundary_count[i] as usize) < 20)
+            .collect();
+        // Warm start with half of last step's accumulated stiffness.
+        for i in 0..n {
+            k[i] = if deficient[i] { 0.0 } else { WARM_START * self.kappa_v_warm[i] / self.rho[i] };
+        }
+        if k.iter().any(|&x| x != 0.0) {
+            self.apply_pressure(&k, dt);
+        }
+        let mut acc: Vec<f32> = (0..n).map(|i| k[i] * self.rho[i]).collect();
+        let eta = self.settings.max_error_v_pct as f64 * 0.01;
+        let mut iterations = 0;
+        loop {
+            self.density_change(&mut d);
+            let mut err = 0.0f64;
+            for i in 0..n {
+                let di = if deficient[i] { 0.0 } else { d[i].max(0.0) };
+                err += (di / self.rho0[i]) as f64;
+                // κv_i = (Dρ/Dt) α_i / dt, stored as κv_i/ρ_i.
+                let kv = di * self.alpha[i] / dt;
+                k[i] = kv / self.rho[i];
+                acc[i] += kv;
+            }
+            err = err / n as f64 * dt as f64;
+            if (err <= eta && iterations >= 1) || iterations >= self.settings.max_iterations_v {
+                break;
+            }
+            self.apply_pressure(&k, dt);
+            iterations += 1;
+        }
+        self.kappa_v_warm = acc;
+        iterations
+    }
+
+    /// Step 5: the constant-density solve on the predicted velocities.
+    fn pressure_solve(&mut self, dt: f32) -> usize {
+        let n = self.x.len();
+        let inv_dt2 = 1.0 / (dt * dt);
+        let mut d = vec![0.0f32; n];
+        // Warm start with half of last step's accumulated stiffness, and only where the
+        // particle is predicted to be compressed: a full warm start re-applies a transient
+        // pressure after the compression it answered is gone, which pumps in energy.
+        self.density_change(&mut d);
+        let mut k: Vec<f32> = (0..n)
+            .map(|i| {
+                if self.rho[i] + dt * d[i] > self.rho0[i] {
+                    WARM_START * self.kappa_warm[i] / self.rho[i]
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        if k.iter().any(|&x| x != 0.0) {
+            self.apply_pressure(&k, dt);
+        }
+        let mut acc: Vec<f32> = (0..n).map(|i| k[i] * self.rho[i]).collect();
+        let eta = self.settings.max_error_pct as f64 * 0.01;
+        let mut iterations = 0;
+        loop {
+            self.density_change(&mut d);
+            let mut err = 0.0f64;
+            for i in 0..n {
+                // Predicted density, clamped below at rest density: a free surface is
+                // not pulled together (unilateral constraint).
+                let predicted = (self.rho[i] + dt * d[i]).max(self.rho0[i]);
+                let residual = predicted - self.rho0[i];
+                err += (residual / self.rho0[i]) as f64;
+                let kappa = residual * self.alpha[i] * inv_dt2;
+                k[i] = kappa / self.rho[i];
+                acc[i] += kappa;
+            }
+            err /= n as f64;
+            if (err <= eta && iterations >= 2) || iterations >= self.settings.max_iterations {
+                break;
+            }
+            self.apply_pressure(&k, dt);
+            iterations += 1;
+        }
+        // Keep the warm start non-negative: κ accumulates pressure, never tension.
+        self.kappa_warm = acc.into_iter().map(|a| a.max(0.0)).collect();
+        iterations
+    }
+
+    /// The viscosity operator's per-pair coefficients β_ij (see [`crate::viscosity`]).
+    fn viscosity_beta(&self) -> (Vec<Vec3>, Vec<f32>) {
+        let h = self.kernel.support_radius();
+        let kernel = self.kernel;
+        let pairs = &self.fluid_pairs;
+        let (x, nu, mass, rho) = (&self.x, &self.nu, &self.mass, &self.rho);
+        let offs: Vec<Vec3> = self
+            .pair_owner
+            .par_iter()
+            .zip(pairs.indices.par_iter())
+            .map(|(&i, &j)| x[i as usize] - x[j as usize])
+            .collect();
+        let beta = self
+            .pair_owner
+            .par_iter()
+            .zip(pairs.indices.par_iter().zip(offs.par_iter()))
+            .map(|(&i, (&j, d))| {
+                let (i, j) = (i as usize, j as usize);
+                let r2 = d.length_squared();
+                let r = r2.sqrt();
+                if r < 1e-9 {
+                    return 0.0;
+                }
+                let vol = 0.5 * (mass[i] / rho[i] + mass[j] / rho[j]);
+                let nu_ij = 0.5 * (nu[i] + nu[j]);
+                // 2(d + 2) = 10 in 3D.
+                10.0 * nu_ij * vol * kernel.dw_dr(r) / (r * (r2 + 0.01 * h * h))
+            })
+            .collect();
+        (offs, beta)
+    }
+
+    /// Advances one adaptive time step.
+    pub fn step(&mut self) -> Result<StepStats, SolverError> {
+        if self.settings.reorder_every > 0 && self.steps % self.settings.reorder_every as u64 == 0 && self.steps > 0 {
+            self.reorder();
+        }
+        let (density_error_avg, density_error_max, mean_neighbors) = self.compute_density_and_factor();
+        let mut stats = StepStats {
+            density_error_avg,
+            density_error_max,
+            mean_neighbors,
+            ..Default::default()
+        };
+
+        if self.settings.divergence_solver {
+            stats.divergence_iterations = self.divergence_solve(self.dt);
+        }
+
+        // Non-pressure accelerations and the CFL step (SPlisHSPlasH's cflMethod 1:
+        // dt = cfl · 0.4 · 2r / max |v + a·dt|).
+        let g = Vec3::from(self.settings.gravity);
+        let prev_dt = self.dt;
+        let mut visc_op = None;
+        let mut accel = vec![g; self.x.len()];
+        if self.any_viscosity {
+            let (offs, beta) = self.viscosity_beta();
+            if self.settings.viscosity_method == ViscosityMethod::Explicit {
+                let op = ViscosityOperator {
+                    offsets: &self.fluid_pairs.offsets,
+                    indices: &self.fluid_pairs.indices,
+                    offsets_x: &offs,
+                    beta: &beta,
+                };
+                let mut lv = vec![Vec3::ZERO; self.x.len()];
+                op.apply(&self.v, &mut lv);
+                accel.iter_mut().zip(&lv).for_each(|(a, l)| *a += *l);
+            }
+            visc_op = Some((offs, beta));
+        }
+        let max_v2 = self
+            .v
+            .par_iter()
+            .zip(accel.par_iter())
+            .map(|(v, a)| (*v + *a * prev_dt).length_squared())
+            .reduce(|| 0.0f32, f32::max);
+        let diameter = 2.0 * self.settings.particle_radius;
+        let mut dt = if max_v2 > 1e-12 {
+            self.settings.cfl_factor * 0.4 * diameter / max_v2.sqrt()
+        } else {
+            self.settings.max_time_step
+        };
+        dt = dt.clamp(self.settings.min_time_step, self.settings.max_time_step);
+        self.dt = dt;
+        self.v
+            .par_iter_mut()
+            .zip(accel.par_iter())
+            .for_each(|(v, a)| *v += *a * dt);
+        if let (Some((offs, beta)), ViscosityMethod::Implicit) = (&visc_op, self.settings.viscosity_method) {
+            let op = ViscosityOperator {
+                offsets: &self.fluid_pairs.offsets,
+                indices: &self.fluid_pairs.indices,
+                offsets_x: offs,
+                beta,
+            };
+            let rhs = self.v.clone();
+            stats.viscosity_iterations = op.solve_implicit(
+                dt,
+                &rhs,
+                &mut self.v,
+                self.settings.viscosity_tolerance,
+                self.settings.viscosity_max_iterations,
+            );
+        }
+
+        stats.pressure_iterations = self.pressure_solve(dt);
+
+        self.x
+            .par_iter_mut()
+            .zip(self.v.par_iter())
+            .for_each(|(x, v)| *x += *v * dt);
+        self.time += dt as f64;
+        self.steps += 1;
+        stats.dt = dt;
+
+        let (max_speed2, bad) = self
+            .v
+            .par_iter()
+            .zip(self.x.par_iter())
+            .map(|(v, x)| (v.length_squared(), !(v.is_finite() && x.is_finite())))
+            .reduce(|| (0.0, false), |a, b| (a.0.max(b.0), a.1 || b.1));
+        stats.max_speed = max_speed2.sqrt();
+        if bad {
+            return Err(SolverError::BlowUp {
+                time: self.time,
+                step: self.steps,
+                reason: "a position or velocity became NaN or infinite".into(),
+            });
+        }
+        if stats.max_speed > self.settings.max_speed {
+            return Err(SolverError::BlowUp {
+                time: self.time,
+                step: self.steps,
+                reason: format!(
+                    "a particle reached {:.1} m/s, above max_speed = {} m/s",
+                    stats.max_speed, self.settings.max_speed
+                ),
+            });
+        }
+        Ok(stats)
+    }
+}
