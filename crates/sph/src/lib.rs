@@ -14,8 +14,10 @@
 //! tolerances are ≥ 1e-4, far above f32's 1e-7); reductions that feed the error
 //! criteria accumulate in `f64`.
 
+pub mod driver;
 pub mod kernel;
 mod solver;
 pub mod viscosity;
 
-pub use solver::{Dfsph, FluidInit, SolverError, SolverSettings, StepStats, ViscosityMethod};
+pub use driver::{run_frames, RunError, RunStats};
+pub use solver::{Dfsph, FluidInit, PhaseTimes, SolverError, SolverSettings, StepStats, ViscosityMethod};

@@ -12,6 +12,8 @@
 //! particle i. Everything is scaled by a reference density (masses and densities are in
 //! units of `rest_density`), which keeps the numbers near one in `f32`.
 
+use std::time::Instant;
+
 use glam::Vec3;
 use rayon::prelude::*;
 use rivulet_neighbors::{locality_order, CellList, NeighborLists};
@@ -37,7 +39,7 @@ pub enum ViscosityMethod {
 
 /// Solver settings. The defaults are the Liquid3D settings of DESIGN.md §3 except
 /// `max_error_pct`, which is SPlisHSPlasH's default of 0.05 %.
-#[derive(Clone, Debug, serde::Deserialize, serde::Serialize)]
+#[derive(Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SolverSettings {
     pub particle_radius: f32,
@@ -174,6 +176,17 @@ pub struct StepStats {
     pub mean_neighbors: f64,
 }
 
+/// Wall time spent in each phase of the step, summed over steps (seconds).
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct PhaseTimes {
+    pub neighbor_search: f64,
+    pub density_and_factor: f64,
+    pub divergence_solve: f64,
+    pub non_pressure: f64,
+    pub pressure_solve: f64,
+    pub integration: f64,
+}
+
 /// The DFSPH solver state. Particles are kept in a locality order that changes over
 /// time; [`Dfsph::ids`] maps them back to the order they were given in.
 pub struct Dfsph {
@@ -211,6 +224,7 @@ pub struct Dfsph {
     pair_owner: Vec<u32>,
     pair_grad: Vec<Vec3>,
     any_viscosity: bool,
+    times: PhaseTimes,
 }
 
 impl Dfsph {
@@ -299,9 +313,15 @@ impl Dfsph {
             pair_grad: Vec::new(),
             any_viscosity,
             settings,
+            times: PhaseTimes::default(),
         };
         solver.reorder();
         Ok(solver)
+    }
+
+    /// Time spent per phase so far.
+    pub fn phase_times(&self) -> PhaseTimes {
+        self.times
     }
 
     pub fn settings(&self) -> &SolverSettings {
@@ -380,6 +400,7 @@ impl Dfsph {
     fn compute_density_and_factor(&mut self) -> (f64, f64, f64) {
         let h = self.kernel.support_radius();
         let n = self.x.len();
+        let t0 = Instant::now();
         let fluid_cells = CellList::new(&self.x, h);
         self.fluid_pairs = fluid_cells.neighbors(&self.x, h, true);
         let pairs = &self.fluid_pairs;
@@ -401,9 +422,11 @@ impl Dfsph {
             .for_each(|(g, (&i, &j))| *g = kernel.grad_w(x[i as usize] - x[j as usize]));
         self.pair_grad = grads;
 
+        let boundary_pairs = self.boundary_cells.as_ref().map(|c| c.neighbors(&self.x, h, false));
+        self.times.neighbor_search += t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
         // Boundary sums.
-        if let Some(cells) = &self.boundary_cells {
-            let nb = cells.neighbors(&self.x, h, false);
+        if let Some(nb) = &boundary_pairs {
             let bx = &self.boundary_x;
             let bv = &self.boundary_volume;
             let results: Vec<(f32, Vec3, u32)> = (0..n)
@@ -460,6 +483,7 @@ impl Dfsph {
                 (e, e)
             })
             .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1.max(b.1)));
+        self.times.density_and_factor += t1.elapsed().as_secs_f64();
         (err_sum / n as f64, err_max, self.fluid_pairs.mean_count())
     }
 
@@ -622,6 +646,12 @@ impl Dfsph {
 
     /// Advances one adaptive time step.
     pub fn step(&mut self) -> Result<StepStats, SolverError> {
+        self.step_limited(f32::INFINITY)
+    }
+
+    /// Advances one adaptive time step of at most `limit` seconds (used to land exactly on
+    /// frame times).
+    pub fn step_limited(&mut self, limit: f32) -> Result<StepStats, SolverError> {
         if self.settings.reorder_every > 0 && self.steps % self.settings.reorder_every as u64 == 0 && self.steps > 0 {
             self.reorder();
         }
@@ -633,9 +663,12 @@ impl Dfsph {
             ..Default::default()
         };
 
+        let t0 = Instant::now();
         if self.settings.divergence_solver {
             stats.divergence_iterations = self.divergence_solve(self.dt);
         }
+        let t1 = Instant::now();
+        self.times.divergence_solve += (t1 - t0).as_secs_f64();
 
         // Non-pressure accelerations and the CFL step (SPlisHSPlasH's cflMethod 1:
         // dt = cfl · 0.4 · 2r / max |v + a·dt|).
@@ -671,6 +704,9 @@ impl Dfsph {
             self.settings.max_time_step
         };
         dt = dt.clamp(self.settings.min_time_step, self.settings.max_time_step);
+        if limit < dt {
+            dt = limit.max(self.settings.min_time_step * 0.01);
+        }
         self.dt = dt;
         self.v
             .par_iter_mut()
@@ -693,7 +729,11 @@ impl Dfsph {
             );
         }
 
+        let t2 = Instant::now();
+        self.times.non_pressure += (t2 - t1).as_secs_f64();
         stats.pressure_iterations = self.pressure_solve(dt);
+        let t3 = Instant::now();
+        self.times.pressure_solve += (t3 - t2).as_secs_f64();
 
         self.x
             .par_iter_mut()
@@ -710,6 +750,7 @@ impl Dfsph {
             .map(|(v, x)| (v.length_squared(), !(v.is_finite() && x.is_finite())))
             .reduce(|| (0.0, false), |a, b| (a.0.max(b.0), a.1 || b.1));
         stats.max_speed = max_speed2.sqrt();
+        self.times.integration += t3.elapsed().as_secs_f64();
         if bad {
             return Err(SolverError::BlowUp {
                 time: self.time,

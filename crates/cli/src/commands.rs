@@ -1,0 +1,312 @@
+//! One function per subcommand.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use glam::Vec3;
+use indicatif::{ProgressBar, ProgressStyle};
+use rivulet_dataset::{generate, DatasetOptions, ImportOptions};
+use rivulet_particles::{FrameFormat, FrameWriter, ParticleSet};
+use rivulet_scene::Scene;
+use rivulet_sph::{run_frames, Dfsph, RunError, RunStats};
+use serde::Serialize;
+
+use crate::builtin;
+use crate::output::prepare_output_dir;
+
+/// Loads a scene from a file, or a built-in scene by name.
+pub fn load_scene(name: &str) -> Result<Scene> {
+    let path = Path::new(name);
+    if path.exists() {
+        return Ok(Scene::load(path)?);
+    }
+    if let Some(text) = builtin::find(name) {
+        return Ok(Scene::from_toml(text, Path::new(&format!("builtin:{name}")))?);
+    }
+    if name.ends_with(".toml") || name.contains('/') {
+        bail!("{name}: scene file not found");
+    }
+    let names: Vec<&str> = builtin::SCENES.iter().map(|(n, _)| *n).collect();
+    bail!("{name}: no such scene file, and not a built-in scene ({})", names.join(", "))
+}
+
+fn bar(len: u64, template: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template(template)
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    pb.enable_steady_tick(Duration::from_millis(250));
+    pb
+}
+
+/// `summary.json` of a simulation.
+#[derive(Serialize)]
+pub struct Summary {
+    pub scene: String,
+    pub status: String,
+    pub fluid_particles: usize,
+    pub boundary_particles: usize,
+    pub steps: u64,
+    pub frames: usize,
+    pub simulated_s: f64,
+    /// Wall time of the solver steps, frame output excluded.
+    pub wall_s: f64,
+    /// Wall time of the whole command, scene sampling and output included.
+    pub total_wall_s: f64,
+    pub ms_per_step: f64,
+    pub us_per_particle_step: f64,
+    /// wall_s / simulated_s / fluid_particles, in µs: the figure to compare solvers by.
+    pub wall_per_sim_s_per_particle_us: f64,
+    /// Mean over steps and particles of max(ρ/ρ0 − 1, 0), in percent.
+    pub density_error_avg_pct: f64,
+    /// Max over steps and particles of max(ρ/ρ0 − 1, 0), in percent.
+    pub density_error_max_pct: f64,
+    /// Fluid particles outside the container's bounds at the end.
+    pub escaped_particles: usize,
+    pub threads: usize,
+    pub pressure_iterations_avg: f64,
+    pub divergence_iterations_avg: f64,
+    pub viscosity_iterations_avg: f64,
+    pub mean_neighbors: f64,
+    pub dropped_in_obstacles: usize,
+    pub dropped_too_close: usize,
+    pub format: String,
+    /// Solver wall time per phase, seconds.
+    pub phase_times_s: rivulet_sph::PhaseTimes,
+}
+
+fn to_set(solver: &Dfsph) -> ParticleSet {
+    let arr = |v: Vec<Vec3>| v.into_iter().map(<[f32; 3]>::from).collect();
+    ParticleSet {
+        positions: arr(solver.positions()),
+        velocities: Some(arr(solver.velocities())),
+        density: Some(solver.densities()),
+        viscosity: None,
+    }
+}
+
+/// `rivulet simulate`.
+pub fn simulate(scene_name: &str, out: &Path, seconds: Option<f64>, format: &str, force: bool) -> Result<Summary> {
+    simulate_into(scene_name, out, seconds, format, force, false)
+}
+
+fn simulate_into(
+    scene_name: &str,
+    out: &Path,
+    seconds: Option<f64>,
+    format: &str,
+    force: bool,
+    demo: bool,
+) -> Result<Summary> {
+    let started = Instant::now();
+    let format: FrameFormat = format.parse().map_err(|e| anyhow::anyhow!("--format: {e}"))?;
+    let mut scene = load_scene(scene_name)?;
+    if let Some(s) = seconds {
+        if !(s.is_finite() && s > 0.0) {
+            bail!("--seconds must be positive, got {s}");
+        }
+        scene.duration = s;
+    }
+    let built = scene.build()?;
+    prepare_output_dir(out, force, demo)?;
+    eprintln!(
+        "{}: {} fluid and {} boundary particles, {} s at {} fps → {}",
+        scene.name,
+        built.fluid.positions.len(),
+        built.boundary.positions.len(),
+        scene.duration,
+        scene.fps,
+        out.display()
+    );
+    if built.dropped_in_obstacles + built.dropped_too_close > 0 {
+        eprintln!(
+            "note: {} fluid particles started inside obstacles and {} within {}r of a wall or another body; they were left out",
+            built.dropped_in_obstacles,
+            built.dropped_too_close,
+            rivulet_scene::FLUID_BOUNDARY_GAP
+        );
+    }
+    let boundary = ParticleSet::from_positions(built.boundary.positions.iter().map(|p| (*p).into()).collect());
+    rivulet_particles::formats::ply::write(&out.join("boundary.ply"), &boundary)?;
+    std::fs::write(out.join("scene.toml"), scene.to_toml()).with_context(|| format!("{}: cannot write scene.toml", out.display()))?;
+
+    let mut solver = Dfsph::new(scene.solver.clone(), built.fluid_init(), &built.boundary.positions)
+        .with_context(|| format!("{}", scene.source.display()))?;
+    let mut writer = FrameWriter::new(out, format, "fluid")?;
+    let pb = bar(
+        (scene.duration * 1000.0).round() as u64,
+        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} ms simulated ({eta} left) {msg}",
+    );
+    let wall = Instant::now();
+    let mut last_msg = Instant::now();
+    let fps = scene.fps;
+    let result = run_frames(
+        &mut solver,
+        scene.duration,
+        fps,
+        |k, s: &Dfsph| writer.write_frame(k, k as f64 / fps, &to_set(s)).map(|_| ()),
+        |t| {
+            pb.set_position((t * 1000.0) as u64);
+            if last_msg.elapsed() > Duration::from_millis(500) {
+                last_msg = Instant::now();
+                pb.set_message(format!("{:.1} s wall", wall.elapsed().as_secs_f64()));
+            }
+        },
+    );
+    pb.finish_and_clear();
+    let (stats, error) = match result {
+        Ok(s) => (s, None),
+        Err((s, e)) => (s, Some(e)),
+    };
+    let n = solver.fluid_count();
+    let summary = make_summary(&scene, &stats, n, solver.boundary_count(), &built, &solver, started, format, &error);
+    let json = serde_json::to_string_pretty(&summary)?;
+    rivulet_particles::atomic_write(&out.join("summary.json"), |w| w.write_all(json.as_bytes()))
+        .with_context(|| format!("{}: cannot write summary.json", out.display()))?;
+    if let Some(e) = error {
+        let kept = writer.paths().len();
+        match e {
+            RunError::Solver(e) => bail!("{}: {e}; the {kept} frames written so far are kept in {}", scene.name, out.display()),
+            RunError::Frame(e) => bail!("{e}"),
+        }
+    }
+    eprintln!(
+        "{} steps in {:.2} s ({:.2} ms/step, {:.3} µs per particle-step), density error avg {:.4} % max {:.3} %, {} escaped",
+        summary.steps,
+        summary.wall_s,
+        summary.ms_per_step,
+        summary.us_per_particle_step,
+        summary.density_error_avg_pct,
+        summary.density_error_max_pct,
+        summary.escaped_particles
+    );
+    Ok(summary)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn make_summary<E: std::fmt::Display>(
+    scene: &Scene,
+    stats: &RunStats,
+    n: usize,
+    boundary: usize,
+    built: &rivulet_scene::SceneParticles,
+    solver: &Dfsph,
+    started: Instant,
+    format: FrameFormat,
+    error: &Option<RunError<E>>,
+) -> Summary {
+    let steps = stats.steps.max(1) as f64;
+    Summary {
+        scene: scene.name.clone(),
+        status: match error {
+            None => "ok".into(),
+            Some(e) => e.to_string(),
+        },
+        fluid_particles: n,
+        boundary_particles: boundary,
+        steps: stats.steps,
+        frames: stats.frames,
+        simulated_s: stats.simulated_s,
+        wall_s: stats.wall_s,
+        total_wall_s: started.elapsed().as_secs_f64(),
+        ms_per_step: stats.wall_s / steps * 1e3,
+        us_per_particle_step: stats.wall_s / steps / n as f64 * 1e6,
+        wall_per_sim_s_per_particle_us: stats.wall_s / stats.simulated_s.max(1e-12) / n as f64 * 1e6,
+        density_error_avg_pct: stats.density_error_avg * 100.0,
+        density_error_max_pct: stats.density_error_max * 100.0,
+        escaped_particles: built.count_outside(&solver.positions()),
+        threads: rayon::current_num_threads(),
+        pressure_iterations_avg: stats.pressure_iterations_avg,
+        divergence_iterations_avg: stats.divergence_iterations_avg,
+        viscosity_iterations_avg: stats.viscosity_iterations_avg,
+        mean_neighbors: stats.mean_neighbors,
+        dropped_in_obstacles: built.dropped_in_obstacles,
+        dropped_too_close: built.dropped_too_close,
+        format: format.to_string(),
+        phase_times_s: solver.phase_times(),
+    }
+}
+
+/// `rivulet demo`: the built-in dam break.
+pub fn demo(out: &Path, seconds: f64) -> Result<()> {
+    let summary = simulate_into("dam_break", out, Some(seconds), "ply", false, true)?;
+    eprintln!(
+        "demo: {} frames of the dam break in {} (open fluid_*.ply in ParaView or Blender; summary.json has the figures)",
+        summary.frames,
+        out.display()
+    );
+    Ok(())
+}
+
+/// `rivulet scenes`.
+pub fn scenes(name: Option<&str>) -> Result<()> {
+    match name {
+        None => {
+            for (n, text) in builtin::SCENES {
+                let first = text.lines().next().unwrap_or("").trim_start_matches("# ");
+                println!("{n:20} {first}");
+            }
+        }
+        Some(n) => match builtin::find(n) {
+            Some(t) => print!("{t}"),
+            None => bail!("{n}: not a built-in scene"),
+        },
+    }
+    Ok(())
+}
+
+/// `rivulet dataset`.
+pub fn dataset(out: PathBuf, train: usize, val: usize, seed: u64, seconds: f64) -> Result<()> {
+    let opts = DatasetOptions { out: out.clone(), train, val, seed, seconds };
+    let pb = bar((train + val) as u64, "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} scenes ({eta} left) {msg}");
+    let report = generate(&opts, &|done, _total, name| {
+        pb.set_position(done as u64);
+        pb.set_message(name.to_string());
+    })?;
+    pb.finish_and_clear();
+    eprintln!(
+        "dataset in {}: {} scenes simulated, {} already complete and verified",
+        out.display(),
+        report.simulated.len(),
+        report.skipped.len()
+    );
+    Ok(())
+}
+
+/// `rivulet import-splishsplash`.
+#[allow(clippy::too_many_arguments)]
+pub fn import_splishsplash(
+    frames: PathBuf,
+    boundaries: Vec<PathBuf>,
+    fps: f64,
+    radius: f32,
+    density: f32,
+    viscosity: f32,
+    out: &Path,
+    force: bool,
+) -> Result<()> {
+    if out.exists() && !force {
+        bail!("{}: exists; choose another --out or pass --force to replace it", out.display());
+    }
+    let record = rivulet_dataset::import_splishsplash(&ImportOptions {
+        frames,
+        boundaries,
+        fps,
+        particle_radius: radius,
+        density,
+        viscosity,
+        seed: 0,
+    })?;
+    record.write(out)?;
+    eprintln!(
+        "{}: {} frames of {} particles, {} boundary particles",
+        out.display(),
+        record.frames,
+        record.particles,
+        record.boundary_positions.len()
+    );
+    Ok(())
+}

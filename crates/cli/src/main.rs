@@ -1,0 +1,110 @@
+//! The `rivulet` command line: a thin layer over the library crates.
+
+mod builtin;
+mod commands;
+mod output;
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "rivulet", version, about = "A neural fluid simulator: video → particles → prediction")]
+struct Cli {
+    /// Worker threads (default: all cores).
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Runs the built-in default: the dam break simulated by the reference solver.
+    Demo {
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        /// Simulated seconds.
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+    },
+    /// Simulates a scene with the reference DFSPH solver and writes its frames.
+    Simulate {
+        /// A scene TOML file, or the name of a built-in scene (see `rivulet scenes`).
+        scene: String,
+        #[arg(long)]
+        out: PathBuf,
+        /// Simulated seconds (default: the scene's duration).
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Frame format: ply, vtu (with a .pvd series) or bgeo.
+        #[arg(long, default_value = "ply")]
+        format: String,
+        /// Replace the contents of an existing output folder.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Lists the built-in scenes, or prints one (`rivulet scenes dam_break`).
+    Scenes { name: Option<String> },
+    /// Generates a Liquid3D-style dataset of random scenes (resumable).
+    Dataset {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        train: usize,
+        #[arg(long, default_value_t = 20)]
+        val: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Simulated seconds per scene (Liquid3D: 16).
+        #[arg(long, default_value_t = 16.0)]
+        seconds: f64,
+    },
+    /// Turns a SPlisHSPlasH output folder (BGEO or VTK frames) into a dataset scene file.
+    ImportSplishsplash {
+        /// Folder with ParticleData_Fluid_N.bgeo / .vtk frames.
+        frames: PathBuf,
+        /// Boundary OBJ in world coordinates, normals into the fluid (repeatable).
+        #[arg(long = "boundary")]
+        boundaries: Vec<PathBuf>,
+        /// The frames' export rate (SPlisHSPlasH's dataExportFPS).
+        #[arg(long)]
+        fps: f64,
+        #[arg(long, default_value_t = 0.025)]
+        radius: f32,
+        #[arg(long, default_value_t = 1000.0)]
+        density: f32,
+        #[arg(long, default_value_t = 0.01)]
+        viscosity: f32,
+        /// The output scene file (.safetensors).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        force: bool,
+    },
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Some(n) = cli.threads {
+        if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global() {
+            eprintln!("error: cannot set up {n} threads: {e}");
+            std::process::exit(2);
+        }
+    }
+    let result = match cli.command {
+        Command::Demo { out, seconds } => commands::demo(&out, seconds),
+        Command::Simulate { scene, out, seconds, format, force } => {
+            commands::simulate(&scene, &out, seconds, &format, force).map(|_| ())
+        }
+        Command::Scenes { name } => commands::scenes(name.as_deref()),
+        Command::Dataset { out, train, val, seed, seconds } => commands::dataset(out, train, val, seed, seconds),
+        Command::ImportSplishsplash { frames, boundaries, fps, radius, density, viscosity, out, force } => {
+            commands::import_splishsplash(frames, boundaries, fps, radius, density, viscosity, &out, force)
+        }
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

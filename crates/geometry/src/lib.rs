@@ -1,0 +1,28 @@
+//! rivulet-geometry turns shapes into particles: meshes, primitives, surface and volume
+//! sampling.
+//!
+//! * [`TriMesh`]: indexed triangle meshes, OBJ loading, closedness check, containment.
+//! * [`Primitive`]: analytic solids (box, sphere, hemisphere, torus, spherical wedge,
+//!   cylinder), each centred on its bounding box, with meshes and volumes.
+//! * [`sample_primitive_volume`], [`sample_mesh_volume`]: fluid bodies on a cubic lattice
+//!   (spacing 2r).
+//! * [`sample_surface`]: blue-noise boundary particles with normals (Akinci et al. 2012,
+//!   counted as 1.9·area/(π r²) as in DeepLagrangianFluids).
+//!
+//! Units are metres, y is up, and all randomness comes from an explicit seed.
+
+mod error;
+mod mesh;
+mod primitive;
+mod surface;
+mod util;
+mod volume;
+
+pub use error::GeometryError;
+pub use mesh::TriMesh;
+pub use primitive::Primitive;
+pub use surface::{sample_surface, surface_sample_count, SurfaceSamples};
+pub use volume::{sample_mesh_volume, sample_primitive_volume};
+
+#[cfg(test)]
+mod tests;
