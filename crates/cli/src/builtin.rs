@@ -2,11 +2,26 @@
 
 pub const SCENES: &[(&str, &str)] = &[
     ("dam_break", include_str!("../../../scenes/dam_break.toml")),
-    ("falling_hemisphere", include_str!("../../../scenes/falling_hemisphere.toml")),
-    ("falling_block", include_str!("../../../scenes/falling_block.toml")),
-    ("falling_donut", include_str!("../../../scenes/falling_donut.toml")),
-    ("falling_wedge", include_str!("../../../scenes/falling_wedge.toml")),
-    ("cube_obstacles", include_str!("../../../scenes/cube_obstacles.toml")),
+    (
+        "falling_hemisphere",
+        include_str!("../../../scenes/falling_hemisphere.toml"),
+    ),
+    (
+        "falling_block",
+        include_str!("../../../scenes/falling_block.toml"),
+    ),
+    (
+        "falling_donut",
+        include_str!("../../../scenes/falling_donut.toml"),
+    ),
+    (
+        "falling_wedge",
+        include_str!("../../../scenes/falling_wedge.toml"),
+    ),
+    (
+        "cube_obstacles",
+        include_str!("../../../scenes/cube_obstacles.toml"),
+    ),
 ];
 
 pub fn find(name: &str) -> Option<&'static str> {

@@ -22,13 +22,19 @@ pub fn load_scene(name: &str) -> Result<Scene> {
         return Ok(Scene::load(path)?);
     }
     if let Some(text) = builtin::find(name) {
-        return Ok(Scene::from_toml(text, Path::new(&format!("builtin:{name}")))?);
+        return Ok(Scene::from_toml(
+            text,
+            Path::new(&format!("builtin:{name}")),
+        )?);
     }
     if name.ends_with(".toml") || name.contains('/') {
         bail!("{name}: scene file not found");
     }
     let names: Vec<&str> = builtin::SCENES.iter().map(|(n, _)| *n).collect();
-    bail!("{name}: no such scene file, and not a built-in scene ({})", names.join(", "))
+    bail!(
+        "{name}: no such scene file, and not a built-in scene ({})",
+        names.join(", ")
+    )
 }
 
 fn bar(len: u64, template: &str) -> ProgressBar {
@@ -89,7 +95,13 @@ fn to_set(solver: &Dfsph) -> ParticleSet {
 }
 
 /// `rivulet simulate`.
-pub fn simulate(scene_name: &str, out: &Path, seconds: Option<f64>, format: &str, force: bool) -> Result<Summary> {
+pub fn simulate(
+    scene_name: &str,
+    out: &Path,
+    seconds: Option<f64>,
+    format: &str,
+    force: bool,
+) -> Result<Summary> {
     simulate_into(scene_name, out, seconds, format, force, false)
 }
 
@@ -102,7 +114,9 @@ fn simulate_into(
     demo: bool,
 ) -> Result<Summary> {
     let started = Instant::now();
-    let format: FrameFormat = format.parse().map_err(|e| anyhow::anyhow!("--format: {e}"))?;
+    let format: FrameFormat = format
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--format: {e}"))?;
     let mut scene = load_scene(scene_name)?;
     if let Some(s) = seconds {
         if !(s.is_finite() && s > 0.0) {
@@ -129,12 +143,24 @@ fn simulate_into(
             rivulet_scene::FLUID_BOUNDARY_GAP
         );
     }
-    let boundary = ParticleSet::from_positions(built.boundary.positions.iter().map(|p| (*p).into()).collect());
+    let boundary = ParticleSet::from_positions(
+        built
+            .boundary
+            .positions
+            .iter()
+            .map(|p| (*p).into())
+            .collect(),
+    );
     rivulet_particles::formats::ply::write(&out.join("boundary.ply"), &boundary)?;
-    std::fs::write(out.join("scene.toml"), scene.to_toml()).with_context(|| format!("{}: cannot write scene.toml", out.display()))?;
+    std::fs::write(out.join("scene.toml"), scene.to_toml())
+        .with_context(|| format!("{}: cannot write scene.toml", out.display()))?;
 
-    let mut solver = Dfsph::new(scene.solver.clone(), built.fluid_init(), &built.boundary.positions)
-        .with_context(|| format!("{}", scene.source.display()))?;
+    let mut solver = Dfsph::new(
+        scene.solver.clone(),
+        built.fluid_init(),
+        &built.boundary.positions,
+    )
+    .with_context(|| format!("{}", scene.source.display()))?;
     let mut writer = FrameWriter::new(out, format, "fluid")?;
     let pb = bar(
         (scene.duration * 1000.0).round() as u64,
@@ -147,7 +173,11 @@ fn simulate_into(
         &mut solver,
         scene.duration,
         fps,
-        |k, s: &Dfsph| writer.write_frame(k, k as f64 / fps, &to_set(s)).map(|_| ()),
+        |k, s: &Dfsph| {
+            writer
+                .write_frame(k, k as f64 / fps, &to_set(s))
+                .map(|_| ())
+        },
         |t| {
             pb.set_position((t * 1000.0) as u64);
             if last_msg.elapsed() > Duration::from_millis(500) {
@@ -162,14 +192,28 @@ fn simulate_into(
         Err((s, e)) => (s, Some(e)),
     };
     let n = solver.fluid_count();
-    let summary = make_summary(&scene, &stats, n, solver.boundary_count(), &built, &solver, started, format, &error);
+    let summary = make_summary(
+        &scene,
+        &stats,
+        n,
+        solver.boundary_count(),
+        &built,
+        &solver,
+        started,
+        format,
+        &error,
+    );
     let json = serde_json::to_string_pretty(&summary)?;
     rivulet_particles::atomic_write(&out.join("summary.json"), |w| w.write_all(json.as_bytes()))
         .with_context(|| format!("{}: cannot write summary.json", out.display()))?;
     if let Some(e) = error {
         let kept = writer.paths().len();
         match e {
-            RunError::Solver(e) => bail!("{}: {e}; the {kept} frames written so far are kept in {}", scene.name, out.display()),
+            RunError::Solver(e) => bail!(
+                "{}: {e}; the {kept} frames written so far are kept in {}",
+                scene.name,
+                out.display()
+            ),
             RunError::Frame(e) => bail!("{e}"),
         }
     }
@@ -214,7 +258,8 @@ fn make_summary<E: std::fmt::Display>(
         total_wall_s: started.elapsed().as_secs_f64(),
         ms_per_step: stats.wall_s / steps * 1e3,
         us_per_particle_step: stats.wall_s / steps / n as f64 * 1e6,
-        wall_per_sim_s_per_particle_us: stats.wall_s / stats.simulated_s.max(1e-12) / n as f64 * 1e6,
+        wall_per_sim_s_per_particle_us: stats.wall_s / stats.simulated_s.max(1e-12) / n as f64
+            * 1e6,
         density_error_avg_pct: stats.density_error_avg * 100.0,
         density_error_max_pct: stats.density_error_max * 100.0,
         escaped_particles: built.count_outside(&solver.positions()),
@@ -260,8 +305,17 @@ pub fn scenes(name: Option<&str>) -> Result<()> {
 
 /// `rivulet dataset`.
 pub fn dataset(out: PathBuf, train: usize, val: usize, seed: u64, seconds: f64) -> Result<()> {
-    let opts = DatasetOptions { out: out.clone(), train, val, seed, seconds };
-    let pb = bar((train + val) as u64, "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} scenes ({eta} left) {msg}");
+    let opts = DatasetOptions {
+        out: out.clone(),
+        train,
+        val,
+        seed,
+        seconds,
+    };
+    let pb = bar(
+        (train + val) as u64,
+        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} scenes ({eta} left) {msg}",
+    );
     let report = generate(&opts, &|done, _total, name| {
         pb.set_position(done as u64);
         pb.set_message(name.to_string());
@@ -289,7 +343,10 @@ pub fn import_splishsplash(
     force: bool,
 ) -> Result<()> {
     if out.exists() && !force {
-        bail!("{}: exists; choose another --out or pass --force to replace it", out.display());
+        bail!(
+            "{}: exists; choose another --out or pass --force to replace it",
+            out.display()
+        );
     }
     let record = rivulet_dataset::import_splishsplash(&ImportOptions {
         frames,

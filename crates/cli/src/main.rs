@@ -9,7 +9,11 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "rivulet", version, about = "A neural fluid simulator: video → particles → prediction")]
+#[command(
+    name = "rivulet",
+    version,
+    about = "A neural fluid simulator: video → particles → prediction"
+)]
 struct Cli {
     /// Worker threads (default: all cores).
     #[arg(long, global = true)]
@@ -87,21 +91,43 @@ enum Command {
 fn main() {
     let cli = Cli::parse();
     if let Some(n) = cli.threads {
-        if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global() {
+        if let Err(e) = rayon::ThreadPoolBuilder::new()
+            .num_threads(n.max(1))
+            .build_global()
+        {
             eprintln!("error: cannot set up {n} threads: {e}");
             std::process::exit(2);
         }
     }
     let result = match cli.command {
         Command::Demo { out, seconds } => commands::demo(&out, seconds),
-        Command::Simulate { scene, out, seconds, format, force } => {
-            commands::simulate(&scene, &out, seconds, &format, force).map(|_| ())
-        }
+        Command::Simulate {
+            scene,
+            out,
+            seconds,
+            format,
+            force,
+        } => commands::simulate(&scene, &out, seconds, &format, force).map(|_| ()),
         Command::Scenes { name } => commands::scenes(name.as_deref()),
-        Command::Dataset { out, train, val, seed, seconds } => commands::dataset(out, train, val, seed, seconds),
-        Command::ImportSplishsplash { frames, boundaries, fps, radius, density, viscosity, out, force } => {
-            commands::import_splishsplash(frames, boundaries, fps, radius, density, viscosity, &out, force)
-        }
+        Command::Dataset {
+            out,
+            train,
+            val,
+            seed,
+            seconds,
+        } => commands::dataset(out, train, val, seed, seconds),
+        Command::ImportSplishsplash {
+            frames,
+            boundaries,
+            fps,
+            radius,
+            density,
+            viscosity,
+            out,
+            force,
+        } => commands::import_splishsplash(
+            frames, boundaries, fps, radius, density, viscosity, &out, force,
+        ),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

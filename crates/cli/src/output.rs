@@ -27,13 +27,17 @@ pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<()> {
                     dir.display()
                 );
             }
-            std::fs::remove_dir_all(dir).with_context(|| format!("{}: cannot clear", dir.display()))?;
+            std::fs::remove_dir_all(dir)
+                .with_context(|| format!("{}: cannot clear", dir.display()))?;
         }
     }
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     if demo {
-        std::fs::write(dir.join(DEMO_MARKER), "written by `rivulet demo`; a rerun replaces this folder\n")
-            .with_context(|| format!("{}: cannot write", dir.display()))?;
+        std::fs::write(
+            dir.join(DEMO_MARKER),
+            "written by `rivulet demo`; a rerun replaces this folder\n",
+        )
+        .with_context(|| format!("{}: cannot write", dir.display()))?;
     }
     Ok(())
 }

@@ -60,7 +60,8 @@ pub struct Manifest {
 impl Manifest {
     pub fn read(path: &Path) -> Result<Manifest, DatasetError> {
         let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
-        serde_json::from_str(&text).map_err(|e| DatasetError::invalid(path, format!("corrupt manifest: {e}")))
+        serde_json::from_str(&text)
+            .map_err(|e| DatasetError::invalid(path, format!("corrupt manifest: {e}")))
     }
 
     pub fn write(&self, path: &Path) -> Result<(), DatasetError> {
@@ -84,7 +85,10 @@ pub fn sha256_file(path: &Path) -> Result<String, DatasetError> {
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// What happened to each scene of a run.
@@ -101,10 +105,16 @@ pub fn generate(
     progress: &(dyn Fn(usize, usize, &str) + Sync),
 ) -> Result<GenerateReport, DatasetError> {
     if !(opts.seconds.is_finite() && opts.seconds > 0.0) {
-        return Err(DatasetError::invalid(&opts.out, format!("--seconds must be positive, got {}", opts.seconds)));
+        return Err(DatasetError::invalid(
+            &opts.out,
+            format!("--seconds must be positive, got {}", opts.seconds),
+        ));
     }
     if opts.train + opts.val == 0 {
-        return Err(DatasetError::invalid(&opts.out, "nothing to do: --train and --val are both 0"));
+        return Err(DatasetError::invalid(
+            &opts.out,
+            "nothing to do: --train and --val are both 0",
+        ));
     }
     let manifest_path = opts.out.join(MANIFEST);
     let fresh = Manifest {
@@ -132,7 +142,10 @@ pub fn generate(
         old
     } else {
         if opts.out.exists()
-            && std::fs::read_dir(&opts.out).map_err(|e| DatasetError::io(&opts.out, e))?.next().is_some()
+            && std::fs::read_dir(&opts.out)
+                .map_err(|e| DatasetError::io(&opts.out, e))?
+                .next()
+                .is_some()
         {
             return Err(DatasetError::invalid(
                 &opts.out,
@@ -148,8 +161,20 @@ pub fn generate(
 
     // The job list: global index i → (split, index within split).
     let jobs: Vec<(String, u64, String)> = (0..opts.train)
-        .map(|i| ("train".to_string(), i as u64, format!("train/scene_{i:04}.safetensors")))
-        .chain((0..opts.val).map(|i| ("val".to_string(), (opts.train + i) as u64, format!("val/scene_{i:04}.safetensors"))))
+        .map(|i| {
+            (
+                "train".to_string(),
+                i as u64,
+                format!("train/scene_{i:04}.safetensors"),
+            )
+        })
+        .chain((0..opts.val).map(|i| {
+            (
+                "val".to_string(),
+                (opts.train + i) as u64,
+                format!("val/scene_{i:04}.safetensors"),
+            )
+        }))
         .collect();
     let mut report = GenerateReport::default();
     let mut todo = Vec::new();
@@ -177,7 +202,9 @@ pub fn generate(
             let t0 = std::time::Instant::now();
             let record = simulate_record(&scene, |_| {})?;
             let path = opts.out.join(file);
-            let bytes = record.to_bytes().map_err(|m| DatasetError::invalid(&path, m))?;
+            let bytes = record
+                .to_bytes()
+                .map_err(|m| DatasetError::invalid(&path, m))?;
             atomic_write(&path, |w| w.write_all(&bytes)).map_err(|e| DatasetError::io(&path, e))?;
             let entry = ManifestEntry {
                 name: scene.name.clone(),

@@ -31,7 +31,11 @@ pub struct ImportOptions {
 fn frame_number(path: &Path) -> Option<u64> {
     let name = path.file_name()?.to_str()?;
     let stem = name.split('.').next()?;
-    let digits: String = stem.chars().rev().take_while(|c| c.is_ascii_digit()).collect();
+    let digits: String = stem
+        .chars()
+        .rev()
+        .take_while(|c| c.is_ascii_digit())
+        .collect();
     digits.chars().rev().collect::<String>().parse().ok()
 }
 
@@ -39,10 +43,19 @@ fn frame_number(path: &Path) -> Option<u64> {
 pub fn import_splishsplash(opts: &ImportOptions) -> Result<SceneRecord, DatasetError> {
     let dir = &opts.frames;
     if !(opts.fps.is_finite() && opts.fps > 0.0) {
-        return Err(DatasetError::invalid(dir, format!("fps must be positive, got {}", opts.fps)));
+        return Err(DatasetError::invalid(
+            dir,
+            format!("fps must be positive, got {}", opts.fps),
+        ));
     }
     if !(opts.particle_radius.is_finite() && opts.particle_radius > 0.0) {
-        return Err(DatasetError::invalid(dir, format!("particle radius must be positive, got {}", opts.particle_radius)));
+        return Err(DatasetError::invalid(
+            dir,
+            format!(
+                "particle radius must be positive, got {}",
+                opts.particle_radius
+            ),
+        ));
     }
     let mut frames: Vec<(u64, PathBuf)> = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(|e| DatasetError::io(dir, e))? {
@@ -55,7 +68,10 @@ pub fn import_splishsplash(opts: &ImportOptions) -> Result<SceneRecord, DatasetE
         }
     }
     if frames.is_empty() {
-        return Err(DatasetError::invalid(dir, "holds no numbered .bgeo or .vtk frames (e.g. ParticleData_Fluid_1.bgeo)"));
+        return Err(DatasetError::invalid(
+            dir,
+            "holds no numbered .bgeo or .vtk frames (e.g. ParticleData_Fluid_1.bgeo)",
+        ));
     }
     frames.sort();
     let mut positions = Vec::new();
@@ -88,7 +104,10 @@ pub fn import_splishsplash(opts: &ImportOptions) -> Result<SceneRecord, DatasetE
     if missing_velocity {
         // Central differences of positions (one-sided at the ends).
         if n_frames < 2 {
-            return Err(DatasetError::invalid(dir, "frames carry no velocity and there is only one frame to difference"));
+            return Err(DatasetError::invalid(
+                dir,
+                "frames carry no velocity and there is only one frame to difference",
+            ));
         }
         let dt = 1.0 / opts.fps as f32;
         for k in 0..n_frames {
@@ -102,7 +121,11 @@ pub fn import_splishsplash(opts: &ImportOptions) -> Result<SceneRecord, DatasetE
             for i in 0..particles {
                 let pa = positions[a * particles + i];
                 let pb = positions[b * particles + i];
-                velocities[k * particles + i] = [(pb[0] - pa[0]) / h, (pb[1] - pa[1]) / h, (pb[2] - pa[2]) / h];
+                velocities[k * particles + i] = [
+                    (pb[0] - pa[0]) / h,
+                    (pb[1] - pa[1]) / h,
+                    (pb[2] - pa[2]) / h,
+                ];
             }
         }
     }
@@ -110,23 +133,40 @@ pub fn import_splishsplash(opts: &ImportOptions) -> Result<SceneRecord, DatasetE
     let mut boundary_normals = Vec::new();
     for (k, obj) in opts.boundaries.iter().enumerate() {
         let mesh = TriMesh::load_obj(obj).map_err(|e| DatasetError::invalid(obj, e.to_string()))?;
-        let s = sample_surface(&mesh, opts.particle_radius, opts.seed.wrapping_add(k as u64));
+        let s = sample_surface(
+            &mesh,
+            opts.particle_radius,
+            opts.seed.wrapping_add(k as u64),
+        );
         boundary_positions.extend(s.positions.into_iter().map(<[f32; 3]>::from));
         boundary_normals.extend(s.normals.into_iter().map(<[f32; 3]>::from));
     }
     let mut metadata = BTreeMap::new();
-    metadata.insert("source".into(), format!("SPlisHSPlasH frames from {}", dir.display()));
+    metadata.insert(
+        "source".into(),
+        format!("SPlisHSPlasH frames from {}", dir.display()),
+    );
     metadata.insert("density".into(), opts.density.to_string());
     metadata.insert("viscosity".into(), opts.viscosity.to_string());
     metadata.insert(
         "boundary_meshes".into(),
-        opts.boundaries.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(";"),
+        opts.boundaries
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(";"),
     );
     if missing_velocity {
-        metadata.insert("velocity_source".into(), "central differences of positions".into());
+        metadata.insert(
+            "velocity_source".into(),
+            "central differences of positions".into(),
+        );
     }
     let record = SceneRecord {
-        name: dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        name: dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
         fps: opts.fps,
         particle_radius: opts.particle_radius,
         frames: n_frames,
@@ -139,7 +179,9 @@ pub fn import_splishsplash(opts: &ImportOptions) -> Result<SceneRecord, DatasetE
         viscosity: vec![opts.viscosity; particles],
         metadata,
     };
-    record.validate().map_err(|m| DatasetError::invalid(dir, m))?;
+    record
+        .validate()
+        .map_err(|m| DatasetError::invalid(dir, m))?;
     Ok(record)
 }
 
@@ -149,8 +191,14 @@ mod tests {
 
     #[test]
     fn frame_numbers_come_from_the_stem() {
-        assert_eq!(frame_number(Path::new("a/ParticleData_Fluid_12.bgeo")), Some(12));
-        assert_eq!(frame_number(Path::new("ParticleData_Fluid_3.bgeo.gz")), Some(3));
+        assert_eq!(
+            frame_number(Path::new("a/ParticleData_Fluid_12.bgeo")),
+            Some(12)
+        );
+        assert_eq!(
+            frame_number(Path::new("ParticleData_Fluid_3.bgeo.gz")),
+            Some(3)
+        );
         assert_eq!(frame_number(Path::new("frame.vtk")), None);
     }
 }

@@ -20,4 +20,4 @@ mod record;
 
 pub use generate::{generate, DatasetOptions, Manifest, ManifestEntry, MANIFEST};
 pub use import::{import_splishsplash, ImportOptions};
-pub use record::{simulate_record, DatasetError, SceneRecord, RECORD_FORMAT};
+pub use record::{simulate_record, DatasetError, SceneRecord, METADATA_KEY, RECORD_FORMAT};

@@ -60,7 +60,10 @@ fn random_primitive(rng: &mut ChaCha8Rng, scale: f32) -> (ShapeSpec, Primitive) 
             s.shape = Some("torus".into());
             s.major_radius = Some(major);
             s.minor_radius = Some(minor);
-            Primitive::Torus { major_radius: major, minor_radius: minor }
+            Primitive::Torus {
+                major_radius: major,
+                minor_radius: minor,
+            }
         }
         4 => {
             let radius = rng.random_range(0.25..0.38f32) * scale;
@@ -68,7 +71,10 @@ fn random_primitive(rng: &mut ChaCha8Rng, scale: f32) -> (ShapeSpec, Primitive) 
             s.shape = Some("spherical_wedge".into());
             s.radius = Some(radius);
             s.angle_deg = Some(angle);
-            Primitive::SphericalWedge { radius, angle_deg: angle }
+            Primitive::SphericalWedge {
+                radius,
+                angle_deg: angle,
+            }
         }
         _ => {
             let radius = rng.random_range(0.15..0.25f32) * scale;
@@ -130,7 +136,11 @@ pub fn random_scene(seed: u64, index: u64, seconds: f64) -> Scene {
                 rng.random_range(0.35 * size.y..size.y),
                 rng.random_range(0.0..size.z),
             ];
-            let transform = TransformSpec { position, rotation, scale: 1.0 };
+            let transform = TransformSpec {
+                position,
+                rotation,
+                scale: 1.0,
+            };
             let (lo, hi) = placed_bounds(&prim, &transform.rigid());
             let inside = lo.cmpge(Vec3::splat(margin)).all() && hi.cmple(size - margin).all();
             let apart = placed
@@ -156,8 +166,15 @@ pub fn random_scene(seed: u64, index: u64, seconds: f64) -> Scene {
     if fluids.is_empty() {
         // Every placement failed (a large body in a small box): fall back to a centred sphere.
         fluids.push(FluidSpec {
-            shape: ShapeSpec { shape: Some("sphere".into()), radius: Some(0.25), ..Default::default() },
-            transform: TransformSpec { position: (size * Vec3::new(0.5, 0.6, 0.5)).into(), ..Default::default() },
+            shape: ShapeSpec {
+                shape: Some("sphere".into()),
+                radius: Some(0.25),
+                ..Default::default()
+            },
+            transform: TransformSpec {
+                position: (size * Vec3::new(0.5, 0.6, 0.5)).into(),
+                ..Default::default()
+            },
             velocity: [0.0; 3],
             density,
             viscosity,
@@ -201,7 +218,11 @@ mod tests {
                 assert!(f.velocity[0].abs() <= 2.0 && f.velocity[1].abs() <= 0.5);
             }
             let built = s.build().unwrap();
-            assert!(built.fluid.positions.len() > 50, "scene {i} has {} particles", built.fluid.positions.len());
+            assert!(
+                built.fluid.positions.len() > 50,
+                "scene {i} has {} particles",
+                built.fluid.positions.len()
+            );
             assert_eq!(built.count_outside(&built.fluid.positions), 0);
         }
         assert!(shapes.len() >= 5, "{shapes:?}");

@@ -10,9 +10,18 @@
 //! | `rest_density` | F32 | [particles] (kg/m³) |
 //! | `viscosity` | F32 | [particles] (kinematic, m²/s) |
 //!
-//! Metadata (strings): `format`, `name`, `fps`, `particle_radius`, `frames`,
-//! `particles`, `scene_toml` (the full scene), `density` and `viscosity` (per scene, when
-//! uniform), `solver_stats` (JSON) and `source`.
+//! Metadata: one safetensors metadata entry, `rivulet`, holding a JSON object of strings:
+//! `format`, `name`, `fps`, `particle_radius`, `frames`, `particles`, `scene_toml` (the
+//! full scene), `density` and `viscosity` (per scene, when uniform), `solver_stats`
+//! (JSON) and `source`. In Python:
+//!
+//! ```python
+//! from safetensors.numpy import load_file
+//! from safetensors import safe_open
+//! import json
+//! arrays = load_file("scene_0000.safetensors")          # positions: (frames, n, 3)
+//! meta = json.loads(safe_open("scene_0000.safetensors", "np").metadata()["rivulet"])
+//! ```
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -22,6 +31,9 @@ use rivulet_particles::{atomic_write, FormatError};
 use rivulet_scene::{Scene, SceneError};
 use rivulet_sph::{run_frames, Dfsph, RunError, SolverError};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+/// The safetensors metadata key under which a record keeps its metadata (a JSON object).
+pub const METADATA_KEY: &str = "rivulet";
 
 /// The `format` metadata value of a scene record.
 pub const RECORD_FORMAT: &str = "rivulet-scene-record/1";
@@ -50,10 +62,16 @@ pub enum DatasetError {
 
 impl DatasetError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
-        Self::Io { path: path.to_path_buf(), source }
+        Self::Io {
+            path: path.to_path_buf(),
+            source,
+        }
     }
     pub(crate) fn invalid(path: &Path, message: impl Into<String>) -> Self {
-        Self::Invalid { path: path.to_path_buf(), message: message.into() }
+        Self::Invalid {
+            path: path.to_path_buf(),
+            message: message.into(),
+        }
     }
 }
 
@@ -99,7 +117,10 @@ impl SceneRecord {
     pub fn validate(&self) -> Result<(), String> {
         let n = self.particles;
         if self.positions.len() != self.frames * n || self.velocities.len() != self.frames * n {
-            return Err(format!("positions/velocities do not hold {} frames of {n} particles", self.frames));
+            return Err(format!(
+                "positions/velocities do not hold {} frames of {n} particles",
+                self.frames
+            ));
         }
         if self.rest_density.len() != n || self.viscosity.len() != n {
             return Err(format!("rest_density/viscosity do not hold {n} particles"));
@@ -108,7 +129,10 @@ impl SceneRecord {
             return Err("boundary_positions and boundary_normals differ in length".into());
         }
         let finite3 = |v: &[[f32; 3]]| v.iter().flatten().all(|x| x.is_finite());
-        if !finite3(&self.positions) || !finite3(&self.velocities) || !finite3(&self.boundary_positions) {
+        if !finite3(&self.positions)
+            || !finite3(&self.velocities)
+            || !finite3(&self.boundary_positions)
+        {
             return Err("non-finite values".into());
         }
         Ok(())
@@ -121,8 +145,16 @@ impl SceneRecord {
         let data: Vec<(&str, Vec<u8>, Vec<usize>)> = vec![
             ("positions", bytes3(&self.positions), vec![f, n, 3]),
             ("velocities", bytes3(&self.velocities), vec![f, n, 3]),
-            ("boundary_positions", bytes3(&self.boundary_positions), vec![b, 3]),
-            ("boundary_normals", bytes3(&self.boundary_normals), vec![b, 3]),
+            (
+                "boundary_positions",
+                bytes3(&self.boundary_positions),
+                vec![b, 3],
+            ),
+            (
+                "boundary_normals",
+                bytes3(&self.boundary_normals),
+                vec![b, 3],
+            ),
             ("rest_density", bytes1(&self.rest_density), vec![n]),
             ("viscosity", bytes1(&self.viscosity), vec![n]),
         ];
@@ -133,19 +165,26 @@ impl SceneRecord {
             })
             .collect::<Result<_, _>>()
             .map_err(|e| e.to_string())?;
-        let mut meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
-        meta.insert("format".into(), RECORD_FORMAT.into());
-        meta.insert("name".into(), self.name.clone());
-        meta.insert("fps".into(), self.fps.to_string());
-        meta.insert("particle_radius".into(), self.particle_radius.to_string());
-        meta.insert("frames".into(), f.to_string());
-        meta.insert("particles".into(), n.to_string());
+        // One metadata entry holding a JSON object with sorted keys: safetensors keeps
+        // metadata in a HashMap, whose order (and so the file's bytes and hash) would
+        // otherwise change from run to run.
+        let mut all = self.metadata.clone();
+        all.insert("format".into(), RECORD_FORMAT.into());
+        all.insert("name".into(), self.name.clone());
+        all.insert("fps".into(), self.fps.to_string());
+        all.insert("particle_radius".into(), self.particle_radius.to_string());
+        all.insert("frames".into(), f.to_string());
+        all.insert("particles".into(), n.to_string());
+        let json = serde_json::to_string(&all).map_err(|e| e.to_string())?;
+        let meta: HashMap<String, String> = HashMap::from([(METADATA_KEY.to_string(), json)]);
         safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())
     }
 
     /// Writes the record atomically.
     pub fn write(&self, path: &Path) -> Result<(), DatasetError> {
-        let bytes = self.to_bytes().map_err(|m| DatasetError::invalid(path, m))?;
+        let bytes = self
+            .to_bytes()
+            .map_err(|m| DatasetError::invalid(path, m))?;
         atomic_write(path, |w| w.write_all(&bytes)).map_err(|e| DatasetError::io(path, e))
     }
 
@@ -156,24 +195,33 @@ impl SceneRecord {
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<SceneRecord, String> {
-        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
-        let meta: BTreeMap<String, String> = header
+        let (_, header) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| format!("not a safetensors file: {e}"))?;
+        let json = header
             .metadata()
-            .clone()
-            .map(|m| m.into_iter().collect())
-            .unwrap_or_default();
+            .as_ref()
+            .and_then(|m| m.get(METADATA_KEY))
+            .ok_or_else(|| format!("no `{METADATA_KEY}` metadata: not a rivulet scene record"))?;
+        let meta: BTreeMap<String, String> = serde_json::from_str(json).map_err(|e| {
+            format!("metadata `{METADATA_KEY}` is not a JSON object of strings: {e}")
+        })?;
         if meta.get("format").map(String::as_str) != Some(RECORD_FORMAT) {
             return Err(format!("metadata `format` is not {RECORD_FORMAT}"));
         }
-        let tensors = SafeTensors::deserialize(bytes).map_err(|e| format!("corrupt safetensors data: {e}"))?;
+        let tensors = SafeTensors::deserialize(bytes)
+            .map_err(|e| format!("corrupt safetensors data: {e}"))?;
         let get = |name: &str, cols: usize| -> Result<(Vec<f32>, Vec<usize>), String> {
-            let t = tensors.tensor(name).map_err(|_| format!("missing tensor `{name}`"))?;
+            let t = tensors
+                .tensor(name)
+                .map_err(|_| format!("missing tensor `{name}`"))?;
             if t.dtype() != Dtype::F32 {
                 return Err(format!("tensor `{name}` is {:?}, expected F32", t.dtype()));
             }
             let shape = t.shape().to_vec();
             if cols > 1 && shape.last() != Some(&cols) {
-                return Err(format!("tensor `{name}` has shape {shape:?}, expected last axis {cols}"));
+                return Err(format!(
+                    "tensor `{name}` has shape {shape:?}, expected last axis {cols}"
+                ));
             }
             let v = t
                 .data()
@@ -182,14 +230,22 @@ impl SceneRecord {
                 .collect();
             Ok((v, shape))
         };
-        let to3 = |v: Vec<f32>| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect::<Vec<_>>();
+        let to3 = |v: Vec<f32>| {
+            v.chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect::<Vec<_>>()
+        };
         let (pos, shape) = get("positions", 3)?;
         if shape.len() != 3 {
-            return Err(format!("tensor `positions` has shape {shape:?}, expected [frames, particles, 3]"));
+            return Err(format!(
+                "tensor `positions` has shape {shape:?}, expected [frames, particles, 3]"
+            ));
         }
         let (vel, vshape) = get("velocities", 3)?;
         if vshape != shape {
-            return Err(format!("velocities shape {vshape:?} differs from positions {shape:?}"));
+            return Err(format!(
+                "velocities shape {vshape:?} differs from positions {shape:?}"
+            ));
         }
         let parse = |key: &str| -> Result<f64, String> {
             meta.get(key)
@@ -211,7 +267,12 @@ impl SceneRecord {
             viscosity: get("viscosity", 1)?.0,
             metadata: meta
                 .into_iter()
-                .filter(|(k, _)| !matches!(k.as_str(), "format" | "name" | "fps" | "particle_radius" | "frames" | "particles"))
+                .filter(|(k, _)| {
+                    !matches!(
+                        k.as_str(),
+                        "format" | "name" | "fps" | "particle_radius" | "frames" | "particles"
+                    )
+                })
                 .collect(),
         };
         record.validate()?;
@@ -220,10 +281,20 @@ impl SceneRecord {
 }
 
 /// Simulates `scene` with the reference solver and records it at the scene's fps.
-pub fn simulate_record(scene: &Scene, progress: impl FnMut(f64)) -> Result<SceneRecord, DatasetError> {
+pub fn simulate_record(
+    scene: &Scene,
+    progress: impl FnMut(f64),
+) -> Result<SceneRecord, DatasetError> {
     let built = scene.build()?;
-    let mut solver = Dfsph::new(scene.solver.clone(), built.fluid_init(), &built.boundary.positions)
-        .map_err(|source| DatasetError::Solver { scene: scene.source.display().to_string(), source })?;
+    let mut solver = Dfsph::new(
+        scene.solver.clone(),
+        built.fluid_init(),
+        &built.boundary.positions,
+    )
+    .map_err(|source| DatasetError::Solver {
+        scene: scene.source.display().to_string(),
+        source,
+    })?;
     let n = built.fluid.positions.len();
     let mut positions = Vec::new();
     let mut velocities = Vec::new();
@@ -240,15 +311,30 @@ pub fn simulate_record(scene: &Scene, progress: impl FnMut(f64)) -> Result<Scene
         progress,
     )
     .map_err(|(_, e)| match e {
-        RunError::Solver(source) => DatasetError::Solver { scene: scene.name.clone(), source },
+        RunError::Solver(source) => DatasetError::Solver {
+            scene: scene.name.clone(),
+            source,
+        },
         RunError::Frame(never) => match never {},
     })?;
     let mut metadata = BTreeMap::new();
     metadata.insert("scene_toml".into(), scene.to_toml());
-    metadata.insert("solver_stats".into(), serde_json::to_string(&stats).unwrap_or_default());
+    // Wall time is left out so that the same scene always gives the same bytes.
+    let stats = rivulet_sph::RunStats {
+        wall_s: 0.0,
+        ..stats
+    };
+    metadata.insert(
+        "solver_stats".into(),
+        serde_json::to_string(&stats).unwrap_or_default(),
+    );
     metadata.insert("source".into(), "rivulet DFSPH".into());
     if let Some(f) = scene.fluids.first() {
-        if scene.fluids.iter().all(|g| g.density == f.density && g.viscosity == f.viscosity) {
+        if scene
+            .fluids
+            .iter()
+            .all(|g| g.density == f.density && g.viscosity == f.viscosity)
+        {
             metadata.insert("density".into(), f.density.to_string());
             metadata.insert("viscosity".into(), f.viscosity.to_string());
         }
@@ -262,7 +348,12 @@ pub fn simulate_record(scene: &Scene, progress: impl FnMut(f64)) -> Result<Scene
         particles: n,
         positions,
         velocities,
-        boundary_positions: built.boundary.positions.into_iter().map(Into::into).collect(),
+        boundary_positions: built
+            .boundary
+            .positions
+            .into_iter()
+            .map(Into::into)
+            .collect(),
         boundary_normals: built.boundary.normals.into_iter().map(Into::into).collect(),
         rest_density: built.fluid.rest_density,
         viscosity: built.fluid.viscosity,

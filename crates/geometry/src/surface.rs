@@ -159,7 +159,8 @@ fn eliminate(mesh: &TriMesh, candidates: Vec<(Vec3, u32)>, n: usize, area: f64) 
         v
     };
     // Per cell: the neighbour count of each of its points, then all their neighbours.
-    let per_cell: Vec<(Vec<u32>, Vec<(u32, f32)>)> = cell_list
+    type CellNeighbours = (Vec<u32>, Vec<(u32, f32)>);
+    let per_cell: Vec<CellNeighbours> = cell_list
         .par_iter()
         .map(|&((cx, cy, cz), (s, e))| {
             let mut ranges = Vec::with_capacity(27);

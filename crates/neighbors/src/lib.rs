@@ -292,7 +292,8 @@ mod tests {
 
     fn arb_points(max: usize, extent: f32) -> impl Strategy<Value = Vec<Vec3>> {
         prop::collection::vec(
-            (-extent..extent, -extent..extent, -extent..extent).prop_map(|(x, y, z)| Vec3::new(x, y, z)),
+            (-extent..extent, -extent..extent, -extent..extent)
+                .prop_map(|(x, y, z)| Vec3::new(x, y, z)),
             0..max,
         )
     }
@@ -358,7 +359,10 @@ mod tests {
         seen.sort_unstable();
         assert_eq!(seen, (0..1000).collect::<Vec<u32>>());
         // Points of one cell are contiguous in the order.
-        let cells: Vec<[i64; 3]> = order.iter().map(|&i| cell_of(points[i as usize], 5.0)).collect();
+        let cells: Vec<[i64; 3]> = order
+            .iter()
+            .map(|&i| cell_of(points[i as usize], 5.0))
+            .collect();
         let mut finished = std::collections::HashSet::new();
         for w in cells.windows(2) {
             if w[0] != w[1] {

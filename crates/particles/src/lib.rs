@@ -8,7 +8,8 @@
 //!   `vx vy vz`, `density`, `viscosity`;
 //! - VTK XML `.vtu` frames plus a `.pvd` series for ParaView;
 //! - Houdini BGEO (partio's uncompressed or gzipped BGEO v5, big-endian), read and write;
-//! - SPlisHSPlasH's legacy binary big-endian `.vtk` exports (read).
+//! - SPlisHSPlasH's legacy binary big-endian `.vtk` exports (read, and write in the same
+//!   layout); other legacy `.vtk` particle files (ASCII, `double`, VTK 5 cells) are read too.
 //!
 //! Readers of SPlisHSPlasH exports sort particles by their `id` attribute, because
 //! SPlisHSPlasH reorders particles every frame.

@@ -1,5 +1,6 @@
-//! Files written by other tools (VTK 9 and plyfile; see tests/data/generate.py) read with
-//! our readers, and our files checked against what those tools expect.
+//! Files written by other tools read with our readers: VTK 9 and plyfile (see
+//! tests/data/generate.py) and splashsurf_lib 0.14 (`splashsurf_positions.bgeo`, written
+//! by `particles_to_bgeo` with compression for points (i, 1, -2), i = 0..7).
 
 use std::path::PathBuf;
 
@@ -86,4 +87,13 @@ fn ply_files_written_by_plyfile() {
         assert_eq!(set.density.unwrap(), RHO.to_vec(), "{name}");
         assert_eq!(set.viscosity.unwrap(), vec![1e-6f32; 4], "{name}");
     }
+}
+
+#[test]
+fn bgeo_written_by_splashsurf() {
+    let set = read_particles(&data("splashsurf_positions.bgeo")).unwrap_or_else(|e| panic!("{e}"));
+    let expected: Vec<[f32; 3]> = (0..7).map(|i| [i as f32, 1.0, -2.0]).collect();
+    assert_eq!(set.positions, expected);
+    assert_eq!(set.velocities, None);
+    assert_eq!(set.density, None);
 }

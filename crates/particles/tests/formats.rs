@@ -695,6 +695,7 @@ fn vtk_ascii_and_double_files() {
 some title\n\
 ASCII\n\
 DATASET UNSTRUCTURED_GRID\n\
+FIELD FieldData 1\nTIME 1 1 double\n0.25\n\
 POINTS 3 double\n\
 0 0 0 1 0.5 0\n\
 2 1 -1e-3\n\

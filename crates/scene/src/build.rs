@@ -72,16 +72,30 @@ impl SceneParticles {
     }
 }
 
+/// The static part of a scene.
+pub struct SceneBoundary {
+    pub boundary: Boundary,
+    /// The container's axis-aligned bounds.
+    pub bounds: (Vec3, Vec3),
+    /// The obstacles, for inside tests.
+    pub solids: Vec<SolidRef>,
+}
+
 /// A solid that fluid must not start inside.
 enum Solid {
-    Primitive { shape: Primitive, to_local: Affine3A },
+    Primitive {
+        shape: Primitive,
+        to_local: Affine3A,
+    },
     Mesh(TriMesh),
 }
 
 impl Solid {
     fn contains(&self, p: Vec3) -> bool {
         match self {
-            Solid::Primitive { shape, to_local } => shape.contains_local(to_local.transform_point3(p)),
+            Solid::Primitive { shape, to_local } => {
+                shape.contains_local(to_local.transform_point3(p))
+            }
             Solid::Mesh(m) => m.contains(p),
         }
     }
@@ -100,15 +114,20 @@ impl Scene {
         TriMesh::load_obj(&self.resolve(path)).map_err(|e| self.geometry(what, e))
     }
 
-    fn shape_mesh(&self, what: &str, shape: &ShapeSpec, t: &TransformSpec) -> Result<TriMesh, SceneError> {
+    fn shape_mesh(
+        &self,
+        what: &str,
+        shape: &ShapeSpec,
+        t: &TransformSpec,
+    ) -> Result<TriMesh, SceneError> {
         let path = shape.mesh.as_ref().expect("mesh shape");
         let mesh = self.load_mesh(what, path)?;
         let to_world = t.rigid() * Affine3A::from_scale(Vec3::splat(t.scale));
         Ok(mesh.transformed(&to_world))
     }
 
-    /// The boundary particles and the container's bounds.
-    pub fn build_boundary(&self) -> Result<(Boundary, (Vec3, Vec3), Vec<SolidRef>), SceneError> {
+    /// The scene's solids: boundary particles, the container's bounds and the obstacles.
+    pub fn build_boundary(&self) -> Result<SceneBoundary, SceneError> {
         let r = self.solver.particle_radius;
         let mut meshes: Vec<(String, TriMesh)> = Vec::new();
         let bounds = match self.container_bounds_spec()? {
@@ -145,7 +164,10 @@ impl Scene {
                 let p = self.primitive_scaled(&what, &o.shape, o.transform.scale)?;
                 let rigid = o.transform.rigid();
                 let mesh = p.to_mesh(segments_for(&p, r)).transformed(&rigid);
-                solids.push(SolidRef(Solid::Primitive { shape: p, to_local: rigid.inverse() }));
+                solids.push(SolidRef(Solid::Primitive {
+                    shape: p,
+                    to_local: rigid.inverse(),
+                }));
                 meshes.push((what, mesh));
             }
         }
@@ -163,14 +185,22 @@ impl Scene {
             boundary.positions.extend(s.positions);
             boundary.normals.extend(s.normals);
         }
-        Ok((boundary, bounds, solids))
+        Ok(SceneBoundary {
+            boundary,
+            bounds,
+            solids,
+        })
     }
 
     /// Samples the whole scene.
     pub fn build(&self) -> Result<SceneParticles, SceneError> {
         let r = self.solver.particle_radius;
         let spacing = 2.0 * r;
-        let (boundary, bounds, solids) = self.build_boundary()?;
+        let SceneBoundary {
+            boundary,
+            bounds,
+            solids,
+        } = self.build_boundary()?;
         let boundary_cells = (!boundary.positions.is_empty())
             .then(|| CellList::new(&boundary.positions, FLUID_BOUNDARY_GAP * r));
         let mut fluid = Fluid::default();
@@ -190,14 +220,18 @@ impl Scene {
                 return Err(self.invalid(&what, format!("holds no particle at spacing {spacing} m: it is smaller than the particle size")));
             }
             let (min, max) = bounds;
-            let outside = points.iter().filter(|p| p.cmplt(min).any() || p.cmpgt(max).any()).count();
+            let outside = points
+                .iter()
+                .filter(|p| p.cmplt(min).any() || p.cmpgt(max).any())
+                .count();
             if outside > 0 {
                 return Err(self.invalid(
                     &what,
                     format!("{outside} of its {} particles lie outside the container (bounds {min} to {max})", points.len()),
                 ));
             }
-            let earlier = (!fluid.positions.is_empty()).then(|| CellList::new(&fluid.positions, FLUID_FLUID_GAP * r));
+            let earlier = (!fluid.positions.is_empty())
+                .then(|| CellList::new(&fluid.positions, FLUID_FLUID_GAP * r));
             let before = points.len();
             let mut kept = Vec::with_capacity(points.len());
             for p in points {
@@ -219,11 +253,16 @@ impl Scene {
                 kept.push(p);
             }
             if kept.is_empty() {
-                return Err(self.invalid(&what, format!("all {before} of its particles start inside a solid or against a wall")));
+                return Err(self.invalid(
+                    &what,
+                    format!("all {before} of its particles start inside a solid or against a wall"),
+                ));
             }
             let n = kept.len();
             fluid.positions.extend(kept);
-            fluid.velocities.extend(std::iter::repeat_n(Vec3::from(f.velocity), n));
+            fluid
+                .velocities
+                .extend(std::iter::repeat_n(Vec3::from(f.velocity), n));
             fluid.rest_density.extend(std::iter::repeat_n(f.density, n));
             fluid.viscosity.extend(std::iter::repeat_n(f.viscosity, n));
             fluid.body.extend(std::iter::repeat_n(i as u32, n));

@@ -12,7 +12,10 @@
 mod build;
 mod spec;
 
-pub use build::{Boundary, Fluid, SceneParticles, SolidRef, FLUID_BOUNDARY_GAP, FLUID_FLUID_GAP};
+pub use build::{
+    Boundary, Fluid, SceneBoundary, SceneParticles, SolidRef, FLUID_BOUNDARY_GAP, FLUID_FLUID_GAP,
+};
 pub use spec::{
-    BoundarySpec, ContainerSpec, FluidSpec, ObstacleSpec, Scene, SceneError, ShapeSpec, TransformSpec,
+    BoundarySpec, ContainerSpec, FluidSpec, ObstacleSpec, Scene, SceneError, ShapeSpec,
+    TransformSpec,
 };

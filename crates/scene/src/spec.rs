@@ -209,7 +209,11 @@ impl Scene {
         toml::to_string(self).unwrap_or_default()
     }
 
-    pub(crate) fn invalid(&self, what: impl Into<String>, message: impl Into<String>) -> SceneError {
+    pub(crate) fn invalid(
+        &self,
+        what: impl Into<String>,
+        message: impl Into<String>,
+    ) -> SceneError {
         SceneError::Invalid {
             path: self.source.clone(),
             what: what.into(),
@@ -237,7 +241,10 @@ impl Scene {
     /// Checks values that the TOML types allow but physics does not.
     pub fn validate(&self) -> Result<(), SceneError> {
         if !(self.duration.is_finite() && self.duration > 0.0) {
-            return Err(self.invalid("duration", format!("must be positive, got {}", self.duration)));
+            return Err(self.invalid(
+                "duration",
+                format!("must be positive, got {}", self.duration),
+            ));
         }
         if !(self.fps.is_finite() && self.fps > 0.0) {
             return Err(self.invalid("fps", format!("must be positive, got {}", self.fps)));
@@ -256,10 +263,16 @@ impl Scene {
                 self.primitive(&what, &f.shape)?;
             }
             if !(f.density.is_finite() && f.density > 0.0) {
-                return Err(self.invalid(&what, format!("density must be positive, got {}", f.density)));
+                return Err(self.invalid(
+                    &what,
+                    format!("density must be positive, got {}", f.density),
+                ));
             }
             if !(f.viscosity.is_finite() && f.viscosity >= 0.0) {
-                return Err(self.invalid(&what, format!("viscosity must be non-negative, got {}", f.viscosity)));
+                return Err(self.invalid(
+                    &what,
+                    format!("viscosity must be non-negative, got {}", f.viscosity),
+                ));
             }
             if f.velocity.iter().any(|v| !v.is_finite()) {
                 return Err(self.invalid(&what, "velocity must be finite"));
@@ -289,20 +302,33 @@ impl Scene {
     pub(crate) fn container_bounds_spec(&self) -> Result<Option<(Vec3, Vec3)>, SceneError> {
         let c = &self.container;
         match (&c.shape, &c.mesh) {
-            (Some(_), Some(_)) => Err(self.invalid("[container]", "give either `shape` or `mesh`, not both")),
+            (Some(_), Some(_)) => {
+                Err(self.invalid("[container]", "give either `shape` or `mesh`, not both"))
+            }
             (None, Some(_)) => Ok(None),
             (Some(s), None) if s == "box" => {
                 let (Some(min), Some(max)) = (c.min, c.max) else {
-                    return Err(self.invalid("[container]", "a box container needs `min` and `max`"));
+                    return Err(
+                        self.invalid("[container]", "a box container needs `min` and `max`")
+                    );
                 };
                 let (min, max) = (Vec3::from(min), Vec3::from(max));
                 if !(min.is_finite() && max.is_finite()) || min.cmpge(max).any() {
-                    return Err(self.invalid("[container]", format!("`min` {min} must be below `max` {max} on every axis")));
+                    return Err(self.invalid(
+                        "[container]",
+                        format!("`min` {min} must be below `max` {max} on every axis"),
+                    ));
                 }
                 Ok(Some((min, max)))
             }
-            (Some(s), None) => Err(self.invalid("[container]", format!("unknown container shape '{s}' (expected \"box\", or give `mesh`)"))),
-            (None, None) => Err(self.invalid("[container]", "needs `shape = \"box\"` with `min`/`max`, or `mesh = \"PATH.obj\"`")),
+            (Some(s), None) => Err(self.invalid(
+                "[container]",
+                format!("unknown container shape '{s}' (expected \"box\", or give `mesh`)"),
+            )),
+            (None, None) => Err(self.invalid(
+                "[container]",
+                "needs `shape = \"box\"` with `min`/`max`, or `mesh = \"PATH.obj\"`",
+            )),
         }
     }
 
@@ -311,7 +337,12 @@ impl Scene {
         self.primitive_scaled(what, s, 1.0)
     }
 
-    pub(crate) fn primitive_scaled(&self, what: &str, s: &ShapeSpec, scale: f32) -> Result<Primitive, SceneError> {
+    pub(crate) fn primitive_scaled(
+        &self,
+        what: &str,
+        s: &ShapeSpec,
+        scale: f32,
+    ) -> Result<Primitive, SceneError> {
         let Some(name) = &s.shape else {
             return Err(self.invalid(what, "needs `shape = \"...\"` (box, sphere, hemisphere, torus, spherical_wedge, cylinder) or `mesh = \"PATH.obj\"`"));
         };

@@ -68,6 +68,30 @@ impl CubicSpline {
         }
     }
 
+    /// W and ∇W together at offset `x = x_i − x_j` (one square root).
+    #[inline]
+    pub fn w_and_grad(&self, x: Vec3) -> (f32, Vec3) {
+        let r2 = x.length_squared();
+        if r2 > self.h * self.h {
+            return (0.0, Vec3::ZERO);
+        }
+        let r = r2.sqrt();
+        let q = r * self.inv_h;
+        if q <= 0.5 {
+            let w = self.k * (6.0 * q * q * q - 6.0 * q * q + 1.0);
+            if r2 <= 1e-18 {
+                return (w, Vec3::ZERO);
+            }
+            (w, x * (self.l * q * (3.0 * q - 2.0) * self.inv_h / r))
+        } else {
+            let f = 1.0 - q;
+            (
+                self.k * 2.0 * f * f * f,
+                x * (-self.l * f * f * self.inv_h / r),
+            )
+        }
+    }
+
     /// dW/dr at distance `r` (negative inside the support).
     #[inline]
     pub fn dw_dr(&self, r: f32) -> f32 {
@@ -147,6 +171,11 @@ mod tests {
             assert!(
                 (g - fd).length() <= 1e-2 * fd.length().max(1.0),
                 "x {x}: analytic {g}, finite difference {fd}"
+            );
+            let (w, g2) = kernel.w_and_grad(x);
+            assert!(
+                (w - kernel.w(x.length())).abs() < 1e-3
+                    && (g2 - g).length() < 1e-3 * g.length().max(1.0)
             );
             let dwdr = kernel.dw_dr(x.length());
             assert!((g.length() - dwdr.abs()).abs() <= 1e-3 * dwdr.abs().max(1.0));

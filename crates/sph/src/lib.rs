@@ -20,4 +20,6 @@ mod solver;
 pub mod viscosity;
 
 pub use driver::{run_frames, RunError, RunStats};
-pub use solver::{Dfsph, FluidInit, PhaseTimes, SolverError, SolverSettings, StepStats, ViscosityMethod};
+pub use solver::{
+    Dfsph, FluidInit, PhaseTimes, SolverError, SolverSettings, StepStats, ViscosityMethod,
+};

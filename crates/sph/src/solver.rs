@@ -21,6 +21,26 @@ use rivulet_neighbors::{locality_order, CellList, NeighborLists};
 use crate::kernel::CubicSpline;
 use crate::viscosity::ViscosityOperator;
 
+/// Particles per rayon task in the pair loops.
+const PARTICLE_CHUNK: usize = 256;
+
+/// Splits per-pair data into the slices that belong to consecutive chunks of `chunk`
+/// particles, so each task writes its own pairs without synchronisation.
+fn split_pairs<'a, T>(offsets: &[u32], mut data: &'a mut [T], chunk: usize) -> Vec<&'a mut [T]> {
+    let n = offsets.len() - 1;
+    let mut out = Vec::with_capacity(n.div_ceil(chunk));
+    let mut start = 0;
+    while start < n {
+        let end = (start + chunk).min(n);
+        let len = (offsets[end] - offsets[start]) as usize;
+        let (head, tail) = data.split_at_mut(len);
+        out.push(head);
+        data = tail;
+        start = end;
+    }
+    out
+}
+
 /// The fraction of last step's stiffness that warm-starts the solvers.
 const WARM_START: f32 = 0.5;
 
@@ -221,7 +241,7 @@ pub struct Dfsph {
     boundary_cells: Option<CellList>,
     // Per step pair data.
     fluid_pairs: NeighborLists,
-    pair_owner: Vec<u32>,
+    /// `m_j ∇W_ij` per fluid pair.
     pair_grad: Vec<Vec3>,
     any_viscosity: bool,
     times: PhaseTimes,
@@ -239,23 +259,40 @@ impl Dfsph {
         if n == 0 {
             return Err(SolverError::Invalid("no fluid particles".into()));
         }
-        if fluid.velocities.len() != n || fluid.rest_density.len() != n || fluid.viscosity.len() != n {
+        if fluid.velocities.len() != n
+            || fluid.rest_density.len() != n
+            || fluid.viscosity.len() != n
+        {
             return Err(SolverError::Invalid(
                 "fluid attribute arrays differ in length".into(),
             ));
         }
         let finite = |v: &Vec3| v.is_finite();
         if !fluid.positions.iter().all(finite) || !fluid.velocities.iter().all(finite) {
-            return Err(SolverError::Invalid("non-finite fluid position or velocity".into()));
+            return Err(SolverError::Invalid(
+                "non-finite fluid position or velocity".into(),
+            ));
         }
         if !boundary.iter().all(finite) {
             return Err(SolverError::Invalid("non-finite boundary position".into()));
         }
-        if let Some(d) = fluid.rest_density.iter().find(|d| !(d.is_finite() && **d > 0.0)) {
-            return Err(SolverError::Invalid(format!("rest density must be positive, got {d}")));
+        if let Some(d) = fluid
+            .rest_density
+            .iter()
+            .find(|d| !(d.is_finite() && **d > 0.0))
+        {
+            return Err(SolverError::Invalid(format!(
+                "rest density must be positive, got {d}"
+            )));
         }
-        if let Some(nu) = fluid.viscosity.iter().find(|d| !(d.is_finite() && **d >= 0.0)) {
-            return Err(SolverError::Invalid(format!("viscosity must be non-negative, got {nu}")));
+        if let Some(nu) = fluid
+            .viscosity
+            .iter()
+            .find(|d| !(d.is_finite() && **d >= 0.0))
+        {
+            return Err(SolverError::Invalid(format!(
+                "viscosity must be non-negative, got {nu}"
+            )));
         }
         let h = settings.support_radius();
         let kernel = CubicSpline::new(h);
@@ -292,7 +329,10 @@ impl Dfsph {
             kernel,
             time: 0.0,
             steps: 0,
-            dt: settings.max_time_step.min(0.001).max(settings.min_time_step),
+            dt: settings
+                .max_time_step
+                .min(0.001)
+                .max(settings.min_time_step),
             x: fluid.positions,
             v: fluid.velocities,
             id: (0..n as u32).collect(),
@@ -309,7 +349,6 @@ impl Dfsph {
             boundary_volume,
             boundary_cells,
             fluid_pairs: NeighborLists::default(),
-            pair_owner: Vec::new(),
             pair_grad: Vec::new(),
             any_viscosity,
             settings,
@@ -368,7 +407,11 @@ impl Dfsph {
     /// Densities (kg/m³) at the start of the last step, in the order the particles were
     /// given. Zero before the first step.
     pub fn densities(&self) -> Vec<f32> {
-        let scaled: Vec<f32> = self.rho.iter().map(|r| r * self.settings.rest_density).collect();
+        let scaled: Vec<f32> = self
+            .rho
+            .iter()
+            .map(|r| r * self.settings.rest_density)
+            .collect();
         self.in_original_order(&scaled)
     }
 
@@ -397,92 +440,85 @@ impl Dfsph {
     }
 
     /// Step 1–2: neighbours, densities, the DFSPH factor and the boundary sums.
+    ///
+    /// One pass over the pairs computes W and ∇W together, stores ∇W_ij for the solver
+    /// iterations, and sums the density and the factor's denominator.
     fn compute_density_and_factor(&mut self) -> (f64, f64, f64) {
         let h = self.kernel.support_radius();
         let n = self.x.len();
         let t0 = Instant::now();
         let fluid_cells = CellList::new(&self.x, h);
         self.fluid_pairs = fluid_cells.neighbors(&self.x, h, true);
-        let pairs = &self.fluid_pairs;
-        self.pair_owner.resize(pairs.pair_count(), 0);
-        // The owner of each pair, for pair-parallel loops.
-        let mut owner = std::mem::take(&mut self.pair_owner);
-        owner
-            .par_iter_mut()
-            .enumerate()
-            .for_each(|(p, o)| *o = pairs.offsets.partition_point(|&off| off as usize <= p) as u32 - 1);
-        self.pair_owner = owner;
-        let kernel = self.kernel;
-        let x = &self.x;
-        let mut grads = std::mem::take(&mut self.pair_grad);
-        grads.resize(pairs.pair_count(), Vec3::ZERO);
-        grads
-            .par_iter_mut()
-            .zip(self.pair_owner.par_iter().zip(pairs.indices.par_iter()))
-            .for_each(|(g, (&i, &j))| *g = kernel.grad_w(x[i as usize] - x[j as usize]));
-        self.pair_grad = grads;
-
-        let boundary_pairs = self.boundary_cells.as_ref().map(|c| c.neighbors(&self.x, h, false));
+        let boundary_pairs = self
+            .boundary_cells
+            .as_ref()
+            .map(|c| c.neighbors(&self.x, h, false));
         self.times.neighbor_search += t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        // Boundary sums.
-        if let Some(nb) = &boundary_pairs {
-            let bx = &self.boundary_x;
-            let bv = &self.boundary_volume;
-            let results: Vec<(f32, Vec3, u32)> = (0..n)
-                .into_par_iter()
-                .map(|i| {
-                    let mut w = 0.0;
-                    let mut g = Vec3::ZERO;
-                    for &b in nb.of(i) {
-                        let d = x[i] - bx[b as usize];
-                        let vb = bv[b as usize];
-                        w += vb * kernel.w(d.length());
-                        g += kernel.grad_w(d) * vb;
-                    }
-                    (w, g, nb.of(i).len() as u32)
-                })
-                .collect();
-            for (i, (w, g, c)) in results.into_iter().enumerate() {
-                self.rho[i] = w; // boundary part, completed below
-                self.grad_boundary[i] = g;
-                self.boundary_count[i] = c;
-            }
-        } else {
-            self.rho.iter_mut().for_each(|r| *r = 0.0);
-            self.grad_boundary.iter_mut().for_each(|g| *g = Vec3::ZERO);
-            self.boundary_count.iter_mut().for_each(|c| *c = 0);
-        }
 
-        let mass = &self.mass;
-        let rho0 = &self.rho0;
-        let grad = &self.pair_grad;
-        let gb = &self.grad_boundary;
+        let kernel = self.kernel;
+        let pairs = &self.fluid_pairs;
+        let (x, mass, rho0) = (&self.x, &self.mass, &self.rho0);
+        let (bx, bv) = (&self.boundary_x, &self.boundary_volume);
         let w0 = kernel.w_zero();
+        self.pair_grad.resize(pairs.pair_count(), Vec3::ZERO);
+        let pair_chunks = split_pairs(&pairs.offsets, &mut self.pair_grad, PARTICLE_CHUNK);
         let (err_sum, err_max) = self
             .rho
-            .par_iter_mut()
-            .zip(self.alpha.par_iter_mut())
+            .par_chunks_mut(PARTICLE_CHUNK)
+            .zip(self.alpha.par_chunks_mut(PARTICLE_CHUNK))
+            .zip(self.grad_boundary.par_chunks_mut(PARTICLE_CHUNK))
+            .zip(self.boundary_count.par_chunks_mut(PARTICLE_CHUNK))
+            .zip(pair_chunks.into_par_iter())
             .enumerate()
-            .map(|(i, (rho, alpha))| {
-                let mut density = mass[i] * w0 + rho0[i] * *rho;
-                let mut g = gb[i] * rho0[i];
-                let mut sum_sq = 0.0f32;
-                for p in pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize {
-                    let j = pairs.indices[p] as usize;
-                    density += mass[j] * kernel.w((x[i] - x[j]).length());
-                    let gj = grad[p] * mass[j];
-                    g += gj;
-                    sum_sq += gj.length_squared();
+            .map(|(c, ((((rho, alpha), gb), bc), grads))| {
+                let first = c * PARTICLE_CHUNK;
+                let pair_base = pairs.offsets[first] as usize;
+                let (mut err_sum, mut err_max) = (0.0f64, 0.0f64);
+                for k in 0..rho.len() {
+                    let i = first + k;
+                    let xi = x[i];
+                    // Boundary: Σ_b V_b W_ib and Σ_b V_b ∇W_ib (Akinci 2012).
+                    let (mut wb, mut gbi, mut count) = (0.0f32, Vec3::ZERO, 0u32);
+                    if let Some(nb) = &boundary_pairs {
+                        for &b in nb.of(i) {
+                            let (w, g) = kernel.w_and_grad(xi - bx[b as usize]);
+                            let vb = bv[b as usize];
+                            wb += vb * w;
+                            gbi += g * vb;
+                        }
+                        count = nb.of(i).len() as u32;
+                    }
+                    let mut density = mass[i] * w0 + rho0[i] * wb;
+                    let mut g = gbi * rho0[i];
+                    let mut sum_sq = 0.0f32;
+                    let (s, e) = (pairs.offsets[i] as usize, pairs.offsets[i + 1] as usize);
+                    for p in s..e {
+                        let j = pairs.indices[p] as usize;
+                        let (w, gw) = kernel.w_and_grad(xi - x[j]);
+                        let gj = gw * mass[j];
+                        grads[p - pair_base] = gj;
+                        density += mass[j] * w;
+                        g += gj;
+                        sum_sq += gj.length_squared();
+                    }
+                    rho[k] = density;
+                    gb[k] = gbi;
+                    bc[k] = count;
+                    let denom = g.length_squared() + sum_sq;
+                    // eq. 11 of Bender & Koschier 2017; α = 0 for isolated particles.
+                    alpha[k] = if denom > 1e-6 { density / denom } else { 0.0 };
+                    let err = ((density / rho0[i]) - 1.0).max(0.0) as f64;
+                    err_sum += err;
+                    err_max = err_max.max(err);
                 }
-                *rho = density;
-                let denom = g.length_squared() + sum_sq;
-                // eq. 11 of Bender & Koschier 2017; α = 0 for isolated particles.
-                *alpha = if denom > 1e-6 { density / denom } else { 0.0 };
-                let e = ((density / rho0[i]) - 1.0).max(0.0) as f64;
-                (e, e)
+                (err_sum, err_max)
             })
-            .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1.max(b.1)));
+            // Collected in chunk order and summed sequentially: the result does not depend
+            // on how rayon happened to split the work (deterministic for any thread count).
+            .collect::<Vec<_>>()
+            .into_iter()
+            .fold((0.0f64, 0.0f64), |a, b| (a.0 + b.0, a.1.max(b.1)));
         self.times.density_and_factor += t1.elapsed().as_secs_f64();
         (err_sum / n as f64, err_max, self.fluid_pairs.mean_count())
     }
@@ -490,31 +526,32 @@ impl Dfsph {
     /// The rate of density change Dρ/Dt (scaled) of every particle, from the current v.
     fn density_change(&self, out: &mut [f32]) {
         let pairs = &self.fluid_pairs;
-        let (v, mass, grad, gb, rho0) = (&self.v, &self.mass, &self.pair_grad, &self.grad_boundary, &self.rho0);
+        let (v, grad, gb, rho0) = (&self.v, &self.pair_grad, &self.grad_boundary, &self.rho0);
         out.par_iter_mut().enumerate().for_each(|(i, o)| {
             let vi = v[i];
             let mut d = rho0[i] * vi.dot(gb[i]);
-            for p in pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize {
-                let j = pairs.indices[p] as usize;
-                d += mass[j] * (vi - v[j]).dot(grad[p]);
+            let range = pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize;
+            for (&j, g) in pairs.indices[range.clone()].iter().zip(&grad[range]) {
+                d += (vi - v[j as usize]).dot(*g);
             }
             *o = d;
         });
     }
 
-    /// `v_i −= dt Σ_j m_j (κ_i/ρ_i + κ_j/ρ_j) ∇W_ij + dt ρ0_i (κ_i/ρ_i) Σ_b V_b ∇W_ib`,
+    /// `v_i −= dt Σ_j m_j (κ_i/ρ_i + κ_j/ρ_j) ∇W_ij + dt ρ0_i (κ_i/ρ_i) Σ_b V_b ∇W_ib`
+    /// (the stored pair gradients already carry m_j),
     /// where `k_i = κ_i/ρ_i` is given.
     fn apply_pressure(&mut self, k_over_rho: &[f32], dt: f32) {
         let pairs = &self.fluid_pairs;
-        let (mass, grad, gb, rho0) = (&self.mass, &self.pair_grad, &self.grad_boundary, &self.rho0);
+        let (grad, gb, rho0) = (&self.pair_grad, &self.grad_boundary, &self.rho0);
         self.v.par_iter_mut().enumerate().for_each(|(i, vi)| {
             let ki = k_over_rho[i];
             let mut dv = gb[i] * (rho0[i] * ki);
-            for p in pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize {
-                let j = pairs.indices[p] as usize;
-                let s = ki + k_over_rho[j];
+            let range = pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize;
+            for (&j, g) in pairs.indices[range.clone()].iter().zip(&grad[range]) {
+                let s = ki + k_over_rho[j as usize];
                 if s != 0.0 {
-                    dv += grad[p] * (mass[j] * s);
+                    dv += *g * s;
                 }
             }
             *vi -= dv * dt;
@@ -525,34 +562,53 @@ impl Dfsph {
     fn divergence_solve(&mut self, dt: f32) -> usize {
         let n = self.x.len();
         let mut d = vec![0.0f32; n];
-        let mut k = vec![0.0f32; n];
         // Particles with fewer than 20 neighbours are not corrected, as in SPlisHSPlasH:
         // near a free surface the estimate of Dρ/Dt is unreliable.
         let deficient: Vec<bool> = (0..n)
+            .into_par_iter()
             .map(|i| self.fluid_pairs.of(i).len() + (self.boundary_count[i] as usize) < 20)
             .collect();
-        // Warm start with half of last step's accumulated stiffness.
-        for i in 0..n {
-            k[i] = if deficient[i] { 0.0 } else { WARM_START * self.kappa_v_warm[i] / self.rho[i] };
-        }
-        if k.iter().any(|&x| x != 0.0) {
+        // Warm start with a fraction of last step's accumulated stiffness.
+        let mut k: Vec<f32> = (0..n)
+            .into_par_iter()
+            .map(|i| {
+                if deficient[i] {
+                    0.0
+                } else {
+                    WARM_START * self.kappa_v_warm[i] / self.rho[i]
+                }
+            })
+            .collect();
+        if k.par_iter().any(|&x| x != 0.0) {
             self.apply_pressure(&k, dt);
         }
-        let mut acc: Vec<f32> = (0..n).map(|i| k[i] * self.rho[i]).collect();
+        let mut acc: Vec<f32> = k
+            .par_iter()
+            .zip(self.rho.par_iter())
+            .map(|(k, r)| k * r)
+            .collect();
         let eta = self.settings.max_error_v_pct as f64 * 0.01;
         let mut iterations = 0;
         loop {
             self.density_change(&mut d);
-            let mut err = 0.0f64;
-            for i in 0..n {
-                let di = if deficient[i] { 0.0 } else { d[i].max(0.0) };
-                err += (di / self.rho0[i]) as f64;
-                // κv_i = (Dρ/Dt) α_i / dt, stored as κv_i/ρ_i.
-                let kv = di * self.alpha[i] / dt;
-                k[i] = kv / self.rho[i];
-                acc[i] += kv;
-            }
-            err = err / n as f64 * dt as f64;
+            let (alpha, rho, rho0) = (&self.alpha, &self.rho, &self.rho0);
+            let err: f64 = k
+                .par_iter_mut()
+                .zip(acc.par_iter_mut())
+                .enumerate()
+                .map(|(i, (ki, acc_i))| {
+                    let di = if deficient[i] { 0.0 } else { d[i].max(0.0) };
+                    // κv_i = (Dρ/Dt) α_i / dt, kept as κv_i/ρ_i.
+                    let kv = di * alpha[i] / dt;
+                    *ki = kv / rho[i];
+                    *acc_i += kv;
+                    (di / rho0[i]) as f64
+                })
+                .collect::<Vec<f64>>()
+                .iter()
+                .sum::<f64>()
+                / n as f64
+                * dt as f64;
             if (err <= eta && iterations >= 1) || iterations >= self.settings.max_iterations_v {
                 break;
             }
@@ -568,11 +624,12 @@ impl Dfsph {
         let n = self.x.len();
         let inv_dt2 = 1.0 / (dt * dt);
         let mut d = vec![0.0f32; n];
-        // Warm start with half of last step's accumulated stiffness, and only where the
-        // particle is predicted to be compressed: a full warm start re-applies a transient
-        // pressure after the compression it answered is gone, which pumps in energy.
+        // Warm start with a fraction of last step's accumulated stiffness, and only where
+        // the particle is predicted to be compressed: re-applying a transient pressure
+        // after the compression it answered is gone pumps energy in.
         self.density_change(&mut d);
         let mut k: Vec<f32> = (0..n)
+            .into_par_iter()
             .map(|i| {
                 if self.rho[i] + dt * d[i] > self.rho0[i] {
                     WARM_START * self.kappa_warm[i] / self.rho[i]
@@ -581,67 +638,80 @@ impl Dfsph {
                 }
             })
             .collect();
-        if k.iter().any(|&x| x != 0.0) {
+        if k.par_iter().any(|&x| x != 0.0) {
             self.apply_pressure(&k, dt);
         }
-        let mut acc: Vec<f32> = (0..n).map(|i| k[i] * self.rho[i]).collect();
+        let mut acc: Vec<f32> = k
+            .par_iter()
+            .zip(self.rho.par_iter())
+            .map(|(k, r)| k * r)
+            .collect();
         let eta = self.settings.max_error_pct as f64 * 0.01;
         let mut iterations = 0;
         loop {
             self.density_change(&mut d);
-            let mut err = 0.0f64;
-            for i in 0..n {
-                // Predicted density, clamped below at rest density: a free surface is
-                // not pulled together (unilateral constraint).
-                let predicted = (self.rho[i] + dt * d[i]).max(self.rho0[i]);
-                let residual = predicted - self.rho0[i];
-                err += (residual / self.rho0[i]) as f64;
-                let kappa = residual * self.alpha[i] * inv_dt2;
-                k[i] = kappa / self.rho[i];
-                acc[i] += kappa;
-            }
-            err /= n as f64;
+            let (alpha, rho, rho0) = (&self.alpha, &self.rho, &self.rho0);
+            let err: f64 = k
+                .par_iter_mut()
+                .zip(acc.par_iter_mut())
+                .enumerate()
+                .map(|(i, (ki, acc_i))| {
+                    // Predicted density, clamped below at rest density: a free surface is
+                    // not pulled together (unilateral constraint).
+                    let predicted = (rho[i] + dt * d[i]).max(rho0[i]);
+                    let residual = predicted - rho0[i];
+                    let kappa = residual * alpha[i] * inv_dt2;
+                    *ki = kappa / rho[i];
+                    *acc_i += kappa;
+                    (residual / rho0[i]) as f64
+                })
+                .collect::<Vec<f64>>()
+                .iter()
+                .sum::<f64>()
+                / n as f64;
             if (err <= eta && iterations >= 2) || iterations >= self.settings.max_iterations {
                 break;
             }
             self.apply_pressure(&k, dt);
             iterations += 1;
         }
-        // Keep the warm start non-negative: κ accumulates pressure, never tension.
-        self.kappa_warm = acc.into_iter().map(|a| a.max(0.0)).collect();
+        // κ accumulates pressure, never tension.
+        self.kappa_warm = acc.into_par_iter().map(|a| a.max(0.0)).collect();
         iterations
     }
 
-    /// The viscosity operator's per-pair coefficients β_ij (see [`crate::viscosity`]).
-    fn viscosity_beta(&self) -> (Vec<Vec3>, Vec<f32>) {
+    /// The viscosity operator's per-pair coefficients (see [`crate::viscosity`]). The
+    /// pair direction is the stored `m_j ∇W_ij = m_j x_ij W'/r`, so Weiler's pair term
+    /// `c_ij (v_ij·x_ij) ∇W_ij` becomes `β_ij (v_ij·d_ij) d_ij` with β_ij = c_ij r / (W' m_j²).
+    fn viscosity_beta(&self) -> Vec<f32> {
         let h = self.kernel.support_radius();
         let kernel = self.kernel;
         let pairs = &self.fluid_pairs;
         let (x, nu, mass, rho) = (&self.x, &self.nu, &self.mass, &self.rho);
-        let offs: Vec<Vec3> = self
-            .pair_owner
-            .par_iter()
-            .zip(pairs.indices.par_iter())
-            .map(|(&i, &j)| x[i as usize] - x[j as usize])
-            .collect();
-        let beta = self
-            .pair_owner
-            .par_iter()
-            .zip(pairs.indices.par_iter().zip(offs.par_iter()))
-            .map(|(&i, (&j, d))| {
-                let (i, j) = (i as usize, j as usize);
-                let r2 = d.length_squared();
-                let r = r2.sqrt();
-                if r < 1e-9 {
-                    return 0.0;
+        let mut beta = vec![0.0f32; pairs.pair_count()];
+        let chunks = split_pairs(&pairs.offsets, &mut beta, PARTICLE_CHUNK);
+        chunks.into_par_iter().enumerate().for_each(|(c, out)| {
+            let first = c * PARTICLE_CHUNK;
+            let last = (first + PARTICLE_CHUNK).min(x.len());
+            let base = pairs.offsets[first] as usize;
+            for i in first..last {
+                for p in pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize {
+                    let j = pairs.indices[p] as usize;
+                    let r2 = (x[i] - x[j]).length_squared();
+                    let r = r2.sqrt();
+                    let dwdr = kernel.dw_dr(r);
+                    out[p - base] = if r < 1e-9 || dwdr == 0.0 {
+                        0.0
+                    } else {
+                        let vol = 0.5 * (mass[i] / rho[i] + mass[j] / rho[j]);
+                        let nu_ij = 0.5 * (nu[i] + nu[j]);
+                        // 2(d + 2) = 10 in 3D; the stored direction is m_j ∇W_ij.
+                        10.0 * nu_ij * vol / (r2 + 0.01 * h * h) * r / (dwdr * mass[j] * mass[j])
+                    };
                 }
-                let vol = 0.5 * (mass[i] / rho[i] + mass[j] / rho[j]);
-                let nu_ij = 0.5 * (nu[i] + nu[j]);
-                // 2(d + 2) = 10 in 3D.
-                10.0 * nu_ij * vol * kernel.dw_dr(r) / (r * (r2 + 0.01 * h * h))
-            })
-            .collect();
-        (offs, beta)
+            }
+        });
+        beta
     }
 
     /// Advances one adaptive time step.
@@ -652,10 +722,16 @@ impl Dfsph {
     /// Advances one adaptive time step of at most `limit` seconds (used to land exactly on
     /// frame times).
     pub fn step_limited(&mut self, limit: f32) -> Result<StepStats, SolverError> {
-        if self.settings.reorder_every > 0 && self.steps % self.settings.reorder_every as u64 == 0 && self.steps > 0 {
+        if self.settings.reorder_every > 0
+            && self
+                .steps
+                .is_multiple_of(self.settings.reorder_every as u64)
+            && self.steps > 0
+        {
             self.reorder();
         }
-        let (density_error_avg, density_error_max, mean_neighbors) = self.compute_density_and_factor();
+        let (density_error_avg, density_error_max, mean_neighbors) =
+            self.compute_density_and_factor();
         let mut stats = StepStats {
             density_error_avg,
             density_error_max,
@@ -677,19 +753,19 @@ impl Dfsph {
         let mut visc_op = None;
         let mut accel = vec![g; self.x.len()];
         if self.any_viscosity {
-            let (offs, beta) = self.viscosity_beta();
+            let beta = self.viscosity_beta();
             if self.settings.viscosity_method == ViscosityMethod::Explicit {
                 let op = ViscosityOperator {
                     offsets: &self.fluid_pairs.offsets,
                     indices: &self.fluid_pairs.indices,
-                    offsets_x: &offs,
+                    directions: &self.pair_grad,
                     beta: &beta,
                 };
                 let mut lv = vec![Vec3::ZERO; self.x.len()];
                 op.apply(&self.v, &mut lv);
                 accel.iter_mut().zip(&lv).for_each(|(a, l)| *a += *l);
             }
-            visc_op = Some((offs, beta));
+            visc_op = Some(beta);
         }
         let max_v2 = self
             .v
@@ -712,11 +788,12 @@ impl Dfsph {
             .par_iter_mut()
             .zip(accel.par_iter())
             .for_each(|(v, a)| *v += *a * dt);
-        if let (Some((offs, beta)), ViscosityMethod::Implicit) = (&visc_op, self.settings.viscosity_method) {
+        if let (Some(beta), ViscosityMethod::Implicit) = (&visc_op, self.settings.viscosity_method)
+        {
             let op = ViscosityOperator {
                 offsets: &self.fluid_pairs.offsets,
                 indices: &self.fluid_pairs.indices,
-                offsets_x: offs,
+                directions: &self.pair_grad,
                 beta,
             };
             let rhs = self.v.clone();

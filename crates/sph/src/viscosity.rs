@@ -18,9 +18,9 @@ use rayon::prelude::*;
 pub struct ViscosityOperator<'a> {
     pub offsets: &'a [u32],
     pub indices: &'a [u32],
-    /// Offsets `x_i − x_j` per pair.
-    pub offsets_x: &'a [Vec3],
-    /// `β_ij = 10 ν_ij V_ij W'(r) / (r (r² + 0.01h²))` per pair (≤ 0).
+    /// A direction `d_ij` per pair, parallel to `x_i − x_j` (the solver passes ∇W_ij).
+    pub directions: &'a [Vec3],
+    /// `β_ij` per pair (≤ 0), so that pair (i, j) adds `β_ij d_ij d_ijᵀ (v_i − v_j)`.
     pub beta: &'a [f32],
 }
 
@@ -32,7 +32,7 @@ impl ViscosityOperator<'_> {
             let vi = v[i];
             for p in self.offsets[i] as usize..self.offsets[i + 1] as usize {
                 let j = self.indices[p] as usize;
-                let x = self.offsets_x[p];
+                let x = self.directions[p];
                 acc += x * (self.beta[p] * (vi - v[j]).dot(x));
             }
             *o = acc;
@@ -46,7 +46,7 @@ impl ViscosityOperator<'_> {
             .map(|i| {
                 let mut m = Mat3::IDENTITY;
                 for p in self.offsets[i] as usize..self.offsets[i + 1] as usize {
-                    let x = self.offsets_x[p];
+                    let x = self.directions[p];
                     let b = -dt * self.beta[p];
                     m += Mat3::from_cols(x * (b * x.x), x * (b * x.y), x * (b * x.z));
                 }
@@ -79,10 +79,13 @@ impl ViscosityOperator<'_> {
                 .zip(x.par_iter().zip(lv.par_iter()))
                 .for_each(|(o, (&xi, &li))| *o = xi - li * dt);
         };
+        // Partial sums over fixed chunks, added in order: deterministic for any thread count.
         let dot = |a: &[Vec3], b: &[Vec3]| -> f64 {
-            a.par_iter()
-                .zip(b.par_iter())
-                .map(|(x, y)| x.dot(*y) as f64)
+            a.par_chunks(1024)
+                .zip(b.par_chunks(1024))
+                .map(|(x, y)| x.iter().zip(y).map(|(p, q)| p.dot(*q) as f64).sum::<f64>())
+                .collect::<Vec<f64>>()
+                .iter()
                 .sum()
         };
         let mut ax = vec![Vec3::ZERO; n];
@@ -134,7 +137,13 @@ mod tests {
         let mut indices = Vec::new();
         let mut xs = Vec::new();
         let mut beta = Vec::new();
-        let pos = |i: usize| Vec3::new(i as f32 * 0.05, (i as f32 * 0.7).sin() * 0.02, 0.01 * (i % 3) as f32);
+        let pos = |i: usize| {
+            Vec3::new(
+                i as f32 * 0.05,
+                (i as f32 * 0.7).sin() * 0.02,
+                0.01 * (i % 3) as f32,
+            )
+        };
         for i in 0..n {
             for j in [i.wrapping_sub(1), i + 1, i + 2, i.wrapping_sub(2)] {
                 if j < n {
@@ -152,9 +161,18 @@ mod tests {
     #[test]
     fn operator_is_symmetric_negative_semidefinite() {
         let (o, idx, xs, beta) = chain(30);
-        let op = ViscosityOperator { offsets: &o, indices: &idx, offsets_x: &xs, beta: &beta };
-        let u: Vec<Vec3> = (0..30).map(|i| Vec3::new((i as f32).sin(), (i as f32 * 0.3).cos(), 0.2)).collect();
-        let w: Vec<Vec3> = (0..30).map(|i| Vec3::new((i as f32 * 1.7).cos(), 0.1, (i as f32).sin())).collect();
+        let op = ViscosityOperator {
+            offsets: &o,
+            indices: &idx,
+            directions: &xs,
+            beta: &beta,
+        };
+        let u: Vec<Vec3> = (0..30)
+            .map(|i| Vec3::new((i as f32).sin(), (i as f32 * 0.3).cos(), 0.2))
+            .collect();
+        let w: Vec<Vec3> = (0..30)
+            .map(|i| Vec3::new((i as f32 * 1.7).cos(), 0.1, (i as f32).sin()))
+            .collect();
         let mut lu = vec![Vec3::ZERO; 30];
         let mut lw = vec![Vec3::ZERO; 30];
         op.apply(&u, &mut lu);
@@ -173,8 +191,15 @@ mod tests {
     #[test]
     fn conjugate_gradients_solve_the_system() {
         let (o, idx, xs, beta) = chain(50);
-        let op = ViscosityOperator { offsets: &o, indices: &idx, offsets_x: &xs, beta: &beta };
-        let truth: Vec<Vec3> = (0..50).map(|i| Vec3::new((i as f32 * 0.2).sin(), 1.0, (i as f32 * 0.1).cos())).collect();
+        let op = ViscosityOperator {
+            offsets: &o,
+            indices: &idx,
+            directions: &xs,
+            beta: &beta,
+        };
+        let truth: Vec<Vec3> = (0..50)
+            .map(|i| Vec3::new((i as f32 * 0.2).sin(), 1.0, (i as f32 * 0.1).cos()))
+            .collect();
         let dt = 0.01;
         let mut lv = vec![Vec3::ZERO; 50];
         op.apply(&truth, &mut lv);

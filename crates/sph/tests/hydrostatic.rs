@@ -74,14 +74,21 @@ fn hydrostatic_tank_settles() {
         }
     }
     let avg = avg_tail / tail as f64;
-    eprintln!("avg density error {:.4} %, max speed {}", avg * 100.0, last.max_speed);
+    eprintln!(
+        "avg density error {:.4} %, max speed {}",
+        avg * 100.0,
+        last.max_speed
+    );
     assert!(avg < 1e-3, "average density error {:.4} %", avg * 100.0);
     assert!(last.max_speed < 0.05, "max speed {} m/s", last.max_speed);
     // Nobody leaks through the walls or floor.
     let x = solver.positions();
     assert_eq!(x.len(), n);
     for p in &x {
-        assert!(p.y > 0.0 && p.x > 0.0 && p.x < 0.5 && p.z > 0.0 && p.z < 0.5, "{p}");
+        assert!(
+            p.y > 0.0 && p.x > 0.0 && p.x < 0.5 && p.z > 0.0 && p.z < 0.5,
+            "{p}"
+        );
     }
     // The column settles from 8 layers of 2r (height 0.4 m) with 0.8·(2r)³ particles
     // spread over the tank: its top ends below the start and above 0.8 of the volume.
@@ -94,7 +101,10 @@ fn free_fall_follows_gravity() {
     let r = 0.025;
     let water = block(Vec3::new(0.0, 1.0, 0.0), [4, 4, 4], 2.0 * r);
     let mut solver = Dfsph::new(
-        SolverSettings { particle_radius: r, ..Default::default() },
+        SolverSettings {
+            particle_radius: r,
+            ..Default::default()
+        },
         fluid(water.clone(), 0.0),
         &[],
     )
@@ -107,9 +117,14 @@ fn free_fall_follows_gravity() {
     let mean_dy: f32 = x.iter().zip(&water).map(|(a, b)| a.y - b.y).sum::<f32>() / x.len() as f32;
     // Symplectic Euler over steps of ≤ 5 ms: within one step's drop of ½gt².
     let exact = -0.5 * 9.81 * t * t;
-    assert!((mean_dy - exact).abs() < 9.81 * t * 0.005 + 1e-3, "{mean_dy} vs {exact}");
+    assert!(
+        (mean_dy - exact).abs() < 9.81 * t * 0.005 + 1e-3,
+        "{mean_dy} vs {exact}"
+    );
     let v = solver.velocities();
-    assert!(v.iter().all(|v| (v.y + 9.81 * t).abs() < 1e-3 && v.x.abs() < 1e-4));
+    assert!(v
+        .iter()
+        .all(|v| (v.y + 9.81 * t).abs() < 1e-3 && v.x.abs() < 1e-4));
 }
 
 /// Mean rate of stretching `|(v_i − v_j)·x_ij| / |x_ij|²` over close pairs: zero for a
@@ -136,7 +151,11 @@ fn high_viscosity_is_stable_and_damps_motion() {
     let water = block(Vec3::new(0.0, 0.0, 0.0), [6, 6, 6], 2.0 * r);
     let n = water.len();
     let mut init = fluid(water, 20.0);
-    init.velocities = init.positions.iter().map(|p| Vec3::new(p.y * 4.0, 0.0, 0.0)).collect();
+    init.velocities = init
+        .positions
+        .iter()
+        .map(|p| Vec3::new(p.y * 4.0, 0.0, 0.0))
+        .collect();
     let before = stretching_rate(&init.positions, &init.velocities, 3.0 * r);
     let settings = SolverSettings {
         particle_radius: r,
@@ -152,7 +171,10 @@ fn high_viscosity_is_stable_and_damps_motion() {
     }
     let v = solver.velocities();
     let after = stretching_rate(&solver.positions(), &v, 3.0 * r);
-    assert!(after < 0.05 * before, "stretching rate {before} -> {after} 1/s");
+    assert!(
+        after < 0.05 * before,
+        "stretching rate {before} -> {after} 1/s"
+    );
     // Momentum is conserved by the symmetric operator.
     let mean = v.iter().copied().sum::<Vec3>() / n as f32;
     assert!((mean.x - 0.15 * 4.0).abs() < 0.05, "mean vx {}", mean.x);
@@ -165,7 +187,11 @@ fn explicit_and_implicit_viscosity_agree_when_small() {
     let water = block(Vec3::ZERO, [6, 6, 6], 2.0 * r);
     let run = |method| {
         let mut init = fluid(water.clone(), 0.01);
-        init.velocities = init.positions.iter().map(|p| Vec3::new((p.y * 20.0).sin(), 0.0, 0.0)).collect();
+        init.velocities = init
+            .positions
+            .iter()
+            .map(|p| Vec3::new((p.y * 20.0).sin(), 0.0, 0.0))
+            .collect();
         let settings = SolverSettings {
             particle_radius: r,
             gravity: [0.0; 3],
@@ -180,7 +206,21 @@ fn explicit_and_implicit_viscosity_agree_when_small() {
         }
         solver.velocities()
     };
-    let (a, b, c) = (run(ViscosityMethod::Explicit), run(ViscosityMethod::Implicit), run(ViscosityMethod::None));
-    let diff = |p: &[Vec3], q: &[Vec3]| p.iter().zip(q).map(|(x, y)| (*x - *y).length()).fold(0.0, f32::max);
-    assert!(diff(&a, &b) < 0.2 * diff(&a, &c), "explicit vs implicit {} vs effect {}", diff(&a, &b), diff(&a, &c));
+    let (a, b, c) = (
+        run(ViscosityMethod::Explicit),
+        run(ViscosityMethod::Implicit),
+        run(ViscosityMethod::None),
+    );
+    let diff = |p: &[Vec3], q: &[Vec3]| {
+        p.iter()
+            .zip(q)
+            .map(|(x, y)| (*x - *y).length())
+            .fold(0.0, f32::max)
+    };
+    assert!(
+        diff(&a, &b) < 0.2 * diff(&a, &c),
+        "explicit vs implicit {} vs effect {}",
+        diff(&a, &b),
+        diff(&a, &c)
+    );
 }

@@ -310,8 +310,11 @@ fn parse(data: &[u8]) -> Result<(ParticleSet, Option<Vec<f64>>), String> {
             | "COLOR_SCALARS"
             | "LOOKUP_TABLE"
             | "FIELD" => {
-                let Some((is_point, n)) = section else {
-                    return Err(format!("'{line}' outside POINT_DATA or CELL_DATA"));
+                // FIELD data may also belong to the whole dataset (VTK writes TIME there).
+                let (is_point, n) = match section {
+                    Some(s) => s,
+                    None if key == "FIELD" => (false, 0),
+                    None => return Err(format!("'{line}' outside POINT_DATA or CELL_DATA")),
                 };
                 seen_field |= key == "FIELD";
                 let arrays = read_attribute(&mut r, &words, n)?;

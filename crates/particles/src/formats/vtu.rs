@@ -685,7 +685,7 @@ fn parse(data: &[u8]) -> Result<ParticleSet, String> {
     })
 }
 
-/// Reads a `.vtu` file as written by [`write`] (or ascii `.vtu` files of one Piece).
+/// Reads a `.vtu` file as written by [`write()`] (or ascii `.vtu` files of one Piece).
 pub fn read(path: &Path) -> Result<ParticleSet, FormatError> {
     let data = read_file(path)?;
     let set = parse(&data).map_err(|m| FormatError::invalid(path, m))?;

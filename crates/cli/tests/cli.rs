@@ -1,0 +1,213 @@
+//! End-to-end checks of the `rivulet` binary on small scenes.
+
+use std::path::Path;
+use std::process::Command;
+
+fn rivulet() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_rivulet"));
+    c.env("RAYON_NUM_THREADS", "2");
+    c
+}
+
+fn run(args: &[&str]) -> (bool, String) {
+    let out = rivulet().args(args).output().expect("run rivulet");
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
+
+/// A coarse dam break (r = 0.03: about 1,500 particles) in a 2 × 1.5 × 0.75 m tank.
+const SMALL_DAM: &str = r#"
+name = "small_dam"
+duration = 1.5
+fps = 20
+[solver]
+particle_radius = 0.03
+[container]
+shape = "box"
+min = [0, 0, 0]
+max = [2.0, 1.5, 0.75]
+[[fluid]]
+shape = "box"
+size = [0.7, 0.9, 0.55]
+position = [0.45, 0.55, 0.375]
+"#;
+
+fn summary(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn dam_break_stays_in_the_tank() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("dam.toml");
+    std::fs::write(&scene, SMALL_DAM).unwrap();
+    let out = dir.path().join("out");
+    let (ok, text) = run(&[
+        "simulate",
+        scene.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--format",
+        "vtu",
+    ]);
+    assert!(ok, "{text}");
+    let s = summary(&out);
+    assert_eq!(s["status"], "ok");
+    assert_eq!(s["escaped_particles"], 0, "{s}");
+    assert_eq!(s["frames"], 31);
+    assert!(s["fluid_particles"].as_u64().unwrap() > 1200);
+    assert!(s["density_error_avg_pct"].as_f64().unwrap() < 0.1, "{s}");
+    for key in [
+        "boundary_particles",
+        "steps",
+        "simulated_s",
+        "wall_s",
+        "ms_per_step",
+        "us_per_particle_step",
+        "density_error_max_pct",
+    ] {
+        assert!(s[key].is_number(), "{key} missing in {s}");
+    }
+    assert!(out.join("fluid.pvd").exists());
+    // The last frame reads back and every particle is inside the tank.
+    let last = rivulet_particles::read_particles(&out.join("fluid_00030.vtu")).unwrap();
+    for p in &last.positions {
+        assert!(
+            p[0] >= 0.0 && p[0] <= 2.0 && p[1] >= 0.0 && p[2] >= 0.0 && p[2] <= 0.75,
+            "{p:?}"
+        );
+    }
+    // The surge has reached the far half of the tank.
+    let front = last.positions.iter().map(|p| p[0]).fold(0.0f32, f32::max);
+    assert!(front > 1.2, "front at {front}");
+}
+
+#[test]
+fn existing_output_is_never_overwritten_silently() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("dam.toml");
+    std::fs::write(
+        &scene,
+        SMALL_DAM.replace("duration = 1.5", "duration = 0.05"),
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    std::fs::create_dir(&out).unwrap();
+    std::fs::write(out.join("precious.txt"), "keep me").unwrap();
+    let (ok, text) = run(&[
+        "simulate",
+        scene.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && text.contains("not empty") && text.contains("--force"),
+        "{text}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("precious.txt")).unwrap(),
+        "keep me"
+    );
+    let (ok, text) = run(&[
+        "simulate",
+        scene.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--force",
+        "--format",
+        "bgeo",
+    ]);
+    assert!(ok, "{text}");
+    assert!(!out.join("precious.txt").exists());
+    let frame = rivulet_particles::read_particles(&out.join("fluid_00001.bgeo")).unwrap();
+    assert!(frame.velocities.is_some());
+}
+
+#[test]
+fn bad_inputs_give_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "duration = [\n").unwrap();
+    let out = dir.path().join("o");
+    let (ok, text) = run(&[
+        "simulate",
+        bad.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && text.contains("bad.toml") && text.contains("line"),
+        "{text}"
+    );
+    assert!(
+        !out.exists(),
+        "a failed scene must not create the output folder"
+    );
+    let (ok, text) = run(&["simulate", "no_such.toml", "--out", out.to_str().unwrap()]);
+    assert!(
+        !ok && text.contains("no_such.toml") && text.contains("not found"),
+        "{text}"
+    );
+    let (ok, text) = run(&[
+        "simulate",
+        "dam_break",
+        "--out",
+        out.to_str().unwrap(),
+        "--format",
+        "obj",
+    ]);
+    assert!(!ok && text.contains("ply"), "{text}");
+    let (ok, text) = run(&[
+        "simulate",
+        "dam_break",
+        "--out",
+        out.to_str().unwrap(),
+        "--seconds=-1",
+    ]);
+    assert!(!ok && text.contains("--seconds"), "{text}");
+}
+
+#[test]
+fn a_blow_up_stops_with_a_clear_error_and_keeps_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("fast.toml");
+    // A body thrown at 80 m/s with max_speed 50: the solver must stop, not write NaNs.
+    let text = SMALL_DAM
+        .replace("[solver]", "[solver]\nmax_speed = 50.0")
+        .replace(
+            "position = [0.45, 0.55, 0.375]",
+            "position = [0.45, 0.55, 0.375]\nvelocity = [0.0, 80.0, 0.0]",
+        );
+    std::fs::write(&scene, text).unwrap();
+    let out = dir.path().join("out");
+    let (ok, text) = run(&[
+        "simulate",
+        scene.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && text.contains("blew up") && text.contains("kept"),
+        "{text}"
+    );
+    assert!(out.join("fluid_00000.ply").exists());
+    let s = summary(&out);
+    assert!(s["status"].as_str().unwrap().contains("blew up"), "{s}");
+}
+
+#[test]
+fn builtin_scenes_are_listed() {
+    let (ok, text) = run(&["scenes"]);
+    assert!(ok);
+    for name in [
+        "dam_break",
+        "falling_hemisphere",
+        "falling_block",
+        "falling_donut",
+        "falling_wedge",
+        "cube_obstacles",
+    ] {
+        assert!(text.contains(name), "{text}");
+    }
+}
