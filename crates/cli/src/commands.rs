@@ -99,16 +99,18 @@ pub fn simulate(
     scene_name: &str,
     out: &Path,
     seconds: Option<f64>,
+    fps: Option<f64>,
     format: &str,
     force: bool,
 ) -> Result<Summary> {
-    simulate_into(scene_name, out, seconds, format, force, false)
+    simulate_into(scene_name, out, seconds, fps, format, force, false)
 }
 
 fn simulate_into(
     scene_name: &str,
     out: &Path,
     seconds: Option<f64>,
+    fps: Option<f64>,
     format: &str,
     force: bool,
     demo: bool,
@@ -123,6 +125,12 @@ fn simulate_into(
             bail!("--seconds must be positive, got {s}");
         }
         scene.duration = s;
+    }
+    if let Some(f) = fps {
+        if !(f.is_finite() && f > 0.0) {
+            bail!("--fps must be positive, got {f}");
+        }
+        scene.fps = f;
     }
     let built = scene.build()?;
     prepare_output_dir(out, force, demo)?;
@@ -277,7 +285,7 @@ fn make_summary<E: std::fmt::Display>(
 
 /// `rivulet demo`: the built-in dam break.
 pub fn demo(out: &Path, seconds: f64) -> Result<()> {
-    let summary = simulate_into("dam_break", out, Some(seconds), "ply", false, true)?;
+    let summary = simulate_into("dam_break", out, Some(seconds), None, "ply", false, true)?;
     eprintln!(
         "demo: {} frames of the dam break in {} (open fluid_*.ply in ParaView or Blender; summary.json has the figures)",
         summary.frames,

@@ -41,6 +41,9 @@ enum Command {
         /// Simulated seconds (default: the scene's duration).
         #[arg(long)]
         seconds: Option<f64>,
+        /// Frames per second (default: the scene's fps).
+        #[arg(long)]
+        fps: Option<f64>,
         /// Frame format: ply, vtu (with a .pvd series) or bgeo.
         #[arg(long, default_value = "ply")]
         format: String,
@@ -105,9 +108,10 @@ fn main() {
             scene,
             out,
             seconds,
+            fps,
             format,
             force,
-        } => commands::simulate(&scene, &out, seconds, &format, force).map(|_| ()),
+        } => commands::simulate(&scene, &out, seconds, fps, &format, force).map(|_| ()),
         Command::Scenes { name } => commands::scenes(name.as_deref()),
         Command::Dataset {
             out,

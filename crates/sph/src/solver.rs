@@ -84,10 +84,10 @@ pub struct SolverSettings {
     pub max_speed: f32,
     /// Particles are re-sorted for memory locality every this many steps.
     pub reorder_every: usize,
-    /// Particle volume as a fraction of (2r)³. SPlisHSPlasH uses 0.8 ("mass is slightly
-    /// reduced to prevent pressure at the beginning of the simulation", FluidModel.cpp):
-    /// a lattice at spacing 2r then starts 20 % below rest density, so the fluid settles
-    /// instead of exploding off Akinci walls, whose single layer over-counts density.
+    /// Particle volume as a fraction of (2r)³. 1 gives rest density on a lattice of
+    /// spacing 2r (the cubic kernel's lattice sum at h = 4r is 1 to 1e-4), as
+    /// SPlisHSPlasH 2.19 does; older SPlisHSPlasH versions used 0.8 "to prevent pressure
+    /// at the beginning of the simulation".
     pub particle_volume_factor: f32,
 }
 
@@ -110,7 +110,7 @@ impl Default for SolverSettings {
             viscosity_max_iterations: 100,
             max_speed: 200.0,
             reorder_every: 8,
-            particle_volume_factor: 0.8,
+            particle_volume_factor: 1.0,
         }
     }
 }
@@ -780,8 +780,13 @@ impl Dfsph {
             self.settings.max_time_step
         };
         dt = dt.clamp(self.settings.min_time_step, self.settings.max_time_step);
-        if limit < dt {
-            dt = limit.max(self.settings.min_time_step * 0.01);
+        // Land on `limit` without a sliver of a step: a tiny dt turns the density solver's
+        // remaining error into a huge velocity correction (Δv ∝ error/dt). Take the rest
+        // when it fits, half of it when up to two steps remain.
+        if limit <= dt {
+            dt = limit;
+        } else if limit < 2.0 * dt {
+            dt = 0.5 * limit;
         }
         self.dt = dt;
         self.v
