@@ -3,10 +3,15 @@
 # Usage: bash bench/splishsplash/run_all.sh [REPEATS]     results go to bench/splishsplash/results/
 # Before each run it waits (up to QUIET_WAIT_S, default 900 s) until the machine is >= 90 % idle,
 # because other jobs (e.g. cargo builds) on the same cores distort the timings; each result JSON
-# records the contention it saw anyway (cpu_contention.other_cores_busy).
+# records the contention it saw anyway (cpu_contention.other_cores_busy). With MAX_OTHER=0.15
+# a run whose other_cores_busy exceeded 0.15 is repeated, up to ATTEMPTS times in all (the last
+# attempt is kept either way). RES_DIR picks the output folder (default results/); ONLY=REGEX
+# runs only the runs whose name matches.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
-res="$here/results"
+res="${RES_DIR:-$here/results}"
+max_other="${MAX_OTHER:-}"
+attempts="${ATTEMPTS:-1}"
 reps="${1:-1}"
 quiet_wait="${QUIET_WAIT_S:-900}"
 mkdir -p "$res"
@@ -23,18 +28,26 @@ wait_quiet() {
   local t0=$SECONDS f
   while :; do
     f=$(idle_frac)
-    if [ "$f" -ge 90 ]; then return; fi
+    if [ "$f" -ge "${QUIET_IDLE_PCT:-90}" ]; then return; fi
     if [ $((SECONDS - t0)) -ge "$quiet_wait" ]; then echo "   (machine still busy: ${f}% idle; running anyway)" >&2; return; fi
   done
 }
 run() { # name, args...
   local name="$1"; shift
+  if [ -n "${ONLY:-}" ] && ! [[ "$name" =~ $ONLY ]]; then return; fi
   local r sfx
   for r in $(seq 1 "$reps"); do
     sfx=""; [ "$reps" -gt 1 ] && sfx="_r$r"
-    wait_quiet
-    echo "== $name$sfx $(date +%T)" >&2
-    python3 "$here/dam_break.py" --seconds 2 --out "$(mktemp -d)" --json "$res/$name$sfx.json" "$@" >/dev/null
+    local a other
+    for a in $(seq 1 "$attempts"); do
+      wait_quiet
+      echo "== $name$sfx $(date +%T) attempt $a" >&2
+      python3 "$here/dam_break.py" --seconds 2 --out "$(mktemp -d)" --json "$res/$name$sfx.json" "$@" >/dev/null
+      [ -z "$max_other" ] && break
+      other=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['cpu_contention']['other_cores_busy'])" "$res/$name$sfx.json")
+      echo "   other_cores_busy=$other" >&2
+      python3 -c "import sys; sys.exit(0 if float(sys.argv[1]) <= float(sys.argv[2]) else 1)" "$other" "$max_other" && break
+    done
   done
 }
 # main runs: Akinci boundaries, Standard (explicit) and Weiler 2018 (implicit) viscosity, 1 and 2 threads

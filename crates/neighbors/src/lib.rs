@@ -10,7 +10,7 @@
 //! and are several times slower than a cell list for the dense, uniform, fixed-radius
 //! queries of SPH, where every particle has 30–60 neighbours.
 
-use glam::Vec3;
+use glam::{Vec3, Vec3A};
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
@@ -45,6 +45,14 @@ fn cell_of(p: Vec3, inv_cell: f32) -> [i64; 3] {
 fn cell_key(c: [i64; 3]) -> u64 {
     let u = |v: i64| (v + AXIS_OFFSET) as u64;
     spread_bits(u(c[0])) | (spread_bits(u(c[1])) << 1) | (spread_bits(u(c[2])) << 2)
+}
+
+/// The row-major key of a cell (z, then y, then x): cells next to each other along x
+/// have consecutive keys, so the three cells x−1, x, x+1 of a row are one contiguous run
+/// of the sorted points and a query scans 9 runs instead of 27 cells.
+fn row_key(c: [i64; 3]) -> u64 {
+    let u = |v: i64| (v + AXIS_OFFSET) as u64;
+    (u(c[2]) << (2 * AXIS_BITS)) | (u(c[1]) << AXIS_BITS) | u(c[0])
 }
 
 /// Returns the permutation that sorts `points` by the Morton code of their cell of side
@@ -104,12 +112,14 @@ impl NeighborLists {
 pub struct CellList {
     radius: f32,
     inv_cell: f32,
-    /// The points, sorted by cell.
-    sorted: Vec<Vec3>,
+    /// The points, sorted by cell (16-byte SIMD vectors: the distance test is the hot loop).
+    sorted: Vec<Vec3A>,
     /// `sorted[k]` is point `original[k]` of the input.
     original: Vec<u32>,
     /// Cell key to the range of `sorted` it holds.
     cells: FxHashMap<u64, (u32, u32)>,
+    /// The non-empty cells in sorted order: (cell coordinates, start, end).
+    cell_runs: Vec<([i64; 3], u32, u32)>,
 }
 
 impl CellList {
@@ -127,12 +137,16 @@ impl CellList {
         let inv_cell = 1.0 / radius;
         let keys: Vec<u64> = points
             .par_iter()
-            .map(|&p| cell_key(cell_of(p, inv_cell)))
+            .map(|&p| row_key(cell_of(p, inv_cell)))
             .collect();
         let mut original: Vec<u32> = (0..points.len() as u32).collect();
         original.par_sort_by_key(|&i| (keys[i as usize], i));
-        let sorted: Vec<Vec3> = original.iter().map(|&i| points[i as usize]).collect();
+        let sorted: Vec<Vec3A> = original
+            .iter()
+            .map(|&i| points[i as usize].into())
+            .collect();
         let mut cells = FxHashMap::default();
+        let mut cell_runs = Vec::new();
         let mut start = 0usize;
         while start < original.len() {
             let key = keys[original[start] as usize];
@@ -141,6 +155,8 @@ impl CellList {
                 end += 1;
             }
             cells.insert(key, (start as u32, end as u32));
+            let cell = cell_of(points[original[start] as usize], inv_cell);
+            cell_runs.push((cell, start as u32, end as u32));
             start = end;
         }
         Self {
@@ -149,7 +165,98 @@ impl CellList {
             sorted,
             original,
             cells,
+            cell_runs,
         }
+    }
+
+    /// `order()[k]` is the input index of the k-th point in cell order. Reordering
+    /// particle arrays by it makes them match [`CellList::self_neighbors`].
+    pub fn order(&self) -> &[u32] {
+        &self.original
+    }
+
+    /// The neighbours within `radius` of every indexed point, itself excluded, with both
+    /// queries and neighbours numbered in cell order (see [`CellList::order`]). Works cell
+    /// by cell: the 9 runs around a cell are looked up once for all its points, and the
+    /// points scanned are contiguous in memory, which makes this the fastest search for
+    /// a set against itself.
+    pub fn self_neighbors(&self, radius: f32) -> NeighborLists {
+        assert!(radius <= self.radius * (1.0 + 1e-6));
+        let r2 = radius * radius;
+        const CELLS_PER_TASK: usize = 64;
+        let chunks: Vec<(Vec<u32>, Vec<u32>)> = self
+            .cell_runs
+            .par_chunks(CELLS_PER_TASK)
+            .map(|cells| {
+                let points: usize = cells.iter().map(|c| (c.2 - c.1) as usize).sum();
+                let mut counts = Vec::with_capacity(points);
+                let mut indices = Vec::with_capacity(points * 48);
+                let mut ranges = Vec::with_capacity(9);
+                for &(cell, start, end) in cells {
+                    self.ranges_around(cell, &mut ranges);
+                    for i in start as usize..end as usize {
+                        let p = self.sorted[i];
+                        let before = indices.len();
+                        for &(s, e) in &ranges {
+                            for (k, q) in self.sorted[s as usize..e as usize].iter().enumerate() {
+                                let j = s as usize + k;
+                                if (*q - p).length_squared() < r2 && j != i {
+                                    indices.push(j as u32);
+                                }
+                            }
+                        }
+                        counts.push((indices.len() - before) as u32);
+                    }
+                }
+                (counts, indices)
+            })
+            .collect();
+        concat_lists(chunks, self.sorted.len())
+    }
+
+    /// The neighbours among this list's points of every point of `queries`, numbered in
+    /// `queries`' cell order (neighbours as input indices of this list). Both lists must
+    /// have the same cell size. Cell by cell, like [`CellList::self_neighbors`].
+    pub fn neighbors_of_list(&self, queries: &CellList, radius: f32) -> NeighborLists {
+        assert!(radius <= self.radius * (1.0 + 1e-6));
+        assert!(
+            (queries.inv_cell - self.inv_cell).abs() <= 1e-6 * self.inv_cell,
+            "cell sizes differ"
+        );
+        let r2 = radius * radius;
+        const CELLS_PER_TASK: usize = 64;
+        let chunks: Vec<(Vec<u32>, Vec<u32>)> = queries
+            .cell_runs
+            .par_chunks(CELLS_PER_TASK)
+            .map(|cells| {
+                let points: usize = cells.iter().map(|c| (c.2 - c.1) as usize).sum();
+                let mut counts = Vec::with_capacity(points);
+                let mut indices = Vec::new();
+                let mut ranges = Vec::with_capacity(9);
+                for &(cell, start, end) in cells {
+                    self.ranges_around(cell, &mut ranges);
+                    for p in &queries.sorted[start as usize..end as usize] {
+                        let before = indices.len();
+                        for &(s, e) in &ranges {
+                            let (s, e) = (s as usize, e as usize);
+                            for (q, &o) in self.sorted[s..e].iter().zip(&self.original[s..e]) {
+                                if (*q - *p).length_squared() < r2 {
+                                    indices.push(o);
+                                }
+                            }
+                        }
+                        counts.push((indices.len() - before) as u32);
+                    }
+                }
+                (counts, indices)
+            })
+            .collect();
+        concat_lists(chunks, queries.sorted.len())
+    }
+
+    /// The number of non-empty cells.
+    pub fn cell_count(&self) -> usize {
+        self.cells.len()
     }
 
     pub fn radius(&self) -> f32 {
@@ -164,16 +271,24 @@ impl CellList {
         self.sorted.is_empty()
     }
 
-    /// The ranges of `sorted` for the 27 cells around `cell`.
+    /// The runs of `sorted` covering the 27 cells around `cell`: one run per (y, z) row
+    /// of three cells.
     fn ranges_around(&self, cell: [i64; 3], out: &mut Vec<(u32, u32)>) {
         out.clear();
         for dz in -1..=1 {
             for dy in -1..=1 {
+                let (y, z) = (cell[1] + dy, cell[2] + dz);
+                let mut run: Option<(u32, u32)> = None;
                 for dx in -1..=1 {
-                    let key = cell_key([cell[0] + dx, cell[1] + dy, cell[2] + dz]);
-                    if let Some(&r) = self.cells.get(&key) {
-                        out.push(r);
+                    if let Some(&(s, e)) = self.cells.get(&row_key([cell[0] + dx, y, z])) {
+                        run = Some(match run {
+                            None => (s, e),
+                            Some((s0, _)) => (s0, e),
+                        });
                     }
+                }
+                if let Some(r) = run {
+                    out.push(r);
                 }
             }
         }
@@ -183,13 +298,15 @@ impl CellList {
     /// strictly less than `radius`, which must not exceed the list's radius).
     pub fn query(&self, p: Vec3, radius: f32, out: &mut Vec<u32>) {
         debug_assert!(radius <= self.radius);
-        let mut ranges = Vec::with_capacity(27);
+        let mut ranges = Vec::with_capacity(9);
         self.ranges_around(cell_of(p, self.inv_cell), &mut ranges);
         let r2 = radius * radius;
+        let p = Vec3A::from(p);
         for &(s, e) in &ranges {
-            for k in s as usize..e as usize {
-                if (self.sorted[k] - p).length_squared() < r2 {
-                    out.push(self.original[k]);
+            let (s, e) = (s as usize, e as usize);
+            for (q, &o) in self.sorted[s..e].iter().zip(&self.original[s..e]) {
+                if (*q - p).length_squared() < r2 {
+                    out.push(o);
                 }
             }
         }
@@ -209,7 +326,7 @@ impl CellList {
             .map(|(c, chunk)| {
                 let mut counts = Vec::with_capacity(chunk.len());
                 let mut indices = Vec::with_capacity(chunk.len() * 48);
-                let mut ranges = Vec::with_capacity(27);
+                let mut ranges = Vec::with_capacity(9);
                 let mut last_cell = None;
                 for (k, &p) in chunk.iter().enumerate() {
                     let qi = (c * CHUNK + k) as u32;
@@ -219,13 +336,12 @@ impl CellList {
                         last_cell = Some(cell);
                     }
                     let before = indices.len();
+                    let p = Vec3A::from(p);
                     for &(s, e) in &ranges {
-                        for j in s as usize..e as usize {
-                            if (self.sorted[j] - p).length_squared() < r2 {
-                                let o = self.original[j];
-                                if !(exclude_self && o == qi) {
-                                    indices.push(o);
-                                }
+                        let (s, e) = (s as usize, e as usize);
+                        for (q, &o) in self.sorted[s..e].iter().zip(&self.original[s..e]) {
+                            if (*q - p).length_squared() < r2 && !(exclude_self && o == qi) {
+                                indices.push(o);
                             }
                         }
                     }
@@ -234,20 +350,25 @@ impl CellList {
                 (counts, indices)
             })
             .collect();
-        let total: usize = chunks.iter().map(|(_, i)| i.len()).sum();
-        let mut offsets = Vec::with_capacity(queries.len() + 1);
-        let mut indices = Vec::with_capacity(total);
-        offsets.push(0u32);
-        let mut acc = 0u32;
-        for (counts, idx) in chunks {
-            for c in counts {
-                acc += c;
-                offsets.push(acc);
-            }
-            indices.extend_from_slice(&idx);
-        }
-        NeighborLists { offsets, indices }
+        concat_lists(chunks, queries.len())
     }
+}
+
+/// Joins per-task (counts, indices) pieces, in order, into one CSR list.
+fn concat_lists(chunks: Vec<(Vec<u32>, Vec<u32>)>, queries: usize) -> NeighborLists {
+    let total: usize = chunks.iter().map(|(_, i)| i.len()).sum();
+    let mut offsets = Vec::with_capacity(queries + 1);
+    let mut indices = Vec::with_capacity(total);
+    offsets.push(0u32);
+    let mut acc = 0u32;
+    for (counts, idx) in chunks {
+        for c in counts {
+            acc += c;
+            offsets.push(acc);
+        }
+        indices.extend_from_slice(&idx);
+    }
+    NeighborLists { offsets, indices }
 }
 
 /// Brute-force O(n·m) search with the same semantics as [`CellList::neighbors`], as the
@@ -306,6 +427,30 @@ mod tests {
             let list = CellList::new(&points, radius);
             let fast = list.neighbors(&points, radius, true);
             let slow = brute_force_neighbors(&points, &points, radius, true);
+            prop_assert_eq!(sorted_lists(&fast), sorted_lists(&slow));
+        }
+
+        #[test]
+        fn cell_ordered_self_search_matches_brute_force(points in arb_points(400, 0.5), radius in 0.01f32..0.3) {
+            let list = CellList::new(&points, radius);
+            let order = list.order();
+            let sorted: Vec<Vec3> = order.iter().map(|&i| points[i as usize]).collect();
+            let fast = list.self_neighbors(radius);
+            let slow = brute_force_neighbors(&sorted, &sorted, radius, true);
+            prop_assert_eq!(sorted_lists(&fast), sorted_lists(&slow));
+        }
+
+        #[test]
+        fn cell_ordered_cross_search_matches_brute_force(
+            points in arb_points(300, 1.0),
+            queries in arb_points(300, 1.2),
+            radius in 0.05f32..0.5,
+        ) {
+            let list = CellList::new(&points, radius);
+            let qlist = CellList::new(&queries, radius);
+            let sorted_q: Vec<Vec3> = qlist.order().iter().map(|&i| queries[i as usize]).collect();
+            let fast = list.neighbors_of_list(&qlist, radius);
+            let slow = brute_force_neighbors(&points, &sorted_q, radius, false);
             prop_assert_eq!(sorted_lists(&fast), sorted_lists(&slow));
         }
 

@@ -16,7 +16,7 @@ use std::time::Instant;
 
 use glam::Vec3;
 use rayon::prelude::*;
-use rivulet_neighbors::{locality_order, CellList, NeighborLists};
+use rivulet_neighbors::{CellList, NeighborLists};
 
 use crate::kernel::CubicSpline;
 use crate::viscosity::ViscosityOperator;
@@ -82,8 +82,6 @@ pub struct SolverSettings {
     pub viscosity_max_iterations: usize,
     /// A particle faster than this (m/s) is taken as a blow-up.
     pub max_speed: f32,
-    /// Particles are re-sorted for memory locality every this many steps.
-    pub reorder_every: usize,
     /// Particle volume as a fraction of (2r)³. 1 gives rest density on a lattice of
     /// spacing 2r (the cubic kernel's lattice sum at h = 4r is 1 to 1e-4), as
     /// SPlisHSPlasH 2.19 does; older SPlisHSPlasH versions used 0.8 "to prevent pressure
@@ -109,7 +107,6 @@ impl Default for SolverSettings {
             viscosity_tolerance: 1e-2,
             viscosity_max_iterations: 100,
             max_speed: 200.0,
-            reorder_every: 8,
             particle_volume_factor: 1.0,
         }
     }
@@ -325,7 +322,7 @@ impl Dfsph {
             (Some(cells), vol)
         };
 
-        let mut solver = Self {
+        let solver = Self {
             kernel,
             time: 0.0,
             steps: 0,
@@ -354,7 +351,6 @@ impl Dfsph {
             settings,
             times: PhaseTimes::default(),
         };
-        solver.reorder();
         Ok(solver)
     }
 
@@ -423,20 +419,23 @@ impl Dfsph {
         out
     }
 
-    /// Sorts the particles by cell Morton code so neighbours are close in memory.
-    fn reorder(&mut self) {
-        let order = locality_order(&self.x, self.kernel.support_radius());
-        fn apply<T: Copy>(v: &mut Vec<T>, order: &[u32]) {
-            *v = order.iter().map(|&i| v[i as usize]).collect();
+    /// Puts the particles in the order `order` (the cell order of the neighbour search),
+    /// so that neighbours are close in memory and the search scans contiguous runs.
+    fn apply_order(&mut self, order: &[u32]) {
+        if order.iter().enumerate().all(|(k, &i)| k as u32 == i) {
+            return;
         }
-        apply(&mut self.x, &order);
-        apply(&mut self.v, &order);
-        apply(&mut self.id, &order);
-        apply(&mut self.rho0, &order);
-        apply(&mut self.mass, &order);
-        apply(&mut self.nu, &order);
-        apply(&mut self.kappa_warm, &order);
-        apply(&mut self.kappa_v_warm, &order);
+        fn apply<T: Copy + Send + Sync>(v: &mut Vec<T>, order: &[u32]) {
+            *v = order.par_iter().map(|&i| v[i as usize]).collect();
+        }
+        apply(&mut self.x, order);
+        apply(&mut self.v, order);
+        apply(&mut self.id, order);
+        apply(&mut self.rho0, order);
+        apply(&mut self.mass, order);
+        apply(&mut self.nu, order);
+        apply(&mut self.kappa_warm, order);
+        apply(&mut self.kappa_v_warm, order);
     }
 
     /// Step 1–2: neighbours, densities, the DFSPH factor and the boundary sums.
@@ -447,12 +446,15 @@ impl Dfsph {
         let h = self.kernel.support_radius();
         let n = self.x.len();
         let t0 = Instant::now();
+        // Particles are re-sorted into the search's cell order every step (cheap next to
+        // the search, and it keeps every pair loop cache-friendly).
         let fluid_cells = CellList::new(&self.x, h);
-        self.fluid_pairs = fluid_cells.neighbors(&self.x, h, true);
+        self.apply_order(fluid_cells.order());
+        self.fluid_pairs = fluid_cells.self_neighbors(h);
         let boundary_pairs = self
             .boundary_cells
             .as_ref()
-            .map(|c| c.neighbors(&self.x, h, false));
+            .map(|c| c.neighbors_of_list(&fluid_cells, h));
         self.times.neighbor_search += t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
 
@@ -722,14 +724,6 @@ impl Dfsph {
     /// Advances one adaptive time step of at most `limit` seconds (used to land exactly on
     /// frame times).
     pub fn step_limited(&mut self, limit: f32) -> Result<StepStats, SolverError> {
-        if self.settings.reorder_every > 0
-            && self
-                .steps
-                .is_multiple_of(self.settings.reorder_every as u64)
-            && self.steps > 0
-        {
-            self.reorder();
-        }
         let (density_error_avg, density_error_max, mean_neighbors) =
             self.compute_density_and_factor();
         let mut stats = StepStats {

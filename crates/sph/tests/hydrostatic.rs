@@ -224,3 +224,45 @@ fn explicit_and_implicit_viscosity_agree_when_small() {
         diff(&a, &c)
     );
 }
+
+#[test]
+fn results_do_not_depend_on_the_thread_count() {
+    let r = 0.04;
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let boundary = open_box(Vec3::ZERO, Vec3::new(0.8, 0.8, 0.8), r);
+            let mut init = fluid(block(Vec3::splat(r), [7, 6, 7], 2.0 * r), 0.05);
+            init.velocities = init
+                .positions
+                .iter()
+                .map(|p| Vec3::new(p.y, 0.0, -p.x))
+                .collect();
+            let mut solver = Dfsph::new(
+                SolverSettings {
+                    particle_radius: r,
+                    ..Default::default()
+                },
+                init,
+                &boundary,
+            )
+            .unwrap();
+            for _ in 0..60 {
+                solver.step().unwrap();
+            }
+            solver.positions()
+        })
+    };
+    let (one, two, three) = (run(1), run(2), run(3));
+    assert!(one
+        .iter()
+        .zip(&two)
+        .all(|(a, b)| a.to_array() == b.to_array()));
+    assert!(one
+        .iter()
+        .zip(&three)
+        .all(|(a, b)| a.to_array() == b.to_array()));
+}
