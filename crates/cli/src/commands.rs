@@ -375,3 +375,36 @@ pub fn import_splishsplash(
     );
     Ok(())
 }
+
+/// `rivulet convert`.
+pub fn convert(input: &Path, output: &Path, force: bool) -> Result<()> {
+    use rivulet_particles::formats::{bgeo, ply, vtk_legacy, vtu};
+    if output.exists() && !force {
+        bail!("{}: exists; pass --force to replace it", output.display());
+    }
+    let set = rivulet_particles::read_particles(input)?;
+    let name = output.to_string_lossy().to_lowercase();
+    if name.ends_with(".ply") {
+        ply::write(output, &set)?;
+    } else if name.ends_with(".vtu") {
+        vtu::write(output, &set)?;
+    } else if name.ends_with(".vtk") {
+        vtk_legacy::write(output, &set)?;
+    } else if name.ends_with(".bgeo.gz") {
+        bgeo::write(output, &set, true)?;
+    } else if name.ends_with(".bgeo") {
+        bgeo::write(output, &set, false)?;
+    } else {
+        bail!(
+            "{}: unknown output format (expected .ply, .vtu, .vtk, .bgeo or .bgeo.gz)",
+            output.display()
+        );
+    }
+    eprintln!(
+        "{} → {}: {} particles",
+        input.display(),
+        output.display(),
+        set.len()
+    );
+    Ok(())
+}

@@ -67,6 +67,14 @@ enum Command {
         #[arg(long, default_value_t = 16.0)]
         seconds: f64,
     },
+    /// Converts a particle file between formats (by extension: .ply, .vtu, .vtk, .bgeo,
+    /// .bgeo.gz), e.g. a SPlisHSPlasH export to PLY; particles come out sorted by id.
+    Convert {
+        input: PathBuf,
+        output: PathBuf,
+        #[arg(long)]
+        force: bool,
+    },
     /// Turns a SPlisHSPlasH output folder (BGEO or VTK frames) into a dataset scene file.
     ImportSplishsplash {
         /// Folder with ParticleData_Fluid_N.bgeo / .vtk frames.
@@ -113,6 +121,11 @@ fn main() {
             force,
         } => commands::simulate(&scene, &out, seconds, fps, &format, force).map(|_| ()),
         Command::Scenes { name } => commands::scenes(name.as_deref()),
+        Command::Convert {
+            input,
+            output,
+            force,
+        } => commands::convert(&input, &output, force),
         Command::Dataset {
             out,
             train,

@@ -211,3 +211,38 @@ fn builtin_scenes_are_listed() {
         assert!(text.contains(name), "{text}");
     }
 }
+
+#[test]
+fn convert_between_formats() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = rivulet_particles::ParticleSet {
+        positions: vec![[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]],
+        velocities: Some(vec![[0.5, 0.0, 0.0], [0.0, -1.0, 0.0]]),
+        density: Some(vec![1000.0, 1001.0]),
+        viscosity: None,
+    };
+    let src = dir.path().join("a.bgeo.gz");
+    rivulet_particles::formats::bgeo::write(&src, &set, true).unwrap();
+    for ext in ["ply", "vtu", "vtk", "bgeo"] {
+        let dst = dir.path().join(format!("b.{ext}"));
+        let (ok, text) = run(&["convert", src.to_str().unwrap(), dst.to_str().unwrap()]);
+        assert!(ok, "{text}");
+        let back = rivulet_particles::read_particles(&dst).unwrap();
+        assert_eq!(back.positions, set.positions);
+        assert_eq!(back.velocities, set.velocities);
+    }
+    let (ok, text) = run(&[
+        "convert",
+        src.to_str().unwrap(),
+        dir.path().join("b.ply").to_str().unwrap(),
+    ]);
+    assert!(!ok && text.contains("--force"), "{text}");
+    let bad = dir.path().join("bad.ply");
+    std::fs::write(&bad, "ply\nformat ascii 1.0\nelement vertex 3\n").unwrap();
+    let (ok, text) = run(&[
+        "convert",
+        bad.to_str().unwrap(),
+        dir.path().join("c.vtu").to_str().unwrap(),
+    ]);
+    assert!(!ok && text.contains("bad.ply"), "{text}");
+}
