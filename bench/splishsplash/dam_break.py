@@ -577,10 +577,15 @@ def main():
         "density_error_max_step_mean_pct": 100 * float(np.max(st["step_means"])),
         "density_error_max_pct_after_t0": 100 * float(np.max(st["step_maxs"][1:])) if steps > 1 else None,
         "density_error_max_step_mean_pct_after_t0": 100 * float(np.max(st["step_means"][1:])) if steps > 1 else None,
+        "density_error_max_pct_after_0.05s": 100 * float(max([m for t, m in zip(st["times"], st["step_maxs"]) if t >= 0.05] or [0.0])),
+        "density_error_max_step_mean_pct_after_0.05s": 100 * float(max([m for t, m in zip(st["times"], st["step_means"]) if t >= 0.05] or [0.0])),
+        "density_error_step_max_median_pct": 100 * float(np.median(st["step_maxs"])),
         "density_error_definition": "e_i = max(rho_i/1000 - 1, 0), rho_i read in the step callback (SPlisHSPlasH's "
                                     "density field, computed at the start of that step, i.e. at the previous "
                                     "step's positions, so step 1 reads the initial lattice at t=0); avg over all "
-                                    "particles and all steps; *_after_t0 leave out that first reading",
+                                    "particles and all steps; *_after_t0 leave out that first reading; "
+                                    "*_after_0.05s use only steps ending at t >= 0.05 s (past the start-up "
+                                    "transient); step_max_median = median over steps of the per-step max",
         "initial_density": st["init_density"],
         "initial_fluid_lattice": init_info,
         "boundary_info": bnd_info,

@@ -12,12 +12,25 @@ cols = [("threads", "threads"), ("steps", "steps"),
         ("max t>0 %", "density_error_max_pct_after_t0"),
         ("max step-mean %", "density_error_max_step_mean_pct"),
         ("max step-mean t>0 %", "density_error_max_step_mean_pct_after_t0"),
+        ("max t≥0.05s %", "density_error_max_pct_after_0.05s"),
+        ("max step-mean t≥0.05s %", "density_error_max_step_mean_pct_after_0.05s"),
+        ("median step-max %", "density_error_step_max_median_pct"),
         ("p-iters", "pressure_iterations_mean"), ("other cores busy", "other_cores_busy")]
 
 
 def val(r, k):
     if k == "other_cores_busy":
         return (r.get("cpu_contention") or {}).get(k)
+    if k not in r and "series" in r and k.startswith("density_error_"):
+        # older result files: derive from the per-step series
+        s = r["series"]
+        late = [i for i, t in enumerate(s["t"]) if t >= 0.05]
+        if k == "density_error_max_pct_after_0.05s":
+            return max(s["e_max_pct"][i] for i in late) if late else None
+        if k == "density_error_max_step_mean_pct_after_0.05s":
+            return max(s["e_mean_pct"][i] for i in late) if late else None
+        if k == "density_error_step_max_median_pct":
+            return statistics.median(s["e_max_pct"])
     return r.get(k)
 
 

@@ -114,6 +114,10 @@ pub struct CellList {
     inv_cell: f32,
     /// The points, sorted by cell (16-byte SIMD vectors: the distance test is the hot loop).
     sorted: Vec<Vec3A>,
+    /// The sorted points again as separate coordinate arrays, for the 8-wide distance tests.
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
     /// `sorted[k]` is point `original[k]` of the input.
     original: Vec<u32>,
     /// Cell key to the range of `sorted` it holds.
@@ -159,10 +163,16 @@ impl CellList {
             cell_runs.push((cell, start as u32, end as u32));
             start = end;
         }
+        let xs = sorted.iter().map(|p| p.x).collect();
+        let ys = sorted.iter().map(|p| p.y).collect();
+        let zs = sorted.iter().map(|p| p.z).collect();
         Self {
             radius,
             inv_cell,
             sorted,
+            xs,
+            ys,
+            zs,
             original,
             cells,
             cell_runs,
@@ -197,13 +207,8 @@ impl CellList {
                     for i in start as usize..end as usize {
                         let p = self.sorted[i];
                         let before = indices.len();
-                        for &(s, e) in &ranges {
-                            for (k, q) in self.sorted[s as usize..e as usize].iter().enumerate() {
-                                let j = s as usize + k;
-                                if (*q - p).length_squared() < r2 && j != i {
-                                    indices.push(j as u32);
-                                }
-                            }
+                        for &run in &ranges {
+                            scan_run(self, run, p, r2, i, &mut indices, |j| j as u32);
                         }
                         counts.push((indices.len() - before) as u32);
                     }
@@ -237,13 +242,10 @@ impl CellList {
                     self.ranges_around(cell, &mut ranges);
                     for p in &queries.sorted[start as usize..end as usize] {
                         let before = indices.len();
-                        for &(s, e) in &ranges {
-                            let (s, e) = (s as usize, e as usize);
-                            for (q, &o) in self.sorted[s..e].iter().zip(&self.original[s..e]) {
-                                if (*q - *p).length_squared() < r2 {
-                                    indices.push(o);
-                                }
-                            }
+                        for &run in &ranges {
+                            scan_run(self, run, *p, r2, usize::MAX, &mut indices, |j| {
+                                self.original[j]
+                            });
                         }
                         counts.push((indices.len() - before) as u32);
                     }
@@ -352,6 +354,38 @@ impl CellList {
             .collect();
         concat_lists(chunks, queries.len())
     }
+}
+
+/// Appends `index(k)` to `out` for every k in the run `s..e` with
+/// |(xs, ys, zs)[k] − p|² < r2 and k ≠ `skip`. Branch-free: every candidate is written
+/// and the write cursor advances only on a hit, which avoids a mispredicted branch per
+/// candidate (hits are about one in seven).
+#[inline]
+fn scan_run(
+    list: &CellList,
+    (s, e): (u32, u32),
+    p: Vec3A,
+    r2: f32,
+    skip: usize,
+    out: &mut Vec<u32>,
+    index: impl Fn(usize) -> u32,
+) {
+    let (s, e) = (s as usize, e as usize);
+    let base = out.len();
+    out.resize(base + (e - s), 0);
+    let mut w = base;
+    for (k, ((&x, &y), &z)) in list.xs[s..e]
+        .iter()
+        .zip(&list.ys[s..e])
+        .zip(&list.zs[s..e])
+        .enumerate()
+    {
+        let (dx, dy, dz) = (x - p.x, y - p.y, z - p.z);
+        let j = s + k;
+        out[w] = index(j);
+        w += ((dx * dx + dy * dy + dz * dz < r2) & (j != skip)) as usize;
+    }
+    out.truncate(w);
 }
 
 /// Joins per-task (counts, indices) pieces, in order, into one CSR list.

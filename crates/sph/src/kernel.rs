@@ -68,28 +68,29 @@ impl CubicSpline {
         }
     }
 
-    /// W and ∇W together at offset `x = x_i − x_j` (one square root).
+    /// W and ∇W together at offset `x = x_i − x_j` (one square root). Both branches of the
+    /// spline are evaluated and one is selected, so the compiler can avoid an
+    /// unpredictable branch per pair (neighbours straddle q = ½ at random).
     #[inline]
     pub fn w_and_grad(&self, x: Vec3) -> (f32, Vec3) {
         let r2 = x.length_squared();
-        if r2 > self.h * self.h {
-            return (0.0, Vec3::ZERO);
-        }
         let r = r2.sqrt();
-        let q = r * self.inv_h;
-        if q <= 0.5 {
-            let w = self.k * (6.0 * q * q * q - 6.0 * q * q + 1.0);
-            if r2 <= 1e-18 {
-                return (w, Vec3::ZERO);
-            }
-            (w, x * (self.l * q * (3.0 * q - 2.0) * self.inv_h / r))
+        let q = (r * self.inv_h).min(1.0);
+        let f = 1.0 - q;
+        let inner = q <= 0.5;
+        let w = if inner {
+            self.k * (6.0 * q * q * q - 6.0 * q * q + 1.0)
         } else {
-            let f = 1.0 - q;
-            (
-                self.k * 2.0 * f * f * f,
-                x * (-self.l * f * f * self.inv_h / r),
-            )
-        }
+            self.k * 2.0 * f * f * f
+        };
+        let dwdr = if inner {
+            self.l * q * (3.0 * q - 2.0) * self.inv_h
+        } else {
+            -self.l * f * f * self.inv_h
+        };
+        // r = 0 (a particle with itself) has no gradient; beyond h everything is 0.
+        let scale = if r2 > 1e-18 { dwdr / r } else { 0.0 };
+        (w, x * scale)
     }
 
     /// dW/dr at distance `r` (negative inside the support).

@@ -551,10 +551,8 @@ impl Dfsph {
             let mut dv = gb[i] * (rho0[i] * ki);
             let range = pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize;
             for (&j, g) in pairs.indices[range.clone()].iter().zip(&grad[range]) {
-                let s = ki + k_over_rho[j as usize];
-                if s != 0.0 {
-                    dv += *g * s;
-                }
+                // Branch-free: most pairs have a non-zero sum, and a zero adds nothing.
+                dv += *g * (ki + k_over_rho[j as usize]);
             }
             *vi -= dv * dt;
         });
@@ -682,6 +680,39 @@ impl Dfsph {
         iterations
     }
 
+    /// Adds Weiler's viscous acceleration `ν ∇²v` to `accel`, in one pass over the pairs
+    /// (the explicit method; the implicit one needs the per-pair β of
+    /// [`Dfsph::viscosity_beta`] for its CG iterations).
+    fn add_explicit_viscosity(&self, accel: &mut [Vec3]) {
+        let h2 = self.kernel.support_radius().powi(2);
+        let pairs = &self.fluid_pairs;
+        let (x, v, nu, mass, rho, grad) = (
+            &self.x,
+            &self.v,
+            &self.nu,
+            &self.mass,
+            &self.rho,
+            &self.pair_grad,
+        );
+        accel.par_iter_mut().enumerate().for_each(|(i, a)| {
+            let (xi, vi) = (x[i], v[i]);
+            let vol_i = mass[i] / rho[i];
+            let mut lap = Vec3::ZERO;
+            let range = pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize;
+            for (&j, g) in pairs.indices[range.clone()].iter().zip(&grad[range]) {
+                let j = j as usize;
+                let d = xi - x[j];
+                let vol = 0.5 * (vol_i + mass[j] / rho[j]);
+                let nu_ij = 0.5 * (nu[i] + nu[j]);
+                // 2(d + 2) = 10 in 3D; g carries m_j.
+                let c = 10.0 * nu_ij * vol / mass[j] * (vi - v[j]).dot(d)
+                    / (d.length_squared() + 0.01 * h2);
+                lap += *g * c;
+            }
+            *a += lap;
+        });
+    }
+
     /// The viscosity operator's per-pair coefficients (see [`crate::viscosity`]). The
     /// pair direction is the stored `m_j ∇W_ij = m_j x_ij W'/r`, so Weiler's pair term
     /// `c_ij (v_ij·x_ij) ∇W_ij` becomes `β_ij (v_ij·d_ij) d_ij` with β_ij = c_ij r / (W' m_j²).
@@ -747,19 +778,11 @@ impl Dfsph {
         let mut visc_op = None;
         let mut accel = vec![g; self.x.len()];
         if self.any_viscosity {
-            let beta = self.viscosity_beta();
             if self.settings.viscosity_method == ViscosityMethod::Explicit {
-                let op = ViscosityOperator {
-                    offsets: &self.fluid_pairs.offsets,
-                    indices: &self.fluid_pairs.indices,
-                    directions: &self.pair_grad,
-                    beta: &beta,
-                };
-                let mut lv = vec![Vec3::ZERO; self.x.len()];
-                op.apply(&self.v, &mut lv);
-                accel.iter_mut().zip(&lv).for_each(|(a, l)| *a += *l);
+                self.add_explicit_viscosity(&mut accel);
+            } else {
+                visc_op = Some(self.viscosity_beta());
             }
-            visc_op = Some(beta);
         }
         let max_v2 = self
             .v
