@@ -5,10 +5,10 @@
 //!
 //! Choices of ours where DESIGN.md gives no number: the container is a box with floor
 //! 1.5–2.5 m on a side and 1.5–2.2 m high; bodies are rivulet's six primitives with base
-//! sizes around 0.25 m (a few thousand particles per scene at r = 0.025); density is
+//! sizes around 0.35 m (about 500–10,000 particles per scene at r = 0.025); density is
 //! U(500, 2000) kg/m³ and kinematic viscosity log-uniform in [0.002, 0.05] m²/s. Bodies are
-//! placed in the upper part of the container, rejecting placements that touch a wall or an
-//! earlier body.
+//! placed inside the container with a margin of 3r, in its upper half where they fit,
+//! rejecting placements that touch an earlier body.
 
 use glam::{Affine3A, Vec3};
 use rand::{RngExt, SeedableRng};
@@ -34,29 +34,29 @@ fn random_primitive(rng: &mut ChaCha8Rng, scale: f32) -> (ShapeSpec, Primitive) 
     let p = match kind {
         0 => {
             let size = [
-                rng.random_range(0.3..0.6f32) * scale,
-                rng.random_range(0.3..0.6f32) * scale,
-                rng.random_range(0.3..0.6f32) * scale,
+                rng.random_range(0.42f32..0.84f32) * scale,
+                rng.random_range(0.42f32..0.84f32) * scale,
+                rng.random_range(0.42f32..0.84f32) * scale,
             ];
             s.shape = Some("box".into());
             s.size = Some(size);
             Primitive::Box { size }
         }
         1 => {
-            let radius = rng.random_range(0.18..0.3f32) * scale;
+            let radius = rng.random_range(0.252f32..0.42f32) * scale;
             s.shape = Some("sphere".into());
             s.radius = Some(radius);
             Primitive::Sphere { radius }
         }
         2 => {
-            let radius = rng.random_range(0.22..0.35f32) * scale;
+            let radius = rng.random_range(0.308f32..0.49f32) * scale;
             s.shape = Some("hemisphere".into());
             s.radius = Some(radius);
             Primitive::Hemisphere { radius }
         }
         3 => {
-            let major = rng.random_range(0.22..0.32f32) * scale;
-            let minor = rng.random_range(0.09..0.13f32) * scale;
+            let major = rng.random_range(0.308f32..0.448f32) * scale;
+            let minor = rng.random_range(0.126f32..0.182f32) * scale;
             s.shape = Some("torus".into());
             s.major_radius = Some(major);
             s.minor_radius = Some(minor);
@@ -66,7 +66,7 @@ fn random_primitive(rng: &mut ChaCha8Rng, scale: f32) -> (ShapeSpec, Primitive) 
             }
         }
         4 => {
-            let radius = rng.random_range(0.25..0.38f32) * scale;
+            let radius = rng.random_range(0.35f32..0.532f32) * scale;
             let angle = rng.random_range(60.0..180.0f32);
             s.shape = Some("spherical_wedge".into());
             s.radius = Some(radius);
@@ -77,8 +77,8 @@ fn random_primitive(rng: &mut ChaCha8Rng, scale: f32) -> (ShapeSpec, Primitive) 
             }
         }
         _ => {
-            let radius = rng.random_range(0.15..0.25f32) * scale;
-            let height = rng.random_range(0.3..0.6f32) * scale;
+            let radius = rng.random_range(0.21f32..0.35f32) * scale;
+            let height = rng.random_range(0.42f32..0.84f32) * scale;
             s.shape = Some("cylinder".into());
             s.radius = Some(radius);
             s.height = Some(height);
@@ -131,10 +131,34 @@ pub fn random_scene(seed: u64, index: u64, seconds: f64) -> Scene {
                 rng.random_range(0.0..360.0f32),
                 rng.random_range(0.0..360.0f32),
             ];
+            // Centre the rotated body's bounds so that they fit the box with a margin,
+            // preferring the upper part (the body falls); skip if it cannot fit.
+            let (lo0, hi0) = placed_bounds(
+                &prim,
+                &TransformSpec {
+                    position: [0.0; 3],
+                    rotation,
+                    scale: 1.0,
+                }
+                .rigid(),
+            );
+            let lo_c = Vec3::splat(margin) - lo0;
+            let hi_c = size - Vec3::splat(margin) - hi0;
+            if lo_c.cmpgt(hi_c).any() {
+                continue;
+            }
+            let y_lo = lo_c.y.max(hi_c.y - 0.5 * (hi_c.y - lo_c.y).max(0.0));
+            let pick = |rng: &mut ChaCha8Rng, a: f32, b: f32| {
+                if b > a {
+                    rng.random_range(a..b)
+                } else {
+                    a
+                }
+            };
             let position = [
-                rng.random_range(0.0..size.x),
-                rng.random_range(0.35 * size.y..size.y),
-                rng.random_range(0.0..size.z),
+                pick(&mut rng, lo_c.x, hi_c.x),
+                pick(&mut rng, y_lo, hi_c.y),
+                pick(&mut rng, lo_c.z, hi_c.z),
             ];
             let transform = TransformSpec {
                 position,
