@@ -558,6 +558,32 @@ impl Dfsph {
         });
     }
 
+    /// Applies `WARM_START` of last step's accumulated stiffness `stored` to the particles
+    /// marked `active`, and returns the κ/ρ applied (the first iterate) and the κ applied
+    /// (the start of this step's accumulation).
+    fn warm_start(&mut self, stored: &[f32], active: &[bool], dt: f32) -> (Vec<f32>, Vec<f32>) {
+        let rho = &self.rho;
+        let k: Vec<f32> = (0..stored.len())
+            .into_par_iter()
+            .map(|i| {
+                if active[i] {
+                    WARM_START * stored[i] / rho[i]
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        if k.par_iter().any(|&x| x != 0.0) {
+            self.apply_pressure(&k, dt);
+        }
+        let acc = k
+            .par_iter()
+            .zip(self.rho.par_iter())
+            .map(|(k, r)| k * r)
+            .collect();
+        (k, acc)
+    }
+
     /// Step 3: make the velocity field divergence-free (DFSPH's divergence solver).
     fn divergence_solve(&mut self, dt: f32) -> usize {
         let n = self.x.len();
@@ -569,24 +595,9 @@ impl Dfsph {
             .map(|i| self.fluid_pairs.of(i).len() + (self.boundary_count[i] as usize) < 20)
             .collect();
         // Warm start with a fraction of last step's accumulated stiffness.
-        let mut k: Vec<f32> = (0..n)
-            .into_par_iter()
-            .map(|i| {
-                if deficient[i] {
-                    0.0
-                } else {
-                    WARM_START * self.kappa_v_warm[i] / self.rho[i]
-                }
-            })
-            .collect();
-        if k.par_iter().any(|&x| x != 0.0) {
-            self.apply_pressure(&k, dt);
-        }
-        let mut acc: Vec<f32> = k
-            .par_iter()
-            .zip(self.rho.par_iter())
-            .map(|(k, r)| k * r)
-            .collect();
+        let warm = std::mem::take(&mut self.kappa_v_warm);
+        let active: Vec<bool> = deficient.iter().map(|d| !d).collect();
+        let (mut k, mut acc) = self.warm_start(&warm, &active, dt);
         let eta = self.settings.max_error_v_pct as f64 * 0.01;
         let mut iterations = 0;
         loop {
@@ -628,24 +639,12 @@ impl Dfsph {
         // the particle is predicted to be compressed: re-applying a transient pressure
         // after the compression it answered is gone pumps energy in.
         self.density_change(&mut d);
-        let mut k: Vec<f32> = (0..n)
+        let active: Vec<bool> = (0..n)
             .into_par_iter()
-            .map(|i| {
-                if self.rho[i] + dt * d[i] > self.rho0[i] {
-                    WARM_START * self.kappa_warm[i] / self.rho[i]
-                } else {
-                    0.0
-                }
-            })
+            .map(|i| self.rho[i] + dt * d[i] > self.rho0[i])
             .collect();
-        if k.par_iter().any(|&x| x != 0.0) {
-            self.apply_pressure(&k, dt);
-        }
-        let mut acc: Vec<f32> = k
-            .par_iter()
-            .zip(self.rho.par_iter())
-            .map(|(k, r)| k * r)
-            .collect();
+        let warm = std::mem::take(&mut self.kappa_warm);
+        let (mut k, mut acc) = self.warm_start(&warm, &active, dt);
         let eta = self.settings.max_error_pct as f64 * 0.01;
         let mut iterations = 0;
         loop {
