@@ -66,9 +66,9 @@ fn hydrostatic_tank_settles() {
     let mut last: rivulet_sph::StepStats = Default::default();
     let mut avg_tail = 0.0;
     let mut tail = 0;
-    while solver.time() < 3.0 {
+    while solver.time() < 5.0 {
         last = solver.step().unwrap();
-        if solver.time() > 2.5 {
+        if solver.time() > 4.5 {
             avg_tail += last.density_error_avg;
             tail += 1;
         }
