@@ -8,8 +8,8 @@ use anyhow::{bail, Context, Result};
 pub const DEMO_MARKER: &str = ".rivulet-demo";
 
 /// Makes `dir` ready for a new run. An existing non-empty folder is an error unless
-/// `force` is set (or it is a demo folder and `demo` is set), in which case its contents
-/// are removed.
+/// `force` is set (or it is a demo folder and `demo` is set) and it holds an earlier
+/// rivulet run, in which case its contents are removed.
 pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<()> {
     if dir.exists() {
         if !dir.is_dir() {
@@ -20,10 +20,20 @@ pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<()> {
             .next()
             .is_some();
         if non_empty {
-            let replace = force || (demo && dir.join(DEMO_MARKER).exists());
-            if !replace {
+            let is_demo = dir.join(DEMO_MARKER).exists();
+            if !(force || (demo && is_demo)) {
                 bail!(
                     "{}: output folder exists and is not empty; choose another --out or pass --force to replace it",
+                    dir.display()
+                );
+            }
+            // Even with --force, only a folder that holds an earlier rivulet run is cleared:
+            // a mistyped --out must not wipe unrelated data.
+            let ours =
+                is_demo || dir.join("summary.json").exists() || dir.join("scene.toml").exists();
+            if !ours {
+                bail!(
+                    "{}: not empty and not an earlier rivulet output (no summary.json); refusing to clear it even with --force",
                     dir.display()
                 );
             }

@@ -109,17 +109,27 @@ fn existing_output_is_never_overwritten_silently() {
         std::fs::read_to_string(out.join("precious.txt")).unwrap(),
         "keep me"
     );
-    let (ok, text) = run(&[
-        "simulate",
-        scene.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--force",
-        "--format",
-        "bgeo",
-    ]);
+    // --force does not clear a folder that is not an earlier rivulet run.
+    let sc = scene.to_str().unwrap();
+    let (ok, text) = run(&["simulate", sc, "--out", out.to_str().unwrap(), "--force"]);
+    assert!(
+        !ok && text.contains("not an earlier rivulet output"),
+        "{text}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("precious.txt")).unwrap(),
+        "keep me"
+    );
+    // It does replace an earlier run, which a plain rerun refuses to touch.
+    let out = dir.path().join("run");
+    let o = out.to_str().unwrap();
+    let (ok, text) = run(&["simulate", sc, "--out", o]);
     assert!(ok, "{text}");
-    assert!(!out.join("precious.txt").exists());
+    let (ok, text) = run(&["simulate", sc, "--out", o]);
+    assert!(!ok && text.contains("--force"), "{text}");
+    let (ok, text) = run(&["simulate", sc, "--out", o, "--force", "--format", "bgeo"]);
+    assert!(ok, "{text}");
+    assert!(!out.join("fluid_00000.ply").exists());
     let frame = rivulet_particles::read_particles(&out.join("fluid_00001.bgeo")).unwrap();
     assert!(frame.velocities.is_some());
 }
