@@ -18,12 +18,13 @@ use rivulet_scene::{ContainerSpec, FluidSpec, Scene, ShapeSpec, TransformSpec};
 use rivulet_sph::SolverSettings;
 
 /// The settings every random scene uses: DESIGN.md §3's Liquid3D settings (maxError
-/// 0.01 %, maxErrorV 0.1 %, CFL at most 5 ms, implicit viscosity). Surface tension, which
-/// Liquid3D also uses, is not implemented in rivulet's solver.
+/// 0.01 %, maxErrorV 0.1 %, CFL at most 5 ms, implicit viscosity, surface tension 0.2 with
+/// Akinci 2013's model).
 pub fn liquid3d_settings() -> SolverSettings {
     SolverSettings {
         max_error_pct: 0.01,
         max_error_v_pct: 0.1,
+        surface_tension: 0.2,
         ..Default::default()
     }
 }

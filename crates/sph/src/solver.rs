@@ -87,6 +87,8 @@ pub struct SolverSettings {
     /// SPlisHSPlasH 2.19 does; older SPlisHSPlasH versions used 0.8 "to prevent pressure
     /// at the beginning of the simulation".
     pub particle_volume_factor: f32,
+    /// Surface tension coefficient γ of Akinci et al. 2013 (0 = off; Liquid3D uses 0.2).
+    pub surface_tension: f32,
 }
 
 impl Default for SolverSettings {
@@ -108,6 +110,7 @@ impl Default for SolverSettings {
             viscosity_max_iterations: 100,
             max_speed: 200.0,
             particle_volume_factor: 1.0,
+            surface_tension: 0.0,
         }
     }
 }
@@ -132,6 +135,12 @@ impl SolverSettings {
         positive("viscosity_tolerance", self.viscosity_tolerance)?;
         positive("max_speed", self.max_speed)?;
         positive("particle_volume_factor", self.particle_volume_factor)?;
+        if !(self.surface_tension.is_finite() && self.surface_tension >= 0.0) {
+            return Err(format!(
+                "surface_tension must be non-negative and finite, got {}",
+                self.surface_tension
+            ));
+        }
         if self.min_time_step > self.max_time_step {
             return Err("min_time_step exceeds max_time_step".into());
         }
@@ -679,6 +688,60 @@ impl Dfsph {
         iterations
     }
 
+    /// Adds the surface tension acceleration of Akinci et al. 2013 ("Versatile surface
+    /// tension and adhesion for SPH fluids", eq. 1–4; SPlisHSPlasH's
+    /// `SurfaceTension_Akinci2013`): cohesion `−γ m_j C(r) x̂_ij` and curvature
+    /// `−γ (n_i − n_j)`, both scaled by `K_ij = 2ρ0/(ρ_i + ρ_j)`, with the surface normal
+    /// `n_i = h Σ_j (m_j/ρ_j) ∇W_ij`. Fluid–boundary adhesion is not included.
+    fn add_surface_tension(&self, accel: &mut [Vec3]) {
+        let h = self.kernel.support_radius();
+        let gamma = self.settings.surface_tension;
+        let rho_ref = self.settings.rest_density;
+        let pairs = &self.fluid_pairs;
+        let (x, mass, rho, rho0, grad) =
+            (&self.x, &self.mass, &self.rho, &self.rho0, &self.pair_grad);
+        // The stored pair gradient is m_j ∇W_ij in units of the reference density, so
+        // m_j/ρ_j ∇W_ij = grad/ρ_j (both scaled alike).
+        let normals: Vec<Vec3> = (0..x.len())
+            .into_par_iter()
+            .map(|i| {
+                let range = pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize;
+                let mut n = Vec3::ZERO;
+                for (&j, g) in pairs.indices[range.clone()].iter().zip(&grad[range]) {
+                    n += *g / rho[j as usize];
+                }
+                n * h
+            })
+            .collect();
+        // C(r) of eq. 2.
+        let c_norm = 32.0 / (std::f32::consts::PI * h.powi(9));
+        let h6 = h.powi(6);
+        let cohesion = |r: f32| {
+            if r <= 0.0 || r > h {
+                0.0
+            } else {
+                let a = (h - r).powi(3) * r.powi(3);
+                c_norm * if 2.0 * r > h { a } else { 2.0 * a - h6 / 64.0 }
+            }
+        };
+        accel.par_iter_mut().enumerate().for_each(|(i, a)| {
+            let range = pairs.offsets[i] as usize..pairs.offsets[i + 1] as usize;
+            let mut acc = Vec3::ZERO;
+            for &j in &pairs.indices[range] {
+                let j = j as usize;
+                let d = x[i] - x[j];
+                let r = d.length();
+                if r < 1e-9 {
+                    continue;
+                }
+                let k_ij = (rho0[i] + rho0[j]) / (rho[i] + rho[j]);
+                let m_j = mass[j] * rho_ref;
+                acc -= (d * (m_j * cohesion(r) / r) + (normals[i] - normals[j])) * (gamma * k_ij);
+            }
+            *a += acc;
+        });
+    }
+
     /// Adds Weiler's viscous acceleration `ν ∇²v` to `accel`, in one pass over the pairs
     /// (the explicit method; the implicit one needs the per-pair β of
     /// [`Dfsph::viscosity_beta`] for its CG iterations).
@@ -782,6 +845,9 @@ impl Dfsph {
             } else {
                 visc_op = Some(self.viscosity_beta());
             }
+        }
+        if self.settings.surface_tension > 0.0 {
+            self.add_surface_tension(&mut accel);
         }
         let max_v2 = self
             .v

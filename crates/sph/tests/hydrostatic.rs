@@ -266,3 +266,35 @@ fn results_do_not_depend_on_the_thread_count() {
         .zip(&three)
         .all(|(a, b)| a.to_array() == b.to_array()));
 }
+
+#[test]
+fn surface_tension_rounds_a_cube() {
+    // Without gravity, a cube of water with surface tension pulls its corners in; without
+    // surface tension it keeps its shape.
+    let r = 0.025;
+    let run = |gamma: f32| {
+        let cube = block(Vec3::ZERO, [8, 8, 8], 2.0 * r);
+        let settings = SolverSettings {
+            particle_radius: r,
+            gravity: [0.0; 3],
+            surface_tension: gamma,
+            ..Default::default()
+        };
+        let mut solver = Dfsph::new(settings, fluid(cube, 0.01), &[]).unwrap();
+        while solver.time() < 0.5 {
+            solver.step().unwrap();
+        }
+        let x = solver.positions();
+        let c = x.iter().copied().sum::<Vec3>() / x.len() as f32;
+        let d: Vec<f32> = x.iter().map(|p| (*p - c).length()).collect();
+        // Ratio of the farthest particle to the mean distance: √3·(…) for a cube corner,
+        // lower for a rounder body.
+        d.iter().copied().fold(0.0, f32::max) / (d.iter().sum::<f32>() / d.len() as f32)
+    };
+    let (without, with) = (run(0.0), run(1.0));
+    eprintln!("corner/mean {without} -> {with}");
+    assert!(
+        with < 0.95 * without,
+        "corner/mean distance {without} without, {with} with surface tension"
+    );
+}
