@@ -9,7 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rivulet_dataset::{generate, DatasetOptions, ImportOptions};
 use rivulet_particles::{FrameFormat, FrameWriter, ParticleSet};
 use rivulet_scene::Scene;
-use rivulet_sph::{run_frames, Dfsph, RunError, RunStats};
+use rivulet_sph::{run_frames_from, Dfsph, RunError, RunStats};
 use serde::Serialize;
 
 use crate::builtin;
@@ -94,28 +94,56 @@ fn to_set(solver: &Dfsph) -> ParticleSet {
     }
 }
 
+/// The options of `rivulet simulate`.
+pub struct SimulateOptions {
+    pub seconds: Option<f64>,
+    pub fps: Option<f64>,
+    pub format: String,
+    pub force: bool,
+    pub resume: bool,
+}
+
 /// `rivulet simulate`.
-pub fn simulate(
-    scene_name: &str,
-    out: &Path,
-    seconds: Option<f64>,
-    fps: Option<f64>,
-    format: &str,
-    force: bool,
-) -> Result<Summary> {
-    simulate_into(scene_name, out, seconds, fps, format, force, false)
+pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<Summary> {
+    simulate_into(scene_name, out, opts, false)
+}
+
+/// `checkpoint.json` of a simulation: written atomically while it runs, read by `--resume`.
+#[derive(Serialize, serde::Deserialize)]
+struct Checkpoint {
+    /// The scene (with its duration), as `scene.toml` holds it.
+    scene_toml: String,
+    format: String,
+    /// The last frame written; the state is at t = frame / fps.
+    frame: usize,
+    stats: RunStats,
+    state: rivulet_sph::SolverState,
+}
+
+/// A checkpoint is written after a frame once this much wall time has passed since the last.
+const CHECKPOINT_EVERY: Duration = Duration::from_secs(20);
+
+/// The scene's TOML with its duration left out, to compare a scene with a checkpoint's.
+fn scene_without_duration(scene: &Scene) -> String {
+    let mut s = scene.clone();
+    s.duration = 1.0;
+    s.to_toml()
 }
 
 fn simulate_into(
     scene_name: &str,
     out: &Path,
-    seconds: Option<f64>,
-    fps: Option<f64>,
-    format: &str,
-    force: bool,
+    opts: &SimulateOptions,
     demo: bool,
 ) -> Result<Summary> {
     let started = Instant::now();
+    let SimulateOptions {
+        seconds,
+        fps,
+        ref format,
+        force,
+        resume,
+    } = *opts;
     let format: FrameFormat = format
         .parse()
         .map_err(|e| anyhow::anyhow!("--format: {e}"))?;
@@ -133,7 +161,36 @@ fn simulate_into(
         scene.fps = f;
     }
     let built = scene.build()?;
-    prepare_output_dir(out, force, demo)?;
+    let checkpoint_path = out.join("checkpoint.json");
+    let checkpoint: Option<Checkpoint> = if resume {
+        let text = std::fs::read_to_string(&checkpoint_path).with_context(|| {
+            format!(
+                "{}: no checkpoint to resume from",
+                checkpoint_path.display()
+            )
+        })?;
+        let cp: Checkpoint = serde_json::from_str(&text)
+            .with_context(|| format!("{}: corrupt checkpoint", checkpoint_path.display()))?;
+        let saved = Scene::from_toml(&cp.scene_toml, &checkpoint_path)?;
+        if scene_without_duration(&saved) != scene_without_duration(&scene) {
+            bail!(
+                "{}: the checkpoint was made from a different scene (only --seconds may change on --resume)",
+                checkpoint_path.display()
+            );
+        }
+        if cp.format != format.to_string() {
+            bail!(
+                "{}: the run wrote {} frames; pass --format {}",
+                checkpoint_path.display(),
+                cp.format,
+                cp.format
+            );
+        }
+        Some(cp)
+    } else {
+        prepare_output_dir(out, force, demo)?;
+        None
+    };
     eprintln!(
         "{}: {} fluid and {} boundary particles, {} s at {} fps → {}",
         scene.name,
@@ -163,13 +220,35 @@ fn simulate_into(
     std::fs::write(out.join("scene.toml"), scene.to_toml())
         .with_context(|| format!("{}: cannot write scene.toml", out.display()))?;
 
-    let mut solver = Dfsph::new(
-        scene.solver.clone(),
-        built.fluid_init(),
-        &built.boundary.positions,
-    )
-    .with_context(|| format!("{}", scene.source.display()))?;
+    let (mut solver, done, stats0) = match checkpoint {
+        Some(cp) => {
+            let solver = Dfsph::restore(scene.solver.clone(), cp.state, &built.boundary.positions)
+                .with_context(|| format!("{}", checkpoint_path.display()))?;
+            eprintln!(
+                "resuming after frame {} (t = {:.3} s)",
+                cp.frame,
+                solver.time()
+            );
+            (solver, Some(cp.frame), cp.stats)
+        }
+        None => {
+            let solver = Dfsph::new(
+                scene.solver.clone(),
+                built.fluid_init(),
+                &built.boundary.positions,
+            )
+            .with_context(|| format!("{}", scene.source.display()))?;
+            (solver, None, RunStats::default())
+        }
+    };
     let mut writer = FrameWriter::new(out, format, "fluid")?;
+    if let Some(done) = done {
+        for k in 0..=done {
+            writer.adopt(k, k as f64 / scene.fps)?;
+        }
+    }
+    let scene_toml = scene.to_toml();
+    let mut last_checkpoint = Instant::now();
     let pb = bar(
         (scene.duration * 1000.0).round() as u64,
         "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} ms simulated ({eta} left) {msg}",
@@ -177,14 +256,29 @@ fn simulate_into(
     let wall = Instant::now();
     let mut last_msg = Instant::now();
     let fps = scene.fps;
-    let result = run_frames(
+    let frame_count = (scene.duration * fps + 1e-9).floor() as usize;
+    let result = run_frames_from(
         &mut solver,
         scene.duration,
         fps,
-        |k, s: &Dfsph| {
-            writer
-                .write_frame(k, k as f64 / fps, &to_set(s))
-                .map(|_| ())
+        done,
+        stats0,
+        |k, s: &Dfsph, stats: &RunStats| -> Result<()> {
+            writer.write_frame(k, k as f64 / fps, &to_set(s))?;
+            if last_checkpoint.elapsed() >= CHECKPOINT_EVERY || k == frame_count {
+                last_checkpoint = Instant::now();
+                let cp = Checkpoint {
+                    scene_toml: scene_toml.clone(),
+                    format: format.to_string(),
+                    frame: k,
+                    stats: stats.clone(),
+                    state: s.state(),
+                };
+                let json = serde_json::to_vec(&cp)?;
+                rivulet_particles::atomic_write(&checkpoint_path, |w| w.write_all(&json))
+                    .with_context(|| format!("{}: cannot write", checkpoint_path.display()))?;
+            }
+            Ok(())
         },
         |t| {
             pb.set_position((t * 1000.0) as u64);
@@ -197,7 +291,10 @@ fn simulate_into(
     pb.finish_and_clear();
     let (stats, error) = match result {
         Ok(s) => (s, None),
-        Err((s, e)) => (s, Some(e)),
+        Err(failure) => {
+            let (s, e) = *failure;
+            (s, Some(e))
+        }
     };
     let n = solver.fluid_count();
     let summary = make_summary(
@@ -285,7 +382,14 @@ fn make_summary<E: std::fmt::Display>(
 
 /// `rivulet demo`: the built-in dam break.
 pub fn demo(out: &Path, seconds: f64) -> Result<()> {
-    let summary = simulate_into("dam_break", out, Some(seconds), None, "ply", false, true)?;
+    let opts = SimulateOptions {
+        seconds: Some(seconds),
+        fps: None,
+        format: "ply".into(),
+        force: false,
+        resume: false,
+    };
+    let summary = simulate_into("dam_break", out, &opts, true)?;
     eprintln!(
         "demo: {} frames of the dam break in {} (open fluid_*.ply in ParaView or Blender; summary.json has the figures)",
         summary.frames,

@@ -50,6 +50,10 @@ enum Command {
         /// Replace the contents of an existing output folder.
         #[arg(long)]
         force: bool,
+        /// Continue an interrupted run in --out from its checkpoint.json (or extend a
+        /// finished one with a larger --seconds).
+        #[arg(long, conflicts_with = "force")]
+        resume: bool,
     },
     /// Lists the built-in scenes, or prints one (`rivulet scenes dam_break`).
     Scenes { name: Option<String> },
@@ -119,7 +123,19 @@ fn main() {
             fps,
             format,
             force,
-        } => commands::simulate(&scene, &out, seconds, fps, &format, force).map(|_| ()),
+            resume,
+        } => commands::simulate(
+            &scene,
+            &out,
+            &commands::SimulateOptions {
+                seconds,
+                fps,
+                format,
+                force,
+                resume,
+            },
+        )
+        .map(|_| ()),
         Command::Scenes { name } => commands::scenes(name.as_deref()),
         Command::Convert {
             input,

@@ -256,3 +256,62 @@ fn convert_between_formats() {
     ]);
     assert!(!ok && text.contains("bad.ply"), "{text}");
 }
+
+#[test]
+fn resume_continues_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("dam.toml");
+    std::fs::write(
+        &scene,
+        SMALL_DAM.replace("duration = 1.5", "duration = 0.6"),
+    )
+    .unwrap();
+    let sc = scene.to_str().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let (ok, text) = run(&["simulate", sc, "--out", a.to_str().unwrap()]);
+    assert!(ok, "{text}");
+    // The same run in two pieces: 0.3 s, then resumed (extended) to the scene's 0.6 s.
+    let (ok, text) = run(&[
+        "simulate",
+        sc,
+        "--out",
+        b.to_str().unwrap(),
+        "--seconds",
+        "0.3",
+    ]);
+    assert!(ok, "{text}");
+    assert!(b.join("checkpoint.json").exists());
+    let (ok, text) = run(&["simulate", sc, "--out", b.to_str().unwrap(), "--resume"]);
+    assert!(ok && text.contains("resuming after frame 6"), "{text}");
+    for k in [6, 9, 12] {
+        let name = format!("fluid_{k:05}.ply");
+        assert_eq!(
+            std::fs::read(a.join(&name)).unwrap(),
+            std::fs::read(b.join(&name)).unwrap(),
+            "{name} differs"
+        );
+    }
+    assert_eq!(summary(&a)["steps"], summary(&b)["steps"]);
+    assert_eq!(
+        summary(&a)["density_error_avg_pct"],
+        summary(&b)["density_error_avg_pct"]
+    );
+    // A different scene is refused.
+    std::fs::write(
+        &scene,
+        SMALL_DAM
+            .replace("duration = 1.5", "duration = 0.6")
+            .replace("fps = 20", "fps = 25"),
+    )
+    .unwrap();
+    let (ok, text) = run(&["simulate", sc, "--out", b.to_str().unwrap(), "--resume"]);
+    assert!(!ok && text.contains("different scene"), "{text}");
+    let (ok, text) = run(&[
+        "simulate",
+        sc,
+        "--out",
+        dir.path().join("none").to_str().unwrap(),
+        "--resume",
+    ]);
+    assert!(!ok && text.contains("no checkpoint"), "{text}");
+}

@@ -303,14 +303,14 @@ pub fn simulate_record(
         &mut solver,
         scene.duration,
         scene.fps,
-        |_, s: &Dfsph| {
+        |_, s: &Dfsph, _: &rivulet_sph::RunStats| {
             positions.extend(to_arr(s.positions()));
             velocities.extend(to_arr(s.velocities()));
             Ok::<(), std::convert::Infallible>(())
         },
         progress,
     )
-    .map_err(|(_, e)| match e {
+    .map_err(|failure| match failure.1 {
         RunError::Solver(source) => DatasetError::Solver {
             scene: scene.name.clone(),
             source,

@@ -4,8 +4,9 @@ use std::time::Instant;
 
 use crate::{Dfsph, SolverError};
 
-/// Totals of a run.
-#[derive(Clone, Debug, Default, serde::Serialize)]
+/// Totals of a run. The means are kept up to date from running sums, so a run resumed
+/// from a checkpoint (which stores these totals) reports the whole run.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct RunStats {
     pub steps: u64,
     pub frames: usize,
@@ -20,11 +21,33 @@ pub struct RunStats {
     pub divergence_iterations_avg: f64,
     pub viscosity_iterations_avg: f64,
     pub mean_neighbors: f64,
+    /// Running sums behind the means.
+    #[serde(default)]
+    pub sums: [f64; 5],
 }
 
-/// Steps `solver` until `duration` seconds, calling `frame(k, solver)` at t = k/fps for
-/// k = 0, 1, … (frame 0 is the initial state). Steps are shortened to land on frame times
-/// exactly, so frames are exactly 1/fps apart. `progress(t)` is called after every step.
+impl RunStats {
+    fn add(&mut self, s: &crate::StepStats) {
+        self.steps += 1;
+        self.sums[0] += s.density_error_avg;
+        self.sums[1] += s.pressure_iterations as f64;
+        self.sums[2] += s.divergence_iterations as f64;
+        self.sums[3] += s.viscosity_iterations as f64;
+        self.sums[4] += s.mean_neighbors;
+        self.density_error_max = self.density_error_max.max(s.density_error_max);
+        let n = self.steps as f64;
+        self.density_error_avg = self.sums[0] / n;
+        self.pressure_iterations_avg = self.sums[1] / n;
+        self.divergence_iterations_avg = self.sums[2] / n;
+        self.viscosity_iterations_avg = self.sums[3] / n;
+        self.mean_neighbors = self.sums[4] / n;
+    }
+}
+
+/// Steps `solver` until `duration` seconds, calling `frame(k, solver, stats)` at t = k/fps
+/// for k = 0, 1, … (frame 0 is the initial state). Steps are shortened to land on frame
+/// times exactly, so frames are exactly 1/fps apart. `progress(t)` is called after every
+/// step.
 ///
 /// On a blow-up the frames already delivered stay delivered and the error is returned
 /// together with the totals so far.
@@ -32,65 +55,76 @@ pub fn run_frames<F, P, E>(
     solver: &mut Dfsph,
     duration: f64,
     fps: f64,
-    mut frame: F,
-    mut progress: P,
-) -> Result<RunStats, (RunStats, RunError<E>)>
+    frame: F,
+    progress: P,
+) -> Result<RunStats, RunFailure<E>>
 where
-    F: FnMut(usize, &Dfsph) -> Result<(), E>,
+    F: FnMut(usize, &Dfsph, &RunStats) -> Result<(), E>,
     P: FnMut(f64),
 {
-    let mut stats = RunStats::default();
+    run_frames_from(
+        solver,
+        duration,
+        fps,
+        None,
+        RunStats::default(),
+        frame,
+        progress,
+    )
+}
+
+/// [`run_frames`] continued from a checkpoint: `done` is the last frame already delivered
+/// (the solver's state is at that frame, t = done/fps) and `stats` the totals up to it.
+/// With `done = None` this is a fresh run that starts by delivering frame 0.
+pub fn run_frames_from<F, P, E>(
+    solver: &mut Dfsph,
+    duration: f64,
+    fps: f64,
+    done: Option<usize>,
+    mut stats: RunStats,
+    mut frame: F,
+    mut progress: P,
+) -> Result<RunStats, RunFailure<E>>
+where
+    F: FnMut(usize, &Dfsph, &RunStats) -> Result<(), E>,
+    P: FnMut(f64),
+{
     let frame_count = (duration * fps + 1e-9).floor() as usize;
-    let start_time = solver.time();
-    let mut sums = [0.0f64; 5];
-    if let Err(e) = frame(0, solver) {
-        return Err((stats, RunError::Frame(e)));
-    }
-    stats.frames = 1;
-    for k in 1..=frame_count {
-        let target = start_time + k as f64 / fps;
+    let first = match done {
+        None => {
+            if let Err(e) = frame(0, solver, &stats) {
+                return Err(Box::new((stats, RunError::Frame(e))));
+            }
+            stats.frames = 1;
+            1
+        }
+        Some(k) => k + 1,
+    };
+    for k in first..=frame_count {
+        let target = k as f64 / fps;
         // Tolerate rounding: a frame is reached within a microsecond.
         while solver.time() < target - 1e-6 {
             let remaining = (target - solver.time()) as f32;
             let t0 = Instant::now();
             let step = solver.step_limited(remaining);
             stats.wall_s += t0.elapsed().as_secs_f64();
+            stats.simulated_s = solver.time();
             match step {
-                Ok(s) => {
-                    stats.steps += 1;
-                    sums[0] += s.density_error_avg;
-                    sums[1] += s.pressure_iterations as f64;
-                    sums[2] += s.divergence_iterations as f64;
-                    sums[3] += s.viscosity_iterations as f64;
-                    sums[4] += s.mean_neighbors;
-                    stats.density_error_max = stats.density_error_max.max(s.density_error_max);
-                }
-                Err(e) => {
-                    finish(&mut stats, &sums, solver.time() - start_time);
-                    return Err((stats, RunError::Solver(e)));
-                }
+                Ok(s) => stats.add(&s),
+                Err(e) => return Err(Box::new((stats, RunError::Solver(e)))),
             }
-            progress(solver.time() - start_time);
+            progress(solver.time());
         }
-        if let Err(e) = frame(k, solver) {
-            finish(&mut stats, &sums, solver.time() - start_time);
-            return Err((stats, RunError::Frame(e)));
+        stats.frames = k + 1;
+        if let Err(e) = frame(k, solver, &stats) {
+            return Err(Box::new((stats, RunError::Frame(e))));
         }
-        stats.frames += 1;
     }
-    finish(&mut stats, &sums, solver.time() - start_time);
     Ok(stats)
 }
 
-fn finish(stats: &mut RunStats, sums: &[f64; 5], simulated: f64) {
-    let n = stats.steps.max(1) as f64;
-    stats.simulated_s = simulated;
-    stats.density_error_avg = sums[0] / n;
-    stats.pressure_iterations_avg = sums[1] / n;
-    stats.divergence_iterations_avg = sums[2] / n;
-    stats.viscosity_iterations_avg = sums[3] / n;
-    stats.mean_neighbors = sums[4] / n;
-}
+/// A run that stopped early: the totals up to the stop, and why.
+pub type RunFailure<E> = Box<(RunStats, RunError<E>)>;
 
 /// Why a run stopped early.
 #[derive(Debug, thiserror::Error)]

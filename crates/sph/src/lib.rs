@@ -19,7 +19,8 @@ pub mod kernel;
 mod solver;
 pub mod viscosity;
 
-pub use driver::{run_frames, RunError, RunStats};
+pub use driver::{run_frames, run_frames_from, RunError, RunFailure, RunStats};
 pub use solver::{
-    Dfsph, FluidInit, PhaseTimes, SolverError, SolverSettings, StepStats, ViscosityMethod,
+    Dfsph, FluidInit, PhaseTimes, SolverError, SolverSettings, SolverState, StepStats,
+    ViscosityMethod,
 };

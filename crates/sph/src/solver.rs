@@ -202,6 +202,23 @@ pub struct StepStats {
     pub mean_neighbors: f64,
 }
 
+/// Everything that evolves in a [`Dfsph`], for checkpoints: restoring it with
+/// [`Dfsph::restore`] continues the run exactly (bit for bit) where it stopped.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct SolverState {
+    pub time: f64,
+    pub steps: u64,
+    pub dt: f32,
+    pub x: Vec<[f32; 3]>,
+    pub v: Vec<[f32; 3]>,
+    pub id: Vec<u32>,
+    /// Rest density over the reference density (`rest_density` of the settings).
+    pub rest_density_scaled: Vec<f32>,
+    pub viscosity: Vec<f32>,
+    pub kappa_warm: Vec<f32>,
+    pub kappa_v_warm: Vec<f32>,
+}
+
 /// Wall time spent in each phase of the step, summed over steps (seconds).
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
 pub struct PhaseTimes {
@@ -360,6 +377,90 @@ impl Dfsph {
             settings,
             times: PhaseTimes::default(),
         };
+        Ok(solver)
+    }
+
+    /// The evolving state, for a checkpoint.
+    pub fn state(&self) -> SolverState {
+        let arr = |v: &[Vec3]| v.iter().map(|p| p.to_array()).collect();
+        SolverState {
+            time: self.time,
+            steps: self.steps,
+            dt: self.dt,
+            x: arr(&self.x),
+            v: arr(&self.v),
+            id: self.id.clone(),
+            rest_density_scaled: self.rho0.clone(),
+            viscosity: self.nu.clone(),
+            kappa_warm: self.kappa_warm.clone(),
+            kappa_v_warm: self.kappa_v_warm.clone(),
+        }
+    }
+
+    /// A solver continuing from `state` (see [`Dfsph::state`]), with the same settings and
+    /// boundary as the run that saved it.
+    pub fn restore(
+        settings: SolverSettings,
+        state: SolverState,
+        boundary: &[Vec3],
+    ) -> Result<Self, SolverError> {
+        let n = state.x.len();
+        let lens = [
+            state.v.len(),
+            state.id.len(),
+            state.rest_density_scaled.len(),
+            state.viscosity.len(),
+            state.kappa_warm.len(),
+            state.kappa_v_warm.len(),
+        ];
+        if lens.iter().any(|&l| l != n) {
+            return Err(SolverError::Invalid(
+                "checkpoint arrays differ in length".into(),
+            ));
+        }
+        let mut seen = vec![false; n];
+        for &i in &state.id {
+            if (i as usize) >= n || std::mem::replace(&mut seen[i as usize], true) {
+                return Err(SolverError::Invalid(
+                    "checkpoint particle ids are not a permutation".into(),
+                ));
+            }
+        }
+        if !(state.time.is_finite() && state.dt.is_finite() && state.dt > 0.0) {
+            return Err(SolverError::Invalid(
+                "checkpoint time or time step is not valid".into(),
+            ));
+        }
+        let vec = |v: &[[f32; 3]]| v.iter().map(|p| Vec3::from(*p)).collect::<Vec<_>>();
+        let reference = settings.rest_density;
+        let mut solver = Self::new(
+            settings,
+            FluidInit {
+                positions: vec(&state.x),
+                velocities: vec(&state.v),
+                rest_density: state
+                    .rest_density_scaled
+                    .iter()
+                    .map(|r| r * reference)
+                    .collect(),
+                viscosity: state.viscosity,
+            },
+            boundary,
+        )?;
+        // Exactly the saved scaled densities (a round trip through kg/m³ may move an ulp).
+        let volume = solver.settings.particle_volume();
+        solver.mass = state
+            .rest_density_scaled
+            .iter()
+            .map(|r| r * volume)
+            .collect();
+        solver.rho0 = state.rest_density_scaled;
+        solver.time = state.time;
+        solver.steps = state.steps;
+        solver.dt = state.dt;
+        solver.id = state.id;
+        solver.kappa_warm = state.kappa_warm;
+        solver.kappa_v_warm = state.kappa_v_warm;
         Ok(solver)
     }
 

@@ -171,6 +171,27 @@ impl FrameWriter {
         Ok(path)
     }
 
+    /// Takes over frame `index` at `time` written by an earlier run into this folder (when a
+    /// run resumes), so that it is listed in the `.pvd` series again.
+    pub fn adopt(&mut self, index: usize, time: f64) -> Result<PathBuf, FormatError> {
+        let name = format!("{}_{index:05}.{}", self.prefix, self.format.extension());
+        let path = self.dir.join(&name);
+        if !path.is_file() {
+            return Err(FormatError::invalid(
+                &path,
+                "frame of the earlier run is missing; cannot resume",
+            ));
+        }
+        if !self.paths.contains(&path) {
+            self.paths.push(path.clone());
+        }
+        match self.series.binary_search_by_key(&index, |e| e.0) {
+            Ok(i) => self.series[i] = (index, time, name),
+            Err(i) => self.series.insert(i, (index, time, name)),
+        }
+        Ok(path)
+    }
+
     /// The frames written so far, in the order they were first written.
     pub fn paths(&self) -> &[PathBuf] {
         &self.paths
