@@ -1,10 +1,12 @@
 //! Fixed-radius neighbour search.
 //!
 //! This crate owns the cell-list search that the SPH solver and the continuous
-//! convolutions use: points are bucketed into cubic cells of side `radius`, sorted by
-//! the Morton code of their cell (so that particles close in space are close in memory,
-//! as CompactNSearch in SPlisHSPlasH does), and each query scans the 27 cells around it.
-//! Queries run in parallel with rayon and produce compressed (CSR) neighbour lists.
+//! convolutions use: points are bucketed into cubic cells of side `radius` and sorted by
+//! cell in row-major order, so that the 27 cells around a query are 9 contiguous runs
+//! of memory; callers that re-sort their particles into this order ([`CellList::order`])
+//! get neighbours that are close in memory too (as CompactNSearch's z-sort does in
+//! SPlisHSPlasH). Queries run in parallel with rayon and produce compressed (CSR)
+//! neighbour lists.
 //!
 //! Hand-written because the tree-based kNN crates (kiddo) answer one query at a time
 //! and are several times slower than a cell list for the dense, uniform, fixed-radius
@@ -20,17 +22,6 @@ const AXIS_OFFSET: i64 = 1 << (AXIS_BITS - 1);
 /// Queries handled per rayon task.
 const CHUNK: usize = 512;
 
-/// Spreads the low 21 bits of `v` so that there are two zero bits between each.
-fn spread_bits(v: u64) -> u64 {
-    let mut x = v & 0x1f_ffff;
-    x = (x | (x << 32)) & 0x1f00000000ffff;
-    x = (x | (x << 16)) & 0x1f0000ff0000ff;
-    x = (x | (x << 8)) & 0x100f00f00f00f00f;
-    x = (x | (x << 4)) & 0x10c30c30c30c30c3;
-    x = (x | (x << 2)) & 0x1249249249249249;
-    x
-}
-
 /// Cell coordinates of a point. Points outside the representable range are clamped to
 /// the outermost cells, which keeps the search correct (only slower) for stray points.
 fn cell_of(p: Vec3, inv_cell: f32) -> [i64; 3] {
@@ -41,31 +32,12 @@ fn cell_of(p: Vec3, inv_cell: f32) -> [i64; 3] {
     [c(p.x), c(p.y), c(p.z)]
 }
 
-/// The Morton code of a cell: the sort key that gives spatial locality.
-fn cell_key(c: [i64; 3]) -> u64 {
-    let u = |v: i64| (v + AXIS_OFFSET) as u64;
-    spread_bits(u(c[0])) | (spread_bits(u(c[1])) << 1) | (spread_bits(u(c[2])) << 2)
-}
-
 /// The row-major key of a cell (z, then y, then x): cells next to each other along x
 /// have consecutive keys, so the three cells x−1, x, x+1 of a row are one contiguous run
 /// of the sorted points and a query scans 9 runs instead of 27 cells.
 fn row_key(c: [i64; 3]) -> u64 {
     let u = |v: i64| (v + AXIS_OFFSET) as u64;
     (u(c[2]) << (2 * AXIS_BITS)) | (u(c[1]) << AXIS_BITS) | u(c[0])
-}
-
-/// Returns the permutation that sorts `points` by the Morton code of their cell of side
-/// `cell_size`. Reordering particle arrays by it keeps neighbours close in memory.
-pub fn locality_order(points: &[Vec3], cell_size: f32) -> Vec<u32> {
-    let inv = 1.0 / cell_size;
-    let keys: Vec<u64> = points
-        .par_iter()
-        .map(|&p| cell_key(cell_of(p, inv)))
-        .collect();
-    let mut order: Vec<u32> = (0..points.len() as u32).collect();
-    order.par_sort_by_key(|&i| (keys[i as usize], i));
-    order
 }
 
 /// Neighbour lists in compressed sparse row form: the neighbours of query `i` are
@@ -317,7 +289,7 @@ impl CellList {
     /// The neighbours within `radius` of every query point, in parallel.
     ///
     /// With `exclude` set, query `i` does not list point `i` (for a set searched against
-    /// itself). Queries sorted by [`locality_order`] run fastest, because consecutive
+    /// itself). Queries in cell order (see [`CellList::order`]) run fastest, because consecutive
     /// queries then reuse the same 27 cells.
     pub fn neighbors(&self, queries: &[Vec3], radius: f32, exclude_self: bool) -> NeighborLists {
         assert!(radius <= self.radius * (1.0 + 1e-6));
@@ -526,34 +498,23 @@ mod tests {
     }
 
     #[test]
-    fn locality_order_is_a_permutation_grouping_cells() {
+    fn cell_order_is_a_permutation_grouping_cells() {
         let points: Vec<Vec3> = (0..1000)
             .map(|i| {
                 let f = i as f32;
                 Vec3::new((f * 0.37).sin(), (f * 0.11).cos(), (f * 0.07).sin())
             })
             .collect();
-        let order = locality_order(&points, 0.2);
+        let list = CellList::new(&points, 0.2);
+        let order = list.order().to_vec();
         let mut seen = order.clone();
         seen.sort_unstable();
         assert_eq!(seen, (0..1000).collect::<Vec<u32>>());
-        // Points of one cell are contiguous in the order.
-        let cells: Vec<[i64; 3]> = order
+        // Points of one cell are contiguous in the order, and cells follow row-major keys.
+        let keys: Vec<u64> = order
             .iter()
-            .map(|&i| cell_of(points[i as usize], 5.0))
+            .map(|&i| row_key(cell_of(points[i as usize], 5.0)))
             .collect();
-        let mut finished = std::collections::HashSet::new();
-        for w in cells.windows(2) {
-            if w[0] != w[1] {
-                assert!(finished.insert(w[0]), "cell {:?} appears twice", w[0]);
-                assert!(!finished.contains(&w[1]));
-            }
-        }
-    }
-
-    #[test]
-    fn morton_spreads_bits() {
-        assert_eq!(spread_bits(0b111), 0b1001001);
-        assert_eq!(cell_key([-AXIS_OFFSET, -AXIS_OFFSET, -AXIS_OFFSET]), 0);
+        assert!(keys.windows(2).all(|w| w[0] <= w[1]));
     }
 }

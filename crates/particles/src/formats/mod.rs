@@ -157,13 +157,7 @@ impl FrameWriter {
             FrameFormat::Vtu => vtu::write(&path, set)?,
             FrameFormat::Bgeo => bgeo::write(&path, set, false)?,
         }
-        if !self.paths.contains(&path) {
-            self.paths.push(path.clone());
-        }
-        match self.series.binary_search_by_key(&index, |e| e.0) {
-            Ok(i) => self.series[i] = (index, time, name),
-            Err(i) => self.series.insert(i, (index, time, name)),
-        }
+        self.register(index, time, name, &path);
         if self.format == FrameFormat::Vtu {
             let pvd = self.pvd_path();
             vtu::write_pvd(&pvd, self.series.iter().map(|(_, t, n)| (*t, n.as_str())))?;
@@ -182,14 +176,19 @@ impl FrameWriter {
                 "frame of the earlier run is missing; cannot resume",
             ));
         }
-        if !self.paths.contains(&path) {
-            self.paths.push(path.clone());
+        self.register(index, time, name, &path);
+        Ok(path)
+    }
+
+    /// Records frame `index` in the path list and the series (replacing an earlier entry).
+    fn register(&mut self, index: usize, time: f64, name: String, path: &Path) {
+        if !self.paths.iter().any(|p| p == path) {
+            self.paths.push(path.to_path_buf());
         }
         match self.series.binary_search_by_key(&index, |e| e.0) {
             Ok(i) => self.series[i] = (index, time, name),
             Err(i) => self.series.insert(i, (index, time, name)),
         }
-        Ok(path)
     }
 
     /// The frames written so far, in the order they were first written.
