@@ -11,27 +11,8 @@ import json, os, sys
 CHILD = "RIVULET_EXPORT_CHILD"
 GL = "/usr/lib/x86_64-linux-gnu/libGLdispatch.so.0"
 
-BOX = """v -0.5 -0.5 -0.5
-v 0.5 -0.5 -0.5
-v 0.5 0.5 -0.5
-v -0.5 0.5 -0.5
-v -0.5 -0.5 0.5
-v 0.5 -0.5 0.5
-v 0.5 0.5 0.5
-v -0.5 0.5 0.5
-f 1 3 2
-f 1 4 3
-f 5 6 7
-f 5 7 8
-f 1 2 6
-f 1 6 5
-f 4 8 7
-f 4 7 3
-f 1 5 8
-f 1 8 4
-f 2 3 7
-f 2 7 6
-"""
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from dam_break import BOX_OBJ as BOX  # noqa: E402  (the same unit box, outward faces)
 
 
 def main():

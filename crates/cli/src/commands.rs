@@ -296,18 +296,7 @@ fn simulate_into(
             (s, Some(e))
         }
     };
-    let n = solver.fluid_count();
-    let summary = make_summary(
-        &scene,
-        &stats,
-        n,
-        solver.boundary_count(),
-        &built,
-        &solver,
-        started,
-        format,
-        &error,
-    );
+    let summary = make_summary(&scene, &stats, &built, &solver, started, format, &error);
     let json = serde_json::to_string_pretty(&summary)?;
     rivulet_particles::atomic_write(&out.join("summary.json"), |w| w.write_all(json.as_bytes()))
         .with_context(|| format!("{}: cannot write summary.json", out.display()))?;
@@ -339,8 +328,6 @@ fn simulate_into(
 fn make_summary<E: std::fmt::Display>(
     scene: &Scene,
     stats: &RunStats,
-    n: usize,
-    boundary: usize,
     built: &rivulet_scene::SceneParticles,
     solver: &Dfsph,
     started: Instant,
@@ -348,6 +335,7 @@ fn make_summary<E: std::fmt::Display>(
     error: &Option<RunError<E>>,
 ) -> Summary {
     let steps = stats.steps.max(1) as f64;
+    let n = solver.fluid_count();
     Summary {
         scene: scene.name.clone(),
         status: match error {
@@ -355,7 +343,7 @@ fn make_summary<E: std::fmt::Display>(
             Some(e) => e.to_string(),
         },
         fluid_particles: n,
-        boundary_particles: boundary,
+        boundary_particles: solver.boundary_count(),
         steps: stats.steps,
         frames: stats.frames,
         simulated_s: stats.simulated_s,

@@ -84,15 +84,14 @@ impl NeighborLists {
 pub struct CellList {
     radius: f32,
     inv_cell: f32,
-    /// The points, sorted by cell (16-byte SIMD vectors: the distance test is the hot loop).
-    sorted: Vec<Vec3A>,
-    /// The sorted points again as separate coordinate arrays, for the 8-wide distance tests.
+    /// The points sorted by cell, as separate coordinate arrays (the distance test of
+    /// [`scan_run`] is the hot loop).
     xs: Vec<f32>,
     ys: Vec<f32>,
     zs: Vec<f32>,
-    /// `sorted[k]` is point `original[k]` of the input.
+    /// Sorted point `k` is point `original[k]` of the input.
     original: Vec<u32>,
-    /// Cell key to the range of `sorted` it holds.
+    /// Cell key to the range of sorted points it holds.
     cells: FxHashMap<u64, (u32, u32)>,
     /// The non-empty cells in sorted order: (cell coordinates, start, end).
     cell_runs: Vec<([i64; 3], u32, u32)>,
@@ -117,10 +116,7 @@ impl CellList {
             .collect();
         let mut original: Vec<u32> = (0..points.len() as u32).collect();
         original.par_sort_by_key(|&i| (keys[i as usize], i));
-        let sorted: Vec<Vec3A> = original
-            .iter()
-            .map(|&i| points[i as usize].into())
-            .collect();
+
         let mut cells = FxHashMap::default();
         let mut cell_runs = Vec::new();
         let mut start = 0usize;
@@ -135,13 +131,11 @@ impl CellList {
             cell_runs.push((cell, start as u32, end as u32));
             start = end;
         }
-        let xs = sorted.iter().map(|p| p.x).collect();
-        let ys = sorted.iter().map(|p| p.y).collect();
-        let zs = sorted.iter().map(|p| p.z).collect();
+        let coord = |a: usize| original.iter().map(|&i| points[i as usize][a]).collect();
+        let (xs, ys, zs) = (coord(0), coord(1), coord(2));
         Self {
             radius,
             inv_cell,
-            sorted,
             xs,
             ys,
             zs,
@@ -177,10 +171,10 @@ impl CellList {
                 for &(cell, start, end) in cells {
                     self.ranges_around(cell, &mut ranges);
                     for i in start as usize..end as usize {
-                        let p = self.sorted[i];
+                        let p = self.point(i);
                         let before = indices.len();
                         for &run in &ranges {
-                            scan_run(self, run, p, r2, i, &mut indices, |j| j as u32);
+                            scan_run(self, run, p, r2, i as u32, &mut indices, |j| j as u32);
                         }
                         counts.push((indices.len() - before) as u32);
                     }
@@ -188,7 +182,7 @@ impl CellList {
                 (counts, indices)
             })
             .collect();
-        concat_lists(chunks, self.sorted.len())
+        concat_lists(chunks, self.len())
     }
 
     /// The neighbours among this list's points of every point of `queries`, numbered in
@@ -212,10 +206,11 @@ impl CellList {
                 let mut ranges = Vec::with_capacity(9);
                 for &(cell, start, end) in cells {
                     self.ranges_around(cell, &mut ranges);
-                    for p in &queries.sorted[start as usize..end as usize] {
+                    for q in start as usize..end as usize {
+                        let p = queries.point(q);
                         let before = indices.len();
                         for &run in &ranges {
-                            scan_run(self, run, *p, r2, usize::MAX, &mut indices, |j| {
+                            scan_run(self, run, p, r2, u32::MAX, &mut indices, |j| {
                                 self.original[j]
                             });
                         }
@@ -225,7 +220,7 @@ impl CellList {
                 (counts, indices)
             })
             .collect();
-        concat_lists(chunks, queries.sorted.len())
+        concat_lists(chunks, queries.len())
     }
 
     /// The number of non-empty cells.
@@ -238,14 +233,19 @@ impl CellList {
     }
 
     pub fn len(&self) -> usize {
-        self.sorted.len()
+        self.xs.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.sorted.is_empty()
+        self.xs.is_empty()
     }
 
-    /// The runs of `sorted` covering the 27 cells around `cell`: one run per (y, z) row
+    /// Sorted point `k`.
+    fn point(&self, k: usize) -> Vec3A {
+        Vec3A::new(self.xs[k], self.ys[k], self.zs[k])
+    }
+
+    /// The runs of sorted points covering the 27 cells around `cell`: one run per (y, z) row
     /// of three cells.
     fn ranges_around(&self, cell: [i64; 3], out: &mut Vec<(u32, u32)>) {
         out.clear();
@@ -276,13 +276,8 @@ impl CellList {
         self.ranges_around(cell_of(p, self.inv_cell), &mut ranges);
         let r2 = radius * radius;
         let p = Vec3A::from(p);
-        for &(s, e) in &ranges {
-            let (s, e) = (s as usize, e as usize);
-            for (q, &o) in self.sorted[s..e].iter().zip(&self.original[s..e]) {
-                if (*q - p).length_squared() < r2 {
-                    out.push(o);
-                }
-            }
+        for &run in &ranges {
+            scan_run(self, run, p, r2, u32::MAX, out, |j| self.original[j]);
         }
     }
 
@@ -310,14 +305,11 @@ impl CellList {
                         last_cell = Some(cell);
                     }
                     let before = indices.len();
-                    let p = Vec3A::from(p);
-                    for &(s, e) in &ranges {
-                        let (s, e) = (s as usize, e as usize);
-                        for (q, &o) in self.sorted[s..e].iter().zip(&self.original[s..e]) {
-                            if (*q - p).length_squared() < r2 && !(exclude_self && o == qi) {
-                                indices.push(o);
-                            }
-                        }
+                    let skip = if exclude_self { qi } else { u32::MAX };
+                    for &run in &ranges {
+                        scan_run(self, run, Vec3A::from(p), r2, skip, &mut indices, |j| {
+                            self.original[j]
+                        });
                     }
                     counts.push((indices.len() - before) as u32);
                 }
@@ -328,8 +320,9 @@ impl CellList {
     }
 }
 
-/// Appends `index(k)` to `out` for every k in the run `s..e` with
-/// |(xs, ys, zs)[k] − p|² < r2 and k ≠ `skip`. Branch-free: every candidate is written
+/// Appends `index(k)` to `out` for every sorted point k in the run `s..e` with
+/// |point(k) − p|² < r2 and `index(k) ≠ skip` (`u32::MAX`: skip nothing). The one scan
+/// behind every query of [`CellList`]. Branch-free: every candidate is written
 /// and the write cursor advances only on a hit, which avoids a mispredicted branch per
 /// candidate (hits are about one in seven).
 #[inline]
@@ -338,7 +331,7 @@ fn scan_run(
     (s, e): (u32, u32),
     p: Vec3A,
     r2: f32,
-    skip: usize,
+    skip: u32,
     out: &mut Vec<u32>,
     index: impl Fn(usize) -> u32,
 ) {
@@ -353,9 +346,9 @@ fn scan_run(
         .enumerate()
     {
         let (dx, dy, dz) = (x - p.x, y - p.y, z - p.z);
-        let j = s + k;
-        out[w] = index(j);
-        w += ((dx * dx + dy * dy + dz * dz < r2) & (j != skip)) as usize;
+        let o = index(s + k);
+        out[w] = o;
+        w += ((dx * dx + dy * dy + dz * dz < r2) & (o != skip)) as usize;
     }
     out.truncate(w);
 }

@@ -61,6 +61,21 @@ impl ParticleSet {
         Ok(())
     }
 
+    /// Calls `put` with particle `i`'s optional attributes in the order the per-point
+    /// record formats (PLY, BGEO) lay them out: velocity (3), density, viscosity; each only
+    /// when present.
+    pub fn point_attributes(&self, i: usize, mut put: impl FnMut(f32)) {
+        if let Some(v) = &self.velocities {
+            v[i].iter().for_each(|&c| put(c));
+        }
+        if let Some(d) = &self.density {
+            put(d[i]);
+        }
+        if let Some(m) = &self.viscosity {
+            put(m[i]);
+        }
+    }
+
     /// Reorders the particles so that particle `k` of the result is particle `order[k]`.
     pub fn permuted(&self, order: &[usize]) -> Self {
         let pick3 = |v: &Vec<[f32; 3]>| order.iter().map(|&i| v[i]).collect::<Vec<_>>();

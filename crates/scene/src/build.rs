@@ -64,12 +64,16 @@ impl SceneParticles {
 
     /// How many of `positions` lie outside the container's bounds.
     pub fn count_outside(&self, positions: &[Vec3]) -> usize {
-        let (min, max) = self.bounds;
-        positions
-            .iter()
-            .filter(|p| p.cmplt(min).any() || p.cmpgt(max).any())
-            .count()
+        count_outside(self.bounds, positions)
     }
+}
+
+/// How many of `positions` lie outside the box `bounds`.
+fn count_outside((min, max): (Vec3, Vec3), positions: &[Vec3]) -> usize {
+    positions
+        .iter()
+        .filter(|p| p.cmplt(min).any() || p.cmpgt(max).any())
+        .count()
 }
 
 /// The static part of a scene.
@@ -220,10 +224,7 @@ impl Scene {
                 return Err(self.invalid(&what, format!("holds no particle at spacing {spacing} m: it is smaller than the particle size")));
             }
             let (min, max) = bounds;
-            let outside = points
-                .iter()
-                .filter(|p| p.cmplt(min).any() || p.cmpgt(max).any())
-                .count();
+            let outside = count_outside(bounds, &points);
             if outside > 0 {
                 return Err(self.invalid(
                     &what,

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use rivulet_scene::{Scene, SceneError};
+use rivulet_scene::Scene;
 
 const MINIMAL: &str = r#"
 duration = 1.0
@@ -188,5 +188,4 @@ fn scene_round_trips_through_toml() {
     let s = Scene::from_toml(MINIMAL, Path::new("ok.toml")).unwrap();
     let again = Scene::from_toml(&s.to_toml(), Path::new("ok.toml")).unwrap();
     assert_eq!(s, again);
-    let _: Option<SceneError> = None;
 }

@@ -669,9 +669,14 @@ impl Dfsph {
     }
 
     /// Applies `WARM_START` of last step's accumulated stiffness `stored` to the particles
-    /// marked `active`, and returns the κ/ρ applied (the first iterate) and the κ applied
-    /// (the start of this step's accumulation).
-    fn warm_start(&mut self, stored: &[f32], active: &[bool], dt: f32) -> (Vec<f32>, Vec<f32>) {
+    /// marked `active`, and returns the κ/ρ applied (the first iterate), the κ applied
+    /// (the start of this step's accumulation) and whether any velocity changed.
+    fn warm_start(
+        &mut self,
+        stored: &[f32],
+        active: &[bool],
+        dt: f32,
+    ) -> (Vec<f32>, Vec<f32>, bool) {
         let rho = &self.rho;
         let k: Vec<f32> = (0..stored.len())
             .into_par_iter()
@@ -683,7 +688,8 @@ impl Dfsph {
                 }
             })
             .collect();
-        if k.par_iter().any(|&x| x != 0.0) {
+        let applied = k.par_iter().any(|&x| x != 0.0);
+        if applied {
             self.apply_pressure(&k, dt);
         }
         let acc = k
@@ -691,7 +697,7 @@ impl Dfsph {
             .zip(self.rho.par_iter())
             .map(|(k, r)| k * r)
             .collect();
-        (k, acc)
+        (k, acc, applied)
     }
 
     /// Step 3: make the velocity field divergence-free (DFSPH's divergence solver).
@@ -700,14 +706,13 @@ impl Dfsph {
         let mut d = vec![0.0f32; n];
         // Particles with fewer than 20 neighbours are not corrected, as in SPlisHSPlasH:
         // near a free surface the estimate of Dρ/Dt is unreliable.
-        let deficient: Vec<bool> = (0..n)
+        let corrected: Vec<bool> = (0..n)
             .into_par_iter()
-            .map(|i| self.fluid_pairs.of(i).len() + (self.boundary_count[i] as usize) < 20)
+            .map(|i| self.fluid_pairs.of(i).len() + (self.boundary_count[i] as usize) >= 20)
             .collect();
         // Warm start with a fraction of last step's accumulated stiffness.
         let warm = std::mem::take(&mut self.kappa_v_warm);
-        let active: Vec<bool> = deficient.iter().map(|d| !d).collect();
-        let (mut k, mut acc) = self.warm_start(&warm, &active, dt);
+        let (mut k, mut acc, _) = self.warm_start(&warm, &corrected, dt);
         let eta = self.settings.max_error_v_pct as f64 * 0.01;
         let mut iterations = 0;
         loop {
@@ -718,7 +723,7 @@ impl Dfsph {
                 .zip(acc.par_iter_mut())
                 .enumerate()
                 .map(|(i, (ki, acc_i))| {
-                    let di = if deficient[i] { 0.0 } else { d[i].max(0.0) };
+                    let di = if corrected[i] { d[i].max(0.0) } else { 0.0 };
                     // κv_i = (Dρ/Dt) α_i / dt, kept as κv_i/ρ_i.
                     let kv = di * alpha[i] / dt;
                     *ki = kv / rho[i];
@@ -754,11 +759,16 @@ impl Dfsph {
             .map(|i| self.rho[i] + dt * d[i] > self.rho0[i])
             .collect();
         let warm = std::mem::take(&mut self.kappa_warm);
-        let (mut k, mut acc) = self.warm_start(&warm, &active, dt);
+        let (mut k, mut acc, applied) = self.warm_start(&warm, &active, dt);
         let eta = self.settings.max_error_pct as f64 * 0.01;
         let mut iterations = 0;
+        // `d` is still current when the warm start changed no velocity.
+        let mut d_current = !applied;
         loop {
-            self.density_change(&mut d);
+            if !d_current {
+                self.density_change(&mut d);
+            }
+            d_current = false;
             let (alpha, rho, rho0) = (&self.alpha, &self.rho, &self.rho0);
             let err: f64 = k
                 .par_iter_mut()

@@ -330,15 +330,7 @@ pub fn encode(set: &ParticleSet, out: &mut dyn Write) -> std::io::Result<()> {
         let mut put = |v: f32| rec.extend_from_slice(&v.to_be_bytes());
         set.positions[i].iter().for_each(|&c| put(c));
         put(1.0);
-        if let Some(v) = &set.velocities {
-            v[i].iter().for_each(|&c| put(c));
-        }
-        if let Some(d) = &set.density {
-            put(d[i]);
-        }
-        if let Some(m) = &set.viscosity {
-            put(m[i]);
-        }
+        set.point_attributes(i, &mut put);
         rec.extend_from_slice(&(i as i32).to_be_bytes());
         out.write_all(&rec)?;
     }

@@ -470,15 +470,7 @@ pub fn encode(set: &ParticleSet, out: &mut dyn Write) -> io::Result<()> {
         row.clear();
         let mut put = |v: f32| row.extend_from_slice(&v.to_le_bytes());
         set.positions[i].iter().for_each(|&c| put(c));
-        if let Some(v) = &set.velocities {
-            v[i].iter().for_each(|&c| put(c));
-        }
-        if let Some(d) = &set.density {
-            put(d[i]);
-        }
-        if let Some(m) = &set.viscosity {
-            put(m[i]);
-        }
+        set.point_attributes(i, &mut put);
         out.write_all(&row)?;
     }
     Ok(())
