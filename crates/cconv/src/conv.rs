@@ -1,0 +1,501 @@
+//! The continuous convolution (Ummenhofer et al. 2020, eq. 2 of their paper):
+//! `out_i = b + Σ_{j ∈ N(i)} w(|x_j − x_i|²/R²) · f_j ⊗ K(Λ((x_j − x_i)/R))`,
+//! with a 4×4×4 filter K read trilinearly (see [`crate::mapping`]).
+//!
+//! Written by hand because no maintained Rust crate has it. As Open3D's CPU kernel, each
+//! output point scatters its neighbours' features into an im2col row of 64·Cin values (8
+//! trilinear taps × Cin per neighbour), and one GEMM against the (64·Cin)×Cout filter
+//! gives the output. Unlike Open3D, the rows are built and consumed in cache-sized blocks,
+//! never stored for the whole point set, and the backward pass also gives gradients for
+//! the positions.
+//!
+//! Every reduction runs in a fixed order, so results do not depend on the thread count.
+
+use rayon::prelude::*;
+use rivulet_neighbors::{CellList, NeighborLists};
+
+use crate::gemm;
+use crate::mapping::{taps, taps_with_gradient, Taps, FILTER_CELLS};
+
+/// The neighbour pairs of one convolution and their filter taps, computed once per point
+/// configuration and shared by every layer that convolves over the same pairs.
+pub struct ConvPairs {
+    /// The convolution radius R.
+    pub radius: f32,
+    pub n_out: usize,
+    pub n_in: usize,
+    /// Pairs of output point `i` are `offsets[i]..offsets[i + 1]`.
+    pub offsets: Vec<u32>,
+    /// The input point of each pair.
+    pub sources: Vec<u32>,
+    /// (x_j − x_i) / R of each pair.
+    pub relative: Vec<[f32; 3]>,
+    pub taps: Vec<Taps>,
+    /// The pairs grouped by input point (`by_source_offsets`, `by_source`), each group in
+    /// increasing output index: the transposed neighbour lists, for gradients that
+    /// flow back to the inputs without write conflicts.
+    by_source_offsets: Vec<u32>,
+    by_source: Vec<u32>,
+    /// The output point of each pair.
+    targets: Vec<u32>,
+}
+
+impl ConvPairs {
+    /// Finds the pairs within `radius` (strictly closer) between `out_points` and
+    /// `in_points`; with `exclude_self` (the same set on both sides) a point is not its
+    /// own neighbour.
+    pub fn search(
+        out_points: &[[f32; 3]],
+        in_points: &[[f32; 3]],
+        radius: f32,
+        exclude_self: bool,
+    ) -> ConvPairs {
+        let lists = if in_points.is_empty() || out_points.is_empty() {
+            NeighborLists {
+                offsets: vec![0; out_points.len() + 1],
+                indices: Vec::new(),
+            }
+        } else {
+            let ins: Vec<glam::Vec3> = in_points.iter().map(|p| glam::Vec3::from(*p)).collect();
+            let outs: Vec<glam::Vec3> = out_points.iter().map(|p| glam::Vec3::from(*p)).collect();
+            CellList::new(&ins, radius).neighbors(&outs, radius, exclude_self)
+        };
+        ConvPairs::from_lists(out_points, in_points, &lists, radius)
+    }
+
+    /// Builds the taps of given neighbour lists (queries = output points).
+    pub fn from_lists(
+        out_points: &[[f32; 3]],
+        in_points: &[[f32; 3]],
+        lists: &NeighborLists,
+        radius: f32,
+    ) -> ConvPairs {
+        let n_out = out_points.len();
+        let n_in = in_points.len();
+        let offsets: Vec<u32> = lists.offsets.iter().map(|&o| o as u32).collect();
+        let sources: Vec<u32> = lists.indices.clone();
+        let pairs = sources.len();
+        let inv_r = 1.0 / radius;
+        let mut relative = vec![[0.0f32; 3]; pairs];
+        let mut pair_taps = vec![Taps::default(); pairs];
+        let mut targets = vec![0u32; pairs];
+        // Split the pair arrays at output-point boundaries so each task owns its rows.
+        let chunk = 256;
+        let mut rel_rest = relative.as_mut_slice();
+        let mut tap_rest = pair_taps.as_mut_slice();
+        let mut tgt_rest = targets.as_mut_slice();
+        let mut jobs = Vec::new();
+        for start in (0..n_out).step_by(chunk) {
+            let end = (start + chunk).min(n_out);
+            let len = (offsets[end] - offsets[start]) as usize;
+            let (r, rr) = rel_rest.split_at_mut(len);
+            let (t, tr) = tap_rest.split_at_mut(len);
+            let (g, gr) = tgt_rest.split_at_mut(len);
+            rel_rest = rr;
+            tap_rest = tr;
+            tgt_rest = gr;
+            jobs.push((start, end, r, t, g));
+        }
+        jobs.into_par_iter()
+            .for_each(|(start, end, rel, tps, tgt)| {
+                let base = offsets[start] as usize;
+                for i in start..end {
+                    let xi = out_points[i];
+                    for p in offsets[i] as usize..offsets[i + 1] as usize {
+                        let xj = in_points[sources[p] as usize];
+                        let r = [
+                            (xj[0] - xi[0]) * inv_r,
+                            (xj[1] - xi[1]) * inv_r,
+                            (xj[2] - xi[2]) * inv_r,
+                        ];
+                        rel[p - base] = r;
+                        tps[p - base] = taps(r);
+                        tgt[p - base] = i as u32;
+                    }
+                }
+            });
+        // Counting sort of the pairs by source (stable, so targets stay increasing).
+        let mut by_source_offsets = vec![0u32; n_in + 1];
+        for &s in &sources {
+            by_source_offsets[s as usize + 1] += 1;
+        }
+        for j in 0..n_in {
+            by_source_offsets[j + 1] += by_source_offsets[j];
+        }
+        let mut fill = by_source_offsets.clone();
+        let mut by_source = vec![0u32; pairs];
+        for (p, &s) in sources.iter().enumerate() {
+            by_source[fill[s as usize] as usize] = p as u32;
+            fill[s as usize] += 1;
+        }
+        ConvPairs {
+            radius,
+            n_out,
+            n_in,
+            offsets,
+            sources,
+            relative,
+            taps: pair_taps,
+            by_source_offsets,
+            by_source,
+            targets,
+        }
+    }
+
+    /// The number of pairs.
+    pub fn len(&self) -> usize {
+        self.sources.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.sources.is_empty()
+    }
+
+    /// The neighbour count of output point `i`.
+    pub fn count(&self, i: usize) -> usize {
+        (self.offsets[i + 1] - self.offsets[i]) as usize
+    }
+
+    fn pair_range(&self, i: usize) -> std::ops::Range<usize> {
+        self.offsets[i] as usize..self.offsets[i + 1] as usize
+    }
+}
+
+/// The shape of a continuous convolution: its filter is (64·`cin`)×`cout` row-major
+/// (filter cell, input channel; output channel), its bias `cout` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ContinuousConv {
+    pub cin: usize,
+    pub cout: usize,
+}
+
+/// Gradients a backward pass may return besides the filter's and the bias'.
+#[derive(Default)]
+pub struct ConvInputGradients {
+    /// ∂L/∂features, n_in × cin.
+    pub features: Option<Vec<f32>>,
+    /// ∂L/∂output positions and ∂L/∂input positions.
+    pub out_positions: Option<Vec<[f32; 3]>>,
+    pub in_positions: Option<Vec<[f32; 3]>>,
+}
+
+/// Rows per im2col block: about 2 MiB of buffer, which stays in cache between the
+/// scatter and the GEMM.
+fn block_rows(row_len: usize) -> usize {
+    ((1usize << 19) / row_len.max(1)).clamp(16, 1024)
+}
+
+/// Fixed number of partial filter-gradient accumulators (independent of the thread
+/// count, so the sum order is too).
+const GRADIENT_GROUPS: usize = 8;
+
+impl ContinuousConv {
+    pub fn new(cin: usize, cout: usize) -> Self {
+        ContinuousConv { cin, cout }
+    }
+
+    pub fn filter_len(&self) -> usize {
+        FILTER_CELLS * self.cin * self.cout
+    }
+
+    /// Parameters: filter plus bias.
+    pub fn parameter_count(&self) -> usize {
+        self.filter_len() + self.cout
+    }
+
+    /// Fills `rows` (block of output points starting at `start`) with their im2col rows.
+    fn im2col(&self, pairs: &ConvPairs, features: &[f32], start: usize, rows: &mut [f32]) {
+        let cin = self.cin;
+        let row_len = FILTER_CELLS * cin;
+        rows.fill(0.0);
+        for (r, row) in rows.chunks_mut(row_len).enumerate() {
+            for p in pairs.pair_range(start + r) {
+                let j = pairs.sources[p] as usize;
+                let f = &features[j * cin..(j + 1) * cin];
+                let t = &pairs.taps[p];
+                for k in 0..8 {
+                    let w = t.weights[k];
+                    let cell = t.cells[k] as usize;
+                    let dst = &mut row[cell * cin..(cell + 1) * cin];
+                    for (d, &x) in dst.iter_mut().zip(f) {
+                        *d += w * x;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The output (n_out × cout) for input features (n_in × cin).
+    pub fn forward(
+        &self,
+        pairs: &ConvPairs,
+        filter: &[f32],
+        bias: &[f32],
+        features: &[f32],
+    ) -> Vec<f32> {
+        assert_eq!(filter.len(), self.filter_len());
+        assert_eq!(bias.len(), self.cout);
+        assert_eq!(features.len(), pairs.n_in * self.cin);
+        let (cout, row_len) = (self.cout, FILTER_CELLS * self.cin);
+        let block = block_rows(row_len);
+        let mut out = vec![0.0f32; pairs.n_out * cout];
+        out.par_chunks_mut(block * cout).enumerate().for_each_init(
+            || vec![0.0f32; block * row_len],
+            |buf, (b, out_block)| {
+                let rows = out_block.len() / cout;
+                let buf = &mut buf[..rows * row_len];
+                self.im2col(pairs, features, b * block, buf);
+                for row in out_block.chunks_mut(cout) {
+                    row.copy_from_slice(bias);
+                }
+                gemm::a_b(out_block, buf, filter, rows, row_len, cout, true);
+            },
+        );
+        out
+    }
+
+    /// Accumulates ∂L/∂filter and ∂L/∂bias into `grad_filter`, `grad_bias` for the output
+    /// gradient `grad_out` (n_out × cout), and returns the input gradients asked for.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        pairs: &ConvPairs,
+        filter: &[f32],
+        features: &[f32],
+        grad_out: &[f32],
+        grad_filter: &mut [f32],
+        grad_bias: &mut [f32],
+        want_features: bool,
+        want_positions: bool,
+    ) -> ConvInputGradients {
+        let (cin, cout) = (self.cin, self.cout);
+        let row_len = FILTER_CELLS * cin;
+        let n_out = pairs.n_out;
+        assert_eq!(grad_out.len(), n_out * cout);
+        for row in grad_out.chunks(cout) {
+            for (g, &d) in grad_bias.iter_mut().zip(row) {
+                *g += d;
+            }
+        }
+        // ∂L/∂filter = Σ_blocks im2col_blockᵀ · grad_out_block, in fixed groups of blocks.
+        let block = block_rows(row_len);
+        let blocks = n_out.div_ceil(block);
+        let per_group = blocks.div_ceil(GRADIENT_GROUPS).max(1);
+        let partials: Vec<Vec<f32>> = (0..GRADIENT_GROUPS)
+            .into_par_iter()
+            .filter_map(|g| {
+                let first = g * per_group;
+                let last = ((g + 1) * per_group).min(blocks);
+                if first >= last {
+                    return None;
+                }
+                let mut acc = vec![0.0f32; self.filter_len()];
+                let mut buf = vec![0.0f32; block * row_len];
+                for b in first..last {
+                    let start = b * block;
+                    let rows = block.min(n_out - start);
+                    let buf = &mut buf[..rows * row_len];
+                    self.im2col(pairs, features, start, buf);
+                    let dy = &grad_out[start * cout..(start + rows) * cout];
+                    gemm::at_b(&mut acc, buf, dy, rows, row_len, cout, true);
+                }
+                Some(acc)
+            })
+            .collect();
+        for part in partials {
+            for (g, p) in grad_filter.iter_mut().zip(part) {
+                *g += p;
+            }
+        }
+        let mut result = ConvInputGradients::default();
+        if want_features {
+            result.features = Some(self.feature_gradient(pairs, filter, grad_out));
+        }
+        if want_positions {
+            let (d_out, d_in) = self.position_gradient(pairs, filter, features, grad_out);
+            result.out_positions = Some(d_out);
+            result.in_positions = Some(d_in);
+        }
+        result
+    }
+
+    /// ∂L/∂features by the transposed convolution: each input point gathers
+    /// Σ_i w_k · grad_out_i into 64·cout values, and one GEMM against the filter with
+    /// its channels swapped gives cin values.
+    fn feature_gradient(&self, pairs: &ConvPairs, filter: &[f32], grad_out: &[f32]) -> Vec<f32> {
+        let (cin, cout) = (self.cin, self.cout);
+        // filter_t[(cell, o), c] = filter[(cell, c), o].
+        let mut filter_t = vec![0.0f32; self.filter_len()];
+        for cell in 0..FILTER_CELLS {
+            for c in 0..cin {
+                for o in 0..cout {
+                    filter_t[(cell * cout + o) * cin + c] = filter[(cell * cin + c) * cout + o];
+                }
+            }
+        }
+        let row_len = FILTER_CELLS * cout;
+        let block = block_rows(row_len);
+        let mut grad = vec![0.0f32; pairs.n_in * cin];
+        grad.par_chunks_mut(block * cin).enumerate().for_each_init(
+            || vec![0.0f32; block * row_len],
+            |buf, (b, grad_block)| {
+                let rows = grad_block.len() / cin;
+                let buf = &mut buf[..rows * row_len];
+                buf.fill(0.0);
+                for (r, row) in buf.chunks_mut(row_len).enumerate() {
+                    let j = b * block + r;
+                    let range = pairs.by_source_offsets[j] as usize
+                        ..pairs.by_source_offsets[j + 1] as usize;
+                    for &p in &pairs.by_source[range] {
+                        let p = p as usize;
+                        let i = pairs.targets[p] as usize;
+                        let dy = &grad_out[i * cout..(i + 1) * cout];
+                        let t = &pairs.taps[p];
+                        for k in 0..8 {
+                            let w = t.weights[k];
+                            let cell = t.cells[k] as usize;
+                            let dst = &mut row[cell * cout..(cell + 1) * cout];
+                            for (d, &x) in dst.iter_mut().zip(dy) {
+                                *d += w * x;
+                            }
+                        }
+                    }
+                }
+                gemm::a_b(grad_block, buf, &filter_t, rows, row_len, cin, false);
+            },
+        );
+        grad
+    }
+
+    /// ∂L/∂x for output and input points. Per pair, ∂L/∂r = Σ_k (f_j · dA_i[cell_k]) ∇w_k(r)
+    /// with dA = grad_out · filterᵀ and r = (x_j − x_i)/R.
+    fn position_gradient(
+        &self,
+        pairs: &ConvPairs,
+        filter: &[f32],
+        features: &[f32],
+        grad_out: &[f32],
+    ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let (cin, cout) = (self.cin, self.cout);
+        let row_len = FILTER_CELLS * cin;
+        let n_out = pairs.n_out;
+        let block = block_rows(row_len);
+        let inv_r = 1.0 / pairs.radius;
+        let mut pair_grad = vec![[0.0f32; 3]; pairs.len()];
+        let mut d_out = vec![[0.0f32; 3]; n_out];
+        // Split pair gradients at block boundaries so each task owns its pairs.
+        let mut jobs = Vec::new();
+        let mut rest = pair_grad.as_mut_slice();
+        let mut out_rest = d_out.as_mut_slice();
+        for start in (0..n_out).step_by(block) {
+            let end = (start + block).min(n_out);
+            let len = (pairs.offsets[end] - pairs.offsets[start]) as usize;
+            let (g, gr) = rest.split_at_mut(len);
+            let (o, or) = out_rest.split_at_mut(end - start);
+            rest = gr;
+            out_rest = or;
+            jobs.push((start, end, g, o));
+        }
+        jobs.into_par_iter().for_each_init(
+            || vec![0.0f32; block * row_len],
+            |buf, (start, end, g, o)| {
+                let rows = end - start;
+                let da = &mut buf[..rows * row_len];
+                let dy = &grad_out[start * cout..end * cout];
+                gemm::a_bt(da, dy, filter, rows, cout, row_len, false);
+                let base = pairs.offsets[start] as usize;
+                for i in start..end {
+                    let row = &da[(i - start) * row_len..(i - start + 1) * row_len];
+                    let mut acc = [0.0f32; 3];
+                    for p in pairs.pair_range(i) {
+                        let j = pairs.sources[p] as usize;
+                        let f = &features[j * cin..(j + 1) * cin];
+                        let (t, grad_w) = taps_with_gradient(pairs.relative[p]);
+                        let mut dr = [0.0f32; 3];
+                        for k in 0..8 {
+                            let cell = t.cells[k] as usize;
+                            let s: f32 = row[cell * cin..(cell + 1) * cin]
+                                .iter()
+                                .zip(f)
+                                .map(|(a, b)| a * b)
+                                .sum();
+                            for a in 0..3 {
+                                dr[a] += s * grad_w[k][a];
+                            }
+                        }
+                        let dx = dr.map(|v| v * inv_r);
+                        g[p - base] = dx;
+                        for a in 0..3 {
+                            acc[a] -= dx[a];
+                        }
+                    }
+                    o[i - start] = acc;
+                }
+            },
+        );
+        let d_in: Vec<[f32; 3]> = (0..pairs.n_in)
+            .into_par_iter()
+            .map(|j| {
+                let range =
+                    pairs.by_source_offsets[j] as usize..pairs.by_source_offsets[j + 1] as usize;
+                let mut acc = [0.0f32; 3];
+                for &p in &pairs.by_source[range] {
+                    let g = pair_grad[p as usize];
+                    for a in 0..3 {
+                        acc[a] += g[a];
+                    }
+                }
+                acc
+            })
+            .collect();
+        (d_out, d_in)
+    }
+}
+
+/// A dense (fully connected) layer: weight `cin`×`cout` row-major, bias `cout`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dense {
+    pub cin: usize,
+    pub cout: usize,
+}
+
+impl Dense {
+    pub fn new(cin: usize, cout: usize) -> Self {
+        Dense { cin, cout }
+    }
+
+    pub fn parameter_count(&self) -> usize {
+        self.cin * self.cout + self.cout
+    }
+
+    pub fn forward(&self, weight: &[f32], bias: &[f32], x: &[f32]) -> Vec<f32> {
+        let n = x.len() / self.cin;
+        let mut out = Vec::with_capacity(n * self.cout);
+        for _ in 0..n {
+            out.extend_from_slice(bias);
+        }
+        gemm::a_b(&mut out, x, weight, n, self.cin, self.cout, true);
+        out
+    }
+
+    /// Accumulates the weight and bias gradients; returns ∂L/∂x.
+    pub fn backward(
+        &self,
+        weight: &[f32],
+        x: &[f32],
+        grad_out: &[f32],
+        grad_weight: &mut [f32],
+        grad_bias: &mut [f32],
+    ) -> Vec<f32> {
+        let n = x.len() / self.cin;
+        gemm::at_b(grad_weight, x, grad_out, n, self.cin, self.cout, true);
+        for row in grad_out.chunks(self.cout) {
+            for (g, &d) in grad_bias.iter_mut().zip(row) {
+                *g += d;
+            }
+        }
+        let mut dx = vec![0.0f32; n * self.cin];
+        gemm::a_bt(&mut dx, grad_out, weight, n, self.cout, self.cin, false);
+        dx
+    }
+}

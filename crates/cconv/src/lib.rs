@@ -1,0 +1,29 @@
+//! Continuous convolutions and the CConv fluid network (Ummenhofer et al., ICLR 2020;
+//! DeepLagrangianFluids), rivulet's learned baseline.
+//!
+//! This crate owns:
+//! - [`mapping`]: the filter coordinates of a neighbour (ball-to-cube map, poly6 window,
+//!   trilinear taps) and their exact derivatives;
+//! - [`conv`]: the [`ContinuousConv`] operator and [`Dense`] layers, forward and backward
+//!   (filters, features and positions), parallel with rayon, GEMM through faer;
+//! - [`network`]: the [`CConvNet`] of DESIGN.md §4, one step forward and backward;
+//! - [`model`]: model files (safetensors with metadata) and the shipped default model;
+//! - [`data`]: training scenes from rivulet datasets and DeepLagrangianFluids'
+//!   `*.msgpack.zst` layout;
+//! - [`train`]: the loss, Adam, the schedule, checkpoints and resume;
+//! - [`eval`]: err_n1, err_n2, whole_seq, mse_T, density error and penetrations.
+
+pub mod conv;
+pub mod data;
+pub mod eval;
+mod gemm;
+pub mod mapping;
+pub mod model;
+pub mod network;
+pub mod train;
+
+pub use conv::{ContinuousConv, ConvPairs, Dense};
+pub use network::{Architecture, BoundaryParticles, CConvNet};
+
+#[cfg(test)]
+mod tests;
