@@ -185,6 +185,23 @@ fn block_rows(row_len: usize) -> usize {
     ((1usize << 19) / row_len.max(1)).clamp(16, 1024)
 }
 
+thread_local! {
+    /// Per-thread im2col buffer, reused across calls (fresh multi-MiB buffers cost page
+    /// faults on every call).
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on this thread's scratch buffer of `len` values (contents unspecified).
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    SCRATCH.with(|s| {
+        let mut s = s.borrow_mut();
+        if s.len() < len {
+            s.resize(len, 0.0);
+        }
+        f(&mut s[..len])
+    })
+}
+
 /// Fixed number of partial filter-gradient accumulators (independent of the thread
 /// count, so the sum order is too).
 const GRADIENT_GROUPS: usize = 8;
@@ -239,18 +256,18 @@ impl ContinuousConv {
         let (cout, row_len) = (self.cout, FILTER_CELLS * self.cin);
         let block = block_rows(row_len);
         let mut out = vec![0.0f32; pairs.n_out * cout];
-        out.par_chunks_mut(block * cout).enumerate().for_each_init(
-            || vec![0.0f32; block * row_len],
-            |buf, (b, out_block)| {
+        out.par_chunks_mut(block * cout)
+            .enumerate()
+            .for_each(|(b, out_block)| {
                 let rows = out_block.len() / cout;
-                let buf = &mut buf[..rows * row_len];
-                self.im2col(pairs, features, b * block, buf);
-                for row in out_block.chunks_mut(cout) {
-                    row.copy_from_slice(bias);
-                }
-                gemm::a_b(out_block, buf, filter, rows, row_len, cout, true);
-            },
-        );
+                with_scratch(rows * row_len, |buf| {
+                    self.im2col(pairs, features, b * block, buf);
+                    for row in out_block.chunks_mut(cout) {
+                        row.copy_from_slice(bias);
+                    }
+                    gemm::a_b(out_block, buf, filter, rows, row_len, cout, true);
+                })
+            });
         out
     }
 
@@ -290,14 +307,14 @@ impl ContinuousConv {
                     return None;
                 }
                 let mut acc = vec![0.0f32; self.filter_len()];
-                let mut buf = vec![0.0f32; block * row_len];
                 for b in first..last {
                     let start = b * block;
                     let rows = block.min(n_out - start);
-                    let buf = &mut buf[..rows * row_len];
-                    self.im2col(pairs, features, start, buf);
-                    let dy = &grad_out[start * cout..(start + rows) * cout];
-                    gemm::at_b(&mut acc, buf, dy, rows, row_len, cout, true);
+                    with_scratch(rows * row_len, |buf| {
+                        self.im2col(pairs, features, start, buf);
+                        let dy = &grad_out[start * cout..(start + rows) * cout];
+                        gemm::at_b(&mut acc, buf, dy, rows, row_len, cout, true);
+                    });
                 }
                 Some(acc)
             })
@@ -336,34 +353,34 @@ impl ContinuousConv {
         let row_len = FILTER_CELLS * cout;
         let block = block_rows(row_len);
         let mut grad = vec![0.0f32; pairs.n_in * cin];
-        grad.par_chunks_mut(block * cin).enumerate().for_each_init(
-            || vec![0.0f32; block * row_len],
-            |buf, (b, grad_block)| {
+        grad.par_chunks_mut(block * cin)
+            .enumerate()
+            .for_each(|(b, grad_block)| {
                 let rows = grad_block.len() / cin;
-                let buf = &mut buf[..rows * row_len];
-                buf.fill(0.0);
-                for (r, row) in buf.chunks_mut(row_len).enumerate() {
-                    let j = b * block + r;
-                    let range = pairs.by_source_offsets[j] as usize
-                        ..pairs.by_source_offsets[j + 1] as usize;
-                    for &p in &pairs.by_source[range] {
-                        let p = p as usize;
-                        let i = pairs.targets[p] as usize;
-                        let dy = &grad_out[i * cout..(i + 1) * cout];
-                        let t = &pairs.taps[p];
-                        for k in 0..8 {
-                            let w = t.weights[k];
-                            let cell = t.cells[k] as usize;
-                            let dst = &mut row[cell * cout..(cell + 1) * cout];
-                            for (d, &x) in dst.iter_mut().zip(dy) {
-                                *d += w * x;
+                with_scratch(rows * row_len, |buf| {
+                    buf.fill(0.0);
+                    for (r, row) in buf.chunks_mut(row_len).enumerate() {
+                        let j = b * block + r;
+                        let range = pairs.by_source_offsets[j] as usize
+                            ..pairs.by_source_offsets[j + 1] as usize;
+                        for &p in &pairs.by_source[range] {
+                            let p = p as usize;
+                            let i = pairs.targets[p] as usize;
+                            let dy = &grad_out[i * cout..(i + 1) * cout];
+                            let t = &pairs.taps[p];
+                            for k in 0..8 {
+                                let w = t.weights[k];
+                                let cell = t.cells[k] as usize;
+                                let dst = &mut row[cell * cout..(cell + 1) * cout];
+                                for (d, &x) in dst.iter_mut().zip(dy) {
+                                    *d += w * x;
+                                }
                             }
                         }
                     }
-                }
-                gemm::a_b(grad_block, buf, &filter_t, rows, row_len, cin, false);
-            },
-        );
+                    gemm::a_b(grad_block, buf, &filter_t, rows, row_len, cin, false);
+                })
+            });
         grad
     }
 
@@ -396,11 +413,9 @@ impl ContinuousConv {
             out_rest = or;
             jobs.push((start, end, g, o));
         }
-        jobs.into_par_iter().for_each_init(
-            || vec![0.0f32; block * row_len],
-            |buf, (start, end, g, o)| {
-                let rows = end - start;
-                let da = &mut buf[..rows * row_len];
+        jobs.into_par_iter().for_each(|(start, end, g, o)| {
+            let rows = end - start;
+            with_scratch(rows * row_len, |da| {
                 let dy = &grad_out[start * cout..end * cout];
                 gemm::a_bt(da, dy, filter, rows, cout, row_len, false);
                 let base = pairs.offsets[start] as usize;
@@ -431,8 +446,8 @@ impl ContinuousConv {
                     }
                     o[i - start] = acc;
                 }
-            },
-        );
+            })
+        });
         let d_in: Vec<[f32; 3]> = (0..pairs.n_in)
             .into_par_iter()
             .map(|j| {

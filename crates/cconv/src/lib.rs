@@ -13,6 +13,7 @@
 //! - [`train`]: the loss, Adam, the schedule, checkpoints and resume;
 //! - [`eval`]: err_n1, err_n2, whole_seq, mse_T, density error and penetrations.
 
+pub mod bench;
 pub mod conv;
 pub mod data;
 pub mod eval;

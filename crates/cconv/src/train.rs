@@ -1,1 +1,482 @@
-//! TODO
+//! Training as DeepLagrangianFluids' `train_network_torch.py` (DESIGN.md §4): a two-step
+//! rollout per sample, the neighbour-weighted loss, Adam with a step schedule, random
+//! rotations about y, and batches, plus atomic checkpoints and an exact resume.
+//!
+//! Every iteration draws its samples from a generator seeded by (seed, iteration), so a
+//! resumed run sees the same samples as an uninterrupted one; with the parameters and the
+//! Adam moments restored bit for bit, it continues bit for bit.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use glam::{Mat3, Vec3};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rivulet_dataset::SceneRecord;
+use serde::{Deserialize, Serialize};
+
+use crate::eval;
+use crate::model::{self, ModelInfo, MODEL_FORMAT};
+use crate::network::{Architecture, BoundaryParticles, CConvNet};
+
+/// The training configuration (`--config train.toml`; every key optional).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub iterations: usize,
+    pub batch_size: usize,
+    pub learning_rate: f32,
+    pub adam_beta1: f32,
+    pub adam_beta2: f32,
+    pub adam_eps: f32,
+    /// Fractions of `iterations` at which the learning rate is multiplied by `lr_decay`
+    /// (DLF: 25k, 30k, 35k, 40k, 45k of 50k).
+    pub lr_milestones: Vec<f64>,
+    pub lr_decay: f32,
+    /// The loss weight exp(−N_i · neighbor_scale) (DLF: 1/40).
+    pub neighbor_scale: f32,
+    /// The loss exponent on the distance (DLF: 0.5).
+    pub gamma: f32,
+    /// DLF multiplies the batch loss by 128.
+    pub loss_scale: f32,
+    pub random_rotation: bool,
+    /// Backpropagate through the convolutions' geometry in the second step (the reference
+    /// cannot: Open3D has no position gradients).
+    pub position_gradients: bool,
+    pub seed: u64,
+    pub checkpoint_every: usize,
+    /// Validation (err_n1, err_n2 on a subset of the validation scenes) every N iterations;
+    /// 0 turns it off.
+    pub validate_every: usize,
+    pub validation_scenes: usize,
+    pub validation_frame_stride: usize,
+    pub architecture: Architecture,
+}
+
+impl Default for TrainConfig {
+    /// The CPU default: 1,800 iterations at batch 4 (about an hour on 2 cores with the
+    /// default dataset's 650–4,600-particle scenes), against the reference's 50,000 at
+    /// batch 16 on a GPU (about 110× fewer samples); the schedule is the reference's
+    /// scaled to the run.
+    fn default() -> Self {
+        TrainConfig {
+            iterations: 1800,
+            batch_size: 4,
+            learning_rate: 1e-3,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-6,
+            lr_milestones: vec![0.5, 0.6, 0.7, 0.8, 0.9],
+            lr_decay: 0.5,
+            neighbor_scale: 1.0 / 40.0,
+            gamma: 0.5,
+            loss_scale: 128.0,
+            random_rotation: true,
+            position_gradients: false,
+            seed: 0,
+            checkpoint_every: 50,
+            validate_every: 200,
+            validation_scenes: 4,
+            validation_frame_stride: 20,
+            architecture: Architecture::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn load(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let c: TrainConfig =
+            toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        c.validate()
+            .map_err(|m| format!("{}: {m}", path.display()))?;
+        Ok(c)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.iterations == 0 || self.batch_size == 0 || self.checkpoint_every == 0 {
+            return Err(
+                "`iterations`, `batch_size` and `checkpoint_every` must be positive".into(),
+            );
+        }
+        if !(self.learning_rate > 0.0 && self.adam_eps > 0.0 && self.gamma > 0.0) {
+            return Err("`learning_rate`, `adam_eps` and `gamma` must be positive".into());
+        }
+        if self.lr_milestones.iter().any(|m| !(0.0..=1.0).contains(m)) {
+            return Err("`lr_milestones` are fractions of `iterations` in [0, 1]".into());
+        }
+        self.architecture.validate()
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_default()
+    }
+
+    /// The learning rate of iteration `it` (0-based).
+    pub fn learning_rate_at(&self, it: usize) -> f32 {
+        let passed = self
+            .lr_milestones
+            .iter()
+            .filter(|&&m| it as f64 >= m * self.iterations as f64)
+            .count();
+        self.learning_rate * self.lr_decay.powi(passed as i32)
+    }
+}
+
+/// The per-sample loss of DLF, mean_i exp(−N_i·s)·(|x_i − x̂_i|² + 1e−9)^(γ/2), and its
+/// gradient with respect to the prediction, scaled by `weight`.
+pub fn position_loss(
+    predicted: &[[f32; 3]],
+    target: &[[f32; 3]],
+    neighbor_counts: &[usize],
+    config: &TrainConfig,
+    weight: f32,
+) -> (f64, Vec<[f32; 3]>) {
+    let n = predicted.len().max(1) as f32;
+    let half_gamma = 0.5 * config.gamma;
+    let mut loss = 0.0f64;
+    let mut grad = Vec::with_capacity(predicted.len());
+    for ((p, t), &count) in predicted.iter().zip(target).zip(neighbor_counts) {
+        let e = [p[0] - t[0], p[1] - t[1], p[2] - t[2]];
+        let d2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2] + 1e-9;
+        let importance = (-(count as f32) * config.neighbor_scale).exp();
+        loss += (importance * d2.powf(half_gamma)) as f64;
+        // d/de (d2)^(γ/2) = γ · (d2)^(γ/2 − 1) · e
+        let k = weight * importance * config.gamma * d2.powf(half_gamma - 1.0) / n;
+        grad.push([k * e[0], k * e[1], k * e[2]]);
+    }
+    (loss * weight as f64 / n as f64, grad)
+}
+
+/// One training sample: a scene, a start frame and a rotation about y.
+#[derive(Clone, Copy, Debug)]
+pub struct Sample {
+    pub scene: usize,
+    pub frame: usize,
+    pub angle: f32,
+}
+
+fn rotate(m: &Mat3, v: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    v.iter().map(|p| (*m * Vec3::from(*p)).into()).collect()
+}
+
+/// Loss and parameter gradient (accumulated into `grad`) of one sample's two-step
+/// rollout, `0.5·L(n+1) + 0.5·L(n+2)`, scaled by `weight`.
+pub fn sample_gradient(
+    net: &CConvNet,
+    record: &SceneRecord,
+    sample: Sample,
+    config: &TrainConfig,
+    weight: f32,
+    grad: &mut [f32],
+) -> f64 {
+    let rot = Mat3::from_rotation_y(sample.angle);
+    let k = sample.frame;
+    let x0 = rotate(&rot, record.frame_positions(k));
+    let v0 = rotate(&rot, record.frame_velocities(k));
+    let x1 = rotate(&rot, record.frame_positions(k + 1));
+    let x2 = rotate(&rot, record.frame_positions(k + 2));
+    let boundary = BoundaryParticles::new(
+        rotate(&rot, &record.boundary_positions),
+        rotate(&rot, &record.boundary_normals),
+        net.architecture.conv_radius,
+    );
+    let nu = Some(record.viscosity.as_slice());
+    let s1 = net.step(&x0, &v0, nu, &boundary, true);
+    let tape1 = s1.tape.as_ref().expect("recorded");
+    let (l1, g1) = position_loss(
+        &s1.positions,
+        &x1,
+        &tape1.neighbor_counts(),
+        config,
+        0.5 * weight,
+    );
+    let s2 = net.step(&s1.positions, &s1.velocities, nu, &boundary, true);
+    let tape2 = s2.tape.as_ref().expect("recorded");
+    let (l2, g2) = position_loss(
+        &s2.positions,
+        &x2,
+        &tape2.neighbor_counts(),
+        config,
+        0.5 * weight,
+    );
+    let back2 = net.backward(tape2, &boundary, &g2, grad, config.position_gradients);
+    // Step 2 starts from (x1', v1'): x*₂ = x1' + dt·v1' + dt²g/2, v*₂ = v1' + dt·g,
+    // x2' = x*₂ + Δx; and v1' = (x1' − x0)/dt.
+    let dt = net.architecture.dt;
+    let mut g_x1 = g1;
+    for i in 0..g_x1.len() {
+        let mut d_xstar = g2[i];
+        if let Some(p) = &back2.positions {
+            for a in 0..3 {
+                d_xstar[a] += p[i][a];
+            }
+        }
+        for a in 0..3 {
+            let d_v1 = dt * d_xstar[a] + back2.velocities[i][a];
+            g_x1[i][a] += d_xstar[a] + d_v1 / dt;
+        }
+    }
+    net.backward(tape1, &boundary, &g_x1, grad, false);
+    l1 + l2
+}
+
+/// Adam (Kingma & Ba; torch's update with bias correction).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Adam {
+    pub m: Vec<f32>,
+    pub v: Vec<f32>,
+    /// Updates done.
+    pub step: usize,
+}
+
+impl Adam {
+    pub fn new(n: usize) -> Self {
+        Adam {
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            step: 0,
+        }
+    }
+
+    pub fn update(&mut self, params: &mut [f32], grad: &[f32], lr: f32, c: &TrainConfig) {
+        self.step += 1;
+        let t = self.step as i32;
+        let bc1 = 1.0 - c.adam_beta1.powi(t);
+        let bc2 = 1.0 - c.adam_beta2.powi(t);
+        for i in 0..params.len() {
+            let g = grad[i];
+            self.m[i] = c.adam_beta1 * self.m[i] + (1.0 - c.adam_beta1) * g;
+            self.v[i] = c.adam_beta2 * self.v[i] + (1.0 - c.adam_beta2) * g * g;
+            let denom = (self.v[i] / bc2).sqrt() + c.adam_eps;
+            params[i] -= lr * (self.m[i] / bc1) / denom;
+        }
+    }
+}
+
+/// Where a training run keeps its checkpoint: beside the model, `MODEL.ckpt.safetensors`.
+pub fn checkpoint_path(model: &Path) -> PathBuf {
+    let mut name = model.file_name().unwrap_or_default().to_os_string();
+    name.push(".ckpt.safetensors");
+    model.with_file_name(name)
+}
+
+/// Training state that a checkpoint restores.
+#[derive(Debug)]
+pub struct TrainState {
+    pub net: CConvNet,
+    pub adam: Adam,
+    /// Iterations done.
+    pub iteration: usize,
+}
+
+fn info_for(
+    config: &TrainConfig,
+    dataset_hash: &str,
+    iteration: usize,
+    net: &CConvNet,
+) -> ModelInfo {
+    ModelInfo {
+        format: MODEL_FORMAT.into(),
+        architecture: config.architecture.clone(),
+        training: config.to_toml(),
+        dataset_hash: dataset_hash.into(),
+        iterations: iteration,
+        parameters: net.parameter_count(),
+        notes: Default::default(),
+    }
+}
+
+pub fn save_checkpoint(
+    path: &Path,
+    state: &TrainState,
+    config: &TrainConfig,
+    dataset_hash: &str,
+) -> Result<(), String> {
+    let mut info = info_for(config, dataset_hash, state.iteration, &state.net);
+    info.notes
+        .insert("adam_step".into(), state.adam.step.to_string());
+    model::save(
+        path,
+        &state.net,
+        &info,
+        &[("adam_m", &state.adam.m), ("adam_v", &state.adam.v)],
+    )
+    .map_err(|e| e.to_string())
+}
+
+pub fn load_checkpoint(
+    path: &Path,
+    config: &TrainConfig,
+    dataset_hash: &str,
+) -> Result<TrainState, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let (m, mut extras) =
+        model::decode(&bytes, path, &["adam_m", "adam_v"]).map_err(|e| e.to_string())?;
+    let stored: TrainConfig = toml::from_str(&m.info.training)
+        .map_err(|e| format!("{}: bad stored configuration: {e}", path.display()))?;
+    if &stored != config {
+        return Err(format!(
+            "{}: the checkpoint was made with a different training configuration; \
+             rerun with the same --config, or without --resume to start over",
+            path.display()
+        ));
+    }
+    if m.info.dataset_hash != dataset_hash {
+        return Err(format!(
+            "{}: the checkpoint was trained on a different dataset",
+            path.display()
+        ));
+    }
+    let step = m
+        .info
+        .notes
+        .get("adam_step")
+        .and_then(|s| s.parse().ok())
+        .ok_or_else(|| format!("{}: no Adam step count", path.display()))?;
+    let v = extras.pop().unwrap_or_default();
+    let mm = extras.pop().unwrap_or_default();
+    Ok(TrainState {
+        net: m.net,
+        adam: Adam { m: mm, v, step },
+        iteration: m.info.iterations,
+    })
+}
+
+/// The samples of iteration `it`.
+pub fn draw_samples(records: &[SceneRecord], config: &TrainConfig, it: usize) -> Vec<Sample> {
+    let mut rng =
+        ChaCha8Rng::seed_from_u64(config.seed ^ (it as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    (0..config.batch_size)
+        .map(|_| {
+            let scene = rng.random_range(0..records.len());
+            let frame = rng.random_range(0..records[scene].frames - 2);
+            let angle = if config.random_rotation {
+                rng.random_range(0.0..std::f32::consts::TAU)
+            } else {
+                0.0
+            };
+            Sample {
+                scene,
+                frame,
+                angle,
+            }
+        })
+        .collect()
+}
+
+/// What a training callback sees after each iteration.
+pub struct Progress<'a> {
+    pub iteration: usize,
+    pub loss: f64,
+    pub learning_rate: f32,
+    pub validation: Option<(f64, f64)>,
+    pub state: &'a TrainState,
+}
+
+/// Why training stopped early.
+#[derive(Debug)]
+pub enum TrainError {
+    NonFinite { iteration: usize, what: String },
+    Checkpoint(String),
+}
+
+impl std::fmt::Display for TrainError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TrainError::NonFinite { iteration, what } => write!(
+                f,
+                "training diverged at iteration {}: {what}; the last checkpoint is kept",
+                iteration + 1
+            ),
+            TrainError::Checkpoint(m) => write!(f, "{m}"),
+        }
+    }
+}
+
+/// Runs iterations `state.iteration..stop_at` (at most `config.iterations`), writing
+/// checkpoints to `checkpoint` every `checkpoint_every` iterations and when it stops.
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    state: &mut TrainState,
+    train: &[SceneRecord],
+    validation: &[SceneRecord],
+    config: &TrainConfig,
+    stop_at: usize,
+    dataset_hash: &str,
+    checkpoint: &Path,
+    mut on_iteration: impl FnMut(&Progress),
+) -> Result<(), TrainError> {
+    let n = state.net.parameter_count();
+    let mut grad = vec![0.0f32; n];
+    let stop_at = stop_at.min(config.iterations);
+    while state.iteration < stop_at {
+        let it = state.iteration;
+        grad.fill(0.0);
+        let weight = config.loss_scale / config.batch_size as f32;
+        let mut loss = 0.0;
+        for s in draw_samples(train, config, it) {
+            loss += sample_gradient(&state.net, &train[s.scene], s, config, weight, &mut grad);
+        }
+        if !loss.is_finite() {
+            return Err(TrainError::NonFinite {
+                iteration: it,
+                what: format!("the loss is {loss}"),
+            });
+        }
+        if let Some(k) = grad.iter().position(|g| !g.is_finite()) {
+            let name = state
+                .net
+                .tensors
+                .iter()
+                .find(|t| (t.offset..t.offset + t.len).contains(&k))
+                .map_or("?".to_string(), |t| t.name.clone());
+            return Err(TrainError::NonFinite {
+                iteration: it,
+                what: format!("a gradient of `{name}` is not finite"),
+            });
+        }
+        let lr = config.learning_rate_at(it);
+        let mut params = std::mem::take(&mut state.net.params);
+        state.adam.update(&mut params, &grad, lr, config);
+        if params.iter().any(|p| !p.is_finite()) {
+            return Err(TrainError::NonFinite {
+                iteration: it,
+                what: "a parameter became non-finite".into(),
+            });
+        }
+        state.net.params = params;
+        state.iteration += 1;
+        let done = state.iteration == config.iterations;
+        if state.iteration % config.checkpoint_every == 0 || state.iteration == stop_at {
+            save_checkpoint(checkpoint, state, config, dataset_hash)
+                .map_err(TrainError::Checkpoint)?;
+        }
+        let validation_due = config.validate_every > 0
+            && !validation.is_empty()
+            && (state.iteration % config.validate_every == 0 || done);
+        let val = validation_due.then(|| {
+            let subset = &validation[..config.validation_scenes.clamp(1, validation.len())];
+            let e = eval::step_errors(&state.net, subset, config.validation_frame_stride);
+            (e.err_n1, e.err_n2)
+        });
+        on_iteration(&Progress {
+            iteration: state.iteration,
+            loss: loss / config.loss_scale as f64,
+            learning_rate: lr,
+            validation: val,
+            state,
+        });
+    }
+    Ok(())
+}
+
+/// The final model's record.
+pub fn model_info(config: &TrainConfig, dataset_hash: &str, state: &TrainState) -> ModelInfo {
+    info_for(config, dataset_hash, state.iteration, &state.net)
+}
+
+/// Wall-clock helper for progress messages.
+pub fn elapsed_s(start: Instant) -> f64 {
+    start.elapsed().as_secs_f64()
+}

@@ -1,12 +1,18 @@
 //! The `rivulet` command line: a thin layer over the library crates.
 
 mod builtin;
+mod cconv_commands;
 mod commands;
 mod output;
 
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
+
+/// mimalloc keeps freed multi-MiB buffers for reuse; glibc returns them to the OS, and the
+/// page faults of re-mapping them were 10–15 % of a training step.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Parser)]
 #[command(
@@ -79,6 +85,17 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Benchmarks (`rivulet bench cconv`).
+    Bench {
+        #[command(subcommand)]
+        what: cconv_commands::BenchWhat,
+    },
+    /// Evaluates a CConv model on a dataset's validation scenes (DLF's metrics and more).
+    Eval(cconv_commands::EvalArgs),
+    /// Predicts frames with a CConv model from initial particles in a scene.
+    Predict(cconv_commands::PredictArgs),
+    /// Trains the CConv network on a dataset (checkpoints; --resume continues bit for bit).
+    Train(cconv_commands::TrainArgs),
     /// Turns a SPlisHSPlasH output folder (BGEO or VTK frames) into a dataset scene file.
     ImportSplishsplash {
         /// Folder with ParticleData_Fluid_N.bgeo / .vtk frames.
@@ -149,6 +166,10 @@ fn main() {
             seed,
             seconds,
         } => commands::dataset(out, train, val, seed, seconds),
+        Command::Train(args) => cconv_commands::train(args),
+        Command::Bench { what } => cconv_commands::bench(what),
+        Command::Eval(args) => cconv_commands::eval(args),
+        Command::Predict(args) => cconv_commands::predict(args),
         Command::ImportSplishsplash {
             frames,
             boundaries,

@@ -1,0 +1,252 @@
+//! Data readers, model files, training (resume, divergence) and evaluation, end to end on
+//! small synthetic scenes.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use rivulet_cconv::data::{load_split, read_dlf_file, write_dlf_file, DlfFrame, Split};
+use rivulet_cconv::eval::{self, Predictor};
+use rivulet_cconv::model::{self, ModelInfo, MODEL_FORMAT};
+use rivulet_cconv::train::{self, Adam, TrainConfig, TrainError, TrainState};
+use rivulet_cconv::{Architecture, CConvNet};
+use rivulet_dataset::SceneRecord;
+
+/// A 4×4×4 block falling ballistically above a floor of boundary particles.
+fn falling_block(frames: usize, shift: f32) -> SceneRecord {
+    let dt = 0.02f32;
+    let mut start = Vec::new();
+    for i in 0..4 {
+        for j in 0..4 {
+            for k in 0..4 {
+                start.push([0.3 + 0.05 * i as f32 + shift, 0.4 + 0.05 * j as f32, 0.3 + 0.05 * k as f32]);
+            }
+        }
+    }
+    let n = start.len();
+    let (mut positions, mut velocities) = (Vec::new(), Vec::new());
+    for f in 0..frames {
+        let t = f as f32 * dt;
+        for p in &start {
+            positions.push([p[0] + 0.1 * t, p[1] - 0.5 * 9.81 * t * t, p[2]]);
+            velocities.push([0.1, -9.81 * t, 0.0]);
+        }
+    }
+    let mut bp = Vec::new();
+    for i in 0..24 {
+        for k in 0..24 {
+            bp.push([0.04 * i as f32, 0.0, 0.04 * k as f32]);
+        }
+    }
+    SceneRecord {
+        name: format!("block{shift}"),
+        fps: 50.0,
+        particle_radius: 0.025,
+        frames,
+        particles: n,
+        positions,
+        velocities,
+        boundary_normals: vec![[0.0, 1.0, 0.0]; bp.len()],
+        boundary_positions: bp,
+        rest_density: vec![1000.0; n],
+        viscosity: vec![0.01; n],
+        metadata: BTreeMap::new(),
+    }
+}
+
+fn tiny_config() -> TrainConfig {
+    TrainConfig {
+        iterations: 4,
+        batch_size: 2,
+        checkpoint_every: 1,
+        validate_every: 2,
+        validation_scenes: 1,
+        validation_frame_stride: 2,
+        ..Default::default()
+    }
+}
+
+fn fresh_state(c: &TrainConfig) -> TrainState {
+    let net = CConvNet::new(c.architecture.clone(), c.seed).unwrap();
+    let n = net.parameter_count();
+    TrainState {
+        net,
+        adam: Adam::new(n),
+        iteration: 0,
+    }
+}
+
+fn one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(f)
+}
+
+#[test]
+fn resume_continues_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = vec![falling_block(8, 0.0), falling_block(8, 0.1)];
+    let c = tiny_config();
+    let straight = dir.path().join("a.ckpt");
+    let split = dir.path().join("b.ckpt");
+    one_thread(|| {
+        let mut s = fresh_state(&c);
+        train::train(&mut s, &data, &data, &c, 4, "h", &straight, |_| {}).unwrap();
+        let mut s = fresh_state(&c);
+        train::train(&mut s, &data, &data, &c, 2, "h", &split, |_| {}).unwrap();
+        let mut resumed = train::load_checkpoint(&split, &c, "h").unwrap();
+        assert_eq!(resumed.iteration, 2);
+        train::train(&mut resumed, &data, &data, &c, 4, "h", &split, |_| {}).unwrap();
+    });
+    assert_eq!(std::fs::read(&straight).unwrap(), std::fs::read(&split).unwrap());
+    // A checkpoint refuses another configuration or dataset.
+    let other = TrainConfig {
+        batch_size: 3,
+        ..tiny_config()
+    };
+    assert!(train::load_checkpoint(&split, &other, "h").unwrap_err().contains("configuration"));
+    assert!(train::load_checkpoint(&split, &c, "other").unwrap_err().contains("dataset"));
+}
+
+#[test]
+fn training_lowers_the_loss_on_a_simple_motion() {
+    let data = vec![falling_block(10, 0.0)];
+    let c = TrainConfig {
+        iterations: 30,
+        batch_size: 1,
+        checkpoint_every: 100,
+        validate_every: 0,
+        random_rotation: false,
+        ..Default::default()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = fresh_state(&c);
+    let mut losses = Vec::new();
+    train::train(&mut s, &data, &[], &c, 30, "h", &dir.path().join("c"), |p| losses.push(p.loss)).unwrap();
+    let first: f64 = losses[..5].iter().sum();
+    let last: f64 = losses[25..].iter().sum();
+    assert!(last < 0.8 * first, "loss went from {first} to {last}");
+}
+
+#[test]
+fn divergence_stops_with_the_iteration_and_keeps_the_checkpoint() {
+    let data = vec![falling_block(8, 0.0)];
+    let c = TrainConfig {
+        learning_rate: 1e37,
+        lr_milestones: vec![],
+        ..tiny_config()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("d.ckpt");
+    let mut s = fresh_state(&c);
+    let err = train::train(&mut s, &data, &[], &c, 4, "h", &ckpt, |_| {}).unwrap_err();
+    let TrainError::NonFinite { iteration, .. } = &err else {
+        panic!("{err}")
+    };
+    assert!(err.to_string().contains("diverged at iteration"), "{err}");
+    if *iteration > 0 {
+        let kept = train::load_checkpoint(&ckpt, &c, "h").unwrap();
+        assert_eq!(kept.iteration, *iteration);
+        assert!(kept.net.params.iter().all(|p| p.is_finite()));
+    }
+}
+
+#[test]
+fn model_files_round_trip_and_reject_other_architectures() {
+    let dir = tempfile::tempdir().unwrap();
+    let net = CConvNet::new(Architecture::default(), 3).unwrap();
+    let info = ModelInfo {
+        format: MODEL_FORMAT.into(),
+        architecture: net.architecture.clone(),
+        ..Default::default()
+    };
+    let path = dir.path().join("m.safetensors");
+    model::save(&path, &net, &info, &[]).unwrap();
+    let back = model::load(path.to_str().unwrap()).unwrap();
+    assert_eq!(back.net.params, net.params);
+
+    // The metadata claims the reference architecture but the tensors have a viscosity row.
+    let mut wrong = info.clone();
+    wrong.architecture = Architecture::reference();
+    let bytes = model::encode(&net, &wrong, &[]).unwrap();
+    let e = model::decode(&bytes, Path::new("w.safetensors"), &[]).err().unwrap().to_string();
+    assert!(e.contains("w.safetensors") && e.contains("wrong architecture"), "{e}");
+
+    let corrupt = dir.path().join("c.safetensors");
+    let mut b = std::fs::read(&path).unwrap();
+    b.truncate(b.len() / 2);
+    std::fs::write(&corrupt, &b).unwrap();
+    let e = model::load(corrupt.to_str().unwrap()).err().unwrap().to_string();
+    assert!(e.contains("c.safetensors") && e.contains("not a safetensors file"), "{e}");
+
+    let e = model::load(dir.path().join("missing.safetensors").to_str().unwrap()).err().unwrap().to_string();
+    assert!(e.contains("missing.safetensors"), "{e}");
+}
+
+fn dlf_frames(record: &SceneRecord, range: std::ops::Range<usize>) -> Vec<DlfFrame> {
+    range
+        .map(|k| DlfFrame {
+            pos: record.frame_positions(k).to_vec(),
+            vel: record.frame_velocities(k).to_vec(),
+            m: vec![125.0 * 0.001; record.particles],
+            viscosity: record.viscosity.clone(),
+            frame_id: k as i64,
+            scene_id: "sim_0001".into(),
+            boundary: None,
+        })
+        .collect()
+}
+
+#[test]
+fn reads_the_deeplagrangianfluids_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = falling_block(10, 0.0);
+    for (split, name) in [("train", "sim_0001"), ("valid", "sim_0002")] {
+        std::fs::create_dir_all(dir.path().join(split)).unwrap();
+        // Two chunks; `box` in the first frame of each file, as DLF writes them.
+        for (chunk, range) in [(0, 0..6), (1, 6..10)] {
+            let mut frames = dlf_frames(&rec, range);
+            frames[0].boundary = Some((rec.boundary_positions.clone(), rec.boundary_normals.clone()));
+            let path = dir.path().join(split).join(format!("{name}_{chunk:02}.msgpack.zst"));
+            write_dlf_file(&path, &frames).unwrap();
+            assert_eq!(read_dlf_file(&path).unwrap(), frames);
+        }
+    }
+    let scenes = load_split(dir.path(), Split::Train).unwrap();
+    assert_eq!(scenes.records.len(), 1);
+    let r = &scenes.records[0];
+    assert_eq!((r.frames, r.particles), (10, 64));
+    assert_eq!(r.positions, rec.positions);
+    assert_eq!(r.boundary_positions, rec.boundary_positions);
+    assert!((r.rest_density[0] - 1000.0).abs() < 1e-3);
+    assert_eq!(load_split(dir.path(), Split::Validation).unwrap().records.len(), 1);
+
+    // A frame without `vel` is an error naming the file and the field.
+    let mut frames = dlf_frames(&rec, 0..3);
+    frames[0].boundary = Some((rec.boundary_positions.clone(), rec.boundary_normals.clone()));
+    let bad = dir.path().join("bad.msgpack.zst");
+    write_dlf_file(&bad, &frames).unwrap();
+    let raw = zstd::decode_all(std::fs::read(&bad).unwrap().as_slice()).unwrap();
+    let mut value = rmpv::decode::read_value(&mut raw.as_slice()).unwrap();
+    if let rmpv::Value::Array(list) = &mut value {
+        if let rmpv::Value::Map(m) = &mut list[1] {
+            m.retain(|(k, _)| k.as_str() != Some("vel"));
+        }
+    }
+    let mut buf = Vec::new();
+    rmpv::encode::write_value(&mut buf, &value).unwrap();
+    std::fs::write(&bad, zstd::encode_all(buf.as_slice(), 1).unwrap()).unwrap();
+    let e = read_dlf_file(&bad).unwrap_err().to_string();
+    assert!(e.contains("bad.msgpack.zst") && e.contains("frame 1") && e.contains("`vel`"), "{e}");
+    std::fs::write(&bad, b"not zstd").unwrap();
+    assert!(read_dlf_file(&bad).unwrap_err().to_string().contains("not zstd"));
+}
+
+#[test]
+fn evaluation_scores_ballistic_motion_exactly_for_the_inertial_guess() {
+    // With no walls in reach, x' = x* is exact for free fall: every error is ~0.
+    let mut rec = falling_block(12, 0.0);
+    rec.boundary_positions.truncate(0);
+    rec.boundary_normals.truncate(0);
+    let arch = Architecture::default();
+    let r = eval::evaluate(Predictor::Inertial(&arch), &[rec], 5, |_| {});
+    assert!(r.err_n1 < 1e-6 && r.err_n2 < 1e-6 && r.whole_seq < 1e-6 && r.mse_t < 1e-10, "{r:?}");
+    assert_eq!(r.penetrations, 0);
+}
