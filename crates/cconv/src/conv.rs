@@ -222,24 +222,56 @@ impl ContinuousConv {
 
     /// Fills `rows` (block of output points starting at `start`) with their im2col rows.
     fn im2col(&self, pairs: &ConvPairs, features: &[f32], start: usize, rows: &mut [f32]) {
-        let cin = self.cin;
-        let row_len = FILTER_CELLS * cin;
-        rows.fill(0.0);
-        for (r, row) in rows.chunks_mut(row_len).enumerate() {
-            for p in pairs.pair_range(start + r) {
-                let j = pairs.sources[p] as usize;
-                let f = &features[j * cin..(j + 1) * cin];
-                let t = &pairs.taps[p];
-                for k in 0..8 {
-                    let w = t.weights[k];
-                    let cell = t.cells[k] as usize;
-                    let dst = &mut row[cell * cin..(cell + 1) * cin];
-                    for (d, &x) in dst.iter_mut().zip(f) {
-                        *d += w * x;
-                    }
+        pulp::Arch::new().dispatch(Im2col {
+            pairs,
+            values: features,
+            width: self.cin,
+            start,
+            rows,
+            transposed: false,
+        })
+    }
+
+    /// Small outputs (cout ≪ cin): transform the inputs first, G = F·K (n_in × 64·cout),
+    /// then gather out_i = b + Σ w_k G_j[cell_k]. The same GEMM work as im2col, but the
+    /// per-pair work scales with cout instead of cin.
+    fn forward_transform_first(
+        &self,
+        pairs: &ConvPairs,
+        filter: &[f32],
+        bias: &[f32],
+        features: &[f32],
+    ) -> Vec<f32> {
+        let (cin, cout) = (self.cin, self.cout);
+        let width = FILTER_CELLS * cout;
+        // k[c, (cell, o)] = filter[(cell, c), o].
+        let mut k = vec![0.0f32; cin * width];
+        for cell in 0..FILTER_CELLS {
+            for c in 0..cin {
+                for o in 0..cout {
+                    k[c * width + cell * cout + o] = filter[(cell * cin + c) * cout + o];
                 }
             }
         }
+        let mut g = vec![0.0f32; pairs.n_in * width];
+        gemm::a_b(&mut g, features, &k, pairs.n_in, cin, width, false);
+        let mut out = vec![0.0f32; pairs.n_out * cout];
+        out.par_chunks_mut(cout).enumerate().for_each(|(i, row)| {
+            row.copy_from_slice(bias);
+            for p in pairs.pair_range(i) {
+                let j = pairs.sources[p] as usize;
+                let t = &pairs.taps[p];
+                let gj = &g[j * width..(j + 1) * width];
+                for k in 0..8 {
+                    let cell = t.cells[k] as usize;
+                    let w = t.weights[k];
+                    for (o, &v) in row.iter_mut().zip(&gj[cell * cout..(cell + 1) * cout]) {
+                        *o += w * v;
+                    }
+                }
+            }
+        });
+        out
     }
 
     /// The output (n_out × cout) for input features (n_in × cin).
@@ -253,6 +285,9 @@ impl ContinuousConv {
         assert_eq!(filter.len(), self.filter_len());
         assert_eq!(bias.len(), self.cout);
         assert_eq!(features.len(), pairs.n_in * self.cin);
+        if 4 * self.cout <= self.cin {
+            return self.forward_transform_first(pairs, filter, bias, features);
+        }
         let (cout, row_len) = (self.cout, FILTER_CELLS * self.cin);
         let block = block_rows(row_len);
         let mut out = vec![0.0f32; pairs.n_out * cout];
@@ -464,6 +499,73 @@ impl ContinuousConv {
             })
             .collect();
         (d_out, d_in)
+    }
+}
+
+/// The im2col scatter of a block of rows, as a pulp kernel: compiled for the best SIMD
+/// level the CPU has, chosen at run time (the default target is SSE2 only, and this loop
+/// is half of a network step).
+struct Im2col<'a> {
+    pairs: &'a ConvPairs,
+    /// Per-point values (`width` each) that the pairs scatter.
+    values: &'a [f32],
+    width: usize,
+    start: usize,
+    rows: &'a mut [f32],
+    /// Rows are input points gathering from their output points (the transposed
+    /// convolution of the feature gradient) instead of output points from inputs.
+    transposed: bool,
+}
+
+impl pulp::WithSimd for Im2col<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let Im2col {
+            pairs,
+            values,
+            width,
+            start,
+            rows,
+            transposed,
+        } = self;
+        let row_len = FILTER_CELLS * width;
+        rows.fill(0.0);
+        for (r, row) in rows.chunks_mut(row_len).enumerate() {
+            let point = start + r;
+            if transposed {
+                let range = pairs.by_source_offsets[point] as usize
+                    ..pairs.by_source_offsets[point + 1] as usize;
+                for &p in &pairs.by_source[range] {
+                    let i = pairs.targets[p as usize] as usize;
+                    scatter_taps(
+                        row,
+                        &values[i * width..(i + 1) * width],
+                        &pairs.taps[p as usize],
+                    );
+                }
+            } else {
+                for p in pairs.offsets[point] as usize..pairs.offsets[point + 1] as usize {
+                    let j = pairs.sources[p] as usize;
+                    scatter_taps(row, &values[j * width..(j + 1) * width], &pairs.taps[p]);
+                }
+            }
+        }
+    }
+}
+
+/// Adds `w_k · values` to the `values.len()`-wide segment of each tap's filter cell.
+#[inline(always)]
+fn scatter_taps(row: &mut [f32], values: &[f32], taps: &Taps) {
+    let n = values.len();
+    for k in 0..8 {
+        let w = taps.weights[k];
+        let cell = taps.cells[k] as usize;
+        let dst = &mut row[cell * n..(cell + 1) * n];
+        for (d, &x) in dst.iter_mut().zip(values) {
+            *d += w * x;
+        }
     }
 }
 

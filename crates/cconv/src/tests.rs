@@ -86,8 +86,9 @@ fn reference_conv(
 #[test]
 fn conv_matches_explicit_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let (cin, cout, radius) = (5, 7, 0.3);
-    for exclude_self in [true, false] {
+    let radius = 0.3;
+    // (20, 3) takes the transform-first path of small outputs.
+    for (exclude_self, cin, cout) in [(true, 5, 7), (false, 5, 7), (true, 20, 3), (false, 20, 3)] {
         let pts = random_points(&mut rng, 150, 1.0);
         let ins = if exclude_self {
             pts.clone()

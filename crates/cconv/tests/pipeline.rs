@@ -18,7 +18,11 @@ fn falling_block(frames: usize, shift: f32) -> SceneRecord {
     for i in 0..4 {
         for j in 0..4 {
             for k in 0..4 {
-                start.push([0.3 + 0.05 * i as f32 + shift, 0.4 + 0.05 * j as f32, 0.3 + 0.05 * k as f32]);
+                start.push([
+                    0.3 + 0.05 * i as f32 + shift,
+                    0.4 + 0.05 * j as f32,
+                    0.3 + 0.05 * k as f32,
+                ]);
             }
         }
     }
@@ -76,7 +80,11 @@ fn fresh_state(c: &TrainConfig) -> TrainState {
 }
 
 fn one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(f)
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap()
+        .install(f)
 }
 
 #[test]
@@ -95,14 +103,21 @@ fn resume_continues_bit_for_bit() {
         assert_eq!(resumed.iteration, 2);
         train::train(&mut resumed, &data, &data, &c, 4, "h", &split, |_| {}).unwrap();
     });
-    assert_eq!(std::fs::read(&straight).unwrap(), std::fs::read(&split).unwrap());
+    assert_eq!(
+        std::fs::read(&straight).unwrap(),
+        std::fs::read(&split).unwrap()
+    );
     // A checkpoint refuses another configuration or dataset.
     let other = TrainConfig {
         batch_size: 3,
         ..tiny_config()
     };
-    assert!(train::load_checkpoint(&split, &other, "h").unwrap_err().contains("configuration"));
-    assert!(train::load_checkpoint(&split, &c, "other").unwrap_err().contains("dataset"));
+    assert!(train::load_checkpoint(&split, &other, "h")
+        .unwrap_err()
+        .contains("configuration"));
+    assert!(train::load_checkpoint(&split, &c, "other")
+        .unwrap_err()
+        .contains("dataset"));
 }
 
 #[test]
@@ -119,7 +134,17 @@ fn training_lowers_the_loss_on_a_simple_motion() {
     let dir = tempfile::tempdir().unwrap();
     let mut s = fresh_state(&c);
     let mut losses = Vec::new();
-    train::train(&mut s, &data, &[], &c, 30, "h", &dir.path().join("c"), |p| losses.push(p.loss)).unwrap();
+    train::train(
+        &mut s,
+        &data,
+        &[],
+        &c,
+        30,
+        "h",
+        &dir.path().join("c"),
+        |p| losses.push(p.loss),
+    )
+    .unwrap();
     let first: f64 = losses[..5].iter().sum();
     let last: f64 = losses[25..].iter().sum();
     assert!(last < 0.8 * first, "loss went from {first} to {last}");
@@ -166,17 +191,32 @@ fn model_files_round_trip_and_reject_other_architectures() {
     let mut wrong = info.clone();
     wrong.architecture = Architecture::reference();
     let bytes = model::encode(&net, &wrong, &[]).unwrap();
-    let e = model::decode(&bytes, Path::new("w.safetensors"), &[]).err().unwrap().to_string();
-    assert!(e.contains("w.safetensors") && e.contains("wrong architecture"), "{e}");
+    let e = model::decode(&bytes, Path::new("w.safetensors"), &[])
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("w.safetensors") && e.contains("wrong architecture"),
+        "{e}"
+    );
 
     let corrupt = dir.path().join("c.safetensors");
     let mut b = std::fs::read(&path).unwrap();
     b.truncate(b.len() / 2);
     std::fs::write(&corrupt, &b).unwrap();
-    let e = model::load(corrupt.to_str().unwrap()).err().unwrap().to_string();
-    assert!(e.contains("c.safetensors") && e.contains("not a safetensors file"), "{e}");
+    let e = model::load(corrupt.to_str().unwrap())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("c.safetensors") && e.contains("not a safetensors file"),
+        "{e}"
+    );
 
-    let e = model::load(dir.path().join("missing.safetensors").to_str().unwrap()).err().unwrap().to_string();
+    let e = model::load(dir.path().join("missing.safetensors").to_str().unwrap())
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("missing.safetensors"), "{e}");
 }
 
@@ -203,8 +243,12 @@ fn reads_the_deeplagrangianfluids_layout() {
         // Two chunks; `box` in the first frame of each file, as DLF writes them.
         for (chunk, range) in [(0, 0..6), (1, 6..10)] {
             let mut frames = dlf_frames(&rec, range);
-            frames[0].boundary = Some((rec.boundary_positions.clone(), rec.boundary_normals.clone()));
-            let path = dir.path().join(split).join(format!("{name}_{chunk:02}.msgpack.zst"));
+            frames[0].boundary =
+                Some((rec.boundary_positions.clone(), rec.boundary_normals.clone()));
+            let path = dir
+                .path()
+                .join(split)
+                .join(format!("{name}_{chunk:02}.msgpack.zst"));
             write_dlf_file(&path, &frames).unwrap();
             assert_eq!(read_dlf_file(&path).unwrap(), frames);
         }
@@ -216,7 +260,13 @@ fn reads_the_deeplagrangianfluids_layout() {
     assert_eq!(r.positions, rec.positions);
     assert_eq!(r.boundary_positions, rec.boundary_positions);
     assert!((r.rest_density[0] - 1000.0).abs() < 1e-3);
-    assert_eq!(load_split(dir.path(), Split::Validation).unwrap().records.len(), 1);
+    assert_eq!(
+        load_split(dir.path(), Split::Validation)
+            .unwrap()
+            .records
+            .len(),
+        1
+    );
 
     // A frame without `vel` is an error naming the file and the field.
     let mut frames = dlf_frames(&rec, 0..3);
@@ -234,9 +284,15 @@ fn reads_the_deeplagrangianfluids_layout() {
     rmpv::encode::write_value(&mut buf, &value).unwrap();
     std::fs::write(&bad, zstd::encode_all(buf.as_slice(), 1).unwrap()).unwrap();
     let e = read_dlf_file(&bad).unwrap_err().to_string();
-    assert!(e.contains("bad.msgpack.zst") && e.contains("frame 1") && e.contains("`vel`"), "{e}");
+    assert!(
+        e.contains("bad.msgpack.zst") && e.contains("frame 1") && e.contains("`vel`"),
+        "{e}"
+    );
     std::fs::write(&bad, b"not zstd").unwrap();
-    assert!(read_dlf_file(&bad).unwrap_err().to_string().contains("not zstd"));
+    assert!(read_dlf_file(&bad)
+        .unwrap_err()
+        .to_string()
+        .contains("not zstd"));
 }
 
 #[test]
@@ -247,6 +303,9 @@ fn evaluation_scores_ballistic_motion_exactly_for_the_inertial_guess() {
     rec.boundary_normals.truncate(0);
     let arch = Architecture::default();
     let r = eval::evaluate(Predictor::Inertial(&arch), &[rec], 5, |_| {});
-    assert!(r.err_n1 < 1e-6 && r.err_n2 < 1e-6 && r.whole_seq < 1e-6 && r.mse_t < 1e-10, "{r:?}");
+    assert!(
+        r.err_n1 < 1e-6 && r.err_n2 < 1e-6 && r.whole_seq < 1e-6 && r.mse_t < 1e-10,
+        "{r:?}"
+    );
     assert_eq!(r.penetrations, 0);
 }
