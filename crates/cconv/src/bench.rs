@@ -93,7 +93,8 @@ pub fn run(repeats: usize) -> BenchReport {
     let arch = Architecture::reference();
     let radius = arch.conv_radius;
     let n = 10_000;
-    let pts = random_cloud(n, radius, 40.0, 1);
+    // 45 requested gives about 40 measured: points near the cube's faces have fewer.
+    let pts = random_cloud(n, radius, 45.0, 1);
     let pairs = ConvPairs::search(&pts, &pts, radius, true);
     let mean_neighbors = pairs.len() as f64 / n as f64;
     let mut rng = ChaCha8Rng::seed_from_u64(2);
@@ -146,4 +147,53 @@ pub fn run(repeats: usize) -> BenchReport {
 
 fn arch_radius() -> f32 {
     Architecture::reference().particle_radius
+}
+
+/// One point of the scale series: a network step on a fluid block in a box.
+#[derive(Clone, Debug, Serialize)]
+pub struct ScalePoint {
+    pub fluid_particles: usize,
+    pub boundary_particles: usize,
+    pub step_ms: f64,
+    /// Peak resident memory of the process so far (VmHWM), MiB; the series runs in
+    /// increasing size, so this is the peak at this size.
+    pub peak_rss_mib: Option<f64>,
+}
+
+fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// Network step time (forward, with the neighbour search) from about 2k to 50k fluid
+/// particles.
+pub fn scale(repeats: usize) -> Vec<ScalePoint> {
+    let net = CConvNet::new(Architecture::default(), 0).expect("valid architecture");
+    let r = net.architecture.particle_radius;
+    // nx·ny·nz blocks: 2k, 5k, 10k, 20k, 50k.
+    [
+        (16, 8, 16),
+        (20, 12, 21),
+        (25, 16, 25),
+        (32, 20, 32),
+        (45, 25, 45),
+    ]
+    .iter()
+    .map(|&(nx, ny, nz)| {
+        let (fluid, boundary) = box_scene(nx, ny, nz, r);
+        let v = vec![[0.0f32; 3]; fluid.len()];
+        let nu = vec![0.01f32; fluid.len()];
+        let step_ms = time_ms(repeats, || {
+            std::hint::black_box(net.step(&fluid, &v, Some(&nu), &boundary, false));
+        });
+        ScalePoint {
+            fluid_particles: fluid.len(),
+            boundary_particles: boundary.positions.len(),
+            step_ms,
+            peak_rss_mib: peak_rss_mib(),
+        }
+    })
+    .collect()
 }

@@ -77,10 +77,14 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let hash = train_set.dataset_hash.clone();
     let mut state = if args.resume {
         let s = train::load_checkpoint(&ckpt, &config, &hash).map_err(anyhow::Error::msg)?;
-        eprintln!("resuming at iteration {} of {}", s.iteration, config.iterations);
+        eprintln!(
+            "resuming at iteration {} of {}",
+            s.iteration, config.iterations
+        );
         s
     } else {
-        let net = CConvNet::new(config.architecture.clone(), config.seed).map_err(anyhow::Error::msg)?;
+        let net =
+            CConvNet::new(config.architecture.clone(), config.seed).map_err(anyhow::Error::msg)?;
         let n = net.parameter_count();
         TrainState {
             net,
@@ -99,36 +103,49 @@ pub fn train(args: TrainArgs) -> Result<()> {
     pb.set_position(state.iteration as u64);
     let mut last_val = None;
     let mut smoothed: Option<f64> = None;
-    let result = train::train(&mut state, &train_set.records, &val_set, &config, stop_at, &hash, &ckpt, |p| {
-        smoothed = Some(smoothed.map_or(p.loss, |s| 0.95 * s + 0.05 * p.loss));
-        let mut line = None;
-        if let Some(v) = p.validation {
-            last_val = Some(v);
-            line = Some(format!(
-                "iteration {}: loss {:.5}, validation err_n1 {:.3e} m, err_n2 {:.3e} m",
-                p.iteration, p.loss, v.0, v.1
-            ));
-        } else if pb.is_hidden() && p.iteration % 10 == 0 {
-            // No terminal, no bar: a log line instead.
-            line = Some(format!(
-                "iteration {}: loss {:.5} (smoothed {:.5}), lr {:.1e}, {:.0} s",
-                p.iteration,
-                p.loss,
-                smoothed.unwrap_or(0.0),
-                p.learning_rate,
-                t0.elapsed().as_secs_f64()
-            ));
-        }
-        if let Some(line) = line {
-            if pb.is_hidden() {
-                eprintln!("{line}");
-            } else {
-                pb.println(line);
+    let result = train::train(
+        &mut state,
+        &train_set.records,
+        &val_set,
+        &config,
+        stop_at,
+        &hash,
+        &ckpt,
+        |p| {
+            smoothed = Some(smoothed.map_or(p.loss, |s| 0.95 * s + 0.05 * p.loss));
+            let mut line = None;
+            if let Some(v) = p.validation {
+                last_val = Some(v);
+                line = Some(format!(
+                    "iteration {}: loss {:.5}, validation err_n1 {:.3e} m, err_n2 {:.3e} m",
+                    p.iteration, p.loss, v.0, v.1
+                ));
+            } else if pb.is_hidden() && p.iteration % 10 == 0 {
+                // No terminal, no bar: a log line instead.
+                line = Some(format!(
+                    "iteration {}: loss {:.5} (smoothed {:.5}), lr {:.1e}, {:.0} s",
+                    p.iteration,
+                    p.loss,
+                    smoothed.unwrap_or(0.0),
+                    p.learning_rate,
+                    t0.elapsed().as_secs_f64()
+                ));
             }
-        }
-        pb.set_position(p.iteration as u64);
-        pb.set_message(format!("loss {:.5}  lr {:.1e}", smoothed.unwrap_or(0.0), p.learning_rate));
-    });
+            if let Some(line) = line {
+                if pb.is_hidden() {
+                    eprintln!("{line}");
+                } else {
+                    pb.println(line);
+                }
+            }
+            pb.set_position(p.iteration as u64);
+            pb.set_message(format!(
+                "loss {:.5}  lr {:.1e}",
+                smoothed.unwrap_or(0.0),
+                p.learning_rate
+            ));
+        },
+    );
     pb.finish_and_clear();
     result.map_err(|e| anyhow::anyhow!("{e}"))?;
     if state.iteration < config.iterations {
@@ -140,10 +157,15 @@ pub fn train(args: TrainArgs) -> Result<()> {
     }
     let mut info = train::model_info(&config, &hash, &state);
     if let Some((a, b)) = last_val {
-        info.notes.insert("validation_err_n1".into(), format!("{a:.6e}"));
-        info.notes.insert("validation_err_n2".into(), format!("{b:.6e}"));
+        info.notes
+            .insert("validation_err_n1".into(), format!("{a:.6e}"));
+        info.notes
+            .insert("validation_err_n2".into(), format!("{b:.6e}"));
     }
-    info.notes.insert("train_wall_s_last_run".into(), format!("{:.0}", t0.elapsed().as_secs_f64()));
+    info.notes.insert(
+        "train_wall_s_last_run".into(),
+        format!("{:.0}", t0.elapsed().as_secs_f64()),
+    );
     model::save(&args.out, &state.net, &info, &[])?;
     eprintln!(
         "wrote {} ({} parameters, {} iterations) in {:.0} s",
@@ -169,6 +191,17 @@ pub struct BenchCconvArgs {
     /// Timed repetitions (the median is reported).
     #[arg(long, default_value_t = 5)]
     pub repeats: usize,
+    /// Also time a network step from 2k to 50k fluid particles, with peak memory.
+    #[arg(long)]
+    pub scale: bool,
+}
+
+#[derive(serde::Serialize)]
+struct BenchJson {
+    #[serde(flatten)]
+    report: rivulet_cconv::bench::BenchReport,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    scale: Option<Vec<rivulet_cconv::bench::ScalePoint>>,
 }
 
 pub fn bench(what: BenchWhat) -> Result<()> {
@@ -177,16 +210,39 @@ pub fn bench(what: BenchWhat) -> Result<()> {
             let r = rivulet_cconv::bench::run(args.repeats.max(1));
             println!("| measurement | ms (median of {}) |", r.repeats);
             println!("|---|---|");
-            println!("| 96→64 layer forward, {} points, {:.1} neighbours | {:.1} |", r.points, r.mean_neighbors, r.layer_96_64_forward_ms);
-            println!("| 96→64 layer forward + backward (filter and feature gradients) | {:.1} |", r.layer_96_64_forward_backward_ms);
+            println!(
+                "| 96→64 layer forward, {} points, {:.1} neighbours | {:.1} |",
+                r.points, r.mean_neighbors, r.layer_96_64_forward_ms
+            );
+            println!(
+                "| 96→64 layer forward + backward (filter and feature gradients) | {:.1} |",
+                r.layer_96_64_forward_backward_ms
+            );
             println!("| 4→32 layer forward | {:.1} |", r.layer_4_32_forward_ms);
             println!(
                 "| network forward, {} fluid + {} box particles, with neighbour search | {:.1} |",
                 r.network_fluid_particles, r.network_boundary_particles, r.network_forward_ms
             );
             println!("({} threads)", r.threads);
+            let scale = args
+                .scale
+                .then(|| rivulet_cconv::bench::scale(args.repeats.max(1)));
+            if let Some(points) = &scale {
+                println!("\n| fluid particles | boundary particles | ms per step | µs per particle | peak RSS (MiB) |");
+                println!("|---|---|---|---|---|");
+                for p in points {
+                    println!(
+                        "| {} | {} | {:.1} | {:.1} | {} |",
+                        p.fluid_particles,
+                        p.boundary_particles,
+                        p.step_ms,
+                        1e3 * p.step_ms / p.fluid_particles as f64,
+                        p.peak_rss_mib.map_or("–".into(), |m| format!("{m:.0}"))
+                    );
+                }
+            }
             if let Some(p) = &args.json {
-                let text = serde_json::to_string_pretty(&r)?;
+                let text = serde_json::to_string_pretty(&BenchJson { report: r, scale })?;
                 rivulet_particles::atomic_write(p, |w| w.write_all(text.as_bytes()))
                     .with_context(|| format!("{}: cannot write", p.display()))?;
             }
@@ -244,9 +300,16 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let n = val.records.len() as u64;
     let pb = bar(2 * n, "{bar:30} {pos}/{len} rollouts  ETA {eta}  {msg}");
     pb.set_message("network");
-    let report = eval::evaluate(Predictor::Network(&m.net), &val.records, args.stride, |_| pb.inc(1));
+    let report = eval::evaluate(
+        Predictor::Network(&m.net),
+        &val.records,
+        args.stride,
+        |_| pb.inc(1),
+    );
     pb.set_message("inertial baseline");
-    let inertial = eval::evaluate(Predictor::Inertial(arch), &val.records, args.stride, |_| pb.inc(1));
+    let inertial = eval::evaluate(Predictor::Inertial(arch), &val.records, args.stride, |_| {
+        pb.inc(1)
+    });
     pb.finish_and_clear();
     println!(
         "{} validation scenes of {}, model {} ({} iterations)\n",
@@ -260,7 +323,12 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let rows: [(&str, f64, f64, &str); 4] = [
         ("err_n1 (m)", report.err_n1, inertial.err_n1, "0.859e-3"),
         ("err_n2 (m)", report.err_n2, inertial.err_n2, "2.42e-3"),
-        ("whole_seq (m)", report.whole_seq, inertial.whole_seq, "30.3e-3"),
+        (
+            "whole_seq (m)",
+            report.whole_seq,
+            inertial.whole_seq,
+            "30.3e-3",
+        ),
         ("mse_T (m², eq. 15)", report.mse_t, inertial.mse_t, "–"),
     ];
     for (name, a, b, p) in rows {
@@ -278,7 +346,10 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         "| penetrations (particle-frames) | {} | {} | – |",
         report.penetrations, inertial.penetrations
     );
-    println!("| ms per step | {:.1} | {:.1} | – |", report.ms_per_step, inertial.ms_per_step);
+    println!(
+        "| ms per step | {:.1} | {:.1} | – |",
+        report.ms_per_step, inertial.ms_per_step
+    );
     if let Some(p) = &args.json {
         let j = EvalJson {
             model: &report,
@@ -371,11 +442,18 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             let f = built.fluid;
             let p: Vec<[f32; 3]> = f.positions.iter().map(|p| (*p).into()).collect();
             let v: Vec<[f32; 3]> = f.velocities.iter().map(|p| (*p).into()).collect();
-            (p, v, f.viscosity.clone(), format!("{} (its fluid bodies)", scene.source.display()))
+            (
+                p,
+                v,
+                f.viscosity.clone(),
+                format!("{} (its fluid bodies)", scene.source.display()),
+            )
         }
     };
     let solids = Solids::Scene(Box::new(built_boundary));
-    let Solids::Scene(sb) = &solids else { unreachable!() };
+    let Solids::Scene(sb) = &solids else {
+        unreachable!()
+    };
     let outside = solids.count_penetrations(&x0);
     if outside > 0 {
         bail!(
@@ -398,7 +476,10 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     };
     let dt = arch.dt as f64;
     writer.write_frame(0, 0.0, &set_of(&x0, &v0))?;
-    let pb = bar(args.frames as u64, "{bar:30} {pos}/{len} frames  ETA {eta}  {msg}");
+    let pb = bar(
+        args.frames as u64,
+        "{bar:30} {pos}/{len} frames  ETA {eta}  {msg}",
+    );
     let t0 = Instant::now();
     let (mut x, mut v) = (x0, v0);
     let mut penetrations = 0;
@@ -445,7 +526,10 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         summary.ms_per_step
     );
     if status != "ok" {
-        bail!("{status}; the frames before it are in {}", args.out.display());
+        bail!(
+            "{status}; the frames before it are in {}",
+            args.out.display()
+        );
     }
     Ok(())
 }

@@ -47,23 +47,69 @@ fn train_eval_predict_end_to_end() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let data = d.join("data");
-    let (ok, text) = run(&["dataset", "--out", p(&data), "--train", "1", "--val", "1", "--seconds", "0.12", "--seed", "5"]);
+    let (ok, text) = run(&[
+        "dataset",
+        "--out",
+        p(&data),
+        "--train",
+        "1",
+        "--val",
+        "1",
+        "--seconds",
+        "0.12",
+        "--seed",
+        "5",
+    ]);
     assert!(ok, "{text}");
     std::fs::write(d.join("train.toml"), TINY_TRAINING).unwrap();
     let model = d.join("m.safetensors");
-    let (ok, text) = run(&["train", "--data", p(&data), "--out", p(&model), "--config", p(&d.join("train.toml"))]);
+    let (ok, text) = run(&[
+        "train",
+        "--data",
+        p(&data),
+        "--out",
+        p(&model),
+        "--config",
+        p(&d.join("train.toml")),
+    ]);
     assert!(ok, "{text}");
     assert!(text.contains("validation err_n1"), "{text}");
     // A second run refuses to overwrite; --resume of a finished run only rewrites it.
-    let (ok, text) = run(&["train", "--data", p(&data), "--out", p(&model), "--config", p(&d.join("train.toml"))]);
+    let (ok, text) = run(&[
+        "train",
+        "--data",
+        p(&data),
+        "--out",
+        p(&model),
+        "--config",
+        p(&d.join("train.toml")),
+    ]);
     assert!(!ok && text.contains("--resume"), "{text}");
 
     let json = d.join("eval.json");
-    let (ok, text) = run(&["eval", "--model", p(&model), "--data", p(&data), "--json", p(&json)]);
+    let (ok, text) = run(&[
+        "eval",
+        "--model",
+        p(&model),
+        "--data",
+        p(&data),
+        "--json",
+        p(&json),
+    ]);
     assert!(ok, "{text}");
     assert!(text.contains("| err_n1 (m) |"), "{text}");
-    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    for key in ["err_n1", "err_n2", "whole_seq", "mse_T", "density_error_avg_pct", "density_error_max_pct", "penetrations", "ms_per_step"] {
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for key in [
+        "err_n1",
+        "err_n2",
+        "whole_seq",
+        "mse_T",
+        "density_error_avg_pct",
+        "density_error_max_pct",
+        "penetrations",
+        "ms_per_step",
+    ] {
         assert!(j[key].is_number(), "{key} in {j}");
         assert!(j["inertial"][key].is_number(), "inertial {key}");
     }
@@ -71,16 +117,41 @@ fn train_eval_predict_end_to_end() {
     let scene = d.join("tank.toml");
     std::fs::write(&scene, SMALL_TANK).unwrap();
     let out = d.join("pred");
-    let (ok, text) = run(&["predict", "--model", p(&model), "--scene", p(&scene), "--frames", "3", "--out", p(&out)]);
+    let (ok, text) = run(&[
+        "predict",
+        "--model",
+        p(&model),
+        "--scene",
+        p(&scene),
+        "--frames",
+        "3",
+        "--out",
+        p(&out),
+    ]);
     assert!(ok, "{text}");
     assert!(out.join("fluid_00003.ply").exists(), "{text}");
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(s["frames"], 3);
 
     // The predicted frame is a valid initial state for another prediction.
     let out2 = d.join("pred2");
     let init = out.join("fluid_00003.ply");
-    let (ok, text) = run(&["predict", "--model", p(&model), "--scene", p(&scene), "--init", p(&init), "--frames", "1", "--out", p(&out2), "--format", "vtu"]);
+    let (ok, text) = run(&[
+        "predict",
+        "--model",
+        p(&model),
+        "--scene",
+        p(&scene),
+        "--init",
+        p(&init),
+        "--frames",
+        "1",
+        "--out",
+        p(&out2),
+        "--format",
+        "vtu",
+    ]);
     assert!(ok, "{text}");
     assert!(out2.join("fluid.pvd").exists() || std::fs::read_dir(&out2).unwrap().count() > 2);
 }
@@ -95,25 +166,67 @@ fn bad_inputs_give_clear_errors() {
     // A corrupt model file.
     let corrupt = d.join("corrupt.safetensors");
     std::fs::write(&corrupt, b"\x10\x00\x00\x00\x00\x00\x00\x00{garbage").unwrap();
-    let (ok, text) = run(&["predict", "--model", p(&corrupt), "--scene", p(&scene), "--out", p(&d.join("o1"))]);
+    let (ok, text) = run(&[
+        "predict",
+        "--model",
+        p(&corrupt),
+        "--scene",
+        p(&scene),
+        "--out",
+        p(&d.join("o1")),
+    ]);
     assert!(!ok && text.contains("corrupt.safetensors"), "{text}");
 
     // A PLY without velocities.
     let ply = d.join("still.ply");
     std::fs::write(&ply, "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0.3 0.3 0.3\n").unwrap();
-    let (ok, text) = run(&["predict", "--scene", p(&scene), "--init", p(&ply), "--out", p(&d.join("o2"))]);
-    assert!(!ok && text.contains("still.ply") && text.contains("velocities"), "{text}");
+    let (ok, text) = run(&[
+        "predict",
+        "--scene",
+        p(&scene),
+        "--init",
+        p(&ply),
+        "--out",
+        p(&d.join("o2")),
+    ]);
+    assert!(
+        !ok && text.contains("still.ply") && text.contains("velocities"),
+        "{text}"
+    );
 
     // Particles outside the scene.
     let far = d.join("far.ply");
     std::fs::write(&far, "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nproperty float vx\nproperty float vy\nproperty float vz\nend_header\n0.3 0.3 0.3 0 0 0\n5 5 5 0 0 0\n").unwrap();
-    let (ok, text) = run(&["predict", "--scene", p(&scene), "--init", p(&far), "--out", p(&d.join("o3"))]);
-    assert!(!ok && text.contains("far.ply") && text.contains("outside"), "{text}");
+    let (ok, text) = run(&[
+        "predict",
+        "--scene",
+        p(&scene),
+        "--init",
+        p(&far),
+        "--out",
+        p(&d.join("o3")),
+    ]);
+    assert!(
+        !ok && text.contains("far.ply") && text.contains("outside"),
+        "{text}"
+    );
     assert!(!d.join("o3").exists(), "no output for a refused input");
 
     // A dataset whose record lacks a field.
     let data = d.join("data");
-    let (ok, text) = run(&["dataset", "--out", p(&data), "--train", "1", "--val", "1", "--seconds", "0.06", "--seed", "9"]);
+    let (ok, text) = run(&[
+        "dataset",
+        "--out",
+        p(&data),
+        "--train",
+        "1",
+        "--val",
+        "1",
+        "--seconds",
+        "0.06",
+        "--seed",
+        "9",
+    ]);
     assert!(ok, "{text}");
     let val = data.join("val/scene_0000.safetensors");
     let bytes = std::fs::read(&val).unwrap();
@@ -127,5 +240,8 @@ fn bad_inputs_give_clear_errors() {
     let stripped = safetensors::serialize(kept, header.metadata().clone()).unwrap();
     std::fs::write(&val, stripped).unwrap();
     let (ok, text) = run(&["eval", "--data", p(&data)]);
-    assert!(!ok && text.contains("scene_0000.safetensors") && text.contains("velocities"), "{text}");
+    assert!(
+        !ok && text.contains("scene_0000.safetensors") && text.contains("velocities"),
+        "{text}"
+    );
 }
