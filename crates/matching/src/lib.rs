@@ -1,0 +1,449 @@
+//! Optimal matching between point clouds, and velocities from frame pairs (§3.1, Table 2).
+//!
+//! This crate owns:
+//! - [`optimal_assignment`]: the one-to-one assignment between two equal-size clouds that
+//!   minimises the sum of squared distances, with a certificate of optimality
+//!   ([`Assignment::gap_bound`]). It is the paper's "Hungarian" matching made to scale, and
+//!   the exact EMD (the assignment cost) of the reconstruction metrics;
+//! - [`dense_assignment`]: the O(n³) exact Hungarian method, the reference for tests;
+//! - [`velocity`]: velocity inference from two consecutive frames by nearest-neighbour
+//!   matching (the paper's failing baseline), the optimal assignment, its mean (free
+//!   fall) and a neighbourhood-smoothed field.
+//!
+//! # How the assignment works
+//! 1. Candidates: each point's `k` nearest points of the other cloud after removing the
+//!    mean displacement, plus one Morton-order pairing edge per row, which makes the
+//!    candidate graph always contain a perfect matching (so the auction terminates).
+//! 2. An ε-scaling forward auction (Bertsekas) on the candidates, in f64, started from
+//!    the prices −2t·b_j of the mean displacement t (a translation changes the costs
+//!    only by row and column constants, so it leaves the optimal assignment unchanged).
+//! 3. The certificate: with the final prices p, u_i = min_j (c_ij + p_j) over *all* j
+//!    (a kd-tree power-distance query, not only candidates) gives a feasible dual
+//!    (u, −p); so optimum ≥ Σu − Σp and `gap_bound` = Σ_i (c_iσ(i) + p_σ(i) − u_i) plus
+//!    the f64 rounding allowance. Rows whose best column lies outside the candidates get
+//!    those edges added and the auction resumes (column generation), until the bound
+//!    meets the tolerance.
+
+mod auction;
+mod dense;
+mod kdtree;
+pub mod velocity;
+
+use rayon::prelude::*;
+
+use auction::{Auction, Graph, NONE};
+pub use dense::dense_assignment;
+use kdtree::{dist2, KdTree};
+
+/// Why an assignment could not be computed. Each message names the problem.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MatchError {
+    #[error("the {which} cloud is empty")]
+    Empty { which: &'static str },
+    #[error("the clouds differ in size ({from} points to {to}); a one-to-one assignment needs equal sizes")]
+    SizeMismatch { from: usize, to: usize },
+    #[error("point {index} of the {which} cloud has a non-finite coordinate ({value:?})")]
+    NotFinite {
+        which: &'static str,
+        index: usize,
+        value: [f32; 3],
+    },
+    #[error("too many points ({0}; at most 2^32 − 2)")]
+    TooMany(usize),
+    #[error("invalid option: {0}")]
+    InvalidOption(String),
+    #[error("the auction stalled after {bids} bids")]
+    Stalled { bids: u64 },
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+/// Options of [`optimal_assignment`].
+#[derive(Clone, Debug)]
+pub struct AssignmentOptions {
+    /// Nearest neighbours per point in the initial candidate graph.
+    pub k: usize,
+    /// The target of `gap_bound / cost`; ε is lowered until n·ε meets it (or f64 prices
+    /// cannot resolve a smaller ε, which the reported bound then shows).
+    pub rel_tol: f64,
+    /// ε is divided by this factor between scaling phases.
+    pub scaling: f64,
+    /// Rounds of the certificate (and of adding missing candidate edges) at most.
+    pub max_rounds: usize,
+}
+
+impl Default for AssignmentOptions {
+    fn default() -> Self {
+        Self {
+            k: 12,
+            rel_tol: 1e-10,
+            scaling: 8.0,
+            max_rounds: 30,
+        }
+    }
+}
+
+impl AssignmentOptions {
+    fn validate(&self) -> Result<(), MatchError> {
+        if self.k < 1 {
+            return Err(MatchError::InvalidOption("k must be at least 1".into()));
+        }
+        if !(self.rel_tol.is_finite() && self.rel_tol >= 0.0) {
+            return Err(MatchError::InvalidOption(format!(
+                "rel_tol must be finite and ≥ 0, got {}",
+                self.rel_tol
+            )));
+        }
+        if !(self.scaling.is_finite() && self.scaling > 1.0) {
+            return Err(MatchError::InvalidOption(format!(
+                "scaling must be > 1, got {}",
+                self.scaling
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Counters of a solve.
+#[derive(Clone, Debug, Default)]
+pub struct AssignmentStats {
+    /// Candidate edges at the end (initial kNN and pairing edges plus added ones).
+    pub candidate_edges: usize,
+    /// Edges added because the certificate found a better column outside the candidates.
+    pub added_edges: usize,
+    /// ε-scaling phases.
+    pub phases: usize,
+    /// Certificate rounds.
+    pub rounds: usize,
+    pub bids: u64,
+    /// The final ε.
+    pub epsilon: f64,
+}
+
+/// A one-to-one assignment `from[i] ↦ to[target_of[i]]` with its certificate.
+#[derive(Clone, Debug)]
+pub struct Assignment {
+    pub target_of: Vec<usize>,
+    /// Σ_i ‖from[i] − to[target_of[i]]‖², in f64.
+    pub cost: f64,
+    /// A certified upper bound on cost − optimum (from a feasible dual over all n² pairs,
+    /// f64 rounding included).
+    pub gap_bound: f64,
+    /// cost − gap_bound: a certified lower bound on the optimum.
+    pub lower_bound: f64,
+    pub stats: AssignmentStats,
+}
+
+impl Assignment {
+    /// The exact EMD as the mean distance convention: √(cost / n) is the root mean square
+    /// matched distance; this returns the mean of the matched distances ‖a_i − b_σ(i)‖.
+    pub fn mean_distance(&self, from: &[[f32; 3]], to: &[[f32; 3]]) -> f64 {
+        let n = self.target_of.len().max(1) as f64;
+        self.target_of
+            .iter()
+            .enumerate()
+            .map(|(i, &j)| dist2(&f64s(from[i]), &f64s(to[j])).sqrt())
+            .sum::<f64>()
+            / n
+    }
+}
+
+fn f64s(p: [f32; 3]) -> [f64; 3] {
+    [p[0] as f64, p[1] as f64, p[2] as f64]
+}
+
+pub(crate) fn to_f64(p: &[[f32; 3]]) -> Vec<[f64; 3]> {
+    p.iter().map(|&q| f64s(q)).collect()
+}
+
+/// Checks that a cloud is non-empty and finite.
+pub fn check_cloud(p: &[[f32; 3]], which: &'static str) -> Result<(), MatchError> {
+    if p.is_empty() {
+        return Err(MatchError::Empty { which });
+    }
+    if p.len() >= NONE as usize {
+        return Err(MatchError::TooMany(p.len()));
+    }
+    if let Some(index) = p.iter().position(|q| q.iter().any(|c| !c.is_finite())) {
+        return Err(MatchError::NotFinite {
+            which,
+            index,
+            value: p[index],
+        });
+    }
+    Ok(())
+}
+
+pub(crate) fn check_inputs(from: &[[f32; 3]], to: &[[f32; 3]]) -> Result<(), MatchError> {
+    check_cloud(from, "from")?;
+    check_cloud(to, "to")?;
+    if from.len() != to.len() {
+        return Err(MatchError::SizeMismatch {
+            from: from.len(),
+            to: to.len(),
+        });
+    }
+    Ok(())
+}
+
+/// Neumaier's compensated sum.
+pub(crate) fn sum_f64(values: impl IntoIterator<Item = f64>) -> f64 {
+    let (mut s, mut comp) = (0.0f64, 0.0f64);
+    for x in values {
+        let t = s + x;
+        comp += if s.abs() >= x.abs() {
+            (s - t) + x
+        } else {
+            (x - t) + s
+        };
+        s = t;
+    }
+    s + comp
+}
+
+pub(crate) fn assignment_cost(a: &[[f64; 3]], b: &[[f64; 3]], target_of: &[usize]) -> f64 {
+    sum_f64(target_of.iter().enumerate().map(|(i, &j)| dist2(&a[i], &b[j])))
+}
+
+fn mean(p: &[[f64; 3]]) -> [f64; 3] {
+    let n = p.len() as f64;
+    let s = |a: usize| sum_f64(p.iter().map(|q| q[a])) / n;
+    [s(0), s(1), s(2)]
+}
+
+/// Morton (Z-order) code of a point quantised to 21 bits per axis in `[lo, lo + span]`.
+fn morton(p: &[f64; 3], lo: &[f64; 3], span: f64) -> u64 {
+    let mut code = 0u64;
+    let q = |a: usize| (((p[a] - lo[a]) / span).clamp(0.0, 1.0) * 2_097_151.0) as u64;
+    let (x, y, z) = (q(0), q(1), q(2));
+    for bit in 0..21 {
+        code |= ((x >> bit) & 1) << (3 * bit)
+            | ((y >> bit) & 1) << (3 * bit + 1)
+            | ((z >> bit) & 1) << (3 * bit + 2);
+    }
+    code
+}
+
+/// Pairs the k-th point of `a` with the k-th point of `b` in Morton order: a perfect
+/// matching of short edges, so that the candidate graph always has one.
+fn morton_pairing(a: &[[f64; 3]], b: &[[f64; 3]]) -> Vec<u32> {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in a.iter().chain(b) {
+        for d in 0..3 {
+            lo[d] = lo[d].min(p[d]);
+            hi[d] = hi[d].max(p[d]);
+        }
+    }
+    let span = (0..3).map(|d| hi[d] - lo[d]).fold(f64::MIN_POSITIVE, f64::max);
+    let order = |p: &[[f64; 3]]| {
+        let codes: Vec<u64> = p.iter().map(|q| morton(q, &lo, span)).collect();
+        let mut idx: Vec<u32> = (0..p.len() as u32).collect();
+        idx.sort_by_key(|&i| (codes[i as usize], i));
+        idx
+    };
+    let (oa, ob) = (order(a), order(b));
+    let mut partner = vec![0u32; a.len()];
+    for (&i, &j) in oa.iter().zip(&ob) {
+        partner[i as usize] = j;
+    }
+    partner
+}
+
+fn build_graph(rows: &[Vec<u32>], a: &[[f64; 3]], b: &[[f64; 3]]) -> Graph {
+    let mut g = Graph {
+        off: Vec::with_capacity(rows.len() + 1),
+        ..Default::default()
+    };
+    g.off.push(0);
+    for (i, r) in rows.iter().enumerate() {
+        for &j in r {
+            g.col.push(j);
+            g.cost.push(dist2(&a[i], &b[j as usize]));
+        }
+        g.off.push(g.col.len());
+    }
+    g
+}
+
+/// Columns the certificate looks at per row (the best ones are added as candidates when
+/// they are missing).
+const CERT_K: usize = 4;
+
+/// The minimum-cost one-to-one assignment between two clouds of equal size under squared
+/// Euclidean distance, with a certificate (see the crate docs). `from[i] ↦
+/// to[target_of[i]]`. Errors name the problem: an empty cloud, different sizes, a
+/// non-finite coordinate or an invalid option.
+pub fn optimal_assignment(
+    from: &[[f32; 3]],
+    to: &[[f32; 3]],
+    opts: &AssignmentOptions,
+) -> Result<Assignment, MatchError> {
+    check_inputs(from, to)?;
+    opts.validate()?;
+    let n = from.len();
+    let (a, b) = (to_f64(from), to_f64(to));
+    if n == 1 {
+        let cost = dist2(&a[0], &b[0]);
+        return Ok(Assignment {
+            target_of: vec![0],
+            cost,
+            gap_bound: 0.0,
+            lower_bound: cost,
+            stats: AssignmentStats::default(),
+        });
+    }
+    // The mean displacement: removing it changes no assignment's rank (§ crate docs).
+    let (ma, mb) = (mean(&a), mean(&b));
+    let t = [mb[0] - ma[0], mb[1] - ma[1], mb[2] - ma[2]];
+    let shifted: Vec<[f64; 3]> = a.iter().map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]]).collect();
+    let mut tree = KdTree::new(&b);
+    let k = opts.k.clamp(2, n);
+    let partner = morton_pairing(&shifted, &b);
+    let mut rows: Vec<Vec<u32>> = shifted
+        .par_iter()
+        .enumerate()
+        .map_init(Vec::new, |buf, (i, q)| {
+            tree.k_best(q, k, buf);
+            let mut r: Vec<u32> = buf.iter().map(|e| e.1).collect();
+            if !r.contains(&partner[i]) {
+                r.push(partner[i]);
+            }
+            r
+        })
+        .collect();
+    let mut g = build_graph(&rows, &a, &b);
+
+    // Prices of the mean displacement: c_ij − 2t·b_j = ‖a_i + t − b_j‖² + (row constant).
+    let mut prices: Vec<f64> = b
+        .iter()
+        .map(|q| -2.0 * (t[0] * q[0] + t[1] * q[1] + t[2] * q[2]))
+        .collect();
+    let pmin = prices.iter().copied().fold(f64::INFINITY, f64::min);
+    prices.iter_mut().for_each(|p| *p -= pmin);
+
+    // ε starts at a fraction of the typical spread of a row's candidate values.
+    let spread = sum_f64((0..n).map(|i| {
+        let vals = g.row(i).map(|e| g.cost[e] + prices[g.col[e] as usize]);
+        let (lo, hi) = vals.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
+            (l.min(v), h.max(v))
+        });
+        hi - lo
+    })) / n as f64;
+    let mut eps = (spread / 4.0).max(f64::MIN_POSITIVE);
+    let max_bids = 20_000 * n as u64 + 10_000_000;
+    let mut auc = Auction::new(prices);
+    let mut stats = AssignmentStats::default();
+    let mut free: Vec<u32> = (0..n as u32).collect();
+    loop {
+        auc.run(&g, eps, free, max_bids)?;
+        stats.phases += 1;
+        let cost = sum_f64((0..n).map(|i| {
+            let j = auc.target[i];
+            dist2(&a[i], &b[j as usize])
+        }));
+        let floor = price_floor(&auc.prices);
+        if n as f64 * eps <= opts.rel_tol * cost || eps <= floor {
+            break;
+        }
+        eps = (eps / opts.scaling).max(floor);
+        free = auc.rows_violating(&g, eps);
+    }
+
+    // Certificate rounds: duals over all columns; missing candidates are added.
+    let mut cert;
+    loop {
+        stats.rounds += 1;
+        tree.set_weights(&auc.prices);
+        cert = certify(&tree, &a, &b, &auc);
+        let want = opts.rel_tol * cert.cost;
+        // Rows with a column outside the candidates that beats ε-complementary slackness.
+        let violating: Vec<(usize, Vec<u32>)> = cert
+            .better
+            .iter()
+            .enumerate()
+            .filter_map(|(i, m)| {
+                let cols: Vec<u32> = m
+                    .iter()
+                    .filter(|&&(j, margin)| margin > eps && !rows[i].contains(&j))
+                    .map(|e| e.0)
+                    .collect();
+                (!cols.is_empty()).then_some((i, cols))
+            })
+            .collect();
+        if violating.is_empty() || cert.gap <= want || stats.rounds >= opts.max_rounds {
+            break;
+        }
+        let mut redo = Vec::with_capacity(violating.len());
+        for (i, cols) in violating {
+            stats.added_edges += cols.len();
+            rows[i].extend(cols);
+            auc.unassign(i);
+            redo.push(i as u32);
+        }
+        g = build_graph(&rows, &a, &b);
+        auc.run(&g, eps, redo, max_bids)?;
+    }
+    stats.candidate_edges = g.edges();
+    stats.bids = auc.bids;
+    stats.epsilon = eps;
+    let target_of: Vec<usize> = auc.target.iter().map(|&j| j as usize).collect();
+    Ok(Assignment {
+        target_of,
+        cost: cert.cost,
+        gap_bound: cert.gap,
+        lower_bound: cert.cost - cert.gap,
+        stats,
+    })
+}
+
+/// The smallest ε that f64 prices of this size still resolve.
+fn price_floor(prices: &[f64]) -> f64 {
+    let pmax = prices.iter().fold(0.0f64, |m, p| m.max(p.abs()));
+    64.0 * f64::EPSILON * pmax
+}
+
+struct Certificate {
+    cost: f64,
+    gap: f64,
+    /// Per row: (column, by how much it beats the assigned one), for the columns among the
+    /// row's best few that beat it by more than rounding.
+    better: Vec<Vec<(u32, f64)>>,
+}
+
+/// The dual certificate for the current assignment and prices: u_i = min over all j of
+/// c_ij + p_j (the kd-tree's exact minimum over the f64 values, which are within a few
+/// ulps of the real ones), and gap = Σ_i (c_iσ(i) + p_σ(i) − u_i) with an allowance for
+/// rounding: every f64 value c + p is within 5u(|c| + |p|) of its real value (u the unit
+/// roundoff), and |c| ≤ |c + p| + |p|.
+fn certify(tree: &KdTree, a: &[[f64; 3]], b: &[[f64; 3]], auc: &Auction) -> Certificate {
+    let u = f64::EPSILON / 2.0;
+    let pmax = auc.prices.iter().fold(0.0f64, |m, p| m.max(p.abs()));
+    let per_row: Vec<(f64, f64, Vec<(u32, f64)>)> = (0..a.len())
+        .into_par_iter()
+        .map_init(Vec::new, |buf, i| {
+            let j = auc.target[i] as usize;
+            let c = dist2(&a[i], &b[j]);
+            let assigned = c + auc.prices[j];
+            tree.k_best(&a[i], CERT_K, buf);
+            let best = buf[0].0.min(assigned);
+            let rounding = 8.0 * u * (assigned.abs() + best.abs() + 4.0 * pmax);
+            let slack = (assigned - best) + rounding;
+            let better: Vec<(u32, f64)> = buf
+                .iter()
+                .filter(|e| e.1 as usize != j && e.0 < assigned - rounding)
+                .map(|e| (e.1, assigned - e.0))
+                .collect();
+            (c, slack, better)
+        })
+        .collect();
+    let cost = sum_f64(per_row.iter().map(|r| r.0));
+    let gap_raw = sum_f64(per_row.iter().map(|r| r.1));
+    // Compensated sums of n non-negative terms: relative error below 4u; the cost's own
+    // rounding (5u per term) is covered by 8u·cost.
+    let gap = gap_raw * (1.0 + 4.0 * u) + 8.0 * u * cost;
+    let better = per_row.into_iter().map(|r| r.2).collect();
+    Certificate { cost, gap, better }
+}
+
+#[cfg(test)]
+mod tests;

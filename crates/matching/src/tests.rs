@@ -1,0 +1,161 @@
+use proptest::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+
+fn uniform(n: usize, seed: u64) -> Vec<[f32; 3]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| [rng.random(), rng.random(), rng.random()])
+        .collect()
+}
+
+/// A cubic lattice of about `n` points at spacing 0.05 (the particle spacing 2r).
+fn lattice(n: usize) -> Vec<[f32; 3]> {
+    let side = (n as f64).cbrt().ceil() as usize;
+    let mut p = Vec::with_capacity(n);
+    'outer: for x in 0..side {
+        for y in 0..side {
+            for z in 0..side {
+                if p.len() == n {
+                    break 'outer;
+                }
+                p.push([x as f32 * 0.05, y as f32 * 0.05, z as f32 * 0.05]);
+            }
+        }
+    }
+    p
+}
+
+/// Applies `f` to every point, adds Gaussian-ish jitter of size `sigma` and shuffles.
+fn transformed(p: &[[f32; 3]], sigma: f32, seed: u64, f: impl Fn([f32; 3]) -> [f32; 3]) -> Vec<[f32; 3]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out: Vec<[f32; 3]> = p
+        .iter()
+        .map(|&q| {
+            let r = f(q);
+            let mut j = || (rng.random::<f32>() + rng.random::<f32>() - 1.0) * sigma;
+            [r[0] + j(), r[1] + j(), r[2] + j()]
+        })
+        .collect();
+    for i in (1..out.len()).rev() {
+        let k = rng.random_range(0..=i);
+        out.swap(i, k);
+    }
+    out
+}
+
+fn is_permutation(t: &[usize]) -> bool {
+    let mut seen = vec![false; t.len()];
+    t.iter().all(|&j| j < t.len() && !std::mem::replace(&mut seen[j], true))
+}
+
+/// Checks the sparse solve against the dense one: equal cost within 1e-9 relative, a
+/// certificate that meets the tolerance and a lower bound that holds.
+fn check_against_dense(a: &[[f32; 3]], b: &[[f32; 3]], what: &str) {
+    let sparse = optimal_assignment(a, b, &AssignmentOptions::default()).unwrap();
+    let dense = dense_assignment(a, b).unwrap();
+    assert!(is_permutation(&sparse.target_of), "{what}");
+    // Identical clouds have optimum 0: there the bound is held to 1e-9 of n·spacing².
+    let scale = dense.cost.max(1e-9 * a.len() as f64 * 0.05 * 0.05);
+    let rel = (sparse.cost - dense.cost).abs() / scale;
+    assert!(rel <= 1e-9, "{what}: sparse {} dense {} rel {rel:e}", sparse.cost, dense.cost);
+    assert!(sparse.gap_bound <= 1e-9 * scale, "{what}: gap {:e} of {}", sparse.gap_bound, dense.cost);
+    assert!(
+        sparse.lower_bound <= dense.cost * (1.0 + 1e-12),
+        "{what}: lower bound {} above the optimum {}",
+        sparse.lower_bound,
+        dense.cost
+    );
+}
+
+#[test]
+fn random_clouds_match_the_dense_solver() {
+    for (n, seed) in [(100, 1), (400, 2), (1000, 3)] {
+        check_against_dense(&uniform(n, seed), &uniform(n, seed + 100), &format!("uniform {n}"));
+    }
+}
+
+#[test]
+fn structured_clouds_match_the_dense_solver() {
+    let base = lattice(1000);
+    let (s, c) = (0.5f32.sin(), 0.5f32.cos());
+    let cases: Vec<(&str, Vec<[f32; 3]>)> = vec![
+        ("shifted", transformed(&base, 0.005, 1, |p| [p[0] + 0.13, p[1] - 0.07, p[2]])),
+        ("rotated", transformed(&base, 0.005, 2, |p| [c * p[0] - s * p[1], s * p[0] + c * p[1], p[2]])),
+        (
+            "deformed",
+            transformed(&base, 0.002, 3, |p| [p[0] + 0.1 * (4.0 * p[1]).sin(), p[1] * 0.8, p[2] + 0.05 * p[0] * p[0]]),
+        ),
+        ("identical, shuffled", transformed(&base, 0.0, 4, |p| p)),
+    ];
+    for (what, b) in cases {
+        check_against_dense(&base, &b, what);
+    }
+}
+
+#[test]
+fn two_thousand_points_match_the_dense_solver() {
+    let base = lattice(2000);
+    let b = transformed(&base, 0.01, 5, |p| [p[0] * 1.1, p[1] + 0.2, p[2] - 0.3 * p[0]]);
+    check_against_dense(&base, &b, "sheared 2000");
+}
+
+#[test]
+fn identical_clouds_give_the_inverse_permutation_at_zero_cost() {
+    let a = uniform(300, 7);
+    let b = transformed(&a, 0.0, 8, |p| p);
+    let r = optimal_assignment(&a, &b, &AssignmentOptions::default()).unwrap();
+    assert_eq!(r.cost, 0.0);
+    for (i, &j) in r.target_of.iter().enumerate() {
+        assert_eq!(a[i], b[j]);
+    }
+}
+
+#[test]
+fn bad_input_is_an_error_naming_the_problem() {
+    let a = uniform(10, 1);
+    let opts = AssignmentOptions::default();
+    let e = optimal_assignment(&a, &a[..9], &opts).unwrap_err();
+    assert!(e.to_string().contains("differ in size (10 points to 9)"), "{e}");
+    let e = optimal_assignment(&[], &[], &opts).unwrap_err();
+    assert!(e.to_string().contains("from cloud is empty"), "{e}");
+    let mut b = a.clone();
+    b[3][1] = f32::NAN;
+    let e = optimal_assignment(&a, &b, &opts).unwrap_err();
+    assert!(e.to_string().contains("point 3 of the to cloud"), "{e}");
+    assert!(matches!(dense_assignment(&b, &a), Err(MatchError::NotFinite { which: "from", index: 3, .. })));
+    let bad = AssignmentOptions { k: 0, ..Default::default() };
+    assert!(optimal_assignment(&a, &a, &bad).unwrap_err().to_string().contains("k must be"));
+}
+
+#[test]
+fn one_point_and_sparse_k() {
+    let r = optimal_assignment(&[[0.0, 1.0, 2.0]], &[[1.0, 1.0, 2.0]], &AssignmentOptions::default()).unwrap();
+    assert_eq!((r.target_of, r.cost, r.gap_bound), (vec![0], 1.0, 0.0));
+    // k = 1 leans on the pairing edges and on the certificate's added edges.
+    let (a, b) = (uniform(300, 11), uniform(300, 12));
+    let r = optimal_assignment(&a, &b, &AssignmentOptions { k: 1, ..Default::default() }).unwrap();
+    let d = dense_assignment(&a, &b).unwrap();
+    assert!((r.cost - d.cost).abs() <= 1e-9 * d.cost, "{} vs {}", r.cost, d.cost);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+    #[test]
+    fn small_clouds_are_optimal(
+        pts in prop::collection::vec(prop::array::uniform3(-2.0f32..2.0), 2..40),
+        seed in 0u64..1000,
+        k in 1usize..6,
+    ) {
+        let n = pts.len();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let b: Vec<[f32; 3]> = (0..n).map(|_| [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)]).collect();
+        let r = optimal_assignment(&pts, &b, &AssignmentOptions { k, ..Default::default() }).unwrap();
+        let d = dense_assignment(&pts, &b).unwrap();
+        prop_assert!(is_permutation(&r.target_of));
+        prop_assert!((r.cost - d.cost).abs() <= 1e-9 * d.cost.max(1e-30), "{} vs {}", r.cost, d.cost);
+        prop_assert!(r.lower_bound <= d.cost * (1.0 + 1e-12));
+    }
+}

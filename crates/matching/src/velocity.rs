@@ -1,0 +1,1 @@
+//! Velocity inference (§3.1).
