@@ -75,7 +75,7 @@ pub struct AssignmentOptions {
 impl Default for AssignmentOptions {
     fn default() -> Self {
         Self {
-            k: 12,
+            k: 32,
             rel_tol: 1e-10,
             scaling: 8.0,
             max_rounds: 30,
@@ -296,6 +296,8 @@ pub fn optimal_assignment(
     let (ma, mb) = (mean(&a), mean(&b));
     let t = [mb[0] - ma[0], mb[1] - ma[1], mb[2] - ma[2]];
     let shifted: Vec<[f64; 3]> = a.iter().map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]]).collect();
+    let cl = Clouds { a, b, t, shifted };
+    let (a, b, shifted) = (&cl.a, &cl.b, &cl.shifted);
     let mut tree = KdTree::new(&b);
     let k = opts.k.clamp(2, n);
     let partner = morton_pairing(&shifted, &b);
@@ -329,34 +331,38 @@ pub fn optimal_assignment(
         });
         hi - lo
     })) / n as f64;
-    let mut eps = (spread / 4.0).max(f64::MIN_POSITIVE);
+    let eps0 = (spread / 4.0).max(f64::MIN_POSITIVE);
+    let mut eps = eps0;
     let max_bids = 20_000 * n as u64 + 10_000_000;
     let mut auc = Auction::new(prices);
     let mut stats = AssignmentStats::default();
     let mut free: Vec<u32> = (0..n as u32).collect();
-    loop {
+    let debug = std::env::var_os("RIVULET_MATCH_DEBUG").is_some();
+    let mut searching = true;
+    let cert = loop {
+        let b0 = auc.bids;
+        let nfree = free.len();
         auc.run(&g, eps, free, max_bids)?;
         stats.phases += 1;
-        let cost = sum_f64((0..n).map(|i| {
-            let j = auc.target[i];
-            dist2(&a[i], &b[j as usize])
-        }));
+        let cost = sum_f64((0..n).map(|i| dist2(&a[i], &b[auc.target[i] as usize])));
         let floor = price_floor(&auc.prices);
-        if n as f64 * eps <= opts.rel_tol * cost || eps <= floor {
-            break;
+        if debug {
+            eprintln!("phase {} ε {eps:.3e}: {nfree} free, {} bids", stats.phases, auc.bids - b0);
         }
-        eps = (eps / opts.scaling).max(floor);
-        free = auc.rows_violating(&g, eps);
-    }
-
-    // Certificate rounds: duals over all columns; missing candidates are added.
-    let mut cert;
-    loop {
+        let last = !(n as f64 * eps > opts.rel_tol * cost && eps > floor);
+        // The certificate, with duals over all columns: at the final ε, and during the
+        // scaling while it still finds missing candidate edges (cheap to add while ε is
+        // large).
+        if !last && !searching {
+            eps = (eps / opts.scaling).max(floor);
+            free = auc.rows_violating(&g, eps);
+            continue;
+        }
+        let t0 = std::time::Instant::now();
         stats.rounds += 1;
-        tree.set_weights(&auc.prices);
-        cert = certify(&tree, &a, &b, &auc);
-        let want = opts.rel_tol * cert.cost;
+        let cert = certify(&mut tree, &cl, &auc.prices, &auc.target);
         // Rows with a column outside the candidates that beats ε-complementary slackness.
+        let mut worst = 0.0f64;
         let violating: Vec<(usize, Vec<u32>)> = cert
             .better
             .iter()
@@ -365,14 +371,31 @@ pub fn optimal_assignment(
                 let cols: Vec<u32> = m
                     .iter()
                     .filter(|&&(j, margin)| margin > eps && !rows[i].contains(&j))
-                    .map(|e| e.0)
+                    .map(|e| {
+                        worst = worst.max(e.1);
+                        e.0
+                    })
                     .collect();
                 (!cols.is_empty()).then_some((i, cols))
             })
             .collect();
-        if violating.is_empty() || cert.gap <= want || stats.rounds >= opts.max_rounds {
-            break;
+        if debug {
+            eprintln!(
+                "certificate {} ({:.3} s): gap {:.3e}, {} rows violate",
+                stats.rounds,
+                t0.elapsed().as_secs_f64(),
+                cert.gap,
+                violating.len()
+            );
         }
+        let done = violating.is_empty() || cert.gap <= opts.rel_tol * cert.cost || stats.rounds >= opts.max_rounds;
+        if last && done {
+            break cert;
+        }
+        searching = violating.len() * 1000 > n;
+        // Add the missing edges. Mid-scaling the phase goes on at the same ε; at the final
+        // ε scaling restarts from the largest violation (every other row still satisfies
+        // ε-CS for any larger ε, so those phases are warm).
         let mut redo = Vec::with_capacity(violating.len());
         for (i, cols) in violating {
             stats.added_edges += cols.len();
@@ -381,8 +404,14 @@ pub fn optimal_assignment(
             redo.push(i as u32);
         }
         g = build_graph(&rows, &a, &b);
-        auc.run(&g, eps, redo, max_bids)?;
-    }
+        if last {
+            free = redo;
+            eps = worst.min(eps0).max(eps);
+        } else {
+            eps = (eps / opts.scaling).max(floor);
+            free = auc.rows_violating(&g, eps);
+        }
+    };
     stats.candidate_edges = g.edges();
     stats.bids = auc.bids;
     stats.epsilon = eps;
@@ -410,28 +439,47 @@ struct Certificate {
     better: Vec<Vec<(u32, f64)>>,
 }
 
-/// The dual certificate for the current assignment and prices: u_i = min over all j of
-/// c_ij + p_j (the kd-tree's exact minimum over the f64 values, which are within a few
-/// ulps of the real ones), and gap = Σ_i (c_iσ(i) + p_σ(i) − u_i) with an allowance for
-/// rounding: every f64 value c + p is within 5u(|c| + |p|) of its real value (u the unit
-/// roundoff), and |c| ≤ |c + p| + |p|.
-fn certify(tree: &KdTree, a: &[[f64; 3]], b: &[[f64; 3]], auc: &Auction) -> Certificate {
+/// The dual certificate for the current assignment and prices p.
+///
+/// u_i is a lower bound on min over *all* j of (c_ij + p_j), found by the kd-tree in
+/// shifted coordinates: c_ij + p_j = ‖a_i + t − b_j‖² + w_j − r_i with the centred
+/// prices w_j = p_j + 2t·b_j and the row constant r_i = 2t·a_i + |t|², which keeps the
+/// tree's bounds tight when the cloud moves as a whole. The tree's minimum is exact over
+/// its f64 values (its box bounds are monotone in rounding); each f64 value is within
+/// 32u(|value| + max|w| + |q|² + max|b|²) of the real one, and r_i within 32u·|r_i| (u the
+/// unit roundoff), which `delta` subtracts. Then (u, −p) is dual feasible and
+/// gap = Σ_i (c_iσ(i) + p_σ(i) − u_i) bounds cost − optimum, rounding of the assigned
+/// values (8u(|c + p| + max|p|)) and of the sums included.
+fn certify(tree: &mut KdTree, cl: &Clouds, prices: &[f64], target: &[u32]) -> Certificate {
     let u = f64::EPSILON / 2.0;
-    let pmax = auc.prices.iter().fold(0.0f64, |m, p| m.max(p.abs()));
-    let per_row: Vec<(f64, f64, Vec<(u32, f64)>)> = (0..a.len())
+    let t = cl.t;
+    let w: Vec<f64> = cl.b.iter().zip(prices).map(|(q, p)| p + 2.0 * dot(&t, q)).collect();
+    tree.set_weights(&w);
+    let tree = &*tree;
+    let maxabs = |v: &[f64]| v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    let (pmax, wmax) = (maxabs(prices), maxabs(&w));
+    let bmax2 = cl.b.iter().fold(0.0f64, |m, q| m.max(dot(q, q)));
+    let t2 = dot(&t, &t);
+    let per_row: Vec<(f64, f64, Vec<(u32, f64)>)> = (0..cl.a.len())
         .into_par_iter()
         .map_init(Vec::new, |buf, i| {
-            let j = auc.target[i] as usize;
-            let c = dist2(&a[i], &b[j]);
-            let assigned = c + auc.prices[j];
-            tree.k_best(&a[i], CERT_K, buf);
-            let best = buf[0].0.min(assigned);
-            let rounding = 8.0 * u * (assigned.abs() + best.abs() + 4.0 * pmax);
-            let slack = (assigned - best) + rounding;
+            let j = target[i] as usize;
+            let value = |j: usize| dist2(&cl.a[i], &cl.b[j]) + prices[j];
+            let c = dist2(&cl.a[i], &cl.b[j]);
+            let assigned = c + prices[j];
+            let q = &cl.shifted[i];
+            tree.k_best(q, CERT_K, buf);
+            let r = 2.0 * dot(&t, &cl.a[i]) + t2;
+            let tree_min = buf[0].0;
+            let delta = 32.0 * u * (tree_min.abs() + wmax + dot(q, q) + bmax2 + r.abs());
+            let assigned_err = 8.0 * u * (assigned.abs() + pmax);
+            let lower = (tree_min - r - delta).min(assigned - assigned_err);
+            let slack = assigned + assigned_err - lower;
             let better: Vec<(u32, f64)> = buf
                 .iter()
-                .filter(|e| e.1 as usize != j && e.0 < assigned - rounding)
-                .map(|e| (e.1, assigned - e.0))
+                .filter(|e| e.1 as usize != j)
+                .map(|e| (e.1, assigned - value(e.1 as usize)))
+                .filter(|e| e.1 > 2.0 * assigned_err)
                 .collect();
             (c, slack, better)
         })
@@ -443,6 +491,18 @@ fn certify(tree: &KdTree, a: &[[f64; 3]], b: &[[f64; 3]], auc: &Auction) -> Cert
     let gap = gap_raw * (1.0 + 4.0 * u) + 8.0 * u * cost;
     let better = per_row.into_iter().map(|r| r.2).collect();
     Certificate { cost, gap, better }
+}
+
+fn dot(x: &[f64; 3], y: &[f64; 3]) -> f64 {
+    x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+}
+
+/// The two clouds in f64, the mean displacement t and the shifted sources a_i + t.
+struct Clouds {
+    a: Vec<[f64; 3]>,
+    b: Vec<[f64; 3]>,
+    t: [f64; 3],
+    shifted: Vec<[f64; 3]>,
 }
 
 #[cfg(test)]

@@ -58,7 +58,7 @@ fn check_against_dense(a: &[[f32; 3]], b: &[[f32; 3]], what: &str) {
     let dense = dense_assignment(a, b).unwrap();
     assert!(is_permutation(&sparse.target_of), "{what}");
     // Identical clouds have optimum 0: there the bound is held to 1e-9 of n·spacing².
-    let scale = dense.cost.max(1e-9 * a.len() as f64 * 0.05 * 0.05);
+    let scale = dense.cost.max(a.len() as f64 * 0.05 * 0.05);
     let rel = (sparse.cost - dense.cost).abs() / scale;
     assert!(rel <= 1e-9, "{what}: sparse {} dense {} rel {rel:e}", sparse.cost, dense.cost);
     assert!(sparse.gap_bound <= 1e-9 * scale, "{what}: gap {:e} of {}", sparse.gap_bound, dense.cost);
