@@ -2,6 +2,7 @@
 
 mod builtin;
 mod commands;
+mod matching_commands;
 mod output;
 
 use std::path::PathBuf;
@@ -101,6 +102,12 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Infers particle velocities from two frames (or a folder of frames) by matching (§3.1).
+    Velocity(matching_commands::VelocityArgs),
+    /// Writes the optimal one-to-one assignment between two clouds, with its certificate.
+    Match(matching_commands::MatchArgs),
+    /// Reproduces Table 2: velocity MSE of nearest, optimal and mean matching on falling shapes.
+    EvalVelocity(matching_commands::EvalVelocityArgs),
 }
 
 fn main() {
@@ -161,6 +168,9 @@ fn main() {
         } => commands::import_splishsplash(
             frames, boundaries, fps, radius, density, viscosity, &out, force,
         ),
+        Command::Velocity(args) => matching_commands::velocity(&args),
+        Command::Match(args) => matching_commands::match_clouds(&args),
+        Command::EvalVelocity(args) => matching_commands::eval_velocity(&args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -89,7 +89,8 @@ impl Auction {
             let j = self.target[i];
             let keep = j != NONE && {
                 let (w1, _, _, _) = g.best_two(i, &self.prices);
-                let c = g.row(i)
+                let c = g
+                    .row(i)
                     .find(|&e| g.col[e] == j)
                     .map_or(f64::INFINITY, |e| g.cost[e]);
                 c + self.prices[j as usize] <= w1 + eps
@@ -125,7 +126,11 @@ impl Auction {
             // Raise the price so that j1 is worth ε more than the second-best option to
             // row i; a lone candidate is raised by ε. In f64 a raise below one ulp is
             // taken as the next representable price, so that every bid makes progress.
-            let raised = if w2.is_finite() { w2 - c1 + eps } else { w1 - c1 + eps };
+            let raised = if w2.is_finite() {
+                w2 - c1 + eps
+            } else {
+                w1 - c1 + eps
+            };
             *p = if raised > *p { raised } else { p.next_up() };
             let old = self.owner[j1 as usize];
             self.owner[j1 as usize] = i as u32;

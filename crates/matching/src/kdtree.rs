@@ -110,10 +110,6 @@ impl KdTree {
         id
     }
 
-    pub fn len(&self) -> usize {
-        self.pts.len()
-    }
-
     pub fn is_empty(&self) -> bool {
         self.pts.is_empty()
     }

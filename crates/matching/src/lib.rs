@@ -202,7 +202,12 @@ pub(crate) fn sum_f64(values: impl IntoIterator<Item = f64>) -> f64 {
 }
 
 pub(crate) fn assignment_cost(a: &[[f64; 3]], b: &[[f64; 3]], target_of: &[usize]) -> f64 {
-    sum_f64(target_of.iter().enumerate().map(|(i, &j)| dist2(&a[i], &b[j])))
+    sum_f64(
+        target_of
+            .iter()
+            .enumerate()
+            .map(|(i, &j)| dist2(&a[i], &b[j])),
+    )
 }
 
 fn mean(p: &[[f64; 3]]) -> [f64; 3] {
@@ -234,7 +239,9 @@ fn morton_pairing(a: &[[f64; 3]], b: &[[f64; 3]]) -> Vec<u32> {
             hi[d] = hi[d].max(p[d]);
         }
     }
-    let span = (0..3).map(|d| hi[d] - lo[d]).fold(f64::MIN_POSITIVE, f64::max);
+    let span = (0..3)
+        .map(|d| hi[d] - lo[d])
+        .fold(f64::MIN_POSITIVE, f64::max);
     let order = |p: &[[f64; 3]]| {
         let codes: Vec<u64> = p.iter().map(|q| morton(q, &lo, span)).collect();
         let mut idx: Vec<u32> = (0..p.len() as u32).collect();
@@ -295,7 +302,10 @@ pub fn optimal_assignment(
     // The mean displacement: removing it changes no assignment's rank (§ crate docs).
     let (ma, mb) = (mean(&a), mean(&b));
     let t = [mb[0] - ma[0], mb[1] - ma[1], mb[2] - ma[2]];
-    let shifted: Vec<[f64; 3]> = a.iter().map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]]).collect();
+    let shifted: Vec<[f64; 3]> = a
+        .iter()
+        .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
+        .collect();
     let cl = Clouds { a, b, t, shifted };
     let (a, b, shifted) = (&cl.a, &cl.b, &cl.shifted);
     let mut tree = KdTree::new(&b);
@@ -347,7 +357,11 @@ pub fn optimal_assignment(
         let cost = sum_f64((0..n).map(|i| dist2(&a[i], &b[auc.target[i] as usize])));
         let floor = price_floor(&auc.prices);
         if debug {
-            eprintln!("phase {} ε {eps:.3e}: {nfree} free, {} bids", stats.phases, auc.bids - b0);
+            eprintln!(
+                "phase {} ε {eps:.3e}: {nfree} free, {} bids",
+                stats.phases,
+                auc.bids - b0
+            );
         }
         let last = !(n as f64 * eps > opts.rel_tol * cost && eps > floor);
         // The certificate, with duals over all columns: at the final ε, and during the
@@ -388,7 +402,9 @@ pub fn optimal_assignment(
                 violating.len()
             );
         }
-        let done = violating.is_empty() || cert.gap <= opts.rel_tol * cert.cost || stats.rounds >= opts.max_rounds;
+        let done = violating.is_empty()
+            || cert.gap <= opts.rel_tol * cert.cost
+            || stats.rounds >= opts.max_rounds;
         if last && done {
             break cert;
         }
@@ -453,7 +469,11 @@ struct Certificate {
 fn certify(tree: &mut KdTree, cl: &Clouds, prices: &[f64], target: &[u32]) -> Certificate {
     let u = f64::EPSILON / 2.0;
     let t = cl.t;
-    let w: Vec<f64> = cl.b.iter().zip(prices).map(|(q, p)| p + 2.0 * dot(&t, q)).collect();
+    let w: Vec<f64> =
+        cl.b.iter()
+            .zip(prices)
+            .map(|(q, p)| p + 2.0 * dot(&t, q))
+            .collect();
     tree.set_weights(&w);
     let tree = &*tree;
     let maxabs = |v: &[f64]| v.iter().fold(0.0f64, |m, x| m.max(x.abs()));

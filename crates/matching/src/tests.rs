@@ -1,5 +1,5 @@
 use proptest::prelude::*;
-use rand::{Rng, SeedableRng};
+use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
@@ -29,7 +29,12 @@ fn lattice(n: usize) -> Vec<[f32; 3]> {
 }
 
 /// Applies `f` to every point, adds Gaussian-ish jitter of size `sigma` and shuffles.
-fn transformed(p: &[[f32; 3]], sigma: f32, seed: u64, f: impl Fn([f32; 3]) -> [f32; 3]) -> Vec<[f32; 3]> {
+fn transformed(
+    p: &[[f32; 3]],
+    sigma: f32,
+    seed: u64,
+    f: impl Fn([f32; 3]) -> [f32; 3],
+) -> Vec<[f32; 3]> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut out: Vec<[f32; 3]> = p
         .iter()
@@ -48,7 +53,8 @@ fn transformed(p: &[[f32; 3]], sigma: f32, seed: u64, f: impl Fn([f32; 3]) -> [f
 
 fn is_permutation(t: &[usize]) -> bool {
     let mut seen = vec![false; t.len()];
-    t.iter().all(|&j| j < t.len() && !std::mem::replace(&mut seen[j], true))
+    t.iter()
+        .all(|&j| j < t.len() && !std::mem::replace(&mut seen[j], true))
 }
 
 /// Checks the sparse solve against the dense one: equal cost within 1e-9 relative, a
@@ -60,8 +66,18 @@ fn check_against_dense(a: &[[f32; 3]], b: &[[f32; 3]], what: &str) {
     // Identical clouds have optimum 0: there the bound is held to 1e-9 of n·spacing².
     let scale = dense.cost.max(a.len() as f64 * 0.05 * 0.05);
     let rel = (sparse.cost - dense.cost).abs() / scale;
-    assert!(rel <= 1e-9, "{what}: sparse {} dense {} rel {rel:e}", sparse.cost, dense.cost);
-    assert!(sparse.gap_bound <= 1e-9 * scale, "{what}: gap {:e} of {}", sparse.gap_bound, dense.cost);
+    assert!(
+        rel <= 1e-9,
+        "{what}: sparse {} dense {} rel {rel:e}",
+        sparse.cost,
+        dense.cost
+    );
+    assert!(
+        sparse.gap_bound <= 1e-9 * scale,
+        "{what}: gap {:e} of {}",
+        sparse.gap_bound,
+        dense.cost
+    );
     assert!(
         sparse.lower_bound <= dense.cost * (1.0 + 1e-12),
         "{what}: lower bound {} above the optimum {}",
@@ -73,7 +89,11 @@ fn check_against_dense(a: &[[f32; 3]], b: &[[f32; 3]], what: &str) {
 #[test]
 fn random_clouds_match_the_dense_solver() {
     for (n, seed) in [(100, 1), (400, 2), (1000, 3)] {
-        check_against_dense(&uniform(n, seed), &uniform(n, seed + 100), &format!("uniform {n}"));
+        check_against_dense(
+            &uniform(n, seed),
+            &uniform(n, seed + 100),
+            &format!("uniform {n}"),
+        );
     }
 }
 
@@ -82,11 +102,25 @@ fn structured_clouds_match_the_dense_solver() {
     let base = lattice(1000);
     let (s, c) = (0.5f32.sin(), 0.5f32.cos());
     let cases: Vec<(&str, Vec<[f32; 3]>)> = vec![
-        ("shifted", transformed(&base, 0.005, 1, |p| [p[0] + 0.13, p[1] - 0.07, p[2]])),
-        ("rotated", transformed(&base, 0.005, 2, |p| [c * p[0] - s * p[1], s * p[0] + c * p[1], p[2]])),
+        (
+            "shifted",
+            transformed(&base, 0.005, 1, |p| [p[0] + 0.13, p[1] - 0.07, p[2]]),
+        ),
+        (
+            "rotated",
+            transformed(&base, 0.005, 2, |p| {
+                [c * p[0] - s * p[1], s * p[0] + c * p[1], p[2]]
+            }),
+        ),
         (
             "deformed",
-            transformed(&base, 0.002, 3, |p| [p[0] + 0.1 * (4.0 * p[1]).sin(), p[1] * 0.8, p[2] + 0.05 * p[0] * p[0]]),
+            transformed(&base, 0.002, 3, |p| {
+                [
+                    p[0] + 0.1 * (4.0 * p[1]).sin(),
+                    p[1] * 0.8,
+                    p[2] + 0.05 * p[0] * p[0],
+                ]
+            }),
         ),
         ("identical, shuffled", transformed(&base, 0.0, 4, |p| p)),
     ];
@@ -98,7 +132,9 @@ fn structured_clouds_match_the_dense_solver() {
 #[test]
 fn two_thousand_points_match_the_dense_solver() {
     let base = lattice(2000);
-    let b = transformed(&base, 0.01, 5, |p| [p[0] * 1.1, p[1] + 0.2, p[2] - 0.3 * p[0]]);
+    let b = transformed(&base, 0.01, 5, |p| {
+        [p[0] * 1.1, p[1] + 0.2, p[2] - 0.3 * p[0]]
+    });
     check_against_dense(&base, &b, "sheared 2000");
 }
 
@@ -118,27 +154,61 @@ fn bad_input_is_an_error_naming_the_problem() {
     let a = uniform(10, 1);
     let opts = AssignmentOptions::default();
     let e = optimal_assignment(&a, &a[..9], &opts).unwrap_err();
-    assert!(e.to_string().contains("differ in size (10 points to 9)"), "{e}");
+    assert!(
+        e.to_string().contains("differ in size (10 points to 9)"),
+        "{e}"
+    );
     let e = optimal_assignment(&[], &[], &opts).unwrap_err();
     assert!(e.to_string().contains("from cloud is empty"), "{e}");
     let mut b = a.clone();
     b[3][1] = f32::NAN;
     let e = optimal_assignment(&a, &b, &opts).unwrap_err();
     assert!(e.to_string().contains("point 3 of the to cloud"), "{e}");
-    assert!(matches!(dense_assignment(&b, &a), Err(MatchError::NotFinite { which: "from", index: 3, .. })));
-    let bad = AssignmentOptions { k: 0, ..Default::default() };
-    assert!(optimal_assignment(&a, &a, &bad).unwrap_err().to_string().contains("k must be"));
+    assert!(matches!(
+        dense_assignment(&b, &a),
+        Err(MatchError::NotFinite {
+            which: "from",
+            index: 3,
+            ..
+        })
+    ));
+    let bad = AssignmentOptions {
+        k: 0,
+        ..Default::default()
+    };
+    assert!(optimal_assignment(&a, &a, &bad)
+        .unwrap_err()
+        .to_string()
+        .contains("k must be"));
 }
 
 #[test]
 fn one_point_and_sparse_k() {
-    let r = optimal_assignment(&[[0.0, 1.0, 2.0]], &[[1.0, 1.0, 2.0]], &AssignmentOptions::default()).unwrap();
+    let r = optimal_assignment(
+        &[[0.0, 1.0, 2.0]],
+        &[[1.0, 1.0, 2.0]],
+        &AssignmentOptions::default(),
+    )
+    .unwrap();
     assert_eq!((r.target_of, r.cost, r.gap_bound), (vec![0], 1.0, 0.0));
     // k = 1 leans on the pairing edges and on the certificate's added edges.
     let (a, b) = (uniform(300, 11), uniform(300, 12));
-    let r = optimal_assignment(&a, &b, &AssignmentOptions { k: 1, ..Default::default() }).unwrap();
+    let r = optimal_assignment(
+        &a,
+        &b,
+        &AssignmentOptions {
+            k: 1,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let d = dense_assignment(&a, &b).unwrap();
-    assert!((r.cost - d.cost).abs() <= 1e-9 * d.cost, "{} vs {}", r.cost, d.cost);
+    assert!(
+        (r.cost - d.cost).abs() <= 1e-9 * d.cost,
+        "{} vs {}",
+        r.cost,
+        d.cost
+    );
 }
 
 proptest! {
