@@ -45,6 +45,44 @@ fn box_dist2(q: &[f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> f64 {
     d
 }
 
+/// Builds the subtree over `idx` (tree positions `offset..offset + idx.len()`), reordering
+/// `idx` in place, and returns its node index.
+fn build(points: &[[f64; 3]], idx: &mut [u32], offset: usize, nodes: &mut Vec<Node>) -> u32 {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for &i in idx.iter() {
+        let p = &points[i as usize];
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let id = nodes.len() as u32;
+    nodes.push(Node {
+        lo,
+        hi,
+        start: offset as u32,
+        end: (offset + idx.len()) as u32,
+        left: 0,
+        right: 0,
+        wmin: 0.0,
+    });
+    if idx.len() > LEAF {
+        let axis = (0..3)
+            .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
+            .unwrap_or(0);
+        let mid = idx.len() / 2;
+        idx.select_nth_unstable_by(mid, |&x, &y| {
+            points[x as usize][axis].total_cmp(&points[y as usize][axis])
+        });
+        let (l, r) = idx.split_at_mut(mid);
+        let left = build(points, l, offset, nodes);
+        let right = build(points, r, offset + mid, nodes);
+        nodes[id as usize].left = left;
+        nodes[id as usize].right = right;
+    }
+    id
+}
+
 /// ‖a − b‖² in f64. For inputs that are f32 values this is exact up to the final two
 /// additions (differences and squares of f32s are exact in f64).
 #[inline]
@@ -55,59 +93,17 @@ pub fn dist2(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 
 impl KdTree {
     pub fn new(points: &[[f64; 3]]) -> Self {
-        let mut tree = Self {
-            pts: points.to_vec(),
-            idx: (0..points.len() as u32).collect(),
-            w: vec![0.0; points.len()],
-            nodes: Vec::with_capacity(2 * points.len() / LEAF + 1),
-        };
+        let mut idx: Vec<u32> = (0..points.len() as u32).collect();
+        let mut nodes = Vec::with_capacity(2 * points.len() / LEAF + 1);
         if !points.is_empty() {
-            tree.build(0, points.len());
+            build(points, &mut idx, 0, &mut nodes);
         }
-        tree
-    }
-
-    /// Builds the subtree over tree points `s..e` and returns its node index.
-    fn build(&mut self, s: usize, e: usize) -> u32 {
-        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-        for p in &self.pts[s..e] {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
+        Self {
+            pts: idx.iter().map(|&i| points[i as usize]).collect(),
+            idx,
+            w: vec![0.0; points.len()],
+            nodes,
         }
-        let id = self.nodes.len() as u32;
-        self.nodes.push(Node {
-            lo,
-            hi,
-            start: s as u32,
-            end: e as u32,
-            left: 0,
-            right: 0,
-            wmin: 0.0,
-        });
-        if e - s > LEAF {
-            let axis = (0..3)
-                .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
-                .unwrap_or(0);
-            let mid = (s + e) / 2;
-            // Sort points and their indices together by the split axis.
-            let mut pairs: Vec<([f64; 3], u32)> = self.pts[s..e]
-                .iter()
-                .copied()
-                .zip(self.idx[s..e].iter().copied())
-                .collect();
-            pairs.select_nth_unstable_by(mid - s, |x, y| x.0[axis].total_cmp(&y.0[axis]));
-            for (k, (p, i)) in pairs.into_iter().enumerate() {
-                self.pts[s + k] = p;
-                self.idx[s + k] = i;
-            }
-            let left = self.build(s, mid);
-            let right = self.build(mid, e);
-            self.nodes[id as usize].left = left;
-            self.nodes[id as usize].right = right;
-        }
-        id
     }
 
     pub fn is_empty(&self) -> bool {
@@ -139,6 +135,13 @@ impl KdTree {
     /// The `k` input points with the smallest ‖q − b_j‖² + w_j, best first, as
     /// (value, input index), into `out` (cleared first). Ties are broken by tree order.
     pub fn k_best(&self, q: &[f64; 3], k: usize, out: &mut Vec<(f64, u32)>) {
+        self.k_best_below(q, k, f64::INFINITY, out)
+    }
+
+    /// [`KdTree::k_best`] among the points whose value is below `limit` (fewer than `k`,
+    /// or none, when fewer are). An empty result proves every value ≥ `limit` (in f64:
+    /// a box bound never exceeds the f64 value of a point inside, as rounding is monotone).
+    pub fn k_best_below(&self, q: &[f64; 3], k: usize, limit: f64, out: &mut Vec<(f64, u32)>) {
         out.clear();
         if self.is_empty() || k == 0 {
             return;
@@ -147,11 +150,7 @@ impl KdTree {
         let bound = |n: &Node| box_dist2(q, &n.lo, &n.hi) + n.wmin;
         stack.push((bound(&self.nodes[0]), 0));
         while let Some((b, n)) = stack.pop() {
-            let worst = if out.len() == k {
-                out[k - 1].0
-            } else {
-                f64::INFINITY
-            };
+            let worst = if out.len() == k { out[k - 1].0 } else { limit };
             if b >= worst {
                 continue;
             }
@@ -159,7 +158,7 @@ impl KdTree {
             if node.left == 0 {
                 for t in node.start as usize..node.end as usize {
                     let v = dist2(q, &self.pts[t]) + self.w[t];
-                    if out.len() < k || v < out[out.len() - 1].0 {
+                    if v < limit && (out.len() < k || v < out[out.len() - 1].0) {
                         if out.len() == k {
                             out.pop();
                         }

@@ -27,9 +27,10 @@ fn morton(p: &[f64; 3], lo: &[f64; 3], span: f64) -> u64 {
     code
 }
 
-/// Pairs the k-th point of `a` with the k-th point of `b` in Morton order: a perfect
-/// matching of short edges, so that the candidate graph always has one.
-fn morton_pairing(a: &[[f64; 3]], b: &[[f64; 3]]) -> Vec<u32> {
+/// The Morton orders of `a` and `b` over their common bounding box. Pairing the k-th
+/// point of one with the k-th of the other is a perfect matching of short edges, which
+/// keeps the candidate graph feasible; solving in these orders keeps memory access local.
+fn morton_orders(a: &[[f64; 3]], b: &[[f64; 3]]) -> (Vec<u32>, Vec<u32>) {
     let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
     for p in a.iter().chain(b) {
         for d in 0..3 {
@@ -41,33 +42,27 @@ fn morton_pairing(a: &[[f64; 3]], b: &[[f64; 3]]) -> Vec<u32> {
         .map(|d| hi[d] - lo[d])
         .fold(f64::MIN_POSITIVE, f64::max);
     let order = |p: &[[f64; 3]]| {
-        let codes: Vec<u64> = p.iter().map(|q| morton(q, &lo, span)).collect();
+        let codes: Vec<u64> = p.par_iter().map(|q| morton(q, &lo, span)).collect();
         let mut idx: Vec<u32> = (0..p.len() as u32).collect();
-        idx.sort_by_key(|&i| (codes[i as usize], i));
+        idx.par_sort_unstable_by_key(|&i| (codes[i as usize], i));
         idx
     };
-    let (oa, ob) = (order(a), order(b));
-    let mut partner = vec![0u32; a.len()];
-    for (&i, &j) in oa.iter().zip(&ob) {
-        partner[i as usize] = j;
-    }
-    partner
+    (order(a), order(b))
 }
 
 fn build_graph(rows: &[Vec<u32>], a: &[[f64; 3]], b: &[[f64; 3]]) -> Graph {
-    let mut g = Graph {
-        off: Vec::with_capacity(rows.len() + 1),
-        ..Default::default()
-    };
-    g.off.push(0);
-    for (i, r) in rows.iter().enumerate() {
-        for &j in r {
-            g.col.push(j);
-            g.cost.push(dist2(&a[i], &b[j as usize]));
-        }
-        g.off.push(g.col.len());
+    let mut off = Vec::with_capacity(rows.len() + 1);
+    off.push(0);
+    for r in rows {
+        off.push(off[off.len() - 1] + r.len());
     }
-    g
+    let col: Vec<u32> = rows.iter().flatten().copied().collect();
+    let cost: Vec<f64> = rows
+        .par_iter()
+        .enumerate()
+        .flat_map_iter(|(i, r)| r.iter().map(move |&j| dist2(&a[i], &b[j as usize])))
+        .collect();
+    Graph { off, col, cost }
 }
 
 /// Columns the certificate looks at per row (the best ones are added as candidates when
@@ -104,19 +99,27 @@ pub fn optimal_assignment(
         .iter()
         .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
         .collect();
-    let cl = Clouds { a, b, t, shifted };
+    // Solve in Morton order (row r is from[oa[r]], column c is to[ob[c]]).
+    let (oa, ob) = morton_orders(&shifted, &b);
+    let pick = |p: &[[f64; 3]], o: &[u32]| o.iter().map(|&i| p[i as usize]).collect::<Vec<_>>();
+    let cl = Clouds {
+        a: pick(&a, &oa),
+        b: pick(&b, &ob),
+        t,
+        shifted: pick(&shifted, &oa),
+    };
     let (a, b, shifted) = (&cl.a, &cl.b, &cl.shifted);
     let mut tree = KdTree::new(b);
     let k = opts.k.clamp(2, n);
-    let partner = morton_pairing(shifted, b);
     let mut rows: Vec<Vec<u32>> = shifted
         .par_iter()
         .enumerate()
         .map_init(Vec::new, |buf, (i, q)| {
             tree.k_best(q, k, buf);
             let mut r: Vec<u32> = buf.iter().map(|e| e.1).collect();
-            if !r.contains(&partner[i]) {
-                r.push(partner[i]);
+            // The Morton pairing edge (row i to column i in these orders).
+            if !r.contains(&(i as u32)) {
+                r.push(i as u32);
             }
             r
         })
@@ -145,23 +148,14 @@ pub fn optimal_assignment(
     let mut auc = Auction::new(prices);
     let mut stats = AssignmentStats::default();
     let mut free: Vec<u32> = (0..n as u32).collect();
-    let debug = std::env::var_os("RIVULET_MATCH_DEBUG").is_some();
     let mut searching = true;
     let cert = loop {
-        let b0 = auc.bids;
-        let nfree = free.len();
         auc.run(&g, eps, free, max_bids)?;
         stats.phases += 1;
         let cost = sum_f64((0..n).map(|i| dist2(&a[i], &b[auc.target[i] as usize])));
         let floor = price_floor(&auc.prices);
-        if debug {
-            eprintln!(
-                "phase {} ε {eps:.3e}: {nfree} free, {} bids",
-                stats.phases,
-                auc.bids - b0
-            );
-        }
-        let last = !(n as f64 * eps > opts.rel_tol * cost && eps > floor);
+        // Half the tolerance for n·ε leaves room for rounding and violations.
+        let last = !(n as f64 * eps > 0.5 * opts.rel_tol * cost && eps > floor);
         // The certificate, with duals over all columns: at the final ε, and during the
         // scaling while it still finds missing candidate edges (cheap to add while ε is
         // large).
@@ -170,9 +164,8 @@ pub fn optimal_assignment(
             free = auc.rows_violating(&g, eps);
             continue;
         }
-        let t0 = std::time::Instant::now();
         stats.rounds += 1;
-        let cert = certify(&mut tree, &cl, &auc.prices, &auc.target);
+        let cert = certify(&mut tree, &cl, &auc.prices, &auc.target, eps);
         // Rows with a column outside the candidates that beats ε-complementary slackness.
         let mut worst = 0.0f64;
         let violating: Vec<(usize, Vec<u32>)> = cert
@@ -191,15 +184,6 @@ pub fn optimal_assignment(
                 (!cols.is_empty()).then_some((i, cols))
             })
             .collect();
-        if debug {
-            eprintln!(
-                "certificate {} ({:.3} s): gap {:.3e}, {} rows violate",
-                stats.rounds,
-                t0.elapsed().as_secs_f64(),
-                cert.gap,
-                violating.len()
-            );
-        }
         let done = violating.is_empty()
             || cert.gap <= opts.rel_tol * cert.cost
             || stats.rounds >= opts.max_rounds;
@@ -229,7 +213,10 @@ pub fn optimal_assignment(
     stats.candidate_edges = g.edges();
     stats.bids = auc.bids;
     stats.epsilon = eps;
-    let target_of: Vec<usize> = auc.target.iter().map(|&j| j as usize).collect();
+    let mut target_of = vec![0usize; n];
+    for (r, &c) in auc.target.iter().enumerate() {
+        target_of[oa[r] as usize] = ob[c as usize] as usize;
+    }
     Ok(Assignment {
         target_of,
         cost: cert.cost,
@@ -264,7 +251,18 @@ struct Certificate {
 /// unit roundoff), which `delta` subtracts. Then (u, −p) is dual feasible and
 /// gap = Σ_i (c_iσ(i) + p_σ(i) − u_i) bounds cost − optimum, rounding of the assigned
 /// values (8u(|c + p| + max|p|)) and of the sums included.
-fn certify(tree: &mut KdTree, cl: &Clouds, prices: &[f64], target: &[u32]) -> Certificate {
+///
+/// The search only looks for columns that beat the assigned one by more than `tol`: when
+/// it finds none, u_i = c_iσ(i) + p_σ(i) − tol (less rounding), so rows that satisfy
+/// `tol`-complementary slackness over all columns add at most `tol` to the gap, and the
+/// search prunes almost everything.
+fn certify(
+    tree: &mut KdTree,
+    cl: &Clouds,
+    prices: &[f64],
+    target: &[u32],
+    tol: f64,
+) -> Certificate {
     let u = f64::EPSILON / 2.0;
     let t = cl.t;
     let w: Vec<f64> =
@@ -288,9 +286,10 @@ fn certify(tree: &mut KdTree, cl: &Clouds, prices: &[f64], target: &[u32]) -> Ce
             let c = dist2(&cl.a[i], &cl.b[j]);
             let assigned = c + prices[j];
             let q = &cl.shifted[i];
-            tree.k_best(q, CERT_K, buf);
             let r = 2.0 * dot(&t, &cl.a[i]) + t2;
-            let tree_min = buf[0].0;
+            let limit = assigned + r - tol;
+            tree.k_best_below(q, CERT_K, limit, buf);
+            let tree_min = buf.first().map_or(limit, |e| e.0);
             let delta = 32.0 * u * (tree_min.abs() + wmax + dot(q, q) + bmax2 + r.abs());
             let assigned_err = 8.0 * u * (assigned.abs() + pmax);
             let lower = (tree_min - r - delta).min(assigned - assigned_err);

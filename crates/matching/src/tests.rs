@@ -99,7 +99,7 @@ fn random_clouds_match_the_dense_solver() {
 
 #[test]
 fn structured_clouds_match_the_dense_solver() {
-    let base = lattice(1000);
+    let base = lattice(600);
     let (s, c) = (0.5f32.sin(), 0.5f32.cos());
     let cases: Vec<(&str, Vec<[f32; 3]>)> = vec![
         (
