@@ -20,6 +20,7 @@ Unrelated: an independent uniform cloud in the same cube. Seeded.
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import tempfile
@@ -71,11 +72,16 @@ def case(kind, n, seed):
 
 
 def scipy_solve(a, b):
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     c = cdist(a.astype(np.float64), b.astype(np.float64), "sqeuclidean")
     r, k = linear_sum_assignment(c)
     cost = c[r, k].sum()
-    return time.perf_counter() - t, float(cost)
+    return time.perf_counter() - t, float(cost), time.process_time() - cpu
+
+
+def children_cpu():
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def rivulet_solve(a, b, tmp):
@@ -83,7 +89,7 @@ def rivulet_solve(a, b, tmp):
     out, js = os.path.join(tmp, "pairs.txt"), os.path.join(tmp, "m.json")
     write_ply(pa, a)
     write_ply(pb, b)
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), children_cpu()
     subprocess.run(
         [RIVULET, "--threads", "2", "match", "--from", pa, "--to", pb, "--out", out,
          "--json", js, "--force"],
@@ -92,6 +98,7 @@ def rivulet_solve(a, b, tmp):
     wall = time.perf_counter() - t
     with open(js) as f:
         rec = json.load(f)
+    rec["process_cpu_s"] = children_cpu() - cpu
     return rec["seconds"], wall, rec
 
 
@@ -109,7 +116,7 @@ def main():
         for kind in ["random", "shifted", "rotated", "deformed"]:
             for n in [100, 500, 1000, 2000]:
                 a, b = case("unrelated" if kind == "random" else kind, n, n)
-                _, cs = scipy_solve(a, b)
+                _, cs, _ = scipy_solve(a, b)
                 _, _, rec = rivulet_solve(a, b, tmp)
                 rel = abs(rec["cost"] - cs) / cs
                 results["optimality"].append(dict(case=kind, n=n, rivulet=rec["cost"], scipy=cs,
@@ -117,34 +124,43 @@ def main():
                 lines.append(f"| {kind} | {n} | {rec['cost']:.12e} | {cs:.12e} | {rel:.1e} | "
                              f"{rec['gap_bound'] / rec['cost']:.1e} |")
         lines += ["", "## 5,000 points, interleaved, medians of %d" % args.repeats, "",
-                  "| clouds | scipy (cdist + linear_sum_assignment) | rivulet match (assignment + certificate) | ratio rivulet/scipy | rivulet process wall time | ratio |",
-                  "|---|---|---|---|---|---|"]
+                  "| clouds | scipy (cdist + linear_sum_assignment) | rivulet match (assignment + certificate) | ratio rivulet/scipy | rivulet process wall time | ratio | CPU time: scipy / rivulet process (2 threads) | ratio |",
+                  "|---|---|---|---|---|---|---|---|"]
         for kind in ["near", "unrelated"]:
             a, b = case(kind, 5000, 5000)
-            ts, tr, tw = [], [], []
+            ts, tr, tw, cs_, cr = [], [], [], [], []
             for _ in range(args.repeats):
-                ts.append(scipy_solve(a, b)[0])
+                sc = scipy_solve(a, b)
+                ts.append(sc[0])
+                cs_.append(sc[2])
                 r = rivulet_solve(a, b, tmp)
                 tr.append(r[0])
                 tw.append(r[1])
+                cr.append(r[2]["process_cpu_s"])
             ratios = [r / s for r, s in zip(tr, ts)]
             ms, mr, mw = (statistics.median(x) for x in (ts, tr, tw))
             results["vs_scipy"][kind] = dict(scipy_s=ts, rivulet_s=tr, rivulet_wall_s=tw,
+                                             scipy_cpu_s=cs_, rivulet_cpu_s=cr,
                                              median_ratio=statistics.median(ratios))
             lines.append(f"| {kind} | {ms:.3f} s | {mr:.3f} s | {statistics.median(ratios):.3f} | "
-                         f"{mw:.3f} s | {statistics.median([w / s for w, s in zip(tw, ts)]):.3f} |")
-        lines += ["", "## rivulet alone, medians of %d" % max(1, args.repeats // 2), "",
-                  "| clouds | n | seconds (min–max) | gap / cost | phases | certificate rounds |",
-                  "|---|---|---|---|---|---|"]
+                         f"{mw:.3f} s | {statistics.median([w / s for w, s in zip(tw, ts)]):.3f} | "
+                         f"{statistics.median(cs_):.3f} / {statistics.median(cr):.3f} s | "
+                         f"{statistics.median([r / s for r, s in zip(cr, cs_)]):.3f} |")
+        big = max(3, args.repeats // 2)
+        lines += ["", "## rivulet alone, medians of %d" % big, "",
+                  "| clouds | n | seconds (min–max) | process CPU seconds (2 threads) | gap / cost | phases | certificate rounds |",
+                  "|---|---|---|---|---|---|---|"]
         for n in [20000, 100000]:
             for kind in ["near", "unrelated"]:
                 a, b = case(kind, n, n)
-                recs = [rivulet_solve(a, b, tmp)[2] for _ in range(max(1, args.repeats // 2))]
+                recs = [rivulet_solve(a, b, tmp)[2] for _ in range(big)]
                 secs = [r["seconds"] for r in recs]
+                cpus = [r["process_cpu_s"] for r in recs]
                 r = recs[0]
-                results["large"][f"{kind}_{n}"] = dict(seconds=secs, gap_rel=r["gap_bound"] / r["cost"],
+                results["large"][f"{kind}_{n}"] = dict(seconds=secs, cpu_s=cpus, gap_rel=r["gap_bound"] / r["cost"],
                                                        phases=r["phases"], rounds=r["rounds"])
                 lines.append(f"| {kind} | {n} | {statistics.median(secs):.3f} ({min(secs):.2f}–{max(secs):.2f}) | "
+                             f"{statistics.median(cpus):.2f} | "
                              f"{r['gap_bound'] / r['cost']:.1e} | {r['phases']} | {r['rounds']} |")
     text = "\n".join(lines) + "\n"
     print(text)

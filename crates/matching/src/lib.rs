@@ -17,12 +17,17 @@
 //! 2. An ε-scaling forward auction (Bertsekas) on the candidates, in f64, started from
 //!    the prices −2t·b_j of the mean displacement t (a translation changes the costs
 //!    only by row and column constants, so it leaves the optimal assignment unchanged).
-//! 3. The certificate: with the final prices p, u_i = min_j (c_ij + p_j) over *all* j
-//!    (a kd-tree power-distance query, not only candidates) gives a feasible dual
-//!    (u, −p); so optimum ≥ Σu − Σp and `gap_bound` = Σ_i (c_iσ(i) + p_σ(i) − u_i) plus
-//!    the f64 rounding allowance. Rows whose best column lies outside the candidates get
-//!    those edges added and the auction resumes (column generation), until the bound
-//!    meets the tolerance.
+//! 3. The certificate: with the final prices p, any u_i ≤ min_j (c_ij + p_j) over *all*
+//!    j gives a feasible dual (u, −p), so optimum ≥ Σu − Σp and `gap_bound` =
+//!    Σ_i (c_iσ(i) + p_σ(i) − u_i) plus the f64 rounding allowance. A kd-tree
+//!    power-distance query over all of the second cloud (not only the candidates) either
+//!    finds columns that beat the assigned one by more than ε or proves there are none
+//!    (then u_i = c_iσ(i) + p_σ(i) − ε). Missing columns are added as candidates and the
+//!    auction resumes (column generation), so the gap bound ends at about n·ε ≤ rel_tol ·
+//!    cost.
+//!
+//! The solve works in the Morton order of both clouds, is deterministic for any thread
+//! count, and uses O(n·k) memory.
 
 mod auction;
 mod dense;
