@@ -192,8 +192,8 @@ pub fn optimal_assignment(
         }
         searching = violating.len() * 1000 > n;
         // Add the missing edges and free their rows. Mid-scaling, scaling goes on; at the
-        // final ε it restarts from the largest violation (every other row still satisfies
-        // ε-CS for any larger ε, so those phases are warm).
+        // final ε it restarts at a larger ε (every other row still satisfies ε-CS for any
+        // larger ε, so those phases are warm).
         let mut redo = Vec::with_capacity(violating.len());
         for (i, cols) in violating {
             stats.added_edges += cols.len();
@@ -204,7 +204,10 @@ pub fn optimal_assignment(
         g = build_graph(&rows, a, b);
         if last {
             free = redo;
-            eps = worst.min(eps0).max(eps);
+            // Three quarters of the way back (in log scale) to the largest violation: the
+            // freed rows need large price moves, which small ε makes slow, but a full
+            // restart from the violation repeats most phases (measured: 0.5–0.75 best).
+            eps = (eps * (worst.min(eps0) / eps).powf(0.75)).max(eps);
         } else {
             eps = (eps / opts.scaling).max(floor);
             free = auc.rows_violating(&g, eps);
