@@ -149,19 +149,6 @@ fn velocity_pair(
     Ok((set, field.assignment))
 }
 
-/// The frame number of a file: the last run of digits in its name (`fluid_00007.ply` → 7).
-fn frame_number(path: &Path) -> Option<u64> {
-    let name = path.file_name()?.to_str()?;
-    let stem = name.split('.').next()?;
-    let digits: String = stem
-        .chars()
-        .rev()
-        .skip_while(|c| !c.is_ascii_digit())
-        .take_while(|c| c.is_ascii_digit())
-        .collect();
-    digits.chars().rev().collect::<String>().parse().ok()
-}
-
 /// The particle frames of a folder, sorted by frame number.
 fn list_frames(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
     let mut frames = Vec::new();
@@ -179,7 +166,7 @@ fn list_frames(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
             .iter()
             .any(|e| name.ends_with(e));
         if particle && !name.starts_with('.') && name != "boundary.ply" {
-            if let Some(k) = frame_number(&path) {
+            if let Some(k) = rivulet_dataset::frame_number(&path) {
                 frames.push((k, path));
             }
         }
@@ -551,16 +538,4 @@ pub fn eval_velocity(args: &EvalVelocityArgs) -> Result<()> {
         )?;
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn frame_numbers_come_from_the_last_digits() {
-        assert_eq!(frame_number(Path::new("out/fluid_00007.ply")), Some(7));
-        assert_eq!(frame_number(Path::new("f12_3.bgeo.gz")), Some(3));
-        assert_eq!(frame_number(Path::new("frame.ply")), None);
-    }
 }

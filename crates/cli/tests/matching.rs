@@ -48,12 +48,37 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-#[test]
-fn match_writes_pairs_and_json_and_refuses_to_overwrite() {
+/// A temporary folder with the block as `a.ply` and the block moved by `d` as `b.ply`.
+fn pair(d: [f32; 3]) -> (tempfile::TempDir, Vec<[f32; 3]>, PathBuf, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
     let a = block();
     let pa = write(dir.path(), "a.ply", a.clone());
-    let pb = write(dir.path(), "b.ply", moved(&a, [0.0, -0.03, 0.01]));
+    let pb = write(dir.path(), "b.ply", moved(&a, d));
+    (dir, a, pa, pb)
+}
+
+/// `rivulet velocity --from FROM --to TO --out OUT` plus `extra`.
+fn velocity(from: &Path, to: &Path, out: &Path, extra: &[&str]) -> (bool, String) {
+    let mut args = vec![
+        "velocity",
+        "--from",
+        s(from),
+        "--to",
+        s(to),
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+fn rivulet_match(from: &Path, to: &Path, out: &Path) -> (bool, String) {
+    run(&["match", "--from", s(from), "--to", s(to), "--out", s(out)])
+}
+
+#[test]
+fn match_writes_pairs_and_json_and_refuses_to_overwrite() {
+    let (dir, a, pa, pb) = pair([0.0, -0.03, 0.01]);
     let (out, json) = (dir.path().join("pairs.txt"), dir.path().join("m.json"));
     let args = [
         "match",
@@ -104,34 +129,16 @@ fn match_writes_pairs_and_json_and_refuses_to_overwrite() {
 
 #[test]
 fn bad_clouds_are_errors_naming_the_problem() {
-    let dir = tempfile::tempdir().unwrap();
-    let a = block();
-    let pa = write(dir.path(), "a.ply", a.clone());
+    let (dir, a, pa, _) = pair([0.0; 3]);
     let short = write(dir.path(), "short.ply", a[..100].to_vec());
     let empty = write(dir.path(), "empty.ply", Vec::new());
     let out = dir.path().join("p.txt");
-    let (ok, text) = run(&[
-        "match",
-        "--from",
-        s(&pa),
-        "--to",
-        s(&short),
-        "--out",
-        s(&out),
-    ]);
+    let (ok, text) = rivulet_match(&pa, &short, &out);
     assert!(
         !ok && text.contains("differ in size (480 points to 100)"),
         "{text}"
     );
-    let (ok, text) = run(&[
-        "match",
-        "--from",
-        s(&empty),
-        "--to",
-        s(&pa),
-        "--out",
-        s(&out),
-    ]);
+    let (ok, text) = rivulet_match(&empty, &pa, &out);
     assert!(
         !ok && text.contains("empty.ply") && text.contains("no particles"),
         "{text}"
@@ -139,15 +146,7 @@ fn bad_clouds_are_errors_naming_the_problem() {
     // A NaN coordinate: the file, hand-made in ASCII PLY, is rejected naming the particle.
     let nan = dir.path().join("nan.ply");
     std::fs::write(&nan, "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 nan 0\n").unwrap();
-    let (ok, text) = run(&[
-        "match",
-        "--from",
-        s(&nan),
-        "--to",
-        s(&nan),
-        "--out",
-        s(&out),
-    ]);
+    let (ok, text) = rivulet_match(&nan, &nan, &out);
     assert!(
         !ok && text.contains("nan.ply") && text.contains("particle 1"),
         "{text}"
@@ -155,48 +154,17 @@ fn bad_clouds_are_errors_naming_the_problem() {
     assert!(!out.exists());
     // Nearest matching accepts different sizes; the one-to-one methods do not.
     let v = dir.path().join("v.ply");
-    let (ok, text) = run(&[
-        "velocity",
-        "--from",
-        s(&pa),
-        "--to",
-        s(&short),
-        "--method",
-        "nearest",
-        "--out",
-        s(&v),
-    ]);
+    let (ok, text) = velocity(&pa, &short, &v, &["--method", "nearest"]);
     assert!(ok, "{text}");
-    let (ok, text) = run(&[
-        "velocity",
-        "--from",
-        s(&pa),
-        "--to",
-        s(&short),
-        "--out",
-        s(&dir.path().join("w.ply")),
-    ]);
+    let (ok, text) = velocity(&pa, &short, &dir.path().join("w.ply"), &[]);
     assert!(!ok && text.contains("differ in size"), "{text}");
 }
 
 #[test]
 fn velocity_of_a_pair_and_of_a_folder() {
-    let dir = tempfile::tempdir().unwrap();
-    let a = block();
-    let pa = write(dir.path(), "a.ply", a.clone());
-    let pb = write(dir.path(), "b.ply", moved(&a, [0.0, -0.04, 0.0]));
+    let (dir, a, pa, pb) = pair([0.0, -0.04, 0.0]);
     let out = dir.path().join("v.ply");
-    let (ok, text) = run(&[
-        "velocity",
-        "--from",
-        s(&pa),
-        "--to",
-        s(&pb),
-        "--dt",
-        "0.02",
-        "--out",
-        s(&out),
-    ]);
+    let (ok, text) = velocity(&pa, &pb, &out, &["--dt", "0.02"]);
     assert!(ok, "{text}");
     let v = ply::read(&out).unwrap();
     assert_eq!(v.positions, a);
@@ -205,19 +173,12 @@ fn velocity_of_a_pair_and_of_a_folder() {
         .unwrap()
         .iter()
         .all(|v| (v[1] + 2.0).abs() < 1e-3 && v[0].abs() < 1e-3));
-    let (ok, text) = run(&[
-        "velocity",
-        "--from",
-        s(&pa),
-        "--to",
-        s(&pb),
-        "--method",
-        "nearest",
-        "--mean",
-        "--out",
-        s(&out),
-        "--force",
-    ]);
+    let (ok, text) = velocity(
+        &pa,
+        &pb,
+        &out,
+        &["--method", "nearest", "--mean", "--force"],
+    );
     assert!(ok, "{text}");
 
     // A folder of frames, numbered as `rivulet simulate` writes them.

@@ -28,7 +28,7 @@ pub struct ImportOptions {
 }
 
 /// The trailing number of a frame file's stem: `ParticleData_Fluid_12.bgeo` → 12.
-fn frame_number(path: &Path) -> Option<u64> {
+pub fn frame_number(path: &Path) -> Option<u64> {
     let name = path.file_name()?.to_str()?;
     let stem = name.split('.').next()?;
     let digits: String = stem

@@ -19,5 +19,5 @@ pub mod random_scene;
 mod record;
 
 pub use generate::{generate, DatasetOptions, Manifest, ManifestEntry, MANIFEST};
-pub use import::{import_splishsplash, ImportOptions};
+pub use import::{frame_number, import_splishsplash, ImportOptions};
 pub use record::{simulate_record, DatasetError, SceneRecord, METADATA_KEY, RECORD_FORMAT};
