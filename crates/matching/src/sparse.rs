@@ -249,9 +249,9 @@ struct Certificate {
 /// shifted coordinates: c_ij + p_j = ‖a_i + t − b_j‖² + w_j − r_i with the centred
 /// prices w_j = p_j + 2t·b_j and the row constant r_i = 2t·a_i + |t|², which keeps the
 /// tree's bounds tight when the cloud moves as a whole. The tree's minimum is exact over
-/// its f64 values (its box bounds are monotone in rounding); each f64 value is within
-/// 32u(|value| + max|w| + |q|² + max|b|²) of the real one, and r_i within 32u·|r_i| (u the
-/// unit roundoff), which `delta` subtracts. Then (u, −p) is dual feasible and
+/// its f64 values (its box bounds are monotone in rounding); each f64 value, and r_i, is
+/// within 32u(|value| + max|w| + |q|² + max|b|² + |a_i|² + |t|² + |r_i|) of the real one
+/// (u the unit roundoff), which `delta` subtracts. Then (u, −p) is dual feasible and
 /// gap = Σ_i (c_iσ(i) + p_σ(i) − u_i) bounds cost − optimum, rounding of the assigned
 /// values (8u(|c + p| + max|p|)) and of the sums included.
 ///
@@ -293,7 +293,8 @@ fn certify(
             let limit = assigned + r - tol;
             tree.k_best_below(q, CERT_K, limit, buf);
             let tree_min = buf.first().map_or(limit, |e| e.0);
-            let delta = 32.0 * u * (tree_min.abs() + wmax + dot(q, q) + bmax2 + r.abs());
+            let a2 = dot(&cl.a[i], &cl.a[i]);
+            let delta = 32.0 * u * (tree_min.abs() + wmax + dot(q, q) + bmax2 + a2 + t2 + r.abs());
             let assigned_err = 8.0 * u * (assigned.abs() + pmax);
             let lower = (tree_min - r - delta).min(assigned - assigned_err);
             let slack = assigned + assigned_err - lower;

@@ -150,6 +150,18 @@ fn identical_clouds_give_the_inverse_permutation_at_zero_cost() {
 }
 
 #[test]
+fn degenerate_clouds() {
+    // All points on one spot, and a cloud with every point doubled.
+    let same = vec![[0.5f32, 0.5, 0.5]; 200];
+    let r = optimal_assignment(&same, &same, &AssignmentOptions::default()).unwrap();
+    assert!(is_permutation(&r.target_of) && r.cost == 0.0);
+    let mut doubled = uniform(150, 3);
+    doubled.extend(doubled.clone());
+    let b = transformed(&doubled, 0.01, 4, |p| [p[0], p[1] + 0.02, p[2]]);
+    check_against_dense(&doubled, &b, "doubled points");
+}
+
+#[test]
 fn bad_input_is_an_error_naming_the_problem() {
     let a = uniform(10, 1);
     let opts = AssignmentOptions::default();
