@@ -127,10 +127,7 @@ pub fn optimal_assignment(
     let mut g = build_graph(&rows, a, b);
 
     // Prices of the mean displacement: c_ij − 2t·b_j = ‖a_i + t − b_j‖² + (row constant).
-    let mut prices: Vec<f64> = b
-        .iter()
-        .map(|q| -2.0 * (t[0] * q[0] + t[1] * q[1] + t[2] * q[2]))
-        .collect();
+    let mut prices: Vec<f64> = b.iter().map(|q| -2.0 * dot(&t, q)).collect();
     let pmin = prices.iter().copied().fold(f64::INFINITY, f64::min);
     prices.iter_mut().for_each(|p| *p -= pmin);
 
