@@ -131,11 +131,9 @@ fn structured_clouds_match_the_dense_solver() {
 
 #[test]
 fn two_thousand_points_match_the_dense_solver() {
-    let base = lattice(2000);
-    let b = transformed(&base, 0.01, 5, |p| {
-        [p[0] * 1.1, p[1] + 0.2, p[2] - 0.3 * p[0]]
-    });
-    check_against_dense(&base, &b, "sheared 2000");
+    // Unrelated clouds: structured ones of this size take the dense reference several
+    // seconds (near-ties); `bench/match_scipy.py` checks those against scipy.
+    check_against_dense(&uniform(2000, 10), &uniform(2000, 11), "unrelated 2000");
 }
 
 #[test]
