@@ -74,7 +74,8 @@ pub struct MatchArgs {
     /// `#` comment line with n, the cost, the gap bound and the time.
     #[arg(long)]
     pub out: PathBuf,
-    /// Also write n, cost, gap_bound and seconds (and the solver's counters) as JSON.
+    /// Also write n, cost, gap_bound and seconds (the assignment's wall time, file I/O
+    /// excluded) and the solver's counters as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
     #[arg(long)]
