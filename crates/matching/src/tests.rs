@@ -148,6 +148,22 @@ fn identical_clouds_give_the_inverse_permutation_at_zero_cost() {
 }
 
 #[test]
+fn results_do_not_depend_on_the_thread_count() {
+    let (a, b) = (uniform(3000, 21), uniform(3000, 22));
+    let solve = |threads| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| optimal_assignment(&a, &b, &AssignmentOptions::default()).unwrap())
+    };
+    let (one, two) = (solve(1), solve(2));
+    assert_eq!(one.target_of, two.target_of);
+    assert_eq!(one.cost.to_bits(), two.cost.to_bits());
+    assert_eq!(one.gap_bound.to_bits(), two.gap_bound.to_bits());
+}
+
+#[test]
 fn degenerate_clouds() {
     // All points on one spot, and a cloud with every point doubled.
     let same = vec![[0.5f32, 0.5, 0.5]; 200];
