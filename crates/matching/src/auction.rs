@@ -87,13 +87,17 @@ impl Auction {
         let mut free = Vec::new();
         for i in 0..self.target.len() {
             let j = self.target[i];
+            // One pass: the row's best value and the value of its own column.
             let keep = j != NONE && {
-                let (w1, _, _, _) = g.best_two(i, &self.prices);
-                let c = g
-                    .row(i)
-                    .find(|&e| g.col[e] == j)
-                    .map_or(f64::INFINITY, |e| g.cost[e]);
-                c + self.prices[j as usize] <= w1 + eps
+                let (mut best, mut own) = (f64::INFINITY, f64::INFINITY);
+                for e in g.row(i) {
+                    let w = g.cost[e] + self.prices[g.col[e] as usize];
+                    best = best.min(w);
+                    if g.col[e] == j {
+                        own = w;
+                    }
+                }
+                own <= best + eps
             };
             if !keep {
                 self.unassign(i);
