@@ -359,6 +359,13 @@ struct EvalRecord {
     scenes: Vec<SceneResult>,
 }
 
+/// The 64-bit FNV-1a hash of a name.
+fn fnv1a(name: &str) -> u64 {
+    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
 /// One standard normal variate (Box–Muller).
 fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = 1.0 - rng.random::<f64>();
@@ -435,7 +442,7 @@ pub fn eval_velocity(args: &EvalVelocityArgs) -> Result<()> {
     };
     let mut results = Vec::new();
     let (mut sigma_m, mut smooth_m) = (0.0, 0.0);
-    for (si, name) in names.iter().enumerate() {
+    for name in &names {
         let t0 = Instant::now();
         let (scene, radius, frames) = simulate_frames(name, args.seconds, fps)?;
         let spacing = 2.0 * radius as f64;
@@ -449,7 +456,9 @@ pub fn eval_velocity(args: &EvalVelocityArgs) -> Result<()> {
         );
         pb.set_message(scene.clone());
         for k in 0..pairs {
-            let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ ((si as u64) << 32 | k as u64));
+            // Seeded by scene name and frame, so a scene's figures do not depend on the
+            // other scenes evaluated with it.
+            let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ fnv1a(&scene) ^ k as u64);
             let (pa, va) = &frames[k];
             let (pb_, vb) = &frames[k + 1];
             let a = jittered(pa, sigma_m, &mut rng);
