@@ -73,7 +73,8 @@ pub struct AssignmentOptions {
     pub rel_tol: f64,
     /// ε is divided by this factor between scaling phases.
     pub scaling: f64,
-    /// Rounds of the certificate (and of adding missing candidate edges) at most.
+    /// Certificate rounds at the final ε (each adds the missing candidate edges it finds)
+    /// at most; the bound reported after the last one is valid either way.
     pub max_rounds: usize,
 }
 

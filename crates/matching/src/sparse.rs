@@ -146,6 +146,7 @@ pub fn optimal_assignment(
     let mut stats = AssignmentStats::default();
     let mut free: Vec<u32> = (0..n as u32).collect();
     let mut searching = true;
+    let mut final_rounds = 0;
     let cert = loop {
         auc.run(&g, eps, free, max_bids)?;
         stats.phases += 1;
@@ -181,11 +182,14 @@ pub fn optimal_assignment(
                 (!cols.is_empty()).then_some((i, cols))
             })
             .collect();
-        let done = violating.is_empty()
-            || cert.gap <= opts.rel_tol * cert.cost
-            || stats.rounds >= opts.max_rounds;
-        if last && done {
-            break cert;
+        if last {
+            final_rounds += 1;
+            if violating.is_empty()
+                || cert.gap <= opts.rel_tol * cert.cost
+                || final_rounds >= opts.max_rounds
+            {
+                break cert;
+            }
         }
         searching = violating.len() * 1000 > n;
         // Add the missing edges and free their rows. Mid-scaling, scaling goes on; at the
