@@ -84,25 +84,26 @@ impl Auction {
     /// Unassigns every row that violates ε-complementary slackness for the new `eps`
     /// (the warm start of the next scaling phase) and returns them.
     pub fn rows_violating(&mut self, g: &Graph, eps: f64) -> Vec<u32> {
-        let mut free = Vec::new();
-        for i in 0..self.target.len() {
-            let j = self.target[i];
-            // One pass: the row's best value and the value of its own column.
-            let keep = j != NONE && {
+        use rayon::prelude::*;
+        let (target, prices) = (&self.target, &self.prices);
+        // One pass per row (in parallel): its best value and the value of its own column.
+        let free: Vec<u32> = (0..target.len() as u32)
+            .into_par_iter()
+            .filter(|&i| {
+                let j = target[i as usize];
                 let (mut best, mut own) = (f64::INFINITY, f64::INFINITY);
-                for e in g.row(i) {
-                    let w = g.cost[e] + self.prices[g.col[e] as usize];
+                for e in g.row(i as usize) {
+                    let w = g.cost[e] + prices[g.col[e] as usize];
                     best = best.min(w);
                     if g.col[e] == j {
                         own = w;
                     }
                 }
-                own <= best + eps
-            };
-            if !keep {
-                self.unassign(i);
-                free.push(i as u32);
-            }
+                j == NONE || own > best + eps
+            })
+            .collect();
+        for &i in &free {
+            self.unassign(i as usize);
         }
         free
     }

@@ -150,7 +150,11 @@ pub fn optimal_assignment(
     let cert = loop {
         auc.run(&g, eps, free, max_bids)?;
         stats.phases += 1;
-        let cost = sum_f64((0..n).map(|i| dist2(&a[i], &b[auc.target[i] as usize])));
+        let costs: Vec<f64> = (0..n)
+            .into_par_iter()
+            .map(|i| dist2(&a[i], &b[auc.target[i] as usize]))
+            .collect();
+        let cost = sum_f64(costs);
         let floor = price_floor(&auc.prices);
         // Half the tolerance for n·ε leaves room for rounding and violations.
         let last = !(n as f64 * eps > 0.5 * opts.rel_tol * cost && eps > floor);
