@@ -132,6 +132,36 @@ impl Scene {
 
     /// The scene's solids: boundary particles, the container's bounds and the obstacles.
     pub fn build_boundary(&self) -> Result<SceneBoundary, SceneError> {
+        let (meshes, bounds, solids) = self.solid_meshes()?;
+        let r = self.solver.particle_radius;
+        let mut boundary = Boundary::default();
+        for (k, (what, mesh)) in meshes.iter().enumerate() {
+            if mesh.triangles.is_empty() {
+                return Err(self.invalid(what, "mesh has no triangles"));
+            }
+            let s = sample_surface(mesh, r, self.seed.wrapping_add(k as u64));
+            boundary.positions.extend(s.positions);
+            boundary.normals.extend(s.normals);
+        }
+        Ok(SceneBoundary {
+            boundary,
+            bounds,
+            solids,
+        })
+    }
+
+    /// The scene's solid surfaces in world coordinates, named by table (`[container]`,
+    /// `obstacle[0]`, ...), with normals pointing into the fluid; and the container's bounds.
+    /// The renderer draws these.
+    pub fn meshes(&self) -> Result<(Vec<(String, TriMesh)>, (Vec3, Vec3)), SceneError> {
+        let (meshes, bounds, _) = self.solid_meshes()?;
+        Ok((meshes, bounds))
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn solid_meshes(
+        &self,
+    ) -> Result<(Vec<(String, TriMesh)>, (Vec3, Vec3), Vec<SolidRef>), SceneError> {
         let r = self.solver.particle_radius;
         let mut meshes: Vec<(String, TriMesh)> = Vec::new();
         let bounds = match self.container_bounds_spec()? {
@@ -180,20 +210,7 @@ impl Scene {
             let mesh = self.load_mesh(&what, &b.mesh)?;
             meshes.push((what, mesh));
         }
-        let mut boundary = Boundary::default();
-        for (k, (what, mesh)) in meshes.iter().enumerate() {
-            if mesh.triangles.is_empty() {
-                return Err(self.invalid(what, "mesh has no triangles"));
-            }
-            let s = sample_surface(mesh, r, self.seed.wrapping_add(k as u64));
-            boundary.positions.extend(s.positions);
-            boundary.normals.extend(s.normals);
-        }
-        Ok(SceneBoundary {
-            boundary,
-            bounds,
-            solids,
-        })
+        Ok((meshes, bounds, solids))
     }
 
     /// Samples the whole scene.

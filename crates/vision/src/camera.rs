@@ -1,0 +1,204 @@
+//! The pinhole camera, read from TOML.
+//!
+//! ```toml
+//! position = [1.0, 1.6, 4.6]   # camera centre, metres
+//! look_at = [1.0, 0.8, 1.0]    # a point on the optical axis
+//! up = [0.0, 1.0, 0.0]         # world direction that appears up in the image
+//! fov_y_deg = 40.0             # vertical field of view, degrees
+//! width = 640                  # pixels
+//! height = 480
+//! ```
+//!
+//! Pixel (i, j) covers [i, i+1) × [j, j+1); its centre is (i + 0.5, j + 0.5). Image rows go
+//! down. "Depth" everywhere in this crate is planar: the camera-space z along the optical axis.
+
+use std::path::Path;
+
+use glam::Vec3;
+use serde::{Deserialize, Serialize};
+
+use crate::VisionError;
+
+/// A pinhole camera: extrinsics (position, look-at, up) and intrinsics (vertical field of
+/// view, image size; square pixels, principal point at the image centre).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Camera {
+    pub position: [f32; 3],
+    pub look_at: [f32; 3],
+    pub up: [f32; 3],
+    pub fov_y_deg: f32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// A camera's orthonormal frame and focal length, derived once.
+#[derive(Clone, Copy, Debug)]
+pub struct View {
+    pub eye: Vec3,
+    pub right: Vec3,
+    /// Up in the image (orthogonal to `forward`).
+    pub up: Vec3,
+    pub forward: Vec3,
+    /// Focal length in pixels.
+    pub focal: f32,
+    pub cx: f32,
+    pub cy: f32,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Camera {
+    /// Reads and validates a camera file; errors name the file and the missing or bad key.
+    pub fn load(path: &Path) -> Result<Camera, VisionError> {
+        let text = std::fs::read_to_string(path).map_err(|e| VisionError::io(path, e))?;
+        Self::from_toml(&text, path)
+    }
+
+    /// Parses a camera; `source` names it in errors.
+    pub fn from_toml(text: &str, source: &Path) -> Result<Camera, VisionError> {
+        let cam: Camera = toml::from_str(text)
+            .map_err(|e| VisionError::invalid(source, format!("camera: {}", e.message())))?;
+        cam.validate()
+            .map_err(|m| VisionError::invalid(source, format!("camera: {m}")))?;
+        Ok(cam)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("camera serialises")
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let all = self
+            .position
+            .iter()
+            .chain(&self.look_at)
+            .chain(&self.up)
+            .chain(std::iter::once(&self.fov_y_deg));
+        if all.into_iter().any(|c| !c.is_finite()) {
+            return Err("every number must be finite".into());
+        }
+        if !(self.fov_y_deg > 0.0 && self.fov_y_deg < 179.0) {
+            return Err(format!(
+                "fov_y_deg must lie in (0, 179), got {}",
+                self.fov_y_deg
+            ));
+        }
+        if self.width == 0 || self.height == 0 || self.width > 16384 || self.height > 16384 {
+            return Err(format!(
+                "width and height must lie in 1..=16384, got {}×{}",
+                self.width, self.height
+            ));
+        }
+        let f = Vec3::from(self.look_at) - Vec3::from(self.position);
+        if f.length() < 1e-6 {
+            return Err("look_at must differ from position".into());
+        }
+        if f.normalize().cross(Vec3::from(self.up)).length() < 1e-4 {
+            return Err("up must not be parallel to the viewing direction".into());
+        }
+        Ok(())
+    }
+
+    /// The camera's frame and focal length.
+    pub fn view(&self) -> View {
+        let eye = Vec3::from(self.position);
+        let forward = (Vec3::from(self.look_at) - eye).normalize();
+        let right = forward.cross(Vec3::from(self.up)).normalize();
+        let up = right.cross(forward);
+        let focal = 0.5 * self.height as f32 / (0.5 * self.fov_y_deg.to_radians()).tan();
+        View {
+            eye,
+            right,
+            up,
+            forward,
+            focal,
+            cx: 0.5 * self.width as f32,
+            cy: 0.5 * self.height as f32,
+            width: self.width,
+            height: self.height,
+        }
+    }
+}
+
+impl View {
+    /// World point → camera space (x right, y up, z forward).
+    pub fn to_camera(&self, p: Vec3) -> Vec3 {
+        let d = p - self.eye;
+        Vec3::new(d.dot(self.right), d.dot(self.up), d.dot(self.forward))
+    }
+
+    /// World point → (column, row, planar depth); `None` behind the camera.
+    pub fn project(&self, p: Vec3) -> Option<(f32, f32, f32)> {
+        let c = self.to_camera(p);
+        (c.z > 1e-6).then(|| {
+            (
+                self.cx + self.focal * c.x / c.z,
+                self.cy - self.focal * c.y / c.z,
+                c.z,
+            )
+        })
+    }
+
+    /// The world point at pixel coordinates (u, v) (continuous) and planar depth z.
+    pub fn unproject(&self, u: f32, v: f32, z: f32) -> Vec3 {
+        self.eye
+            + self.forward * z
+            + self.right * ((u - self.cx) * z / self.focal)
+            + self.up * ((self.cy - v) * z / self.focal)
+    }
+
+    /// The unnormalised ray direction through pixel coordinates (u, v), scaled so that a step
+    /// of t along it advances planar depth by t.
+    pub fn ray(&self, u: f32, v: f32) -> Vec3 {
+        self.forward
+            + self.right * ((u - self.cx) / self.focal)
+            + self.up * ((self.cy - v) / self.focal)
+    }
+
+    /// Planar depth of a world point.
+    pub fn depth_of(&self, p: Vec3) -> f32 {
+        (p - self.eye).dot(self.forward)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TEXT: &str = "position = [1.0, 1.6, 4.6]\nlook_at = [1.0, 0.8, 1.0]\nup = [0.0, 1.0, 0.0]\nfov_y_deg = 40.0\nwidth = 64\nheight = 48\n";
+
+    #[test]
+    fn round_trip() {
+        let cam = Camera::from_toml(TEXT, Path::new("c.toml")).unwrap();
+        let again = Camera::from_toml(&cam.to_toml(), Path::new("c.toml")).unwrap();
+        assert_eq!(cam, again);
+        assert_eq!(cam.width, 64);
+    }
+
+    #[test]
+    fn missing_field_names_file_and_key() {
+        let text = TEXT.replace("fov_y_deg = 40.0\n", "");
+        let e = Camera::from_toml(&text, Path::new("cams/front.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cams/front.toml") && e.contains("fov_y_deg"), "{e}");
+        let text = TEXT.replace("width", "widht");
+        let e = Camera::from_toml(&text, Path::new("c.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("widht"), "{e}");
+    }
+
+    #[test]
+    fn project_unproject_inverse() {
+        let view = Camera::from_toml(TEXT, Path::new("c.toml")).unwrap().view();
+        let p = Vec3::new(0.7, 1.1, 0.9);
+        let (u, v, z) = view.project(p).unwrap();
+        assert!((view.unproject(u, v, z) - p).length() < 1e-5);
+        // The look-at point is at the image centre.
+        let (u, v, _) = view.project(Vec3::new(1.0, 0.8, 1.0)).unwrap();
+        assert!((u - 32.0).abs() < 1e-3 && (v - 24.0).abs() < 1e-3);
+        assert!(view.project(Vec3::new(1.0, 1.6, 6.0)).is_none());
+    }
+}

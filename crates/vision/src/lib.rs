@@ -1,0 +1,31 @@
+//! rivulet-vision owns the first half of the paper's pipeline (§3.1): between frames of a
+//! monocular video and 3D fluid particles, in both directions.
+//!
+//! * [`camera`]: the TOML pinhole camera (position, look-at, up, vertical field of view,
+//!   image size), projection and back-projection.
+//! * [`render`]: particles → frames. A CPU rasteriser with a z-buffer: particles as shaded
+//!   spheres of radius r, the scene's container and obstacles, a checkered floor; colour,
+//!   16-bit depth (millimetres, planar camera z) and fluid masks.
+//! * [`segment`]: frames → fluid masks without downloaded weights: background model (median
+//!   of frames or a clean plate), colour difference, Otsu, morphology, connected components.
+//! * [`reconstruct`]: masks (and optional depth) → a volumetric particle cloud at spacing 2r,
+//!   with the same particle count in every frame.
+//! * [`mls`]: moving-least-squares refinement with PCL's `MovingLeastSquares` semantics.
+//! * [`outlier`]: statistical outlier removal with PCL's `StatisticalOutlierRemoval` semantics.
+//! * [`metrics`]: Chamfer distance (the paper's eq. 13) and mask IoU.
+//! * [`images`]: reading and writing frames, depth and masks, with errors naming the file.
+//!
+//! Units are metres; y is up; image rows go down.
+
+pub mod camera;
+pub mod error;
+pub mod images;
+pub mod metrics;
+pub mod mls;
+pub mod outlier;
+pub mod reconstruct;
+pub mod render;
+pub mod segment;
+
+pub use camera::Camera;
+pub use error::VisionError;

@@ -1,0 +1,347 @@
+//! Masks (and optional depth) → a volumetric particle cloud at spacing 2r (§3.1).
+//!
+//! One view does not fix how deep a silhouette goes. The prior here is silhouette inflation
+//! (DESIGN §6): with D the distance of a fluid pixel to the silhouette's edge and R the
+//! largest D of its connected component, the half-thickness is h = √(D(2R − D)) pixels
+//! (exact for a sphere seen as a disc), in metres h·z/f at depth z.
+//!
+//! * Without depth, the fluid is symmetric about a fronto-parallel mid-plane at planar
+//!   depth `mid_depth` (by default the depth of the camera's look-at point): a point at depth
+//!   z over pixel (u, v) is inside when |z − z_mid| ≤ s·h(u, v).
+//! * With a depth map, the visible surface is known: the first particle centres lie r behind
+//!   it, and a point is inside when 0 ≤ z − (front + r) ≤ 2s·h(u, v).
+//!
+//! Candidate sites are the points of a world lattice of spacing 2r inside the container
+//! (the container's support, when the scene is given), each with the inflation s it needs.
+//! **Constant particle count:** every frame keeps exactly the N sites needing the least
+//! inflation (ties broken by lattice order), which chooses s per frame so that the fluid's
+//! volume N·(2r)³ is the same in every frame. N is the scene's fluid particle count when
+//! the scene is given, otherwise the count of the first frame at s = 1 (the disc-exact
+//! inflation).
+
+use glam::Vec3;
+use image::{GrayImage, Luma};
+use imageproc::distance_transform::euclidean_squared_distance_transform;
+use imageproc::region_labelling::{connected_components, Connectivity};
+
+use crate::camera::View;
+use crate::images::DepthMap;
+
+/// Reconstruction settings.
+#[derive(Clone, Debug)]
+pub struct ReconstructOptions {
+    /// Particle radius r; sites are spaced 2r.
+    pub radius: f32,
+    /// Planar depth of the fluid's mid-plane without depth maps.
+    pub mid_depth: f32,
+    /// Sites needing more inflation than this are never used.
+    pub max_inflation: f32,
+    /// The container's inside (particle centres stay r from its walls), if known.
+    pub bounds: Option<(Vec3, Vec3)>,
+}
+
+/// The candidate sites of one frame, sorted by the inflation they need.
+pub struct Candidates {
+    pub sites: Vec<Vec3>,
+    pub inflation: Vec<f32>,
+}
+
+impl Candidates {
+    /// How many sites the disc-exact inflation s = 1 fills.
+    pub fn natural_count(&self) -> usize {
+        self.inflation.partition_point(|&s| s <= 1.0)
+    }
+
+    /// The `n` sites needing the least inflation; `None` when there are fewer.
+    pub fn take(&self, n: usize) -> Option<Vec<Vec3>> {
+        (n <= self.sites.len()).then(|| self.sites[..n].to_vec())
+    }
+
+    /// The inflation the `n`-th site needs (the frame's s).
+    pub fn inflation_for(&self, n: usize) -> Option<f32> {
+        n.checked_sub(1).and_then(|k| self.inflation.get(k)).copied()
+    }
+}
+
+/// The half-thickness field h (pixels) of a mask: √(D(2R − D)) per connected component.
+pub fn inflation_field(mask: &GrayImage) -> Vec<f32> {
+    let (w, h) = mask.dimensions();
+    let inv = GrayImage::from_fn(w, h, |x, y| {
+        Luma([if mask.get_pixel(x, y).0[0] > 0 { 0 } else { 255 }])
+    });
+    let d2 = euclidean_squared_distance_transform(&inv);
+    // Distances are between pixel centres; the edge lies half a pixel beyond the last fluid
+    // pixel's centre.
+    let d: Vec<f32> = d2
+        .pixels()
+        .map(|p| if p.0[0] > 0.0 { p.0[0].sqrt() as f32 - 0.5 } else { 0.0 })
+        .collect();
+    let labels = connected_components(mask, Connectivity::Eight, Luma([0u8]));
+    let mut rmax: Vec<f32> = Vec::new();
+    for (i, l) in labels.pixels().enumerate() {
+        let l = l.0[0] as usize;
+        if l > 0 {
+            if rmax.len() < l {
+                rmax.resize(l, 0.0);
+            }
+            rmax[l - 1] = rmax[l - 1].max(d[i]);
+        }
+    }
+    labels
+        .pixels()
+        .enumerate()
+        .map(|(i, l)| {
+            let l = l.0[0] as usize;
+            if l == 0 {
+                0.0
+            } else {
+                let r = rmax[l - 1];
+                (d[i] * (2.0 * r - d[i])).max(0.0).sqrt().max(0.5)
+            }
+        })
+        .collect()
+}
+
+/// The candidate sites of one frame. `depth`, when given, must match the mask's size.
+pub fn candidates(
+    view: &View,
+    mask: &GrayImage,
+    depth: Option<&DepthMap>,
+    opts: &ReconstructOptions,
+) -> Candidates {
+    let (w, h) = mask.dimensions();
+    let field = inflation_field(mask);
+    let r = opts.radius;
+    let spacing = 2.0 * r;
+    let smax = opts.max_inflation;
+    // The pixel box and depth range the fluid can occupy.
+    let (mut x0, mut x1, mut y0, mut y1) = (u32::MAX, 0, u32::MAX, 0);
+    let (mut zlo, mut zhi) = (f32::INFINITY, f32::NEG_INFINITY);
+    let mut hmax = 0.0f32;
+    for y in 0..h {
+        for x in 0..w {
+            if mask.get_pixel(x, y).0[0] == 0 {
+                continue;
+            }
+            let z = match depth {
+                Some(d) => {
+                    let z = d.at(x, y);
+                    if z <= 0.0 {
+                        continue;
+                    }
+                    z
+                }
+                None => opts.mid_depth,
+            };
+            (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+            zlo = zlo.min(z);
+            zhi = zhi.max(z);
+            hmax = hmax.max(field[(y * w + x) as usize]);
+        }
+    }
+    let mut out = Candidates {
+        sites: Vec::new(),
+        inflation: Vec::new(),
+    };
+    if x0 > x1 {
+        return out;
+    }
+    let reach = |z: f32| smax * hmax * z / view.focal;
+    let (znear, zfar) = match depth {
+        Some(_) => (zlo, zhi + r + 2.0 * reach(zhi)),
+        None => (
+            (zlo - reach(zlo)).max(1e-3),
+            zhi + reach(zhi),
+        ),
+    };
+    let mut lo = Vec3::splat(f32::INFINITY);
+    let mut hi = Vec3::splat(f32::NEG_INFINITY);
+    for (u, v) in [
+        (x0 as f32, y0 as f32),
+        (x1 as f32 + 1.0, y0 as f32),
+        (x0 as f32, y1 as f32 + 1.0),
+        (x1 as f32 + 1.0, y1 as f32 + 1.0),
+    ] {
+        for z in [znear, zfar] {
+            let p = view.unproject(u, v, z);
+            lo = lo.min(p);
+            hi = hi.max(p);
+        }
+    }
+    if let Some((bmin, bmax)) = opts.bounds {
+        lo = lo.max(bmin + Vec3::splat(r));
+        hi = hi.min(bmax - Vec3::splat(r));
+    }
+    if lo.cmpgt(hi).any() {
+        return out;
+    }
+    // World lattice: sites at (k + ½)·2r.
+    let k0 = (lo / spacing - 0.5).ceil();
+    let k1 = (hi / spacing - 0.5).floor();
+    let mut found: Vec<(f32, Vec3)> = Vec::new();
+    let mut kz = k0.z;
+    while kz <= k1.z {
+        let mut ky = k0.y;
+        while ky <= k1.y {
+            let mut kx = k0.x;
+            while kx <= k1.x {
+                let p = (Vec3::new(kx, ky, kz) + 0.5) * spacing;
+                if let Some(s) = site_inflation(view, mask, &field, depth, opts, p) {
+                    if s <= smax {
+                        found.push((s, p));
+                    }
+                }
+                kx += 1.0;
+            }
+            ky += 1.0;
+        }
+        kz += 1.0;
+    }
+    // Stable: equal inflation keeps lattice order, so the result is deterministic.
+    found.sort_by(|a, b| a.0.total_cmp(&b.0));
+    out.sites = found.iter().map(|f| f.1).collect();
+    out.inflation = found.iter().map(|f| f.0).collect();
+    out
+}
+
+/// The inflation s a lattice site needs to be inside, or `None` if no s puts it inside.
+fn site_inflation(
+    view: &View,
+    mask: &GrayImage,
+    field: &[f32],
+    depth: Option<&DepthMap>,
+    opts: &ReconstructOptions,
+    p: Vec3,
+) -> Option<f32> {
+    let (u, v, z) = view.project(p)?;
+    if u < 0.0 || v < 0.0 {
+        return None;
+    }
+    let (x, y) = (u as u32, v as u32);
+    if x >= mask.width() || y >= mask.height() || mask.get_pixel(x, y).0[0] == 0 {
+        return None;
+    }
+    let hm = field[(y * mask.width() + x) as usize] * z / view.focal;
+    match depth {
+        None => Some((z - opts.mid_depth).abs() / hm),
+        Some(d) => {
+            let front = d.at(x, y);
+            if front <= 0.0 || z < front {
+                return None;
+            }
+            Some((z - front - opts.radius).max(0.0) / (2.0 * hm))
+        }
+    }
+}
+
+/// The static boundary from background points (the paper's §3.1, without a scene): the
+/// background pixels of every frame with a depth, back-projected every `stride` pixels and
+/// binned in cells of `cell` metres; a cell seen in at least half of the frames is static,
+/// and its points' mean is one boundary point.
+pub fn aggregate_background(
+    view: &View,
+    frames: &[(&GrayImage, &DepthMap)],
+    stride: u32,
+    cell: f32,
+) -> Vec<Vec3> {
+    use std::collections::{BTreeMap, BTreeSet};
+    // Cell → (sum of points, point count, frames that saw it).
+    let mut cells: BTreeMap<[i64; 3], (Vec3, u32, usize)> = BTreeMap::new();
+    let step = stride.max(1) as usize;
+    for (mask, depth) in frames {
+        let mut this: BTreeSet<[i64; 3]> = BTreeSet::new();
+        for y in (0..mask.height()).step_by(step) {
+            for x in (0..mask.width()).step_by(step) {
+                let z = depth.at(x, y);
+                if mask.get_pixel(x, y).0[0] > 0 || z <= 0.0 {
+                    continue;
+                }
+                let p = view.unproject(x as f32 + 0.5, y as f32 + 0.5, z);
+                let key = (p / cell).floor().as_i64vec3().to_array();
+                let e = cells.entry(key).or_insert((Vec3::ZERO, 0, 0));
+                e.0 += p;
+                e.1 += 1;
+                if this.insert(key) {
+                    e.2 += 1;
+                }
+            }
+        }
+    }
+    let need = frames.len().div_ceil(2);
+    cells
+        .values()
+        .filter(|(_, _, seen)| *seen >= need)
+        .map(|(s, n, _)| *s / *n as f32)
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::Backdrop;
+    use crate::Camera;
+
+    fn camera() -> Camera {
+        Camera {
+            position: [0.0, 0.0, 3.0],
+            look_at: [0.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov_y_deg: 40.0,
+            width: 160,
+            height: 120,
+        }
+    }
+
+    fn ball(radius: f32, spacing: f32) -> Vec<[f32; 3]> {
+        let n = (radius / spacing).ceil() as i32;
+        let mut out = Vec::new();
+        for i in -n..=n {
+            for j in -n..=n {
+                for k in -n..=n {
+                    let p = Vec3::new(i as f32, j as f32, k as f32) * spacing;
+                    if p.length() <= radius {
+                        out.push(p.to_array());
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn inflation_of_a_disc_is_a_hemisphere() {
+        let mask = GrayImage::from_fn(41, 41, |x, y| {
+            let (dx, dy) = (x as f32 - 20.0, y as f32 - 20.0);
+            Luma([if dx * dx + dy * dy <= 15.0 * 15.0 { 255 } else { 0 }])
+        });
+        let f = inflation_field(&mask);
+        let centre = f[20 * 41 + 20];
+        assert!((centre - 15.5).abs() < 1.0, "{centre}");
+        assert_eq!(f[0], 0.0);
+    }
+
+    #[test]
+    fn sphere_from_its_silhouette_keeps_count_and_shape() {
+        let view = camera().view();
+        let truth = ball(0.3, 0.05);
+        let frame = Backdrop::new(view, &[], -10.0).render(&truth, 1.5 * 0.025);
+        let opts = ReconstructOptions {
+            radius: 0.025,
+            mid_depth: 3.0,
+            max_inflation: 3.0,
+            bounds: None,
+        };
+        let c = candidates(&view, &frame.mask, None, &opts);
+        let pts = c.take(truth.len()).unwrap();
+        assert_eq!(pts.len(), truth.len());
+        let t: Vec<Vec3> = truth.iter().map(|p| Vec3::from(*p)).collect();
+        // Within one spacing: the RMS nearest-neighbour distance of each direction of eq. 13
+        // below 2r, i.e. CD < 2·(2r)². (Two lattices offset by half a cell already give
+        // CD = 6r² = 0.00375 m² here.)
+        let cd = crate::metrics::chamfer(&pts, &t);
+        assert!(cd < 2.0 * 0.05f64.powi(2), "CD {cd}");
+        // The inflation that gives the right volume is close to the disc-exact 1.
+        let s = c.inflation_for(truth.len()).unwrap();
+        assert!((0.7..1.4).contains(&s), "{s}");
+    }
+}
