@@ -37,7 +37,7 @@ pub fn load_scene(name: &str) -> Result<Scene> {
     )
 }
 
-fn bar(len: u64, template: &str) -> ProgressBar {
+pub fn bar(len: u64, template: &str) -> ProgressBar {
     let pb = ProgressBar::new(len);
     pb.set_style(
         ProgressStyle::with_template(template)

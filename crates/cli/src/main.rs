@@ -3,6 +3,7 @@
 mod builtin;
 mod commands;
 mod output;
+mod vision_commands;
 
 use std::path::PathBuf;
 
@@ -101,6 +102,12 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Renders particle frames to PNG (and depth, masks, MP4) from a pinhole camera.
+    Render(vision_commands::RenderArgs),
+    /// Frames or a video → fluid masks and a particle cloud per frame (§3.1).
+    Reconstruct(vision_commands::ReconstructArgs),
+    /// Table 1 for our data: the four falling shapes simulated, rendered, reconstructed.
+    EvalRecon(vision_commands::EvalReconArgs),
 }
 
 fn main() {
@@ -161,6 +168,9 @@ fn main() {
         } => commands::import_splishsplash(
             frames, boundaries, fps, radius, density, viscosity, &out, force,
         ),
+        Command::Render(a) => vision_commands::render(&a),
+        Command::Reconstruct(a) => vision_commands::reconstruct(&a),
+        Command::EvalRecon(a) => vision_commands::eval_recon(&a).map(|_| ()),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -12,6 +12,7 @@
 //!   with the same particle count in every frame.
 //! * [`mls`]: moving-least-squares refinement with PCL's `MovingLeastSquares` semantics.
 //! * [`outlier`]: statistical outlier removal with PCL's `StatisticalOutlierRemoval` semantics.
+//! * [`pipeline`]: one frame through carving, MLS and outlier removal at a fixed count.
 //! * [`metrics`]: Chamfer distance (the paper's eq. 13) and mask IoU.
 //! * [`images`]: reading and writing frames, depth and masks, with errors naming the file.
 //!
@@ -23,6 +24,7 @@ pub mod images;
 pub mod metrics;
 pub mod mls;
 pub mod outlier;
+pub mod pipeline;
 pub mod reconstruct;
 pub mod render;
 pub mod segment;

@@ -1,0 +1,942 @@
+//! `rivulet render`, `rivulet reconstruct` and `rivulet eval-recon`: particles ↔ frames
+//! (the paper's §3.1 and Table 1), over the `rivulet-vision` crate.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use glam::Vec3;
+use image::{GrayImage, RgbImage};
+use rayon::prelude::*;
+use rivulet_particles::{read_particles, FrameFormat, FrameWriter, ParticleSet};
+use rivulet_scene::Scene;
+use rivulet_vision::images::{self, DepthMap};
+use rivulet_vision::mls::MlsOptions;
+use rivulet_vision::outlier::OutlierOptions;
+use rivulet_vision::pipeline::{refine_to_count, Refine};
+use rivulet_vision::reconstruct::{aggregate_background, candidates, ReconstructOptions};
+use rivulet_vision::render::{Backdrop, Solid};
+use rivulet_vision::segment::{median_background, segment, SegmentOptions};
+use rivulet_vision::{metrics, Camera};
+use serde::Serialize;
+
+use crate::commands::{bar, load_scene, simulate, SimulateOptions};
+use crate::output::prepare_output_dir;
+
+/// The built-in frontal camera (`scenes/front_camera.toml`), used when `--camera front`.
+pub const FRONT_CAMERA: &str = include_str!("../../../scenes/front_camera.toml");
+
+/// Loads a camera file, or the built-in `front`.
+pub fn load_camera(name: &str) -> Result<Camera> {
+    if name == "front" && !Path::new(name).exists() {
+        return Ok(Camera::from_toml(FRONT_CAMERA, Path::new("builtin:front"))?);
+    }
+    Ok(Camera::load(Path::new(name))?)
+}
+
+fn radius_of(scene: Option<&Scene>, radius: Option<f32>) -> f32 {
+    radius
+        .or(scene.map(|s| s.solver.particle_radius))
+        .unwrap_or(0.025)
+}
+
+fn ffmpeg_available() -> bool {
+    Command::new("ffmpeg")
+        .arg("-version")
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false)
+}
+
+// ───────────────────────────── render ─────────────────────────────
+
+#[derive(clap::Args)]
+pub struct RenderArgs {
+    /// A simulation folder (fluid_NNNNN.ply/.vtu/.bgeo frames, as `rivulet simulate` writes).
+    pub simdir: PathBuf,
+    /// A camera TOML file, or `front` for the built-in frontal camera.
+    #[arg(long, default_value = "front")]
+    pub camera: String,
+    /// The scene whose container and obstacles to draw (default: SIMDIR/scene.toml if any).
+    #[arg(long)]
+    pub scene: Option<String>,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write 16-bit depth PNGs (millimetres, planar camera z) into OUT/depth/.
+    #[arg(long)]
+    pub depth: bool,
+    /// Also write fluid masks into OUT/masks/.
+    #[arg(long)]
+    pub masks: bool,
+    /// Also encode the frames to this MP4 with the system ffmpeg.
+    #[arg(long)]
+    pub video: Option<PathBuf>,
+    /// Frame rate of the video.
+    #[arg(long, default_value_t = 50.0)]
+    pub fps: f64,
+    /// Particle radius (default: the scene's, else 0.025 m).
+    #[arg(long)]
+    pub radius: Option<f32>,
+    /// Particles are drawn as spheres of this many radii, so that a liquid at spacing 2r
+    /// shows no gaps between particles (1 = radius r).
+    #[arg(long, default_value_t = 1.5)]
+    pub splat_scale: f32,
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// The particle frames of a simulation folder, sorted by name.
+fn particle_frames(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot read the simulation folder", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            let n = p.file_name().unwrap_or_default().to_string_lossy().to_lowercase();
+            n.starts_with("fluid")
+                && [".ply", ".vtu", ".bgeo", ".bgeo.gz", ".vtk"]
+                    .iter()
+                    .any(|e| n.ends_with(e))
+        })
+        .collect();
+    v.sort();
+    if v.is_empty() {
+        bail!("{}: no fluid_*.ply/.vtu/.bgeo frames", dir.display());
+    }
+    Ok(v)
+}
+
+/// The scene's static backdrop seen from `camera`.
+pub fn backdrop(camera: &Camera, scene: Option<&Scene>) -> Result<Backdrop> {
+    let view = camera.view();
+    match scene {
+        Some(s) => {
+            let (meshes, bounds) = s.meshes()?;
+            let solids: Vec<Solid> = meshes
+                .iter()
+                .map(|(what, m)| Solid {
+                    mesh: m,
+                    container: what == "[container]",
+                })
+                .collect();
+            Ok(Backdrop::new(view, &solids, bounds.0.y))
+        }
+        None => Ok(Backdrop::new(view, &[], 0.0)),
+    }
+}
+
+#[derive(Serialize)]
+struct RenderSummary {
+    frames: usize,
+    camera: Camera,
+    splat_radius: f32,
+    wall_s: f64,
+    ms_per_frame: f64,
+    video: Option<String>,
+}
+
+/// `rivulet render`.
+pub fn render(args: &RenderArgs) -> Result<()> {
+    let started = Instant::now();
+    let camera = load_camera(&args.camera)?;
+    let scene_name = args.scene.clone().or_else(|| {
+        let p = args.simdir.join("scene.toml");
+        p.exists().then(|| p.to_string_lossy().into_owned())
+    });
+    let scene = scene_name.as_deref().map(load_scene).transpose()?;
+    let frames = particle_frames(&args.simdir)?;
+    if let Some(v) = &args.video {
+        if v.exists() && !args.force {
+            bail!("{}: exists; pass --force to replace it", v.display());
+        }
+    }
+    prepare_output_dir(&args.out, args.force, false)?;
+    let r = radius_of(scene.as_ref(), args.radius);
+    let splat = r * args.splat_scale;
+    let bd = backdrop(&camera, scene.as_ref())?;
+    for (on, sub) in [(args.depth, "depth"), (args.masks, "masks")] {
+        if on {
+            let d = args.out.join(sub);
+            std::fs::create_dir_all(&d).with_context(|| format!("{}: cannot create", d.display()))?;
+        }
+    }
+    let clean = bd.render(&[], splat);
+    images::write_rgb(&args.out.join("background.png"), &clean.rgb)?;
+    let pb = bar(frames.len() as u64, "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames rendered ({eta} left)");
+    frames
+        .par_iter()
+        .enumerate()
+        .try_for_each(|(k, path)| -> Result<()> {
+            let set = read_particles(path)?;
+            let f = bd.render(&set.positions, splat);
+            images::write_rgb(&args.out.join(format!("frame_{k:05}.png")), &f.rgb)?;
+            if args.depth {
+                images::write_depth(&args.out.join(format!("depth/depth_{k:05}.png")), &f.depth)?;
+            }
+            if args.masks {
+                images::write_gray(&args.out.join(format!("masks/mask_{k:05}.png")), &f.mask)?;
+            }
+            pb.inc(1);
+            Ok(())
+        })?;
+    pb.finish_and_clear();
+    let mut video = None;
+    if let Some(v) = &args.video {
+        if ffmpeg_available() {
+            encode_video(&args.out, args.fps, v)?;
+            video = Some(v.display().to_string());
+        } else {
+            eprintln!(
+                "note: ffmpeg is not installed, so no {} was written; the PNG frames are in {} (install ffmpeg, e.g. `apt-get install ffmpeg`, and rerun for an MP4)",
+                v.display(),
+                args.out.display()
+            );
+        }
+    }
+    let wall = started.elapsed().as_secs_f64();
+    let summary = RenderSummary {
+        frames: frames.len(),
+        camera,
+        splat_radius: splat,
+        wall_s: wall,
+        ms_per_frame: wall * 1e3 / frames.len() as f64,
+        video,
+    };
+    write_json(&args.out.join("summary.json"), &summary)?;
+    eprintln!(
+        "{} frames → {} ({:.1} ms per frame)",
+        frames.len(),
+        args.out.display(),
+        summary.ms_per_frame
+    );
+    Ok(())
+}
+
+fn encode_video(frames: &Path, fps: f64, out: &Path) -> Result<()> {
+    let status = Command::new("ffmpeg")
+        .args(["-loglevel", "error", "-y", "-framerate", &fps.to_string(), "-i"])
+        .arg(frames.join("frame_%05d.png"))
+        .args(["-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"])
+        .arg(out)
+        .status()
+        .context("cannot run ffmpeg")?;
+    if !status.success() {
+        bail!("{}: ffmpeg failed ({status})", out.display());
+    }
+    Ok(())
+}
+
+fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
+    let json = serde_json::to_string_pretty(v)?;
+    rivulet_particles::atomic_write(path, |w| w.write_all(json.as_bytes()))
+        .with_context(|| format!("{}: cannot write", path.display()))
+}
+
+// ─────────────────────────── reconstruct ───────────────────────────
+
+#[derive(clap::Args)]
+pub struct ReconstructArgs {
+    /// A folder of colour frames (PNG/JPEG, sorted by name).
+    #[arg(long, conflicts_with = "video", required_unless_present = "video")]
+    pub frames: Option<PathBuf>,
+    /// A video file, decoded with the system ffmpeg.
+    #[arg(long)]
+    pub video: Option<PathBuf>,
+    /// A camera TOML file, or `front` for the built-in frontal camera.
+    #[arg(long)]
+    pub camera: String,
+    /// The scene: its container bounds the fluid, its meshes give the static boundary and
+    /// its fluid particle count the count to keep.
+    #[arg(long)]
+    pub scene: Option<String>,
+    /// A folder of 16-bit depth PNGs (mm), one per colour frame: used directly.
+    #[arg(long)]
+    pub depth: Option<PathBuf>,
+    /// A folder of fluid masks, one per colour frame, instead of segmenting.
+    #[arg(long)]
+    pub masks: Option<PathBuf>,
+    /// A clean plate (the scene without fluid) as the background model; default: the
+    /// per-pixel median of the frames.
+    #[arg(long)]
+    pub background: Option<PathBuf>,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Particle radius r (default: the scene's, else 0.025 m); sites are spaced 2r.
+    #[arg(long)]
+    pub radius: Option<f32>,
+    /// Particles per frame (default: the scene's fluid count, else frame 0's at inflation 1).
+    #[arg(long)]
+    pub count: Option<usize>,
+    /// Planar depth of the fluid's mid-plane without depth frames (default: the look-at
+    /// point's).
+    #[arg(long)]
+    pub mid_depth: Option<f32>,
+    /// The largest silhouette inflation tried.
+    #[arg(long, default_value_t = 3.0)]
+    pub max_inflation: f32,
+    /// Skip MLS refinement.
+    #[arg(long)]
+    pub no_mls: bool,
+    /// MLS search radius in metres (default 3r).
+    #[arg(long)]
+    pub mls_radius: Option<f32>,
+    /// MLS Gaussian parameter, PCL's sqr_gauss_param in m² (default: search radius²).
+    #[arg(long)]
+    pub mls_sqr_gauss: Option<f32>,
+    /// Move only surface points: those whose neighbour centroid lies off them by more than
+    /// this fraction of the MLS radius (default: every point, as PCL).
+    #[arg(long)]
+    pub mls_surface_only: Option<f32>,
+    /// Skip statistical outlier removal.
+    #[arg(long)]
+    pub no_outlier: bool,
+    /// Outlier removal: neighbours per point (PCL's MeanK).
+    #[arg(long, default_value_t = 16)]
+    pub outlier_k: usize,
+    /// Outlier removal: standard deviations above the mean (PCL's StddevMulThresh).
+    #[arg(long, default_value_t = 1.0)]
+    pub outlier_std: f32,
+    /// Segmentation: closing radius (3 = 7×7).
+    #[arg(long, default_value_t = 3)]
+    pub close_radius: u8,
+    /// Segmentation: opening radius (1 = 3×3).
+    #[arg(long, default_value_t = 1)]
+    pub open_radius: u8,
+    /// Segmentation: colour differences below this (0–255) are never fluid.
+    #[arg(long, default_value_t = 20)]
+    pub min_difference: u8,
+    /// Skip frames where no fluid is found (default: stop with an error).
+    #[arg(long)]
+    pub skip_empty: bool,
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Everything a reconstruction needs besides the frames.
+pub struct ReconSetup {
+    pub camera: Camera,
+    pub scene: Option<Scene>,
+    pub recon: ReconstructOptions,
+    pub segment: SegmentOptions,
+    pub refine: Refine,
+    pub count: Option<usize>,
+    pub skip_empty: bool,
+}
+
+impl ReconstructArgs {
+    fn setup(&self) -> Result<ReconSetup> {
+        let camera = load_camera(&self.camera)?;
+        let scene = self.scene.as_deref().map(load_scene).transpose()?;
+        let r = radius_of(scene.as_ref(), self.radius);
+        if !(r.is_finite() && r > 0.0) {
+            bail!("--radius must be positive, got {r}");
+        }
+        let view = camera.view();
+        let count = match (self.count, &scene) {
+            (Some(n), _) => Some(n),
+            (None, Some(s)) => Some(s.build()?.fluid.positions.len()),
+            _ => None,
+        };
+        let bounds = scene
+            .as_ref()
+            .map(|s| s.build_boundary().map(|b| b.bounds))
+            .transpose()?;
+        let mut mls = MlsOptions::for_radius(r);
+        if let Some(m) = self.mls_radius {
+            mls.search_radius = m;
+        }
+        mls.sqr_gauss_param = self.mls_sqr_gauss;
+        mls.surface_only = self.mls_surface_only;
+        Ok(ReconSetup {
+            scene,
+            recon: ReconstructOptions {
+                radius: r,
+                mid_depth: self
+                    .mid_depth
+                    .unwrap_or_else(|| view.depth_of(Vec3::from(camera.look_at))),
+                max_inflation: self.max_inflation,
+                bounds,
+            },
+            segment: SegmentOptions {
+                open_radius: self.open_radius,
+                close_radius: self.close_radius,
+                min_difference: self.min_difference,
+                ..Default::default()
+            },
+            refine: Refine {
+                mls: (!self.no_mls).then_some(mls),
+                outlier: (!self.no_outlier).then_some(OutlierOptions {
+                    mean_k: self.outlier_k,
+                    std_mul: self.outlier_std,
+                }),
+            },
+            camera,
+            count,
+            skip_empty: self.skip_empty,
+        })
+    }
+}
+
+/// Decodes a video into PNG frames in `dir` with the system ffmpeg.
+fn decode_video(video: &Path, dir: &Path) -> Result<()> {
+    if !video.is_file() {
+        bail!("{}: video file not found", video.display());
+    }
+    if !ffmpeg_available() {
+        bail!(
+            "{}: reading a video needs ffmpeg on the PATH (e.g. `apt-get install ffmpeg`); or extract the frames yourself and pass --frames DIR",
+            video.display()
+        );
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let status = Command::new("ffmpeg")
+        .args(["-loglevel", "error", "-y", "-i"])
+        .arg(video)
+        .arg(dir.join("frame_%05d.png"))
+        .status()
+        .context("cannot run ffmpeg")?;
+    if !status.success() {
+        bail!("{}: ffmpeg could not decode it ({status})", video.display());
+    }
+    Ok(())
+}
+
+/// Reads colour frames and checks that they share the camera's size.
+pub fn read_frames(paths: &[PathBuf], camera: &Camera) -> Result<Vec<RgbImage>> {
+    let frames: Vec<RgbImage> = paths
+        .par_iter()
+        .map(|p| images::read_rgb(p).map_err(anyhow::Error::from))
+        .collect::<Result<_>>()?;
+    let (w, h) = frames[0].dimensions();
+    if (w, h) != (camera.width, camera.height) {
+        bail!(
+            "{}: the frame is {w}×{h} but the camera says {}×{}",
+            paths[0].display(),
+            camera.width,
+            camera.height
+        );
+    }
+    for (p, f) in paths.iter().zip(&frames) {
+        if f.dimensions() != (w, h) {
+            bail!(
+                "{}: frames differ in size ({}×{} here, {w}×{h} in {})",
+                p.display(),
+                f.width(),
+                f.height(),
+                paths[0].display()
+            );
+        }
+    }
+    Ok(frames)
+}
+
+/// Per-frame files of a side folder (depth or masks), checked against the colour frames.
+fn side_files(dir: &Path, what: &str, n: usize) -> Result<Vec<PathBuf>> {
+    let v = images::list_frames(dir)?;
+    if v.len() != n {
+        bail!(
+            "{}: {} {what} files for {n} colour frames; they must match one to one",
+            dir.display(),
+            v.len()
+        );
+    }
+    Ok(v)
+}
+
+fn check_size(path: &Path, what: &str, (w, h): (u32, u32), (fw, fh): (u32, u32)) -> Result<()> {
+    if (w, h) != (fw, fh) {
+        bail!(
+            "{}: the {what} is {w}×{h} but the colour frames are {fw}×{fh}",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+#[derive(Serialize, Default, Clone)]
+pub struct FrameTiming {
+    pub frame: usize,
+    pub segment_ms: f64,
+    pub carve_ms: f64,
+    pub refine_ms: f64,
+    pub total_ms: f64,
+    pub inflation: Option<f32>,
+    pub skipped: bool,
+}
+
+#[derive(Serialize)]
+struct ReconSummary {
+    frames: usize,
+    frames_written: usize,
+    skipped: Vec<usize>,
+    particles_per_frame: usize,
+    radius: f32,
+    mid_depth: f32,
+    depth_given: bool,
+    masks_given: bool,
+    background: String,
+    boundary: String,
+    boundary_particles: usize,
+    mls: Option<String>,
+    outlier: Option<String>,
+    wall_s: f64,
+    ms_per_frame: f64,
+    timings: Vec<FrameTiming>,
+}
+
+/// `rivulet reconstruct`.
+pub fn reconstruct(args: &ReconstructArgs) -> Result<()> {
+    let started = Instant::now();
+    let setup = args.setup()?;
+    prepare_output_dir(&args.out, args.force, false)?;
+    let frame_dir = match (&args.frames, &args.video) {
+        (Some(d), _) => d.clone(),
+        (None, Some(v)) => {
+            let d = args.out.join("input_frames");
+            decode_video(v, &d)?;
+            d
+        }
+        (None, None) => bail!("give --frames DIR or --video FILE"),
+    };
+    let paths = images::list_frames(&frame_dir)?;
+    let frames = read_frames(&paths, &setup.camera)?;
+    let size = frames[0].dimensions();
+    let depth: Option<Vec<DepthMap>> = match &args.depth {
+        None => None,
+        Some(d) => Some(
+            side_files(d, "depth", frames.len())?
+                .iter()
+                .map(|p| {
+                    let m = images::read_depth(p)?;
+                    check_size(p, "depth frame", (m.width, m.height), size)?;
+                    Ok(m)
+                })
+                .collect::<Result<_>>()?,
+        ),
+    };
+    let given_masks: Option<Vec<GrayImage>> = match &args.masks {
+        None => None,
+        Some(d) => Some(
+            side_files(d, "mask", frames.len())?
+                .iter()
+                .map(|p| {
+                    let m = images::read_mask(p)?;
+                    check_size(p, "mask", m.dimensions(), size)?;
+                    Ok(m)
+                })
+                .collect::<Result<_>>()?,
+        ),
+    };
+    let (background, background_note) = match &args.background {
+        Some(p) => {
+            let b = images::read_rgb(p)?;
+            check_size(p, "clean plate", b.dimensions(), size)?;
+            (Some(b), format!("clean plate {}", p.display()))
+        }
+        None if given_masks.is_some() => (None, "none (masks given)".into()),
+        None => (
+            Some(median_background(&frames)),
+            format!("median of {} frames", frames.len()),
+        ),
+    };
+    let masks_dir = args.out.join("masks");
+    std::fs::create_dir_all(&masks_dir)
+        .with_context(|| format!("{}: cannot create", masks_dir.display()))?;
+    let view = setup.camera.view();
+    let mut writer = FrameWriter::new(&args.out, FrameFormat::Ply, "fluid")?;
+    let mut count = setup.count;
+    let mut timings = Vec::new();
+    let mut skipped = Vec::new();
+    let mut masks: Vec<GrayImage> = Vec::with_capacity(frames.len());
+    let pb = bar(frames.len() as u64, "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames reconstructed ({eta} left)");
+    for (k, frame) in frames.iter().enumerate() {
+        let t0 = Instant::now();
+        let mask = match (&given_masks, &background) {
+            (Some(m), _) => m[k].clone(),
+            (None, Some(bg)) => segment(frame, bg, &setup.segment).mask,
+            (None, None) => unreachable!("a background exists when masks are not given"),
+        };
+        let segment_ms = t0.elapsed().as_secs_f64() * 1e3;
+        images::write_gray(&masks_dir.join(format!("mask_{k:05}.png")), &mask)?;
+        let mut timing = FrameTiming {
+            frame: k,
+            segment_ms,
+            ..Default::default()
+        };
+        if mask.pixels().all(|p| p.0[0] == 0) {
+            if setup.skip_empty {
+                eprintln!("note: {}: no fluid found; skipped", paths[k].display());
+                timing.skipped = true;
+                skipped.push(k);
+                timings.push(timing);
+                masks.push(mask);
+                pb.inc(1);
+                continue;
+            }
+            bail!(
+                "{}: no fluid found in this frame (pass --skip-empty to skip such frames, or check --background / --min-difference)",
+                paths[k].display()
+            );
+        }
+        let t1 = Instant::now();
+        let c = candidates(&view, &mask, depth.as_ref().map(|d| &d[k]), &setup.recon);
+        timing.carve_ms = t1.elapsed().as_secs_f64() * 1e3;
+        let n = *count.get_or_insert_with(|| c.natural_count());
+        let t2 = Instant::now();
+        let pts = refine_to_count(&c, n, &setup.refine).with_context(|| {
+            format!(
+                "{}: only {} sites fit the silhouette within inflation {}; {} particles are needed (raise --max-inflation, or check --count / --mid-depth)",
+                paths[k].display(),
+                c.sites.len(),
+                setup.recon.max_inflation,
+                n
+            )
+        })?;
+        timing.refine_ms = t2.elapsed().as_secs_f64() * 1e3;
+        timing.inflation = c.inflation_for(n);
+        let set = ParticleSet::from_positions(pts.iter().map(|p| p.to_array()).collect());
+        writer.write_frame(k, k as f64, &set)?;
+        timing.total_ms = t0.elapsed().as_secs_f64() * 1e3;
+        timings.push(timing);
+        masks.push(mask);
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let (boundary, note) = static_boundary(&setup, &view, &masks, depth.as_deref())?;
+    if !boundary.is_empty() {
+        rivulet_particles::formats::ply::write(
+            &args.out.join("boundary.ply"),
+            &ParticleSet::from_positions(boundary.iter().map(|p| p.to_array()).collect()),
+        )?;
+    }
+    let wall = started.elapsed().as_secs_f64();
+    let written = frames.len() - skipped.len();
+    let summary = ReconSummary {
+        frames: frames.len(),
+        frames_written: written,
+        skipped,
+        particles_per_frame: count.unwrap_or(0),
+        radius: setup.recon.radius,
+        mid_depth: setup.recon.mid_depth,
+        depth_given: depth.is_some(),
+        masks_given: given_masks.is_some(),
+        background: background_note,
+        boundary: note,
+        boundary_particles: boundary.len(),
+        mls: setup.refine.mls.as_ref().map(|m| format!("{m:?}")),
+        outlier: setup.refine.outlier.as_ref().map(|o| format!("{o:?}")),
+        wall_s: wall,
+        ms_per_frame: timings.iter().map(|t| t.total_ms).sum::<f64>() / frames.len() as f64,
+        timings,
+    };
+    write_json(&args.out.join("summary.json"), &summary)?;
+    eprintln!(
+        "{written} frames of {} particles → {} ({:.1} ms per frame; boundary: {})",
+        summary.particles_per_frame,
+        args.out.display(),
+        summary.ms_per_frame,
+        summary.boundary
+    );
+    Ok(())
+}
+
+/// The static boundary: the scene's meshes sampled, or background points aggregated over
+/// the frames when depth is given, or none.
+fn static_boundary(
+    setup: &ReconSetup,
+    view: &rivulet_vision::camera::View,
+    masks: &[GrayImage],
+    depth: Option<&[DepthMap]>,
+) -> Result<(Vec<Vec3>, String)> {
+    if let Some(s) = &setup.scene {
+        return Ok((
+            s.build_boundary()?.boundary.positions,
+            "sampled from the scene's meshes".into(),
+        ));
+    }
+    if let Some(d) = depth {
+        let pairs: Vec<(&GrayImage, &DepthMap)> = masks.iter().zip(d).collect();
+        let pts = aggregate_background(view, &pairs, 2, 2.0 * setup.recon.radius);
+        return Ok((pts, "aggregated background points of the depth frames".into()));
+    }
+    Ok((
+        Vec::new(),
+        "none (give --scene, or --depth to aggregate background points)".into(),
+    ))
+}
+
+// ─────────────────────────── eval-recon ───────────────────────────
+
+#[derive(clap::Args)]
+pub struct EvalReconArgs {
+    /// Built-in scenes or scene files to evaluate (default: the four falling shapes).
+    #[arg(long = "shape")]
+    pub shapes: Vec<String>,
+    /// Simulated seconds per shape (frames at --fps from t = 0).
+    #[arg(long, default_value_t = 0.4)]
+    pub seconds: f64,
+    #[arg(long, default_value_t = 10.0)]
+    pub fps: f64,
+    /// A camera TOML file, or `front`.
+    #[arg(long, default_value = "front")]
+    pub camera: String,
+    /// Working folder for simulations, renders and reconstructions.
+    #[arg(long, default_value = "out/eval-recon")]
+    pub work: PathBuf,
+    /// Also write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write side-by-side pictures (input frame | render of the refined reconstruction from
+    /// the same camera), one per shape, into this folder.
+    #[arg(long)]
+    pub pictures: Option<PathBuf>,
+    /// MLS search radius in metres (default 3r).
+    #[arg(long)]
+    pub mls_radius: Option<f32>,
+    /// MLS: move only surface points (see `rivulet reconstruct --mls-surface-only`).
+    #[arg(long)]
+    pub mls_surface_only: Option<f32>,
+    /// Outlier removal: neighbours per point.
+    #[arg(long, default_value_t = 16)]
+    pub outlier_k: usize,
+    /// Outlier removal: standard deviations above the mean.
+    #[arg(long, default_value_t = 1.0)]
+    pub outlier_std: f32,
+    /// Replace an earlier --work folder.
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Serialize, Clone)]
+pub struct EvalRow {
+    pub shape: String,
+    pub row: String,
+    pub particles: usize,
+    pub frames: usize,
+    /// Mean over frames of eq. 13, m².
+    pub chamfer_m2: f64,
+    /// TODO(matching): exact EMD through `rivulet_matching::optimal_assignment` once that
+    /// crate lands; `None` until then.
+    pub emd_m: Option<f64>,
+    pub mask_iou: f64,
+    pub ms_per_frame: f64,
+}
+
+const ROWS: [&str; 5] = [
+    "raw",
+    "+MLS",
+    "+MLS+outlier",
+    "depth-given",
+    "lattice floor",
+];
+
+/// The truth snapped to the reconstruction's lattice (sites at (k + ½)·2r), duplicates
+/// merged: the best any cloud on that lattice can score, the floor of eq. 13 here.
+fn lattice_floor(truth: &[Vec3], r: f32) -> Vec<Vec3> {
+    let s = 2.0 * r;
+    let mut keys: Vec<[i64; 3]> = truth
+        .iter()
+        .map(|p| (*p / s - 0.5).round().as_i64vec3().to_array())
+        .collect();
+    keys.sort_unstable();
+    keys.dedup();
+    keys.iter()
+        .map(|k| (glam::I64Vec3::from_array(*k).as_vec3() + 0.5) * s)
+        .collect()
+}
+
+/// `rivulet eval-recon`: Table 1 for our data.
+pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
+    let shapes: Vec<String> = if args.shapes.is_empty() {
+        ["falling_hemisphere", "falling_block", "falling_donut", "falling_wedge"]
+            .map(String::from)
+            .to_vec()
+    } else {
+        args.shapes.clone()
+    };
+    prepare_output_dir(&args.work, args.force, false)?;
+    if let Some(p) = &args.pictures {
+        std::fs::create_dir_all(p).with_context(|| format!("{}: cannot create", p.display()))?;
+    }
+    let camera = load_camera(&args.camera)?;
+    let mut rows = Vec::new();
+    for shape in &shapes {
+        rows.extend(eval_shape(args, &camera, shape)?);
+    }
+    let md = markdown(&rows);
+    println!("{md}");
+    write_json(&args.work.join("summary.json"), &rows)?;
+    if let Some(j) = &args.json {
+        write_json(j, &rows)?;
+    }
+    Ok(rows)
+}
+
+fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<EvalRow>> {
+    let scene = load_scene(shape)?;
+    let name = scene.name.clone();
+    let dir = args.work.join(&name);
+    let sim = dir.join("sim");
+    simulate(
+        shape,
+        &sim,
+        &SimulateOptions {
+            seconds: Some(args.seconds),
+            fps: Some(args.fps),
+            format: "ply".into(),
+            force: false,
+            resume: false,
+        },
+    )?;
+    let cam_path = dir.join("camera.toml");
+    std::fs::write(&cam_path, camera.to_toml())
+        .with_context(|| format!("{}: cannot write", cam_path.display()))?;
+    let frames_dir = dir.join("frames");
+    render(&RenderArgs {
+        simdir: sim.clone(),
+        camera: cam_path.to_string_lossy().into_owned(),
+        scene: None,
+        out: frames_dir.clone(),
+        depth: true,
+        masks: true,
+        video: None,
+        fps: args.fps,
+        radius: None,
+        splat_scale: 1.5,
+        force: false,
+    })?;
+    let truth: Vec<Vec<Vec3>> = particle_frames(&sim)?
+        .iter()
+        .map(|p| {
+            Ok(read_particles(p)?
+                .positions
+                .iter()
+                .map(|q| Vec3::from(*q))
+                .collect())
+        })
+        .collect::<Result<_>>()?;
+    let paths = images::list_frames(&frames_dir)?
+        .into_iter()
+        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("frame_")))
+        .collect::<Vec<_>>();
+    let frames = read_frames(&paths, camera)?;
+    let plate = images::read_rgb(&frames_dir.join("background.png"))?;
+    let truth_masks: Vec<GrayImage> = images::list_frames(&frames_dir.join("masks"))?
+        .iter()
+        .map(|p| images::read_mask(p).map_err(anyhow::Error::from))
+        .collect::<Result<_>>()?;
+    let truth_depth: Vec<DepthMap> = images::list_frames(&frames_dir.join("depth"))?
+        .iter()
+        .map(|p| images::read_depth(p).map_err(anyhow::Error::from))
+        .collect::<Result<_>>()?;
+    let r = scene.solver.particle_radius;
+    let view = camera.view();
+    let recon = ReconstructOptions {
+        radius: r,
+        mid_depth: view.depth_of(Vec3::from(camera.look_at)),
+        max_inflation: 3.0,
+        bounds: Some(scene.build_boundary()?.bounds),
+    };
+    let n = truth[0].len();
+    let mut mls = MlsOptions::for_radius(r);
+    mls.search_radius = args.mls_radius.unwrap_or(mls.search_radius);
+    mls.surface_only = args.mls_surface_only;
+    let outlier = OutlierOptions {
+        mean_k: args.outlier_k,
+        std_mul: args.outlier_std,
+    };
+    let refines = [
+        Refine::default(),
+        Refine {
+            mls: Some(mls.clone()),
+            outlier: None,
+        },
+        Refine {
+            mls: Some(mls),
+            outlier: Some(outlier),
+        },
+        Refine::default(),
+    ];
+    let mut cd = [0.0f64; 5];
+    let mut ms = [0.0f64; 5];
+    let mut iou = 0.0;
+    let mut last = Vec::new();
+    let opts = SegmentOptions::default();
+    for (k, frame) in frames.iter().enumerate() {
+        let t0 = Instant::now();
+        let mask = segment(frame, &plate, &opts).mask;
+        let seg_ms = t0.elapsed().as_secs_f64() * 1e3;
+        iou += metrics::mask_iou(&mask, &truth_masks[k]);
+        cd[4] += metrics::chamfer(&lattice_floor(&truth[k], r), &truth[k]);
+        for (row, refine) in refines.iter().enumerate() {
+            let t = Instant::now();
+            let d = (row == 3).then_some(&truth_depth[k]);
+            let c = candidates(&view, &mask, d, &recon);
+            let pts = refine_to_count(&c, n, refine).with_context(|| {
+                format!("{name}: frame {k}: the silhouette holds fewer than {n} sites")
+            })?;
+            ms[row] += seg_ms + t.elapsed().as_secs_f64() * 1e3;
+            cd[row] += metrics::chamfer(&pts, &truth[k]);
+            if row == 2 && k + 1 == frames.len() {
+                last = pts;
+            }
+        }
+    }
+    if let Some(pics) = &args.pictures {
+        let bd = backdrop(camera, Some(&scene))?;
+        let rec = bd.render(
+            &last.iter().map(|p| p.to_array()).collect::<Vec<_>>(),
+            1.5 * r,
+        );
+        let input = frames.last().expect("frames");
+        let (w, h) = input.dimensions();
+        let mut side = RgbImage::new(2 * w, h);
+        image::imageops::overlay(&mut side, input, 0, 0);
+        image::imageops::overlay(&mut side, &rec.rgb, w as i64, 0);
+        images::write_rgb(&pics.join(format!("{name}.png")), &side)?;
+    }
+    let m = frames.len() as f64;
+    Ok(ROWS
+        .iter()
+        .enumerate()
+        .map(|(row, label)| EvalRow {
+            shape: name.clone(),
+            row: label.to_string(),
+            particles: n,
+            frames: frames.len(),
+            chamfer_m2: cd[row] / m,
+            emd_m: None,
+            mask_iou: iou / m,
+            ms_per_frame: if row == 4 { 0.0 } else { ms[row] / m },
+        })
+        .collect())
+}
+
+fn markdown(rows: &[EvalRow]) -> String {
+    let mut s = String::from(
+        "| shape | row | particles | CD (eq. 13, ×1e-3 m²) | EMD | mask IoU | ms/frame |\n|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        s += &format!(
+            "| {} | {} | {} | {:.3} | {} | {:.3} | {:.1} |\n",
+            r.shape,
+            r.row,
+            r.particles,
+            r.chamfer_m2 * 1e3,
+            r.emd_m.map_or("—".into(), |e| format!("{e:.4}")),
+            r.mask_iou,
+            r.ms_per_frame
+        );
+    }
+    for chunk in rows.chunks(ROWS.len()) {
+        if let [raw, _, full, ..] = chunk {
+            s += &format!(
+                "\n{}: raw / (+MLS+outlier) CD ratio {:.2}, time {:+.0} %",
+                raw.shape,
+                raw.chamfer_m2 / full.chamfer_m2,
+                (full.ms_per_frame / raw.ms_per_frame - 1.0) * 100.0
+            );
+        }
+    }
+    s
+}
