@@ -1,0 +1,327 @@
+//! End-to-end checks of `rivulet render`, `rivulet reconstruct` and `rivulet eval-recon`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use glam::Vec3;
+
+fn rivulet() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_rivulet"));
+    c.env("RAYON_NUM_THREADS", "2");
+    c
+}
+
+fn run(args: &[&str]) -> (bool, String) {
+    let out = rivulet().args(args).output().expect("run rivulet");
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// The built-in front camera at 320 × 240.
+fn small_camera(dir: &Path) -> PathBuf {
+    let p = dir.join("camera.toml");
+    std::fs::write(
+        &p,
+        "position = [1.0, 1.5, 5.0]\nlook_at = [1.0, 0.8, 1.0]\nup = [0.0, 1.0, 0.0]\nfov_y_deg = 40.0\nwidth = 320\nheight = 240\n",
+    )
+    .unwrap();
+    p
+}
+
+/// Simulates 0.1 s of the falling block at 20 fps (3 frames) and renders it with depth and
+/// masks. Returns (simulation folder, render folder, camera file).
+fn rendered(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let sim = dir.join("sim");
+    let (ok, text) = run(&[
+        "simulate",
+        "falling_block",
+        "--out",
+        s(&sim),
+        "--seconds",
+        "0.1",
+        "--fps",
+        "20",
+    ]);
+    assert!(ok, "{text}");
+    let cam = small_camera(dir);
+    let frames = dir.join("frames");
+    let (ok, text) = run(&[
+        "render",
+        s(&sim),
+        "--camera",
+        s(&cam),
+        "--out",
+        s(&frames),
+        "--depth",
+        "--masks",
+    ]);
+    assert!(ok, "{text}");
+    (sim, frames, cam)
+}
+
+fn read_ply(p: &Path) -> Vec<Vec3> {
+    rivulet_particles::read_particles(p)
+        .unwrap()
+        .positions
+        .iter()
+        .map(|q| Vec3::from(*q))
+        .collect()
+}
+
+#[test]
+fn render_then_reconstruct_with_depth_is_within_one_spacing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (sim, frames, cam) = rendered(tmp.path());
+    for k in 0..3 {
+        assert!(frames.join(format!("frame_{k:05}.png")).is_file());
+        assert!(frames.join(format!("depth/depth_{k:05}.png")).is_file());
+        assert!(frames.join(format!("masks/mask_{k:05}.png")).is_file());
+    }
+    let depth = image::open(frames.join("depth/depth_00000.png")).unwrap();
+    assert!(matches!(depth, image::DynamicImage::ImageLuma16(_)));
+    // Rendering again into the same folder needs --force.
+    let (ok, text) = run(&["render", s(&sim), "--camera", s(&cam), "--out", s(&frames)]);
+    assert!(!ok && text.contains("--force"), "{text}");
+
+    let out = tmp.path().join("recon");
+    let frame_files = tmp.path().join("rgb");
+    std::fs::create_dir(&frame_files).unwrap();
+    for k in 0..3 {
+        let name = format!("frame_{k:05}.png");
+        std::fs::copy(frames.join(&name), frame_files.join(&name)).unwrap();
+    }
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&frame_files),
+        "--camera",
+        s(&cam),
+        "--scene",
+        "falling_block",
+        "--depth",
+        s(&frames.join("depth")),
+        "--background",
+        s(&frames.join("background.png")),
+        "--no-mls",
+        "--no-outlier",
+        "--out",
+        s(&out),
+    ]);
+    assert!(ok, "{text}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames_written"], 3);
+    assert!(out.join("boundary.ply").is_file());
+    assert!(out.join("masks/mask_00002.png").is_file());
+    let mut counts = Vec::new();
+    for k in 0..3 {
+        let rec = read_ply(&out.join(format!("fluid_{k:05}.ply")));
+        let truth = read_ply(&sim.join(format!("fluid_{k:05}.ply")));
+        counts.push(rec.len());
+        // Within one spacing (0.05 m): the RMS nearest-neighbour distance of each direction
+        // of eq. 13 below 2r, i.e. CD < 2·(2r)².
+        let cd = rivulet_vision::metrics::chamfer(&rec, &truth);
+        assert!(cd < 2.0 * 0.05f64.powi(2), "frame {k}: CD {cd}");
+        assert_eq!(rec.len(), truth.len());
+    }
+    assert!(counts.windows(2).all(|w| w[0] == w[1]));
+}
+
+#[test]
+fn reconstruct_bad_input_names_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cam = small_camera(tmp.path());
+    let dir = tmp.path();
+    let out = |n: &str| dir.join(n);
+
+    // Missing frames folder.
+    let missing = dir.join("nope");
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&missing),
+        "--camera",
+        s(&cam),
+        "--out",
+        s(&out("o1")),
+    ]);
+    assert!(!ok && text.contains("nope"), "{text}");
+
+    // An unreadable frame.
+    let bad = dir.join("bad");
+    std::fs::create_dir(&bad).unwrap();
+    std::fs::write(bad.join("frame_00000.png"), b"not a png").unwrap();
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&bad),
+        "--camera",
+        s(&cam),
+        "--out",
+        s(&out("o2")),
+    ]);
+    assert!(!ok && text.contains("frame_00000.png"), "{text}");
+
+    // Frames of different sizes.
+    let mixed = dir.join("mixed");
+    std::fs::create_dir(&mixed).unwrap();
+    image::RgbImage::new(320, 240)
+        .save(mixed.join("a.png"))
+        .unwrap();
+    image::RgbImage::new(100, 80).save(mixed.join("b.png")).unwrap();
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&mixed),
+        "--camera",
+        s(&cam),
+        "--out",
+        s(&out("o3")),
+    ]);
+    assert!(!ok && text.contains("b.png") && text.contains("differ"), "{text}");
+
+    // A camera file with a missing field.
+    let cam_bad = dir.join("cam_bad.toml");
+    std::fs::write(
+        &cam_bad,
+        std::fs::read_to_string(&cam)
+            .unwrap()
+            .replace("fov_y_deg = 40.0\n", ""),
+    )
+    .unwrap();
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&mixed),
+        "--camera",
+        s(&cam_bad),
+        "--out",
+        s(&out("o4")),
+    ]);
+    assert!(!ok && text.contains("cam_bad.toml") && text.contains("fov_y_deg"), "{text}");
+
+    // A frame without fluid: stop, or skip when asked.
+    let plain = dir.join("plain");
+    std::fs::create_dir(&plain).unwrap();
+    let grey = image::RgbImage::from_pixel(320, 240, image::Rgb([128, 128, 128]));
+    grey.save(plain.join("frame_00000.png")).unwrap();
+    let plate = dir.join("plate.png");
+    grey.save(&plate).unwrap();
+    let with = |more: &[&str]| {
+        let mut a = vec![
+            "reconstruct",
+            "--frames",
+            s(&plain),
+            "--camera",
+            s(&cam),
+            "--background",
+            s(&plate),
+        ];
+        a.extend_from_slice(more);
+        run(&a)
+    };
+    let (ok, text) = with(&["--out", s(&out("o5"))]);
+    assert!(!ok && text.contains("frame_00000.png") && text.contains("no fluid"), "{text}");
+    let (ok, text) = with(&["--out", s(&out("o6")), "--skip-empty"]);
+    assert!(ok, "{text}");
+    assert!(text.contains("skipped"), "{text}");
+
+    // Depth frames that do not match the colour frames: count, then size, then bit depth.
+    let depth = dir.join("depth");
+    std::fs::create_dir(&depth).unwrap();
+    let (ok, text) = with(&["--depth", s(&depth), "--out", s(&out("o7"))]);
+    assert!(!ok && text.contains("depth"), "{text}");
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(100, 80)
+        .save(depth.join("depth_00000.png"))
+        .unwrap();
+    let (ok, text) = with(&["--depth", s(&depth), "--out", s(&out("o8"))]);
+    assert!(
+        !ok && text.contains("depth_00000.png") && text.contains("100×80"),
+        "{text}"
+    );
+    image::GrayImage::new(320, 240)
+        .save(depth.join("depth_00000.png"))
+        .unwrap();
+    let (ok, text) = with(&["--depth", s(&depth), "--out", s(&out("o9"))]);
+    assert!(!ok && text.contains("16-bit"), "{text}");
+}
+
+#[test]
+fn video_output_needs_ffmpeg() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (sim, _, cam) = rendered(tmp.path());
+    let mp4 = tmp.path().join("out.mp4");
+    let (ok, text) = run(&[
+        "render",
+        s(&sim),
+        "--camera",
+        s(&cam),
+        "--out",
+        s(&tmp.path().join("f2")),
+        "--video",
+        s(&mp4),
+    ]);
+    assert!(ok, "{text}");
+    let have_ffmpeg = Command::new("ffmpeg").arg("-version").output().is_ok();
+    if have_ffmpeg {
+        assert!(mp4.is_file(), "{text}");
+        // And back: reconstruct from the video.
+        let (ok, text) = run(&[
+            "reconstruct",
+            "--video",
+            s(&mp4),
+            "--camera",
+            s(&cam),
+            "--scene",
+            "falling_block",
+            "--out",
+            s(&tmp.path().join("r")),
+        ]);
+        assert!(ok, "{text}");
+    } else {
+        eprintln!("note: ffmpeg is not installed; checking the message instead of the MP4");
+        assert!(text.contains("ffmpeg is not installed"), "{text}");
+        let (ok, text) = run(&[
+            "reconstruct",
+            "--video",
+            s(&mp4),
+            "--camera",
+            s(&cam),
+            "--out",
+            s(&tmp.path().join("r")),
+        ]);
+        assert!(!ok && text.contains("out.mp4"), "{text}");
+    }
+}
+
+#[test]
+fn eval_recon_reports_every_row() {
+    let tmp = tempfile::tempdir().unwrap();
+    let json = tmp.path().join("t1.json");
+    let (ok, text) = run(&[
+        "eval-recon",
+        "--shape",
+        "falling_block",
+        "--seconds",
+        "0.1",
+        "--work",
+        s(&tmp.path().join("w")),
+        "--json",
+        s(&json),
+    ]);
+    assert!(ok, "{text}");
+    assert!(text.contains("| falling_block | raw |"), "{text}");
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 5);
+    for r in rows {
+        assert!(r["chamfer_m2"].as_f64().unwrap().is_finite());
+        assert!(r["mask_iou"].as_f64().unwrap() > 0.9, "{r}");
+    }
+}
