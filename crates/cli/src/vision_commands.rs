@@ -548,6 +548,7 @@ pub fn reconstruct(args: &ReconstructArgs) -> Result<()> {
     let mut timings = Vec::new();
     let mut skipped = Vec::new();
     let mut masks: Vec<GrayImage> = Vec::with_capacity(frames.len());
+    let mut survival = 1.0;
     let pb = bar(frames.len() as u64, "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames reconstructed ({eta} left)");
     for (k, frame) in frames.iter().enumerate() {
         let t0 = Instant::now();
@@ -583,7 +584,7 @@ pub fn reconstruct(args: &ReconstructArgs) -> Result<()> {
         timing.carve_ms = t1.elapsed().as_secs_f64() * 1e3;
         let n = *count.get_or_insert_with(|| c.natural_count());
         let t2 = Instant::now();
-        let pts = refine_to_count(&c, n, &setup.refine).with_context(|| {
+        let pts = refine_to_count(&c, n, &setup.refine, &mut survival).with_context(|| {
             format!(
                 "{}: only {} sites fit the silhouette within inflation {}; {} particles are needed (raise --max-inflation, or check --count / --mid-depth)",
                 paths[k].display(),
@@ -861,6 +862,7 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
     let mut ms = [0.0f64; 5];
     let mut iou = 0.0;
     let mut last = Vec::new();
+    let mut survival = [1.0f64; 4];
     let opts = SegmentOptions::default();
     for (k, frame) in frames.iter().enumerate() {
         let t0 = Instant::now();
@@ -872,7 +874,7 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
             let t = Instant::now();
             let d = (row == 3).then_some(&truth_depth[k]);
             let c = candidates(&view, &mask, d, &recon);
-            let pts = refine_to_count(&c, n, refine).with_context(|| {
+            let pts = refine_to_count(&c, n, refine, &mut survival[row]).with_context(|| {
                 format!("{name}: frame {k}: the silhouette holds fewer than {n} sites")
             })?;
             ms[row] += seg_ms + t.elapsed().as_secs_f64() * 1e3;

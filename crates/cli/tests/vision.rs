@@ -254,7 +254,7 @@ fn reconstruct_bad_input_names_the_file() {
 #[test]
 fn video_output_needs_ffmpeg() {
     let tmp = tempfile::tempdir().unwrap();
-    let (sim, _, cam) = rendered(tmp.path());
+    let (sim, frames, cam) = rendered(tmp.path());
     let mp4 = tmp.path().join("out.mp4");
     let (ok, text) = run(&[
         "render",
@@ -279,10 +279,14 @@ fn video_output_needs_ffmpeg() {
             s(&cam),
             "--scene",
             "falling_block",
+            // Three frames of a slowly falling block: the median is not a background.
+            "--background",
+            s(&frames.join("background.png")),
             "--out",
             s(&tmp.path().join("r")),
         ]);
         assert!(ok, "{text}");
+        assert!(tmp.path().join("r/fluid_00002.ply").is_file());
     } else {
         eprintln!("note: ffmpeg is not installed; checking the message instead of the MP4");
         assert!(text.contains("ffmpeg is not installed"), "{text}");

@@ -3,8 +3,8 @@
 //! MLS can drop points (fewer than 3 neighbours) and the outlier filter drops points, yet
 //! every frame must keep N particles (the matching needs n = m). So the cloud is carved with
 //! N + m sites, refined and filtered, and the N survivors that needed the least inflation
-//! are kept; m starts at 0 and grows in proportion to the shortfall until N survive (at most
-//! 10 rounds).
+//! are kept. m follows the filters' survival rate in the previous frame and grows in
+//! proportion to any shortfall until N survive (at most 10 rounds).
 
 use glam::Vec3;
 
@@ -20,19 +20,30 @@ pub struct Refine {
 }
 
 /// The refined cloud of one frame, or `None` when the candidates cannot supply `n`
-/// survivors.
-pub fn refine_to_count(c: &Candidates, n: usize, refine: &Refine) -> Option<Vec<Vec3>> {
-    let mut total = n;
+/// survivors. `survival` carries the filters' survival rate from frame to frame (start with
+/// 1.0): the first round then carves n / survival sites (2 % spare) and usually suffices.
+pub fn refine_to_count(
+    c: &Candidates,
+    n: usize,
+    refine: &Refine,
+    survival: &mut f64,
+) -> Option<Vec<Vec3>> {
+    let filtering = refine.mls.is_some() || refine.outlier.is_some();
+    let spare = if filtering { 1.02 } else { 1.0 };
+    let mut total = ((n as f64 / survival.clamp(0.2, 1.0) * spare).ceil() as usize).max(n);
     for _ in 0..10 {
-        let raw = c.take(total)?;
+        let raw = c.take(total.min(c.sites.len()))?;
         let (pts, _) = refine_points(&raw, refine);
+        *survival = pts.len().max(1) as f64 / raw.len() as f64;
         if pts.len() >= n {
             // Survivors keep the carving order (least inflation first).
             return Some(pts[..n].to_vec());
         }
+        if raw.len() == c.sites.len() {
+            return None;
+        }
         // The filters remove a fraction of what they get: scale up by the survival rate.
-        let rate = pts.len().max(1) as f64 / total as f64;
-        total = ((n as f64 / rate).ceil() as usize + 1).max(total + 1);
+        total = ((n as f64 / *survival * spare).ceil() as usize + 1).max(total + 1);
     }
     None
 }
