@@ -92,7 +92,11 @@ fn particle_frames(dir: &Path) -> Result<Vec<PathBuf>> {
         .with_context(|| format!("{}: cannot read the simulation folder", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
-            let n = p.file_name().unwrap_or_default().to_string_lossy().to_lowercase();
+            let n = p
+                .file_name()
+                .unwrap_or_default()
+                .to_string_lossy()
+                .to_lowercase();
             n.starts_with("fluid")
                 && [".ply", ".vtu", ".bgeo", ".bgeo.gz", ".vtk"]
                     .iter()
@@ -154,15 +158,23 @@ pub fn render(args: &RenderArgs) -> Result<()> {
     let r = radius_of(scene.as_ref(), args.radius);
     let splat = r * args.splat_scale;
     let bd = backdrop(&camera, scene.as_ref())?;
-    for (on, sub) in [(args.depth, "depth"), (args.masks, "masks")] {
+    for (on, sub) in [
+        (true, "background"),
+        (args.depth, "depth"),
+        (args.masks, "masks"),
+    ] {
         if on {
             let d = args.out.join(sub);
-            std::fs::create_dir_all(&d).with_context(|| format!("{}: cannot create", d.display()))?;
+            std::fs::create_dir_all(&d)
+                .with_context(|| format!("{}: cannot create", d.display()))?;
         }
     }
     let clean = bd.render(&[], splat);
-    images::write_rgb(&args.out.join("background.png"), &clean.rgb)?;
-    let pb = bar(frames.len() as u64, "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames rendered ({eta} left)");
+    images::write_rgb(&args.out.join("background/background.png"), &clean.rgb)?;
+    let pb = bar(
+        frames.len() as u64,
+        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames rendered ({eta} left)",
+    );
     frames
         .par_iter()
         .enumerate()
@@ -214,9 +226,21 @@ pub fn render(args: &RenderArgs) -> Result<()> {
 
 fn encode_video(frames: &Path, fps: f64, out: &Path) -> Result<()> {
     let status = Command::new("ffmpeg")
-        .args(["-loglevel", "error", "-y", "-framerate", &fps.to_string(), "-i"])
+        .args([
+            "-loglevel",
+            "error",
+            "-y",
+            "-framerate",
+            &fps.to_string(),
+            "-i",
+        ])
         .arg(frames.join("frame_%05d.png"))
-        .args(["-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"])
+        .args([
+            "-pix_fmt",
+            "yuv420p",
+            "-vf",
+            "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+        ])
         .arg(out)
         .status()
         .context("cannot run ffmpeg")?;
@@ -549,7 +573,10 @@ pub fn reconstruct(args: &ReconstructArgs) -> Result<()> {
     let mut skipped = Vec::new();
     let mut masks: Vec<GrayImage> = Vec::with_capacity(frames.len());
     let mut survival = 1.0;
-    let pb = bar(frames.len() as u64, "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames reconstructed ({eta} left)");
+    let pb = bar(
+        frames.len() as u64,
+        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames reconstructed ({eta} left)",
+    );
     for (k, frame) in frames.iter().enumerate() {
         let t0 = Instant::now();
         let mask = match (&given_masks, &background) {
@@ -658,7 +685,10 @@ fn static_boundary(
     if let Some(d) = depth {
         let pairs: Vec<(&GrayImage, &DepthMap)> = masks.iter().zip(d).collect();
         let pts = aggregate_background(view, &pairs, 2, 2.0 * setup.recon.radius);
-        return Ok((pts, "aggregated background points of the depth frames".into()));
+        return Ok((
+            pts,
+            "aggregated background points of the depth frames".into(),
+        ));
     }
     Ok((
         Vec::new(),
@@ -749,9 +779,14 @@ fn lattice_floor(truth: &[Vec3], r: f32) -> Vec<Vec3> {
 /// `rivulet eval-recon`: Table 1 for our data.
 pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
     let shapes: Vec<String> = if args.shapes.is_empty() {
-        ["falling_hemisphere", "falling_block", "falling_donut", "falling_wedge"]
-            .map(String::from)
-            .to_vec()
+        [
+            "falling_hemisphere",
+            "falling_block",
+            "falling_donut",
+            "falling_wedge",
+        ]
+        .map(String::from)
+        .to_vec()
     } else {
         args.shapes.clone()
     };
@@ -818,10 +853,13 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
         .collect::<Result<_>>()?;
     let paths = images::list_frames(&frames_dir)?
         .into_iter()
-        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("frame_")))
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("frame_"))
+        })
         .collect::<Vec<_>>();
     let frames = read_frames(&paths, camera)?;
-    let plate = images::read_rgb(&frames_dir.join("background.png"))?;
+    let plate = images::read_rgb(&frames_dir.join("background/background.png"))?;
     let truth_masks: Vec<GrayImage> = images::list_frames(&frames_dir.join("masks"))?
         .iter()
         .map(|p| images::read_mask(p).map_err(anyhow::Error::from))

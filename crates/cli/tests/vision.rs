@@ -106,7 +106,7 @@ fn render_then_reconstruct_with_depth_is_within_one_spacing() {
         "--depth",
         s(&frames.join("depth")),
         "--background",
-        s(&frames.join("background.png")),
+        s(&frames.join("background/background.png")),
         "--no-mls",
         "--no-outlier",
         "--out",
@@ -173,7 +173,9 @@ fn reconstruct_bad_input_names_the_file() {
     image::RgbImage::new(320, 240)
         .save(mixed.join("a.png"))
         .unwrap();
-    image::RgbImage::new(100, 80).save(mixed.join("b.png")).unwrap();
+    image::RgbImage::new(100, 80)
+        .save(mixed.join("b.png"))
+        .unwrap();
     let (ok, text) = run(&[
         "reconstruct",
         "--frames",
@@ -183,7 +185,10 @@ fn reconstruct_bad_input_names_the_file() {
         "--out",
         s(&out("o3")),
     ]);
-    assert!(!ok && text.contains("b.png") && text.contains("differ"), "{text}");
+    assert!(
+        !ok && text.contains("b.png") && text.contains("differ"),
+        "{text}"
+    );
 
     // A camera file with a missing field.
     let cam_bad = dir.join("cam_bad.toml");
@@ -203,7 +208,10 @@ fn reconstruct_bad_input_names_the_file() {
         "--out",
         s(&out("o4")),
     ]);
-    assert!(!ok && text.contains("cam_bad.toml") && text.contains("fov_y_deg"), "{text}");
+    assert!(
+        !ok && text.contains("cam_bad.toml") && text.contains("fov_y_deg"),
+        "{text}"
+    );
 
     // A frame without fluid: stop, or skip when asked.
     let plain = dir.join("plain");
@@ -226,7 +234,10 @@ fn reconstruct_bad_input_names_the_file() {
         run(&a)
     };
     let (ok, text) = with(&["--out", s(&out("o5"))]);
-    assert!(!ok && text.contains("frame_00000.png") && text.contains("no fluid"), "{text}");
+    assert!(
+        !ok && text.contains("frame_00000.png") && text.contains("no fluid"),
+        "{text}"
+    );
     let (ok, text) = with(&["--out", s(&out("o6")), "--skip-empty"]);
     assert!(ok, "{text}");
     assert!(text.contains("skipped"), "{text}");
@@ -281,7 +292,7 @@ fn video_output_needs_ffmpeg() {
             "falling_block",
             // Three frames of a slowly falling block: the median is not a background.
             "--background",
-            s(&frames.join("background.png")),
+            s(&frames.join("background/background.png")),
             "--out",
             s(&tmp.path().join("r")),
         ]);

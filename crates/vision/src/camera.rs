@@ -182,7 +182,10 @@ mod tests {
         let e = Camera::from_toml(&text, Path::new("cams/front.toml"))
             .unwrap_err()
             .to_string();
-        assert!(e.contains("cams/front.toml") && e.contains("fov_y_deg"), "{e}");
+        assert!(
+            e.contains("cams/front.toml") && e.contains("fov_y_deg"),
+            "{e}"
+        );
         let text = TEXT.replace("width", "widht");
         let e = Camera::from_toml(&text, Path::new("c.toml"))
             .unwrap_err()

@@ -39,7 +39,10 @@ pub fn list_frames(dir: &Path) -> Result<Vec<PathBuf>, VisionError> {
     }
     out.sort();
     if out.is_empty() {
-        return Err(VisionError::invalid(dir, "no PNG or JPEG frames in this folder"));
+        return Err(VisionError::invalid(
+            dir,
+            "no PNG or JPEG frames in this folder",
+        ));
     }
     Ok(out)
 }
@@ -61,7 +64,8 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage, VisionError> {
 /// Reads a mask: any non-zero pixel is fluid.
 pub fn read_mask(path: &Path) -> Result<GrayImage, VisionError> {
     let mut m = open(path)?.to_luma8();
-    m.pixels_mut().for_each(|p| p.0[0] = if p.0[0] > 0 { 255 } else { 0 });
+    m.pixels_mut()
+        .for_each(|p| p.0[0] = if p.0[0] > 0 { 255 } else { 0 });
     Ok(m)
 }
 
@@ -85,8 +89,10 @@ pub fn read_depth(path: &Path) -> Result<DepthMap, VisionError> {
     })
 }
 
-
-fn encode_png(path: &Path, encode: impl FnOnce(&mut Cursor<Vec<u8>>) -> image::ImageResult<()>) -> Result<(), VisionError> {
+fn encode_png(
+    path: &Path,
+    encode: impl FnOnce(&mut Cursor<Vec<u8>>) -> image::ImageResult<()>,
+) -> Result<(), VisionError> {
     let mut buf = Cursor::new(Vec::new());
     encode(&mut buf).map_err(|e| VisionError::invalid(path, format!("cannot encode PNG: {e}")))?;
     let bytes = buf.into_inner();

@@ -116,7 +116,10 @@ mod tests {
     fn chamfer_matches_brute_force_and_eq_13() {
         let (a, b) = (cloud(200, 3), cloud(300, 4));
         let brute = |x: &[Vec3], y: &[Vec3]| {
-            x.iter().map(|p| brute_nn_sq(*p, y, 1)[0] as f64).sum::<f64>() / x.len() as f64
+            x.iter()
+                .map(|p| brute_nn_sq(*p, y, 1)[0] as f64)
+                .sum::<f64>()
+                / x.len() as f64
         };
         let expect = brute(&a, &b) + brute(&b, &a);
         assert!((chamfer(&a, &b) - expect).abs() < 1e-9);

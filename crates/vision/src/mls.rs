@@ -90,7 +90,13 @@ pub fn mls(points: &[Vec3], opts: &MlsOptions) -> MlsResult {
 }
 
 /// PCL's `computeMLSSurface` + `projectQueryPoint(SIMPLE)` for one point.
-fn project(points: &[Vec3], nn: &[u32], p: Vec3, sqr_gauss: f64, opts: &MlsOptions) -> Option<Vec3> {
+fn project(
+    points: &[Vec3],
+    nn: &[u32],
+    p: Vec3,
+    sqr_gauss: f64,
+    opts: &MlsOptions,
+) -> Option<Vec3> {
     if nn.len() < 3 {
         return None;
     }
@@ -190,6 +196,41 @@ mod tests {
         assert_eq!(res.points.len(), pts.len());
         let after = mean_radial_error(&res.points, 1.0);
         assert!(after < 0.5 * before, "before {before}, after {after}");
+    }
+
+    #[test]
+    fn on_a_lattice_interior_points_stay_and_the_surface_layer_moves_in() {
+        // A ball of radius 0.3 on a lattice of spacing 0.05 (r = 0.025), search radius 3r.
+        let mut pts = Vec::new();
+        for i in -7..=7 {
+            for j in -7..=7 {
+                for k in -7..=7 {
+                    let p = Vec3::new(i as f32, j as f32, k as f32) * 0.05;
+                    if p.length() <= 0.3 {
+                        pts.push(p);
+                    }
+                }
+            }
+        }
+        let res = mls(&pts, &MlsOptions::for_radius(0.025));
+        assert_eq!(res.points.len(), pts.len());
+        let (mut interior, mut surface, mut radial) = (Vec::new(), Vec::new(), 0.0);
+        for (q, &i) in res.points.iter().zip(&res.source) {
+            let moved = (*q - pts[i]).length();
+            if pts[i].length() < 0.3 - 0.076 {
+                interior.push(moved);
+            } else {
+                surface.push(moved);
+                radial += q.length() - pts[i].length();
+            }
+        }
+        // The surface layer is pulled inwards: the ball shrinks.
+        assert!(radial < 0.0, "{radial}");
+        // Interior neighbourhoods are symmetric: the fit leaves those points in place.
+        assert!(interior.iter().all(|&d| d < 1e-5), "{interior:?}");
+        // Surface points move, by a fraction of the spacing.
+        let mean = surface.iter().sum::<f32>() / surface.len() as f32;
+        assert!(mean > 0.002 && mean < 0.05, "{mean}");
     }
 
     #[test]

@@ -59,7 +59,9 @@ impl Candidates {
 
     /// The inflation the `n`-th site needs (the frame's s).
     pub fn inflation_for(&self, n: usize) -> Option<f32> {
-        n.checked_sub(1).and_then(|k| self.inflation.get(k)).copied()
+        n.checked_sub(1)
+            .and_then(|k| self.inflation.get(k))
+            .copied()
     }
 }
 
@@ -67,14 +69,24 @@ impl Candidates {
 pub fn inflation_field(mask: &GrayImage) -> Vec<f32> {
     let (w, h) = mask.dimensions();
     let inv = GrayImage::from_fn(w, h, |x, y| {
-        Luma([if mask.get_pixel(x, y).0[0] > 0 { 0 } else { 255 }])
+        Luma([if mask.get_pixel(x, y).0[0] > 0 {
+            0
+        } else {
+            255
+        }])
     });
     let d2 = euclidean_squared_distance_transform(&inv);
     // Distances are between pixel centres; the edge lies half a pixel beyond the last fluid
     // pixel's centre.
     let d: Vec<f32> = d2
         .pixels()
-        .map(|p| if p.0[0] > 0.0 { p.0[0].sqrt() as f32 - 0.5 } else { 0.0 })
+        .map(|p| {
+            if p.0[0] > 0.0 {
+                p.0[0].sqrt() as f32 - 0.5
+            } else {
+                0.0
+            }
+        })
         .collect();
     let labels = connected_components(mask, Connectivity::Eight, Luma([0u8]));
     let mut rmax: Vec<f32> = Vec::new();
@@ -149,10 +161,7 @@ pub fn candidates(
     let reach = |z: f32| smax * hmax * z / view.focal;
     let (znear, zfar) = match depth {
         Some(_) => (zlo, zhi + r + 2.0 * reach(zhi)),
-        None => (
-            (zlo - reach(zlo)).max(1e-3),
-            zhi + reach(zhi),
-        ),
+        None => ((zlo - reach(zlo)).max(1e-3), zhi + reach(zhi)),
     };
     let mut lo = Vec3::splat(f32::INFINITY);
     let mut hi = Vec3::splat(f32::NEG_INFINITY);
@@ -312,7 +321,11 @@ mod tests {
     fn inflation_of_a_disc_is_a_hemisphere() {
         let mask = GrayImage::from_fn(41, 41, |x, y| {
             let (dx, dy) = (x as f32 - 20.0, y as f32 - 20.0);
-            Luma([if dx * dx + dy * dy <= 15.0 * 15.0 { 255 } else { 0 }])
+            Luma([if dx * dx + dy * dy <= 15.0 * 15.0 {
+                255
+            } else {
+                0
+            }])
         });
         let f = inflation_field(&mask);
         let centre = f[20 * 41 + 20];

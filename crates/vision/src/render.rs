@@ -292,6 +292,10 @@ mod tests {
         );
         // The centre pixel sees the back wall at z = 3 + 1 (the front wall is culled).
         let f = bd.render(&[], 0.025);
-        assert!((f.depth.at(40, 30) - 4.0).abs() < 1e-3, "{}", f.depth.at(40, 30));
+        assert!(
+            (f.depth.at(40, 30) - 4.0).abs() < 1e-3,
+            "{}",
+            f.depth.at(40, 30)
+        );
     }
 }
