@@ -85,6 +85,9 @@ pub struct SceneBoundary {
     pub solids: Vec<SolidRef>,
 }
 
+/// A solid surface named by its scene table (`[container]`, `obstacle[0]`, ...).
+pub type NamedMesh = (String, TriMesh);
+
 /// A solid that fluid must not start inside.
 enum Solid {
     Primitive {
@@ -153,17 +156,15 @@ impl Scene {
     /// The scene's solid surfaces in world coordinates, named by table (`[container]`,
     /// `obstacle[0]`, ...), with normals pointing into the fluid; and the container's bounds.
     /// The renderer draws these.
-    pub fn meshes(&self) -> Result<(Vec<(String, TriMesh)>, (Vec3, Vec3)), SceneError> {
+    pub fn meshes(&self) -> Result<(Vec<NamedMesh>, (Vec3, Vec3)), SceneError> {
         let (meshes, bounds, _) = self.solid_meshes()?;
         Ok((meshes, bounds))
     }
 
     #[allow(clippy::type_complexity)]
-    fn solid_meshes(
-        &self,
-    ) -> Result<(Vec<(String, TriMesh)>, (Vec3, Vec3), Vec<SolidRef>), SceneError> {
+    fn solid_meshes(&self) -> Result<(Vec<NamedMesh>, (Vec3, Vec3), Vec<SolidRef>), SceneError> {
         let r = self.solver.particle_radius;
-        let mut meshes: Vec<(String, TriMesh)> = Vec::new();
+        let mut meshes: Vec<NamedMesh> = Vec::new();
         let bounds = match self.container_bounds_spec()? {
             Some((min, max)) => {
                 meshes.push(("[container]".into(), TriMesh::box_mesh(min, max).flipped()));

@@ -13,7 +13,8 @@ mod build;
 mod spec;
 
 pub use build::{
-    Boundary, Fluid, SceneBoundary, SceneParticles, SolidRef, FLUID_BOUNDARY_GAP, FLUID_FLUID_GAP,
+    Boundary, Fluid, NamedMesh, SceneBoundary, SceneParticles, SolidRef, FLUID_BOUNDARY_GAP,
+    FLUID_FLUID_GAP,
 };
 pub use spec::{
     BoundarySpec, ContainerSpec, FluidSpec, ObstacleSpec, Scene, SceneError, ShapeSpec,
