@@ -1,20 +1,9 @@
 //! End-to-end checks of the `rivulet` binary on small scenes.
 
 use std::path::Path;
-use std::process::Command;
 
-fn rivulet() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_rivulet"));
-    c.env("RAYON_NUM_THREADS", "2");
-    c
-}
-
-fn run(args: &[&str]) -> (bool, String) {
-    let out = rivulet().args(args).output().expect("run rivulet");
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.success(), text)
-}
+mod common;
+use common::run;
 
 /// A coarse dam break (r = 0.03: about 1,500 particles) in a 2 × 1.5 × 0.75 m tank.
 const SMALL_DAM: &str = r#"

@@ -5,18 +5,8 @@ use std::process::Command;
 
 use glam::Vec3;
 
-fn rivulet() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_rivulet"));
-    c.env("RAYON_NUM_THREADS", "2");
-    c
-}
-
-fn run(args: &[&str]) -> (bool, String) {
-    let out = rivulet().args(args).output().expect("run rivulet");
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.success(), text)
-}
+mod common;
+use common::run;
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -85,8 +75,10 @@ fn render_then_reconstruct_with_depth_is_within_one_spacing() {
     let depth = image::open(frames.join("depth/depth_00000.png")).unwrap();
     assert!(matches!(depth, image::DynamicImage::ImageLuma16(_)));
     // Rendering again into the same folder needs --force.
-    let (ok, text) = run(&["render", s(&sim), "--camera", s(&cam), "--out", s(&frames)]);
-    assert!(!ok && text.contains("--force"), "{text}");
+    fails_with(
+        run(&["render", s(&sim), "--camera", s(&cam), "--out", s(&frames)]),
+        &["--force"],
+    );
 
     let out = tmp.path().join("recon");
     let frame_files = tmp.path().join("rgb");
@@ -132,6 +124,27 @@ fn render_then_reconstruct_with_depth_is_within_one_spacing() {
     assert!(counts.windows(2).all(|w| w[0] == w[1]));
 }
 
+/// Asserts that a run failed and that its message holds every needle.
+fn fails_with((ok, text): (bool, String), needles: &[&str]) {
+    assert!(!ok, "{text}");
+    for n in needles {
+        assert!(text.contains(n), "no {n:?} in: {text}");
+    }
+}
+
+/// `rivulet reconstruct --frames FRAMES --camera CAM --out OUT`.
+fn reconstruct(frames: &Path, cam: &Path, out: &Path) -> (bool, String) {
+    run(&[
+        "reconstruct",
+        "--frames",
+        s(frames),
+        "--camera",
+        s(cam),
+        "--out",
+        s(out),
+    ])
+}
+
 #[test]
 fn reconstruct_bad_input_names_the_file() {
     let tmp = tempfile::tempdir().unwrap();
@@ -141,31 +154,13 @@ fn reconstruct_bad_input_names_the_file() {
 
     // Missing frames folder.
     let missing = dir.join("nope");
-    let (ok, text) = run(&[
-        "reconstruct",
-        "--frames",
-        s(&missing),
-        "--camera",
-        s(&cam),
-        "--out",
-        s(&out("o1")),
-    ]);
-    assert!(!ok && text.contains("nope"), "{text}");
+    fails_with(reconstruct(&missing, &cam, &out("o1")), &["nope"]);
 
     // An unreadable frame.
     let bad = dir.join("bad");
     std::fs::create_dir(&bad).unwrap();
     std::fs::write(bad.join("frame_00000.png"), b"not a png").unwrap();
-    let (ok, text) = run(&[
-        "reconstruct",
-        "--frames",
-        s(&bad),
-        "--camera",
-        s(&cam),
-        "--out",
-        s(&out("o2")),
-    ]);
-    assert!(!ok && text.contains("frame_00000.png"), "{text}");
+    fails_with(reconstruct(&bad, &cam, &out("o2")), &["frame_00000.png"]);
 
     // Frames of different sizes.
     let mixed = dir.join("mixed");
@@ -176,19 +171,7 @@ fn reconstruct_bad_input_names_the_file() {
     image::RgbImage::new(100, 80)
         .save(mixed.join("b.png"))
         .unwrap();
-    let (ok, text) = run(&[
-        "reconstruct",
-        "--frames",
-        s(&mixed),
-        "--camera",
-        s(&cam),
-        "--out",
-        s(&out("o3")),
-    ]);
-    assert!(
-        !ok && text.contains("b.png") && text.contains("differ"),
-        "{text}"
-    );
+    fails_with(reconstruct(&mixed, &cam, &out("o3")), &["b.png", "differ"]);
 
     // A camera file with a missing field.
     let cam_bad = dir.join("cam_bad.toml");
@@ -199,18 +182,9 @@ fn reconstruct_bad_input_names_the_file() {
             .replace("fov_y_deg = 40.0\n", ""),
     )
     .unwrap();
-    let (ok, text) = run(&[
-        "reconstruct",
-        "--frames",
-        s(&mixed),
-        "--camera",
-        s(&cam_bad),
-        "--out",
-        s(&out("o4")),
-    ]);
-    assert!(
-        !ok && text.contains("cam_bad.toml") && text.contains("fov_y_deg"),
-        "{text}"
+    fails_with(
+        reconstruct(&mixed, &cam_bad, &out("o4")),
+        &["cam_bad.toml", "fov_y_deg"],
     );
 
     // A frame without fluid: stop, or skip when asked.
@@ -233,10 +207,9 @@ fn reconstruct_bad_input_names_the_file() {
         a.extend_from_slice(more);
         run(&a)
     };
-    let (ok, text) = with(&["--out", s(&out("o5"))]);
-    assert!(
-        !ok && text.contains("frame_00000.png") && text.contains("no fluid"),
-        "{text}"
+    fails_with(
+        with(&["--out", s(&out("o5"))]),
+        &["frame_00000.png", "no fluid"],
     );
     let (ok, text) = with(&["--out", s(&out("o6")), "--skip-empty"]);
     assert!(ok, "{text}");
@@ -245,21 +218,24 @@ fn reconstruct_bad_input_names_the_file() {
     // Depth frames that do not match the colour frames: count, then size, then bit depth.
     let depth = dir.join("depth");
     std::fs::create_dir(&depth).unwrap();
-    let (ok, text) = with(&["--depth", s(&depth), "--out", s(&out("o7"))]);
-    assert!(!ok && text.contains("depth"), "{text}");
+    fails_with(
+        with(&["--depth", s(&depth), "--out", s(&out("o7"))]),
+        &["depth"],
+    );
     image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(100, 80)
         .save(depth.join("depth_00000.png"))
         .unwrap();
-    let (ok, text) = with(&["--depth", s(&depth), "--out", s(&out("o8"))]);
-    assert!(
-        !ok && text.contains("depth_00000.png") && text.contains("100×80"),
-        "{text}"
+    fails_with(
+        with(&["--depth", s(&depth), "--out", s(&out("o8"))]),
+        &["depth_00000.png", "100×80"],
     );
     image::GrayImage::new(320, 240)
         .save(depth.join("depth_00000.png"))
         .unwrap();
-    let (ok, text) = with(&["--depth", s(&depth), "--out", s(&out("o9"))]);
-    assert!(!ok && text.contains("16-bit"), "{text}");
+    fails_with(
+        with(&["--depth", s(&depth), "--out", s(&out("o9"))]),
+        &["16-bit"],
+    );
 }
 
 #[test]
@@ -301,16 +277,18 @@ fn video_output_needs_ffmpeg() {
     } else {
         eprintln!("note: ffmpeg is not installed; checking the message instead of the MP4");
         assert!(text.contains("ffmpeg is not installed"), "{text}");
-        let (ok, text) = run(&[
-            "reconstruct",
-            "--video",
-            s(&mp4),
-            "--camera",
-            s(&cam),
-            "--out",
-            s(&tmp.path().join("r")),
-        ]);
-        assert!(!ok && text.contains("out.mp4"), "{text}");
+        fails_with(
+            run(&[
+                "reconstruct",
+                "--video",
+                s(&mp4),
+                "--camera",
+                s(&cam),
+                "--out",
+                s(&tmp.path().join("r")),
+            ]),
+            &["out.mp4"],
+        );
     }
 }
 

@@ -162,6 +162,19 @@ impl View {
     }
 }
 
+/// A camera at (0, 0, 3) looking at the origin, for tests.
+#[cfg(test)]
+pub(crate) fn test_camera(width: u32, height: u32) -> Camera {
+    Camera {
+        position: [0.0, 0.0, 3.0],
+        look_at: [0.0, 0.0, 0.0],
+        up: [0.0, 1.0, 0.0],
+        fov_y_deg: 40.0,
+        width,
+        height,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -19,7 +19,6 @@
 //! Units are metres; y is up; image rows go down.
 
 pub mod camera;
-pub mod error;
 pub mod images;
 pub mod metrics;
 pub mod mls;
@@ -30,4 +29,6 @@ pub mod render;
 pub mod segment;
 
 pub use camera::Camera;
-pub use error::VisionError;
+/// File errors are rivulet-particles' [`FormatError`](rivulet_particles::FormatError): every
+/// variant names the file.
+pub use rivulet_particles::FormatError as VisionError;

@@ -291,14 +291,7 @@ mod tests {
     use crate::Camera;
 
     fn camera() -> Camera {
-        Camera {
-            position: [0.0, 0.0, 3.0],
-            look_at: [0.0, 0.0, 0.0],
-            up: [0.0, 1.0, 0.0],
-            fov_y_deg: 40.0,
-            width: 160,
-            height: 120,
-        }
+        crate::camera::test_camera(160, 120)
     }
 
     fn ball(radius: f32, spacing: f32) -> Vec<[f32; 3]> {

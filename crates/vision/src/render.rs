@@ -251,14 +251,7 @@ mod tests {
     use crate::Camera;
 
     fn camera() -> Camera {
-        Camera {
-            position: [0.0, 0.0, 3.0],
-            look_at: [0.0, 0.0, 0.0],
-            up: [0.0, 1.0, 0.0],
-            fov_y_deg: 40.0,
-            width: 80,
-            height: 60,
-        }
+        crate::camera::test_camera(80, 60)
     }
 
     #[test]
