@@ -23,6 +23,7 @@ use glam::Vec3;
 use image::{GrayImage, Luma};
 use imageproc::distance_transform::euclidean_squared_distance_transform;
 use imageproc::region_labelling::{connected_components, Connectivity};
+use rayon::prelude::*;
 
 use crate::camera::View;
 use crate::images::DepthMap;
@@ -187,25 +188,30 @@ pub fn candidates(
     // World lattice: sites at (k + ½)·2r.
     let k0 = (lo / spacing - 0.5).ceil();
     let k1 = (hi / spacing - 0.5).floor();
-    let mut found: Vec<(f32, Vec3)> = Vec::new();
-    let mut kz = k0.z;
-    while kz <= k1.z {
-        let mut ky = k0.y;
-        while ky <= k1.y {
-            let mut kx = k0.x;
-            while kx <= k1.x {
-                let p = (Vec3::new(kx, ky, kz) + 0.5) * spacing;
-                if let Some(s) = site_inflation(view, mask, &field, depth, opts, p) {
-                    if s <= smax {
-                        found.push((s, p));
+    // Slices of constant z in parallel, concatenated in order.
+    let nz = (k1.z - k0.z + 1.0).max(0.0) as usize;
+    let mut found: Vec<(f32, Vec3)> = (0..nz)
+        .into_par_iter()
+        .flat_map_iter(|iz| {
+            let kz = k0.z + iz as f32;
+            let mut slice = Vec::new();
+            let mut ky = k0.y;
+            while ky <= k1.y {
+                let mut kx = k0.x;
+                while kx <= k1.x {
+                    let p = (Vec3::new(kx, ky, kz) + 0.5) * spacing;
+                    if let Some(s) = site_inflation(view, mask, &field, depth, opts, p) {
+                        if s <= smax {
+                            slice.push((s, p));
+                        }
                     }
+                    kx += 1.0;
                 }
-                kx += 1.0;
+                ky += 1.0;
             }
-            ky += 1.0;
-        }
-        kz += 1.0;
-    }
+            slice
+        })
+        .collect();
     // Stable: equal inflation keeps lattice order, so the result is deterministic.
     found.sort_by(|a, b| a.0.total_cmp(&b.0));
     out.sites = found.iter().map(|f| f.1).collect();
