@@ -2,6 +2,7 @@
 
 mod builtin;
 mod commands;
+mod matching_commands;
 mod output;
 mod vision_commands;
 
@@ -108,6 +109,12 @@ enum Command {
     Reconstruct(vision_commands::ReconstructArgs),
     /// Table 1 for our data: the four falling shapes simulated, rendered, reconstructed.
     EvalRecon(vision_commands::EvalReconArgs),
+    /// Infers particle velocities from two frames (or a folder of frames) by matching (§3.1).
+    Velocity(matching_commands::VelocityArgs),
+    /// Writes the optimal one-to-one assignment between two clouds, with its certificate.
+    Match(matching_commands::MatchArgs),
+    /// Reproduces Table 2: velocity MSE of nearest, optimal and mean matching on falling shapes.
+    EvalVelocity(matching_commands::EvalVelocityArgs),
 }
 
 fn main() {
@@ -171,6 +178,9 @@ fn main() {
         Command::Render(a) => vision_commands::render(&a),
         Command::Reconstruct(a) => vision_commands::reconstruct(&a),
         Command::EvalRecon(a) => vision_commands::eval_recon(&a).map(|_| ()),
+        Command::Velocity(args) => matching_commands::velocity(&args),
+        Command::Match(args) => matching_commands::match_clouds(&args),
+        Command::EvalVelocity(args) => matching_commands::eval_velocity(&args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
