@@ -733,6 +733,9 @@ pub struct EvalReconArgs {
     /// Outlier removal: standard deviations above the mean.
     #[arg(long, default_value_t = 1.0)]
     pub outlier_std: f32,
+    /// Skip the EMD column (the exact assignment dominates the run time for large clouds).
+    #[arg(long)]
+    pub no_emd: bool,
     /// Replace an earlier --work folder.
     #[arg(long)]
     pub force: bool,
@@ -746,9 +749,12 @@ pub struct EvalRow {
     pub frames: usize,
     /// Mean over frames of eq. 13, m².
     pub chamfer_m2: f64,
-    /// TODO(matching): exact EMD through `rivulet_matching::optimal_assignment` once that
-    /// crate lands; `None` until then.
+    /// Mean over frames of the EMD: the mean distance ‖p − q‖ between matched particles under
+    /// the exact one-to-one assignment minimising Σ‖p − q‖² (`rivulet_matching`), metres.
     pub emd_m: Option<f64>,
+    /// Mean over frames of √(Σ‖p − q‖² / n) under that assignment (the 2-Wasserstein
+    /// distance), metres.
+    pub emd_rms_m: Option<f64>,
     pub mask_iou: f64,
     pub ms_per_frame: f64,
 }
@@ -897,6 +903,8 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
         Refine::default(),
     ];
     let mut cd = [0.0f64; 5];
+    let mut emd = [0.0f64; 5];
+    let mut emd_rms = [0.0f64; 5];
     let mut ms = [0.0f64; 5];
     let mut iou = 0.0;
     let mut last = Vec::new();
@@ -907,7 +915,8 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
         let mask = segment(frame, &plate, &opts).mask;
         let seg_ms = t0.elapsed().as_secs_f64() * 1e3;
         iou += metrics::mask_iou(&mask, &truth_masks[k]);
-        cd[4] += metrics::chamfer(&lattice_floor(&truth[k], r), &truth[k]);
+        let floor = lattice_floor(&truth[k], r);
+        cd[4] += metrics::chamfer(&floor, &truth[k]);
         for (row, refine) in refines.iter().enumerate() {
             let t = Instant::now();
             let d = (row == 3).then_some(&truth_depth[k]);
@@ -917,6 +926,12 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
             })?;
             ms[row] += seg_ms + t.elapsed().as_secs_f64() * 1e3;
             cd[row] += metrics::chamfer(&pts, &truth[k]);
+            if !args.no_emd {
+                let (mean, rms) = emd_of(&pts, &truth[k])
+                    .with_context(|| format!("{name}: frame {k}: EMD of row {}", ROWS[row]))?;
+                emd[row] += mean;
+                emd_rms[row] += rms;
+            }
             if row == 2 && k + 1 == frames.len() {
                 last = pts;
             }
@@ -945,25 +960,56 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
             particles: n,
             frames: frames.len(),
             chamfer_m2: cd[row] / m,
-            emd_m: None,
+            // The lattice floor has fewer points than the truth (duplicates merged): no EMD.
+            emd_m: (row != 4 && !args.no_emd).then(|| emd[row] / m),
+            emd_rms_m: (row != 4 && !args.no_emd).then(|| emd_rms[row] / m),
             mask_iou: iou / m,
             ms_per_frame: if row == 4 { 0.0 } else { ms[row] / m },
         })
         .collect())
 }
 
+/// Clouds up to this size use the dense solver.
+const DENSE_EMD_MAX: usize = 3000;
+
+/// EMD between equal-size clouds: (mean distance, RMS distance) under the exact assignment
+/// minimising the sum of squared distances.
+fn emd_of(a: &[Vec3], b: &[Vec3]) -> Result<(f64, f64)> {
+    let (a, b): (Vec<[f32; 3]>, Vec<[f32; 3]>) = (
+        a.iter().map(|p| p.to_array()).collect(),
+        b.iter().map(|p| p.to_array()).collect(),
+    );
+    // Small clouds (the falling shapes) go to the dense Hungarian reference: exact, about a
+    // second at 2,000 points, and it never stalls (the sparse auction stalled on 26 of the
+    // 80 clouds of the default run, each after minutes of bidding).
+    let asg = if a.len() <= DENSE_EMD_MAX {
+        rivulet_matching::dense_assignment(&a, &b)?
+    } else {
+        rivulet_matching::optimal_assignment(&a, &b, &Default::default())?
+    };
+    let n = a.len() as f64;
+    let mean = a
+        .iter()
+        .zip(&asg.target_of)
+        .map(|(p, &j)| (Vec3::from(*p) - Vec3::from(b[j])).length() as f64)
+        .sum::<f64>()
+        / n;
+    Ok((mean, (asg.cost / n).sqrt()))
+}
+
 fn markdown(rows: &[EvalRow]) -> String {
     let mut s = String::from(
-        "| shape | row | particles | CD (eq. 13, ×1e-3 m²) | EMD | mask IoU | ms/frame |\n|---|---|---|---|---|---|---|\n",
+        "| shape | row | particles | CD (eq. 13, ×1e-3 m²) | EMD mean (m) | EMD RMS (m) | mask IoU | ms/frame |\n|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         s += &format!(
-            "| {} | {} | {} | {:.3} | {} | {:.3} | {:.1} |\n",
+            "| {} | {} | {} | {:.3} | {} | {} | {:.3} | {:.1} |\n",
             r.shape,
             r.row,
             r.particles,
             r.chamfer_m2 * 1e3,
             r.emd_m.map_or("—".into(), |e| format!("{e:.4}")),
+            r.emd_rms_m.map_or("—".into(), |e| format!("{e:.4}")),
             r.mask_iou,
             r.ms_per_frame
         );

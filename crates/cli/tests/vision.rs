@@ -315,6 +315,9 @@ fn eval_recon_reports_every_row() {
     assert_eq!(rows.len(), 5);
     for r in rows {
         assert!(r["chamfer_m2"].as_f64().unwrap().is_finite());
+        if r["row"] != "lattice floor" {
+            assert!(r["emd_m"].as_f64().unwrap() > 0.0, "{r}");
+        }
         assert!(r["mask_iou"].as_f64().unwrap() > 0.9, "{r}");
     }
 }
