@@ -736,7 +736,7 @@ pub struct EvalReconArgs {
     /// Skip the EMD column (the exact assignment dominates the run time for large clouds).
     #[arg(long)]
     pub no_emd: bool,
-    /// Replace an earlier --work folder.
+    /// Replace an earlier --work folder, --json file and pictures.
     #[arg(long)]
     pub force: bool,
 }
@@ -796,6 +796,17 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
     } else {
         args.shapes.clone()
     };
+    let pictures = shapes.iter().filter_map(|sh| {
+        let name = load_scene(sh).ok()?.name;
+        args.pictures
+            .as_ref()
+            .map(|p| p.join(format!("{name}.png")))
+    });
+    for p in args.json.iter().cloned().chain(pictures) {
+        if p.exists() && !args.force {
+            bail!("{}: exists; pass --force to replace it", p.display());
+        }
+    }
     prepare_output_dir(&args.work, args.force, false)?;
     if let Some(p) = &args.pictures {
         std::fs::create_dir_all(p).with_context(|| format!("{}: cannot create", p.display()))?;

@@ -124,6 +124,8 @@ pub fn candidates(
 ) -> Candidates {
     let (w, h) = mask.dimensions();
     let field = inflation_field(mask);
+    let trusted = depth.map(|d| trusted_depth(view, mask, d));
+    let depth = trusted.as_ref();
     let r = opts.radius;
     let spacing = 2.0 * r;
     let smax = opts.max_inflation;
@@ -216,6 +218,37 @@ pub fn candidates(
     found.sort_by(|a, b| a.0.total_cmp(&b.0));
     out.sites = found.iter().map(|f| f.1).collect();
     out.inflation = found.iter().map(|f| f.0).collect();
+    out
+}
+
+/// The depth map with mask pixels that see far past the fluid cleared (set to 0, "unknown"):
+/// a segmented mask a pixel wider than the fluid sees the wall behind it, and sites there
+/// would need no inflation at all. Trusted depths lie within E of the median fluid depth, E
+/// being the silhouette's larger extent (width or height) in metres: a body is assumed no
+/// deeper than it is wide or tall.
+fn trusted_depth(view: &View, mask: &GrayImage, d: &DepthMap) -> DepthMap {
+    let mut zs: Vec<f32> = Vec::new();
+    let (mut x0, mut x1, mut y0, mut y1) = (u32::MAX, 0, u32::MAX, 0);
+    for (x, y, p) in mask.enumerate_pixels() {
+        let z = d.at(x, y);
+        if p.0[0] > 0 && z > 0.0 {
+            zs.push(z);
+            (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+        }
+    }
+    let mut out = d.clone();
+    if zs.is_empty() {
+        return out;
+    }
+    let mid = zs.len() / 2;
+    let median = *zs.select_nth_unstable_by(mid, f32::total_cmp).1;
+    let extent_px = (x1 - x0 + 1).max(y1 - y0 + 1) as f32;
+    let limit = median + extent_px * median / view.focal;
+    for (i, p) in mask.pixels().enumerate() {
+        if p.0[0] > 0 && out.z[i] > limit {
+            out.z[i] = 0.0;
+        }
+    }
     out
 }
 
@@ -355,5 +388,37 @@ mod tests {
         // The inflation that gives the right volume is close to the disc-exact 1.
         let s = c.inflation_for(truth.len()).unwrap();
         assert!((0.7..1.4).contains(&s), "{s}");
+    }
+
+    #[test]
+    fn depth_of_the_wall_behind_a_wide_mask_is_not_trusted() {
+        use crate::render::Solid;
+        use rivulet_geometry::TriMesh;
+        let view = camera().view();
+        let truth = ball(0.3, 0.05);
+        let walls = TriMesh::box_mesh(Vec3::splat(-1.5), Vec3::splat(1.5)).flipped();
+        let solids = [Solid {
+            mesh: &walls,
+            container: true,
+        }];
+        let frame = Backdrop::new(view, &solids, -1.5).render(&truth, 1.5 * 0.025);
+        // A segmentation 3 pixels too wide: its rim sees the back wall, 4 m further.
+        let wide = imageproc::morphology::dilate(
+            &frame.mask,
+            imageproc::distance_transform::Norm::LInf,
+            3,
+        );
+        let opts = ReconstructOptions {
+            radius: 0.025,
+            mid_depth: 3.0,
+            max_inflation: 3.0,
+            // Without the container's support nothing else keeps sites off the wall.
+            bounds: None,
+        };
+        let pts = candidates(&view, &wide, Some(&frame.depth), &opts)
+            .take(truth.len())
+            .unwrap();
+        let far = pts.iter().filter(|p| p.length() > 0.5).count();
+        assert_eq!(far, 0, "{far} particles placed away from the ball");
     }
 }
