@@ -47,10 +47,9 @@ impl KdTree {
 
 /// Mean over `a` of the squared distance to the nearest point of `b`.
 fn mean_nn_sq(a: &[Vec3], b: &KdTree) -> f64 {
-    a.par_iter()
-        .map(|p| b.nearest_one_sq(*p) as f64)
-        .sum::<f64>()
-        / a.len() as f64
+    let d: Vec<f64> = a.par_iter().map(|p| b.nearest_one_sq(*p) as f64).collect();
+    // Summed in order, so the result does not depend on the thread count.
+    d.iter().sum::<f64>() / a.len() as f64
 }
 
 /// Chamfer distance as eq. 13: the mean squared nearest-neighbour distance from `a` to `b`
