@@ -24,8 +24,8 @@ use serde::Serialize;
 use crate::commands::{bar, load_scene, simulate, SimulateOptions};
 use crate::output::prepare_output_dir;
 
-/// The built-in frontal camera (`scenes/front_camera.toml`), used when `--camera front`.
-pub const FRONT_CAMERA: &str = include_str!("../../../scenes/front_camera.toml");
+/// The built-in frontal camera (`cameras/front.toml`), used when `--camera front`.
+pub const FRONT_CAMERA: &str = include_str!("../../../cameras/front.toml");
 
 /// Loads a camera file, or the built-in `front`.
 pub fn load_camera(name: &str) -> Result<Camera> {
