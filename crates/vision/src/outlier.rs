@@ -105,4 +105,43 @@ mod tests {
         );
         assert_eq!(r2.kept.len(), 5);
     }
+
+    #[test]
+    fn matches_a_brute_force_reference_on_a_random_cloud() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut pts: Vec<Vec3> = (0..400)
+            .map(|_| Vec3::new(rng.random(), rng.random(), rng.random()))
+            .collect();
+        pts.extend((0..5).map(|i| Vec3::splat(3.0 + i as f32)));
+        let opts = OutlierOptions {
+            mean_k: 8,
+            std_mul: 1.5,
+        };
+        let got = statistical_outlier_removal(&pts, &opts);
+        // The obvious O(n²) version of PCL's rule.
+        let mean_d: Vec<f64> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let mut d: Vec<f64> = pts
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != i)
+                    .map(|(_, q)| (*q - *p).length() as f64)
+                    .collect();
+                d.sort_by(f64::total_cmp);
+                d[..8].iter().sum::<f64>() / 8.0
+            })
+            .collect();
+        let n = mean_d.len() as f64;
+        let mu = mean_d.iter().sum::<f64>() / n;
+        let sigma = (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+        let kept: Vec<usize> = (0..pts.len())
+            .filter(|&i| mean_d[i] <= mu + 1.5 * sigma)
+            .collect();
+        assert!((got.threshold - (mu + 1.5 * sigma)).abs() < 1e-5);
+        assert_eq!(got.kept, kept);
+        assert!(kept.iter().all(|&i| i < 400));
+    }
 }
