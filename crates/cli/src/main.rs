@@ -5,6 +5,7 @@ mod cconv_commands;
 mod commands;
 mod matching_commands;
 mod output;
+mod vision_commands;
 
 use std::path::PathBuf;
 
@@ -119,6 +120,12 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Renders particle frames to PNG (and depth, masks, MP4) from a pinhole camera.
+    Render(vision_commands::RenderArgs),
+    /// Frames or a video → fluid masks and a particle cloud per frame (§3.1).
+    Reconstruct(vision_commands::ReconstructArgs),
+    /// Table 1 for our data: the four falling shapes simulated, rendered, reconstructed.
+    EvalRecon(vision_commands::EvalReconArgs),
     /// Infers particle velocities from two frames (or a folder of frames) by matching (§3.1).
     Velocity(matching_commands::VelocityArgs),
     /// Writes the optimal one-to-one assignment between two clouds, with its certificate.
@@ -189,6 +196,9 @@ fn main() {
         } => commands::import_splishsplash(
             frames, boundaries, fps, radius, density, viscosity, &out, force,
         ),
+        Command::Render(a) => vision_commands::render(&a),
+        Command::Reconstruct(a) => vision_commands::reconstruct(&a),
+        Command::EvalRecon(a) => vision_commands::eval_recon(&a).map(|_| ()),
         Command::Velocity(args) => matching_commands::velocity(&args),
         Command::Match(args) => matching_commands::match_clouds(&args),
         Command::EvalVelocity(args) => matching_commands::eval_velocity(&args),
