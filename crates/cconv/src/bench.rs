@@ -20,6 +20,8 @@ pub struct BenchReport {
     pub layer_4_32_forward_ms: f64,
     pub network_forward_ms: f64,
     pub mean_neighbors: f64,
+    /// Building the pairs of the 10k cloud: the fixed-radius search plus the filter taps.
+    pub pair_search_ms: f64,
     pub points: usize,
     pub network_fluid_particles: usize,
     pub network_boundary_particles: usize,
@@ -97,6 +99,9 @@ pub fn run(repeats: usize) -> BenchReport {
     let pts = random_cloud(n, radius, 45.0, 1);
     let pairs = ConvPairs::search(&pts, &pts, radius, true);
     let mean_neighbors = pairs.len() as f64 / n as f64;
+    let pair_search_ms = time_ms(repeats, || {
+        std::hint::black_box(ConvPairs::search(&pts, &pts, radius, true));
+    });
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let mut rand_vec =
         |len: usize| -> Vec<f32> { (0..len).map(|_| rng.random_range(-1.0..1.0f32)).collect() };
@@ -137,6 +142,7 @@ pub fn run(repeats: usize) -> BenchReport {
         layer_4_32_forward_ms: fwd4,
         network_forward_ms: network,
         mean_neighbors,
+        pair_search_ms,
         points: n,
         network_fluid_particles: fluid.len(),
         network_boundary_particles: boundary.positions.len(),
