@@ -54,10 +54,7 @@ impl Predictor<'_> {
                 let out = net.step(x, v, Some(nu), boundary, false);
                 (out.positions, out.velocities)
             }
-            Predictor::Inertial(a) => {
-                let net = CConvNet::zeros((*a).clone());
-                net.integrate(x, v)
-            }
+            Predictor::Inertial(a) => a.integrate(x, v),
         }
     }
 }

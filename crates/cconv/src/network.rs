@@ -69,6 +69,23 @@ impl Architecture {
         }
     }
 
+    /// v* = v + dt·g, x* = x + dt·(v + v*)/2: the integration before the correction.
+    pub fn integrate(&self, x: &[[f32; 3]], v: &[[f32; 3]]) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let (dt, g) = (self.dt, self.gravity);
+        x.iter()
+            .zip(v)
+            .map(|(p, u)| {
+                let w = [u[0] + dt * g[0], u[1] + dt * g[1], u[2] + dt * g[2]];
+                let xs = [
+                    p[0] + dt * 0.5 * (u[0] + w[0]),
+                    p[1] + dt * 0.5 * (u[1] + w[1]),
+                    p[2] + dt * 0.5 * (u[2] + w[2]),
+                ];
+                (xs, w)
+            })
+            .unzip()
+    }
+
     fn fluid_channels(&self) -> usize {
         if self.viscosity_input {
             5
@@ -328,20 +345,7 @@ impl CConvNet {
 
     /// x*, v*: the integration before the correction.
     pub fn integrate(&self, x: &[[f32; 3]], v: &[[f32; 3]]) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
-        let dt = self.architecture.dt;
-        let g = self.architecture.gravity;
-        let mut xs = Vec::with_capacity(x.len());
-        let mut vs = Vec::with_capacity(v.len());
-        for (p, u) in x.iter().zip(v) {
-            let w = [u[0] + dt * g[0], u[1] + dt * g[1], u[2] + dt * g[2]];
-            xs.push([
-                p[0] + dt * 0.5 * (u[0] + w[0]),
-                p[1] + dt * 0.5 * (u[1] + w[1]),
-                p[2] + dt * 0.5 * (u[2] + w[2]),
-            ]);
-            vs.push(w);
-        }
-        (xs, vs)
+        self.architecture.integrate(x, v)
     }
 
     fn fluid_features(&self, v_star: &[[f32; 3]], viscosity: Option<&[f32]>) -> Vec<f32> {
