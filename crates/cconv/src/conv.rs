@@ -72,7 +72,7 @@ impl ConvPairs {
     ) -> ConvPairs {
         let n_out = out_points.len();
         let n_in = in_points.len();
-        let offsets: Vec<u32> = lists.offsets.iter().map(|&o| o as u32).collect();
+        let offsets: Vec<u32> = lists.offsets.clone();
         let sources: Vec<u32> = lists.indices.clone();
         let pairs = sources.len();
         let inv_r = 1.0 / radius;
@@ -462,15 +462,15 @@ impl ContinuousConv {
                         let f = &features[j * cin..(j + 1) * cin];
                         let (t, grad_w) = taps_with_gradient(pairs.relative[p]);
                         let mut dr = [0.0f32; 3];
-                        for k in 0..8 {
-                            let cell = t.cells[k] as usize;
+                        for (&cell, gw) in t.cells.iter().zip(&grad_w) {
+                            let cell = cell as usize;
                             let s: f32 = row[cell * cin..(cell + 1) * cin]
                                 .iter()
                                 .zip(f)
                                 .map(|(a, b)| a * b)
                                 .sum();
                             for a in 0..3 {
-                                dr[a] += s * grad_w[k][a];
+                                dr[a] += s * gw[a];
                             }
                         }
                         let dx = dr.map(|v| v * inv_r);

@@ -141,6 +141,9 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// Boundary particles and their normals.
+pub type BoundarySamples = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+
 /// A frame of a DeepLagrangianFluids file.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct DlfFrame {
@@ -151,7 +154,7 @@ pub struct DlfFrame {
     pub frame_id: i64,
     pub scene_id: String,
     /// Present in the first frame of a file.
-    pub boundary: Option<(Vec<[f32; 3]>, Vec<[f32; 3]>)>,
+    pub boundary: Option<BoundarySamples>,
 }
 
 fn key_name(v: &Value) -> Option<&str> {

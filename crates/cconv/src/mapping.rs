@@ -103,6 +103,8 @@ impl Sub for Dual3 {
         }
     }
 }
+// The product rule's `+` is intended.
+#[allow(clippy::suspicious_arithmetic_impl)]
 impl Mul for Dual3 {
     type Output = Dual3;
     fn mul(self, o: Dual3) -> Dual3 {
@@ -112,6 +114,7 @@ impl Mul for Dual3 {
         }
     }
 }
+#[allow(clippy::suspicious_arithmetic_impl)]
 impl Div for Dual3 {
     type Output = Dual3;
     fn div(self, o: Dual3) -> Dual3 {
@@ -356,12 +359,12 @@ mod tests {
                 let (tp, tm) = (taps(rp), taps(rm));
                 assert_eq!(tp.cells, t.cells, "stay inside one cell");
                 assert_eq!(tm.cells, t.cells);
-                for k in 0..8 {
+                for (k, gk) in g.iter().enumerate() {
                     let fd = (tp.weights[k] - tm.weights[k]) / (2.0 * h);
                     assert!(
-                        (fd - g[k][axis]).abs() < 2e-2 * (1.0 + fd.abs()),
+                        (fd - gk[axis]).abs() < 2e-2 * (1.0 + fd.abs()),
                         "r {r:?} axis {axis} tap {k}: fd {fd} ad {}",
-                        g[k][axis]
+                        gk[axis]
                     );
                 }
             }

@@ -311,7 +311,6 @@ impl CConvNet {
             denses.push(dense(&format!("dense{}", k + 1), cin, w, &mut add));
             cin = w;
         }
-        drop(add);
         let total = offset;
         CConvNet {
             architecture,
@@ -396,7 +395,7 @@ impl CConvNet {
             h.extend_from_slice(&h_dense[i * w0..(i + 1) * w0]);
         }
         let mut activations: [Vec<f32>; 3] = Default::default();
-        for k in 0..3 {
+        for (k, slot) in activations.iter_mut().enumerate() {
             let act = relu(&h);
             let (f, b) = self.conv_params(&self.convs[k]);
             let mut out = self.convs[k].op.forward(&fluid_pairs, f, b, &act);
@@ -410,7 +409,7 @@ impl CConvNet {
                     *o += p;
                 }
             }
-            activations[k] = act;
+            *slot = act;
             h = out;
         }
         let scale = a.output_scale;

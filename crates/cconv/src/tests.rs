@@ -126,6 +126,7 @@ fn conv_matches_explicit_reference() {
 }
 
 /// L = Σ out · G for a fixed random G, so ∂L/∂out = G.
+#[allow(clippy::too_many_arguments)]
 fn loss_of(
     conv: &ContinuousConv,
     outs: &[[f32; 3]],

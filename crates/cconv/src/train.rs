@@ -448,13 +448,13 @@ pub fn train(
         state.net.params = params;
         state.iteration += 1;
         let done = state.iteration == config.iterations;
-        if state.iteration % config.checkpoint_every == 0 || state.iteration == stop_at {
+        if state.iteration.is_multiple_of(config.checkpoint_every) || state.iteration == stop_at {
             save_checkpoint(checkpoint, state, config, dataset_hash)
                 .map_err(TrainError::Checkpoint)?;
         }
         let validation_due = config.validate_every > 0
             && !validation.is_empty()
-            && (state.iteration % config.validate_every == 0 || done);
+            && (state.iteration.is_multiple_of(config.validate_every) || done);
         let val = validation_due.then(|| {
             let subset = &validation[..config.validation_scenes.clamp(1, validation.len())];
             let e = eval::step_errors(&state.net, subset, config.validation_frame_stride);
