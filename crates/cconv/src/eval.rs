@@ -30,6 +30,9 @@ use crate::network::{Architecture, BoundaryParticles, CConvNet};
 #[derive(Clone, Copy)]
 pub enum Predictor<'a> {
     Network(&'a CConvNet),
+    /// The network followed by [`BoundaryParticles::project_out`] at half a particle
+    /// radius (an opt-in safeguard, not DLF's method).
+    Projected(&'a CConvNet),
     /// x' = x* (the integration with no correction): the baseline with no network.
     Inertial(&'a Architecture),
 }
@@ -37,7 +40,7 @@ pub enum Predictor<'a> {
 impl Predictor<'_> {
     pub fn architecture(&self) -> &Architecture {
         match self {
-            Predictor::Network(n) => &n.architecture,
+            Predictor::Network(n) | Predictor::Projected(n) => &n.architecture,
             Predictor::Inertial(a) => a,
         }
     }
@@ -54,9 +57,38 @@ impl Predictor<'_> {
                 let out = net.step(x, v, Some(nu), boundary, false);
                 (out.positions, out.velocities)
             }
+            Predictor::Projected(net) => {
+                let out = net.step(x, v, Some(nu), boundary, false);
+                let mut p = out.positions;
+                project_step(net, x, &mut p, boundary)
+            }
             Predictor::Inertial(a) => a.integrate(x, v),
         }
     }
+}
+
+/// Projects a step's new positions out of the boundary and recomputes v' = (x' − x)/dt.
+pub fn project_step(
+    net: &CConvNet,
+    x: &[[f32; 3]],
+    new: &mut [[f32; 3]],
+    boundary: &BoundaryParticles,
+) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let a = &net.architecture;
+    boundary.project_out(new, 0.5 * a.particle_radius);
+    let inv_dt = 1.0 / a.dt;
+    let v = new
+        .iter()
+        .zip(x)
+        .map(|(p, q)| {
+            [
+                (p[0] - q[0]) * inv_dt,
+                (p[1] - q[1]) * inv_dt,
+                (p[2] - q[2]) * inv_dt,
+            ]
+        })
+        .collect();
+    (new.to_vec(), v)
 }
 
 fn distance(a: &[f32; 3], b: &[f32; 3]) -> f64 {

@@ -17,6 +17,7 @@
 use glam::Vec3;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use rivulet_neighbors::CellList;
 use serde::{Deserialize, Serialize};
 
@@ -170,6 +171,43 @@ impl BoundaryParticles {
             normals,
             index,
         }
+    }
+
+    /// Pushes every particle that came closer than `min_distance` to the boundary surface,
+    /// or crossed it, back out along the normal of its nearest boundary particle (up to
+    /// three times, for corners). Not part of DLF's method: an opt-in safeguard for
+    /// predictions. Particles with no boundary particle within the conv radius are left
+    /// alone. Returns how many particles moved.
+    pub fn project_out(&self, x: &mut [[f32; 3]], min_distance: f32) -> usize {
+        let Some(list) = &self.index else { return 0 };
+        let radius = list.radius();
+        let moved: Vec<bool> = x
+            .par_iter_mut()
+            .map_init(Vec::new, |near, p| {
+                let mut any = false;
+                for _ in 0..3 {
+                    near.clear();
+                    let q = Vec3::from(*p);
+                    list.query(q, radius, near);
+                    let Some(&b) = near.iter().min_by(|&&a, &&b| {
+                        let da = q.distance_squared(Vec3::from(self.positions[a as usize]));
+                        let db = q.distance_squared(Vec3::from(self.positions[b as usize]));
+                        da.total_cmp(&db).then(a.cmp(&b))
+                    }) else {
+                        break;
+                    };
+                    let n = Vec3::from(self.normals[b as usize]);
+                    let d = (q - Vec3::from(self.positions[b as usize])).dot(n);
+                    if d >= min_distance {
+                        break;
+                    }
+                    *p = (q + (min_distance - d) * n).into();
+                    any = true;
+                }
+                any
+            })
+            .collect();
+        moved.iter().filter(|&&m| m).count()
     }
 
     fn pairs(&self, fluid: &[[f32; 3]], radius: f32) -> ConvPairs {

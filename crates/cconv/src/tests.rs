@@ -419,3 +419,30 @@ fn results_do_not_depend_on_the_thread_count() {
     assert_eq!(a, run(2));
     assert_eq!(a, run(3));
 }
+
+#[test]
+fn boundary_projection_pushes_crossed_particles_out_and_leaves_others() {
+    let mut bp = Vec::new();
+    for i in 0..20 {
+        for k in 0..20 {
+            bp.push([0.025 * i as f32, 0.0, 0.025 * k as f32]);
+        }
+    }
+    let boundary = BoundaryParticles::new(bp.clone(), vec![[0.0, 1.0, 0.0]; bp.len()], 0.1125);
+    let mut x = vec![
+        [0.2, -0.03, 0.2],
+        [0.25, 0.2, 0.25],
+        [0.3, 0.004, 0.3],
+        [3.0, -1.0, 3.0],
+    ];
+    let moved = boundary.project_out(&mut x, 0.0125);
+    assert_eq!(moved, 2);
+    assert!(
+        (x[0][1] - 0.0125).abs() < 1e-6 && x[0][0] == 0.2,
+        "{:?}",
+        x[0]
+    );
+    assert_eq!(x[1], [0.25, 0.2, 0.25]);
+    assert!((x[2][1] - 0.0125).abs() < 1e-6);
+    assert_eq!(x[3], [3.0, -1.0, 3.0], "far away: nothing to project onto");
+}

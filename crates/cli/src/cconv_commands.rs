@@ -272,6 +272,10 @@ pub struct EvalArgs {
     /// Evaluate only the first N validation scenes.
     #[arg(long)]
     pub scenes: Option<usize>,
+    /// Also evaluate the network with the boundary projection of `predict
+    /// --project-boundary` (not part of DLF's method).
+    #[arg(long)]
+    pub project_boundary: bool,
 }
 
 #[derive(serde::Serialize)]
@@ -282,6 +286,8 @@ struct EvalJson<'a> {
     dataset_hash: String,
     /// The same metrics for x' = x* (integration only, no network).
     inertial: &'a EvalReport,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    projected: Option<&'a EvalReport>,
 }
 
 pub fn eval(args: EvalArgs) -> Result<()> {
@@ -302,7 +308,8 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         }
     }
     let n = val.records.len() as u64;
-    let pb = bar(2 * n, "{bar:30} {pos}/{len} rollouts  ETA {eta}  {msg}");
+    let runs = if args.project_boundary { 3 } else { 2 };
+    let pb = bar(runs * n, "{bar:30} {pos}/{len} rollouts  ETA {eta}  {msg}");
     pb.set_message("network");
     let report = eval::evaluate(
         Predictor::Network(&m.net),
@@ -313,6 +320,15 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     pb.set_message("inertial baseline");
     let inertial = eval::evaluate(Predictor::Inertial(arch), &val.records, args.stride, |_| {
         pb.inc(1)
+    });
+    let projected = args.project_boundary.then(|| {
+        pb.set_message("network + boundary projection");
+        eval::evaluate(
+            Predictor::Projected(&m.net),
+            &val.records,
+            args.stride,
+            |_| pb.inc(1),
+        )
     });
     pb.finish_and_clear();
     println!(
@@ -360,6 +376,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             model_file: args.model.clone(),
             dataset_hash: val.dataset_hash.clone(),
             inertial: &inertial,
+            projected: projected.as_ref(),
         };
         let text = serde_json::to_string_pretty(&j)?;
         rivulet_particles::atomic_write(p, |w| w.write_all(text.as_bytes()))
@@ -391,6 +408,10 @@ pub struct PredictArgs {
     /// Replace an earlier rivulet output in --out.
     #[arg(long)]
     pub force: bool,
+    /// After each step, push particles that crossed a wall or an obstacle back out along
+    /// the nearest boundary particle's normal (a safeguard; not part of DLF's method).
+    #[arg(long)]
+    pub project_boundary: bool,
 }
 
 #[derive(serde::Serialize)]
@@ -403,6 +424,7 @@ struct PredictSummary {
     frames: usize,
     dt: f32,
     penetrations: usize,
+    project_boundary: bool,
     ms_per_step: f64,
     wall_s: f64,
     status: String,
@@ -492,13 +514,19 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     for k in 1..=args.frames {
         let t = Instant::now();
         let out = m.net.step(&x, &v, Some(&nu), &boundary, false);
+        let (nx, nv) = if args.project_boundary {
+            let mut p = out.positions;
+            rivulet_cconv::eval::project_step(&m.net, &x, &mut p, &boundary)
+        } else {
+            (out.positions, out.velocities)
+        };
         step_s += t.elapsed().as_secs_f64();
-        if out.positions.iter().flatten().any(|c| !c.is_finite()) {
+        if nx.iter().flatten().any(|c| !c.is_finite()) {
             status = format!("stopped: non-finite positions at frame {k}");
             break;
         }
-        x = out.positions;
-        v = out.velocities;
+        x = nx;
+        v = nv;
         penetrations += solids.count_penetrations(&x);
         writer.write_frame(k, k as f64 * dt, &set_of(&x, &v))?;
         pb.inc(1);
@@ -515,6 +543,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         frames,
         dt: arch.dt,
         penetrations,
+        project_boundary: args.project_boundary,
         ms_per_step: 1e3 * step_s / frames.max(1) as f64,
         wall_s: t0.elapsed().as_secs_f64(),
         status: status.clone(),
