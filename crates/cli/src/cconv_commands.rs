@@ -1,26 +1,16 @@
 //! `rivulet train | eval | predict | bench cconv`: the CConv network's commands.
 
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use rivulet_cconv::data::{load_split, Split};
 use rivulet_cconv::eval::{self, EvalReport, Predictor};
 use rivulet_cconv::model;
 use rivulet_cconv::train::{self, checkpoint_path, TrainConfig, TrainState};
 use rivulet_cconv::CConvNet;
 
-fn bar(len: u64, template: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
-    pb.set_style(
-        ProgressStyle::with_template(template)
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    pb.enable_steady_tick(Duration::from_millis(500));
-    pb
-}
+use crate::commands::bar;
 
 #[derive(clap::Args)]
 pub struct TrainArgs {

@@ -2,18 +2,9 @@
 //! errors.
 
 use std::path::Path;
-use std::process::Command;
 
-fn run(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_rivulet"))
-        .env("RAYON_NUM_THREADS", "2")
-        .args(args)
-        .output()
-        .expect("run rivulet");
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.success(), text)
-}
+mod common;
+use common::run;
 
 /// A 0.2 m cube of water in a 0.6 m box (about 60 particles at r = 0.025).
 const SMALL_TANK: &str = r#"
