@@ -328,38 +328,42 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         args.model,
         m.info.iterations
     );
-    println!("| metric | CConv (rivulet) | inertial, no network | DLF published |");
-    println!("|---|---|---|---|");
-    let rows: [(&str, f64, f64, &str); 4] = [
-        ("err_n1 (m)", report.err_n1, inertial.err_n1, "0.859e-3"),
-        ("err_n2 (m)", report.err_n2, inertial.err_n2, "2.42e-3"),
-        (
-            "whole_seq (m)",
-            report.whole_seq,
-            inertial.whole_seq,
-            "30.3e-3",
-        ),
-        ("mse_T (m², eq. 15)", report.mse_t, inertial.mse_t, "–"),
-    ];
-    for (name, a, b, p) in rows {
-        println!("| {name} | {a:.4e} | {b:.4e} | {p} |");
+    let mut columns = vec![("CConv (rivulet)", &report)];
+    if let Some(p) = &projected {
+        columns.push(("CConv + boundary projection", p));
     }
-    println!(
-        "| density error avg (%) | {:.3} | {:.3} | – |",
-        report.density_error_avg_pct, inertial.density_error_avg_pct
+    columns.push(("inertial, no network", &inertial));
+    let head: Vec<&str> = columns.iter().map(|c| c.0).collect();
+    println!("| metric | {} | DLF published |", head.join(" | "));
+    println!("|---|{}---|", "---|".repeat(columns.len()));
+    let row = |name: &str, f: &dyn Fn(&EvalReport) -> String, published: &str| {
+        let cells: Vec<String> = columns.iter().map(|c| f(c.1)).collect();
+        println!("| {name} | {} | {published} |", cells.join(" | "));
+    };
+    row("err_n1 (m)", &|r| format!("{:.4e}", r.err_n1), "0.859e-3");
+    row("err_n2 (m)", &|r| format!("{:.4e}", r.err_n2), "2.42e-3");
+    row(
+        "whole_seq (m)",
+        &|r| format!("{:.4e}", r.whole_seq),
+        "30.3e-3",
     );
-    println!(
-        "| density error max (%) | {:.1} | {:.1} | – |",
-        report.density_error_max_pct, inertial.density_error_max_pct
+    row("mse_T (m², eq. 15)", &|r| format!("{:.4e}", r.mse_t), "–");
+    row(
+        "density error avg (%)",
+        &|r| format!("{:.3}", r.density_error_avg_pct),
+        "–",
     );
-    println!(
-        "| penetrations (particle-frames) | {} | {} | – |",
-        report.penetrations, inertial.penetrations
+    row(
+        "density error max (%)",
+        &|r| format!("{:.1}", r.density_error_max_pct),
+        "–",
     );
-    println!(
-        "| ms per step | {:.1} | {:.1} | – |",
-        report.ms_per_step, inertial.ms_per_step
+    row(
+        "penetrations (particle-frames)",
+        &|r| r.penetrations.to_string(),
+        "–",
     );
+    row("ms per step", &|r| format!("{:.1}", r.ms_per_step), "–");
     if let Some(p) = &args.json {
         let j = EvalJson {
             model: &report,
