@@ -487,6 +487,11 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         arch.conv_radius,
     );
     crate::output::prepare_output_dir(&args.out, args.force, false)?;
+    // Marks the folder as a rivulet run from the start, so that --force can replace an
+    // interrupted prediction.
+    let summary_path = args.out.join("summary.json");
+    std::fs::write(&summary_path, "{\"status\": \"running\"}\n")
+        .with_context(|| format!("{}: cannot write", summary_path.display()))?;
     let mut writer = FrameWriter::new(&args.out, format, "fluid")?;
     let set_of = |x: &[[f32; 3]], v: &[[f32; 3]]| ParticleSet {
         positions: x.to_vec(),
@@ -542,10 +547,9 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         wall_s: t0.elapsed().as_secs_f64(),
         status: status.clone(),
     };
-    let path = args.out.join("summary.json");
     let text = serde_json::to_string_pretty(&summary)?;
-    rivulet_particles::atomic_write(&path, |w| w.write_all(text.as_bytes()))
-        .with_context(|| format!("{}: cannot write", path.display()))?;
+    rivulet_particles::atomic_write(&summary_path, |w| w.write_all(text.as_bytes()))
+        .with_context(|| format!("{}: cannot write", summary_path.display()))?;
     eprintln!(
         "{frames} frames of {} particles in {}: {penetrations} penetrations, {:.1} ms per step",
         summary.particles,
