@@ -60,6 +60,8 @@ pub struct Auction {
     /// Row of each column, or NONE.
     pub owner: Vec<u32>,
     pub bids: u64,
+    /// Rows assigned by shortest augmenting paths.
+    pub augmented: u64,
 }
 
 impl Auction {
@@ -70,6 +72,7 @@ impl Auction {
             target: vec![NONE; n],
             owner: vec![NONE; n],
             bids: 0,
+            augmented: 0,
         }
     }
 
@@ -110,18 +113,35 @@ impl Auction {
 
     /// Runs bids until every row in `free` (and every row they displace) is assigned.
     /// Every row must have a candidate, and the graph must have a perfect matching (the
-    /// caller guarantees one); `max_bids` guards against a stall anyway.
+    /// caller guarantees one).
+    ///
+    /// The forward auction alone can need a number of bids proportional to (price
+    /// change)/ε: a free row that has to travel a long alternating path, with ties (equal
+    /// costs on a lattice) making every raise exactly ε, starts a price war. So after
+    /// `bid_budget` bids the rows still free are assigned by shortest augmenting paths
+    /// instead (see [`Self::augment`]), which costs one Dijkstra search per row whatever
+    /// the price change (the auction/augmentation hybrid of Bertsekas, "Network
+    /// Optimization", §7.3, and of Jonker & Volgenant 1987).
     pub fn run(
         &mut self,
         g: &Graph,
         eps: f64,
         free: Vec<u32>,
-        max_bids: u64,
+        bid_budget: u64,
+        sap: &mut Sap,
     ) -> Result<(), MatchError> {
         // Rows are served first in, first out, in index order.
         let mut queue: std::collections::VecDeque<u32> = free.into();
         let start = self.bids;
         while let Some(i) = queue.pop_front() {
+            if self.bids - start >= bid_budget {
+                // Each queued row is free exactly once; finish them in queue order.
+                queue.push_front(i);
+                for i in queue {
+                    self.augment(g, i as usize, sap)?;
+                }
+                return Ok(());
+            }
             let i = i as usize;
             let (w1, j1, c1, w2) = g.best_two(i, &self.prices);
             if j1 == NONE {
@@ -145,10 +165,133 @@ impl Auction {
                 queue.push_back(old);
             }
             self.bids += 1;
-            if self.bids - start > max_bids {
-                return Err(MatchError::Stalled { bids: max_bids });
-            }
         }
         Ok(())
+    }
+
+    /// Assigns the free row `root` along a shortest augmenting path (Dijkstra over the
+    /// candidate graph), keeping ε-complementary slackness.
+    ///
+    /// Row duals are implicit: u_i = c_iσ(i) + p_σ(i) for an assigned row (its edge is
+    /// tight), min_j (c_ij + p_j) for the root. ε-CS says every reduced cost
+    /// c_ij + p_j − u_i is ≥ −ε; the search uses max(0, ·) of it, i.e. it solves exactly
+    /// the problem whose costs are raised by at most ε where they are below the duals.
+    /// The price update p_j += D − d_j on the scanned columns (d_j their distances, D the
+    /// distance of the free column reached) keeps reduced costs ≥ min(their old value, 0)
+    /// and makes the path tight, so after augmenting every assigned row still holds a
+    /// column within ε of its best: the invariant the auction and the certificate rely on.
+    pub fn augment(&mut self, g: &Graph, root: usize, sap: &mut Sap) -> Result<(), MatchError> {
+        use std::cmp::Reverse;
+        sap.prepare(self.prices.len());
+        let mut heap = std::mem::take(&mut sap.heap);
+        heap.clear();
+        let relax = |sap: &mut Sap,
+                     heap: &mut std::collections::BinaryHeap<Reverse<(u64, u32)>>,
+                     prices: &[f64],
+                     target: &[u32],
+                     i: usize,
+                     d: f64| {
+            let own = target[i];
+            let u = if own == NONE {
+                g.row(i)
+                    .map(|e| g.cost[e] + prices[g.col[e] as usize])
+                    .fold(f64::INFINITY, f64::min)
+            } else {
+                g.row(i)
+                    .find(|&e| g.col[e] == own)
+                    .map(|e| g.cost[e] + prices[own as usize])
+                    .expect("an assigned row's column is a candidate")
+            };
+            for e in g.row(i) {
+                let j = g.col[e] as usize;
+                if sap.done[j] {
+                    continue;
+                }
+                let nd = d + (g.cost[e] + prices[j] - u).max(0.0);
+                if nd < sap.dist[j] {
+                    if sap.dist[j] == f64::INFINITY {
+                        sap.touched.push(j as u32);
+                    }
+                    sap.dist[j] = nd;
+                    sap.pred[j] = i as u32;
+                    // Distances are ≥ 0, so their bits order like the values.
+                    heap.push(Reverse((nd.to_bits(), j as u32)));
+                }
+            }
+        };
+        relax(sap, &mut heap, &self.prices, &self.target, root, 0.0);
+        let (sink, reach) = loop {
+            let Some(Reverse((bits, j))) = heap.pop() else {
+                sap.heap = heap;
+                return Err(MatchError::Internal(format!(
+                    "row {root} has no augmenting path (the candidate graph lost its perfect matching)"
+                )));
+            };
+            let (j, d) = (j as usize, f64::from_bits(bits));
+            if sap.done[j] || d > sap.dist[j] {
+                continue;
+            }
+            sap.done[j] = true;
+            sap.scanned.push(j as u32);
+            let owner = self.owner[j];
+            if owner == NONE {
+                break (j, d);
+            }
+            relax(
+                sap,
+                &mut heap,
+                &self.prices,
+                &self.target,
+                owner as usize,
+                d,
+            );
+        };
+        sap.heap = heap;
+        for &j in &sap.scanned {
+            let j = j as usize;
+            self.prices[j] += reach - sap.dist[j];
+        }
+        // Augment: every row on the path takes the column that led to it.
+        let mut j = sink;
+        loop {
+            let i = sap.pred[j] as usize;
+            let prev = self.target[i];
+            self.target[i] = j as u32;
+            self.owner[j] = i as u32;
+            if i == root {
+                break;
+            }
+            j = prev as usize;
+        }
+        self.augmented += 1;
+        Ok(())
+    }
+}
+
+/// Scratch space of [`Auction::augment`], reset in time proportional to what a search
+/// touched.
+#[derive(Default)]
+pub struct Sap {
+    dist: Vec<f64>,
+    pred: Vec<u32>,
+    done: Vec<bool>,
+    touched: Vec<u32>,
+    scanned: Vec<u32>,
+    heap: std::collections::BinaryHeap<std::cmp::Reverse<(u64, u32)>>,
+}
+
+impl Sap {
+    fn prepare(&mut self, n: usize) {
+        if self.dist.len() != n {
+            self.dist = vec![f64::INFINITY; n];
+            self.pred = vec![NONE; n];
+            self.done = vec![false; n];
+        }
+        for &j in &self.touched {
+            self.dist[j as usize] = f64::INFINITY;
+            self.done[j as usize] = false;
+        }
+        self.touched.clear();
+        self.scanned.clear();
     }
 }

@@ -13,10 +13,16 @@
 //! # How the assignment works
 //! 1. Candidates: each point's `k` nearest points of the other cloud after removing the
 //!    mean displacement, plus one Morton-order pairing edge per row, which makes the
-//!    candidate graph always contain a perfect matching (so the auction terminates).
+//!    candidate graph always contain a perfect matching (so every free row has an
+//!    augmenting path).
 //! 2. An ε-scaling forward auction (Bertsekas) on the candidates, in f64, started from
 //!    the prices −2t·b_j of the mean displacement t (a translation changes the costs
 //!    only by row and column constants, so it leaves the optimal assignment unchanged).
+//!    A phase whose bids exceed a budget (a price war: ties, or rows that must move far
+//!    through the candidate graph, make the forward auction's bid count grow like the
+//!    price change over ε) assigns its remaining free rows by shortest augmenting paths
+//!    (Dijkstra with the auction's prices as potentials), which keeps ε-complementary
+//!    slackness, so every phase ends after a bounded amount of work.
 //! 3. The certificate: with the final prices p, any u_i ≤ min_j (c_ij + p_j) over *all*
 //!    j gives a feasible dual (u, −p), so optimum ≥ Σu − Σp and `gap_bound` =
 //!    Σ_i (c_iσ(i) + p_σ(i) − u_i) plus the f64 rounding allowance. A kd-tree
@@ -122,6 +128,8 @@ pub struct AssignmentStats {
     /// Certificate rounds.
     pub rounds: usize,
     pub bids: u64,
+    /// Rows assigned by shortest augmenting paths.
+    pub augmented: u64,
     /// The final ε.
     pub epsilon: f64,
 }

@@ -65,6 +65,9 @@ fn build_graph(rows: &[Vec<u32>], a: &[[f64; 3]], b: &[[f64; 3]]) -> Graph {
     Graph { off, col, cost }
 }
 
+/// See `bid_budget` in [`optimal_assignment`].
+const BIDS_PER_ROW: u64 = 10;
+
 /// Columns the certificate looks at per row (the best ones are added as candidates when
 /// they are missing).
 const CERT_K: usize = 4;
@@ -141,14 +144,18 @@ pub fn optimal_assignment(
     })) / n as f64;
     let eps0 = (spread / 4.0).max(f64::MIN_POSITIVE);
     let mut eps = eps0;
-    let max_bids = 20_000 * n as u64 + 10_000_000;
+    // Bids per phase before the rows still free are finished by shortest augmenting
+    // paths: well above what a phase takes without a price war (1–3 per row measured on
+    // random clouds), so only price wars switch.
+    let bid_budget = BIDS_PER_ROW * n as u64 + 1000;
+    let mut sap = crate::auction::Sap::default();
     let mut auc = Auction::new(prices);
     let mut stats = AssignmentStats::default();
     let mut free: Vec<u32> = (0..n as u32).collect();
     let mut searching = true;
     let mut final_rounds = 0;
     let cert = loop {
-        auc.run(&g, eps, free, max_bids)?;
+        auc.run(&g, eps, free, bid_budget, &mut sap)?;
         stats.phases += 1;
         let costs: Vec<f64> = (0..n)
             .into_par_iter()
@@ -220,6 +227,7 @@ pub fn optimal_assignment(
     };
     stats.candidate_edges = g.edges();
     stats.bids = auc.bids;
+    stats.augmented = auc.augmented;
     stats.epsilon = eps;
     let mut target_of = vec![0usize; n];
     for (r, &c) in auc.target.iter().enumerate() {

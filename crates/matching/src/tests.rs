@@ -255,3 +255,74 @@ proptest! {
         prop_assert!(r.lower_bound <= d.cost * (1.0 + 1e-12));
     }
 }
+
+/// The `n` sites of a lattice of spacing `h` nearest the origin under the weights `w`
+/// (‖(x, y, z)‖² weighted per axis; ties in lattice order), in the half space y ≥ 0 if
+/// `upper`, moved by `off`. Exact lattices give many exactly equal costs.
+fn lattice_shape(n: usize, h: f32, w: [f32; 3], off: [f32; 3], upper: bool) -> Vec<[f32; 3]> {
+    let m = (n as f64).cbrt() as i32 * 3;
+    let mut p = Vec::new();
+    for x in -m..=m {
+        for y in if upper { 0 } else { -m }..=m {
+            for z in -m..=m {
+                let q = [x as f32, y as f32, z as f32];
+                let d = q[0] * q[0] * w[0] + q[1] * q[1] * w[1] + q[2] * q[2] * w[2];
+                p.push((d, [q[0] * h + off[0], q[1] * h + off[1], q[2] * h + off[2]]));
+            }
+        }
+    }
+    p.sort_by(|a, b| a.0.total_cmp(&b.0));
+    p.truncate(n);
+    p.into_iter().map(|e| e.1).collect()
+}
+
+/// The stall of the reconstruction EMD: a lattice hemisphere (the reconstruction) against
+/// lattices of other shapes at the same spacing (a settled slab, an ellipsoid), exact or
+/// half a spacing off. The optimum moves points far beyond their k nearest neighbours and
+/// ties make every auction raise exactly ε: before the shortest-augmenting-path finish the
+/// auction ran into its 20,000·n bid guard (minutes) on each of these.
+#[test]
+fn lattices_of_different_shapes_do_not_stall() {
+    let (n, h) = (1000, 0.05f32);
+    let hemi = lattice_shape(n, h, [1.0, 1.0, 1.0], [0.0; 3], true);
+    let cases = [
+        ("slab", lattice_shape(n, h, [1.0, 6.0, 1.0], [0.0; 3], true)),
+        (
+            "slab, moved 3 cm",
+            lattice_shape(n, h, [1.0, 6.0, 1.0], [0.03, -0.02, 0.01], true),
+        ),
+        (
+            "ellipsoid, half a spacing off",
+            lattice_shape(n, h, [1.0, 0.5, 2.0], [0.025, 0.025, 0.0], false),
+        ),
+    ];
+    for (what, b) in cases {
+        let r = optimal_assignment(&hemi, &b, &AssignmentOptions::default()).unwrap();
+        assert!(r.stats.bids < 200 * n as u64, "{what}: {:?}", r.stats);
+        check_against_dense(&hemi, &b, what);
+    }
+}
+
+fn read_ascii_ply(name: &str) -> Vec<[f32; 3]> {
+    let path = format!("{}/tests/data/{name}", env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let body = text.split("end_header\n").nth(1).expect("a PLY header");
+    body.lines()
+        .map(|l| {
+            let v: Vec<f32> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
+            [v[0], v[1], v[2]]
+        })
+        .collect()
+}
+
+/// A pair that stalled eval-recon: falling_hemisphere frame 3, the +MLS reconstruction
+/// (a 0.05 m lattice, MLS-moved near the surface) against the DFSPH particles (1,556).
+#[test]
+fn reconstruction_against_truth_does_not_stall() {
+    let a = read_ascii_ply("hemisphere_f3_mls_recon.ply");
+    let b = read_ascii_ply("hemisphere_f3_mls_truth.ply");
+    assert_eq!((a.len(), b.len()), (1556, 1556));
+    let r = optimal_assignment(&a, &b, &AssignmentOptions::default()).unwrap();
+    assert!(r.stats.bids < 200 * a.len() as u64, "{:?}", r.stats);
+    check_against_dense(&a, &b, "hemisphere frame 3 +MLS");
+}
