@@ -980,9 +980,6 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
         .collect())
 }
 
-/// Clouds up to this size use the dense solver.
-const DENSE_EMD_MAX: usize = 3000;
-
 /// EMD between equal-size clouds: (mean distance, RMS distance) under the exact assignment
 /// minimising the sum of squared distances.
 fn emd_of(a: &[Vec3], b: &[Vec3]) -> Result<(f64, f64)> {
@@ -990,14 +987,7 @@ fn emd_of(a: &[Vec3], b: &[Vec3]) -> Result<(f64, f64)> {
         a.iter().map(|p| p.to_array()).collect(),
         b.iter().map(|p| p.to_array()).collect(),
     );
-    // Small clouds (the falling shapes) go to the dense Hungarian reference: exact, about a
-    // second at 2,000 points, and it never stalls (the sparse auction stalled on 26 of the
-    // 80 clouds of the default run, each after minutes of bidding).
-    let asg = if a.len() <= DENSE_EMD_MAX {
-        rivulet_matching::dense_assignment(&a, &b)?
-    } else {
-        rivulet_matching::optimal_assignment(&a, &b, &Default::default())?
-    };
+    let asg = rivulet_matching::optimal_assignment(&a, &b, &Default::default())?;
     let n = a.len() as f64;
     let mean = a
         .iter()
