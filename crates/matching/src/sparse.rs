@@ -66,7 +66,7 @@ fn build_graph(rows: &[Vec<u32>], a: &[[f64; 3]], b: &[[f64; 3]]) -> Graph {
 }
 
 /// See `bid_budget` in [`optimal_assignment`].
-const BIDS_PER_ROW: u64 = 10;
+const BIDS_PER_ROW: u64 = 50;
 
 /// Columns the certificate looks at per row (the best ones are added as candidates when
 /// they are missing).
@@ -145,8 +145,9 @@ pub fn optimal_assignment(
     let eps0 = (spread / 4.0).max(f64::MIN_POSITIVE);
     let mut eps = eps0;
     // Bids per phase before the rows still free are finished by shortest augmenting
-    // paths: well above what a phase takes without a price war (1–3 per row measured on
-    // random clouds), so only price wars switch.
+    // paths: well above what a phase takes without a price war (at most about 12 per row
+    // on 100,000 unrelated points, 2–3 on average), so only price wars switch; a search
+    // late in a phase, with few free columns left, can scan much of the graph.
     let bid_budget = BIDS_PER_ROW * n as u64 + 1000;
     let mut sap = crate::auction::Sap::default();
     let mut auc = Auction::new(prices);

@@ -298,7 +298,7 @@ fn lattices_of_different_shapes_do_not_stall() {
     ];
     for (what, b) in cases {
         let r = optimal_assignment(&hemi, &b, &AssignmentOptions::default()).unwrap();
-        assert!(r.stats.bids < 200 * n as u64, "{what}: {:?}", r.stats);
+        assert!(r.stats.bids < 2_000 * n as u64, "{what}: {:?}", r.stats);
         check_against_dense(&hemi, &b, what);
     }
 }
@@ -323,6 +323,6 @@ fn reconstruction_against_truth_does_not_stall() {
     let b = read_ascii_ply("hemisphere_f3_mls_truth.ply");
     assert_eq!((a.len(), b.len()), (1556, 1556));
     let r = optimal_assignment(&a, &b, &AssignmentOptions::default()).unwrap();
-    assert!(r.stats.bids < 200 * a.len() as u64, "{:?}", r.stats);
+    assert!(r.stats.bids < 2_000 * a.len() as u64, "{:?}", r.stats);
     check_against_dense(&a, &b, "hemisphere frame 3 +MLS");
 }
