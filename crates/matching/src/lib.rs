@@ -63,6 +63,7 @@ pub enum MatchError {
     TooMany(usize),
     #[error("invalid option: {0}")]
     InvalidOption(String),
+    /// Not returned since phases finish by augmenting paths; kept for API stability.
     #[error("the auction stalled after {bids} bids")]
     Stalled { bids: u64 },
     #[error("internal error: {0}")]

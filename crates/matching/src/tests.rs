@@ -256,11 +256,11 @@ proptest! {
     }
 }
 
-/// The `n` sites of a lattice of spacing `h` nearest the origin under the weights `w`
-/// (‖(x, y, z)‖² weighted per axis; ties in lattice order), in the half space y ≥ 0 if
-/// `upper`, moved by `off`. Exact lattices give many exactly equal costs.
+/// The `n` sites of a lattice of spacing `h` (within 40 spacings of the origin) nearest
+/// the origin under the weights `w` (‖(x, y, z)‖² weighted per axis; ties in lattice
+/// order), in the half space y ≥ 0 if `upper`, moved by `off`. Exact lattices give many exactly equal costs.
 fn lattice_shape(n: usize, h: f32, w: [f32; 3], off: [f32; 3], upper: bool) -> Vec<[f32; 3]> {
-    let m = (n as f64).cbrt() as i32 * 3;
+    let m = 40;
     let mut p = Vec::new();
     for x in -m..=m {
         for y in if upper { 0 } else { -m }..=m {
@@ -280,10 +280,10 @@ fn lattice_shape(n: usize, h: f32, w: [f32; 3], off: [f32; 3], upper: bool) -> V
 /// lattices of other shapes at the same spacing (a settled slab, an ellipsoid), exact or
 /// half a spacing off. The optimum moves points far beyond their k nearest neighbours and
 /// ties make every auction raise exactly ε: before the shortest-augmenting-path finish the
-/// auction ran into its 20,000·n bid guard (minutes) on each of these.
+/// auction ran into its 20,000·n bid guard (about 10 s each here) on each of these.
 #[test]
 fn lattices_of_different_shapes_do_not_stall() {
-    let (n, h) = (1000, 0.05f32);
+    let (n, h) = (1500, 0.05f32);
     let hemi = lattice_shape(n, h, [1.0, 1.0, 1.0], [0.0; 3], true);
     let cases = [
         ("slab", lattice_shape(n, h, [1.0, 6.0, 1.0], [0.0; 3], true)),
@@ -297,8 +297,17 @@ fn lattices_of_different_shapes_do_not_stall() {
         ),
     ];
     for (what, b) in cases {
-        let r = optimal_assignment(&hemi, &b, &AssignmentOptions::default()).unwrap();
+        let solve = |threads| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| optimal_assignment(&hemi, &b, &AssignmentOptions::default()).unwrap())
+        };
+        let (r, one) = (solve(2), solve(1));
         assert!(r.stats.bids < 2_000 * n as u64, "{what}: {:?}", r.stats);
+        assert!(r.stats.augmented > 0, "{what}: {:?}", r.stats);
+        assert_eq!(r.target_of, one.target_of, "{what}: thread count");
         check_against_dense(&hemi, &b, what);
     }
 }
