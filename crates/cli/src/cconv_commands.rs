@@ -219,7 +219,10 @@ pub fn bench(what: BenchWhat) -> Result<()> {
                 r.layer_96_64_forward_backward_ms
             );
             println!("| 4→32 layer forward | {:.1} |", r.layer_4_32_forward_ms);
-            println!("| neighbour search and filter taps of the 10k cloud | {:.1} |", r.pair_search_ms);
+            println!(
+                "| neighbour search and filter taps of the 10k cloud | {:.1} |",
+                r.pair_search_ms
+            );
             println!(
                 "| network forward, {} fluid + {} box particles, with neighbour search | {:.1} |",
                 r.network_fluid_particles, r.network_boundary_particles, r.network_forward_ms
