@@ -24,11 +24,20 @@ pub struct RunStats {
     /// Running sums behind the means.
     #[serde(default)]
     pub sums: [f64; 5],
+    /// Retakes of steps that blew up (see [`Dfsph::step_limited`]). Left out of the serialised totals when zero, so runs
+    /// without a retry serialise exactly as before this field existed.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub step_retries: u64,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 impl RunStats {
     fn add(&mut self, s: &crate::StepStats) {
         self.steps += 1;
+        self.step_retries += u64::from(s.retries);
         self.sums[0] += s.density_error_avg;
         self.sums[1] += s.pressure_iterations as f64;
         self.sums[2] += s.divergence_iterations as f64;
@@ -133,4 +142,25 @@ pub enum RunError<E> {
     Solver(SolverError),
     #[error("writing a frame failed: {0}")]
     Frame(E),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RunStats;
+
+    #[test]
+    fn step_retries_are_serialised_only_when_there_were_some() {
+        // Records embed these totals, so a run without retakes must serialise exactly as
+        // before the field existed (the data set's hashes depend on it).
+        let healthy = serde_json::to_string(&RunStats::default()).unwrap();
+        assert!(!healthy.contains("step_retries"), "{healthy}");
+        let back: RunStats = serde_json::from_str(&healthy).unwrap();
+        assert_eq!(back.step_retries, 0);
+        let retried = RunStats {
+            step_retries: 2,
+            ..Default::default()
+        };
+        let text = serde_json::to_string(&retried).unwrap();
+        assert!(text.contains("\"step_retries\":2"), "{text}");
+    }
 }

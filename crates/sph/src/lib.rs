@@ -22,5 +22,5 @@ pub mod viscosity;
 pub use driver::{run_frames, run_frames_from, RunError, RunFailure, RunStats};
 pub use solver::{
     Dfsph, FluidInit, PhaseTimes, SolverError, SolverSettings, SolverState, StepStats,
-    ViscosityMethod,
+    ViscosityMethod, MAX_STEP_RETRIES,
 };

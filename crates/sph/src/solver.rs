@@ -44,6 +44,25 @@ fn split_pairs<'a, T>(offsets: &[u32], mut data: &'a mut [T], chunk: usize) -> V
 /// The fraction of last step's stiffness that warm-starts the solvers.
 const WARM_START: f32 = 0.5;
 
+/// How many times [`Dfsph::step_limited`] retakes a step that blew up (cold, then with
+/// halved time steps).
+pub const MAX_STEP_RETRIES: usize = 6;
+
+/// What [`Dfsph::step_limited`] restores before retaking a step.
+struct StepSnapshot {
+    time: f64,
+    steps: u64,
+    dt: f32,
+    x: Vec<Vec3>,
+    v: Vec<Vec3>,
+    id: Vec<u32>,
+    rho0: Vec<f32>,
+    mass: Vec<f32>,
+    nu: Vec<f32>,
+    kappa_warm: Vec<f32>,
+    kappa_v_warm: Vec<f32>,
+}
+
 /// How viscosity is integrated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -200,6 +219,9 @@ pub struct StepStats {
     pub density_error_max: f64,
     pub max_speed: f32,
     pub mean_neighbors: f64,
+    /// How many times this step was retaken because it blew up (0 on a healthy step; see
+    /// [`Dfsph::step_limited`]).
+    pub retries: u32,
 }
 
 /// Everything that evolves in a [`Dfsph`], for checkpoints: restoring it with
@@ -267,6 +289,9 @@ pub struct Dfsph {
     /// `m_j ∇W_ij` per fluid pair.
     pair_grad: Vec<Vec3>,
     any_viscosity: bool,
+    /// Set while [`Dfsph::step_limited`] retakes a step that blew up: both solvers then
+    /// start cold (no warm start).
+    cold_start: bool,
     times: PhaseTimes,
 }
 
@@ -374,6 +399,7 @@ impl Dfsph {
             fluid_pairs: NeighborLists::default(),
             pair_grad: Vec::new(),
             any_viscosity,
+            cold_start: false,
             settings,
             times: PhaseTimes::default(),
         };
@@ -677,6 +703,10 @@ impl Dfsph {
         active: &[bool],
         dt: f32,
     ) -> (Vec<f32>, Vec<f32>, bool) {
+        if self.cold_start {
+            let n = stored.len();
+            return (vec![0.0; n], vec![0.0; n], false);
+        }
         let rho = &self.rho;
         let k: Vec<f32> = (0..stored.len())
             .into_par_iter()
@@ -927,7 +957,98 @@ impl Dfsph {
 
     /// Advances one adaptive time step of at most `limit` seconds (used to land exactly on
     /// frame times).
+    ///
+    /// A step that would blow up (a particle above `max_speed`, or a NaN) is retaken from
+    /// the same state, at most [`MAX_STEP_RETRIES`] times: first with both solvers started
+    /// cold, then also with half the time step that failed each time (not below
+    /// `min_time_step`). [`StepStats::retries`] counts the retakes.
+    ///
+    /// Why: the warm starts keep last step's accumulated stiffness κ, which carries that
+    /// step's 1/Δt (1/Δt² for the density solve), and re-apply it with this step's Δt.
+    /// SPlisHSPlasH's `TimeStepDFSPH` removes the time step from the stored values ("to
+    /// make the stiffness value independent of the time step size": κv·Δt, κ·Δt²) and
+    /// divides by the new one, so its divergence warm start re-applies the same velocity
+    /// change whatever Δt does, and it warm-starts only where Dρ/Dt > 0. Here the
+    /// divergence warm start's velocity change grows with Δt_new/Δt_old (the density
+    /// solve's displacement with its square). Normally that ratio is near one, but when
+    /// the CFL step jumps (a fast
+    /// particle is stopped by the divergence solve at a wall, and the next step is 6.6
+    /// times longer: random scene 0 of seed 0 at t = 1.008 s), the warm start throws an
+    /// isolated particle (no fluid neighbours, 22 boundary neighbours) out of the wall at
+    /// 0.5 · 6.6 · 79 m/s = 260 m/s. The warm start is only an accelerator (Bender &
+    /// Koschier 2017, §4.4): the solvers converge to the same tolerance without it, so a
+    /// cold retake is still a DFSPH step. Making the warm start Δt-consistent everywhere
+    /// would change every step of every scene (and the data already generated and the
+    /// model trained on it), so it is applied only to steps that would otherwise fail. A
+    /// healthy step runs exactly once, as before, and gives the same bits (the snapshot
+    /// is only read back after a failure).
     pub fn step_limited(&mut self, limit: f32) -> Result<StepStats, SolverError> {
+        let snapshot = self.snapshot();
+        let mut limit = limit;
+        let mut retries = 0u32;
+        loop {
+            let result = self.try_step(limit);
+            self.cold_start = false;
+            match result {
+                Ok(mut stats) => {
+                    stats.retries = retries;
+                    return Ok(stats);
+                }
+                Err(SolverError::BlowUp { time, step, reason }) => {
+                    // The first retake keeps the time step; later ones halve it.
+                    let next = if retries == 0 { limit } else { 0.5 * self.dt };
+                    if retries as usize >= MAX_STEP_RETRIES || next < self.settings.min_time_step {
+                        let reason = if retries > 0 {
+                            format!("{reason} (after {retries} retakes of the step)")
+                        } else {
+                            reason
+                        };
+                        return Err(SolverError::BlowUp { time, step, reason });
+                    }
+                    self.restore_snapshot(&snapshot);
+                    self.cold_start = true;
+                    limit = next;
+                    retries += 1;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// The state a step starts from and changes (everything else is recomputed from it
+    /// at the start of a step).
+    fn snapshot(&self) -> StepSnapshot {
+        StepSnapshot {
+            time: self.time,
+            steps: self.steps,
+            dt: self.dt,
+            x: self.x.clone(),
+            v: self.v.clone(),
+            id: self.id.clone(),
+            rho0: self.rho0.clone(),
+            mass: self.mass.clone(),
+            nu: self.nu.clone(),
+            kappa_warm: self.kappa_warm.clone(),
+            kappa_v_warm: self.kappa_v_warm.clone(),
+        }
+    }
+
+    fn restore_snapshot(&mut self, s: &StepSnapshot) {
+        self.time = s.time;
+        self.steps = s.steps;
+        self.dt = s.dt;
+        self.x.clone_from(&s.x);
+        self.v.clone_from(&s.v);
+        self.id.clone_from(&s.id);
+        self.rho0.clone_from(&s.rho0);
+        self.mass.clone_from(&s.mass);
+        self.nu.clone_from(&s.nu);
+        self.kappa_warm.clone_from(&s.kappa_warm);
+        self.kappa_v_warm.clone_from(&s.kappa_v_warm);
+    }
+
+    /// One attempt at a step of at most `limit` seconds.
+    fn try_step(&mut self, limit: f32) -> Result<StepStats, SolverError> {
         let (density_error_avg, density_error_max, mean_neighbors) =
             self.compute_density_and_factor();
         let mut stats = StepStats {
