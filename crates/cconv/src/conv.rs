@@ -564,7 +564,8 @@ fn scatter_taps(row: &mut [f32], values: &[f32], taps: &Taps) {
         let cell = taps.cells[k] as usize;
         let dst = &mut row[cell * n..(cell + 1) * n];
         for (d, &x) in dst.iter_mut().zip(values) {
-            *d += w * x;
+            // Inside the pulp kernel this is one vfmadd (the CPU has FMA when V3 runs).
+            *d = w.mul_add(x, *d);
         }
     }
 }
