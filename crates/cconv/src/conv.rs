@@ -1,4 +1,4 @@
-//! The continuous convolution (Ummenhofer et al. 2020, eq. 2 of their paper):
+//! The continuous convolution (Ummenhofer et al., ICLR 2020):
 //! `out_i = b + Σ_{j ∈ N(i)} w(|x_j − x_i|²/R²) · f_j ⊗ K(Λ((x_j − x_i)/R))`,
 //! with a 4×4×4 filter K read trilinearly (see [`crate::mapping`]).
 //!

@@ -11,7 +11,8 @@
 //! - [`data`]: training scenes from rivulet datasets and DeepLagrangianFluids'
 //!   `*.msgpack.zst` layout;
 //! - [`train`]: the loss, Adam, the schedule, checkpoints and resume;
-//! - [`eval`]: err_n1, err_n2, whole_seq, mse_T, density error and penetrations.
+//! - [`eval`]: err_n1, err_n2, whole_seq, mse_T, density error and penetrations;
+//! - [`bench`]: the timings of `rivulet bench cconv`.
 
 pub mod bench;
 pub mod conv;
