@@ -406,6 +406,10 @@ pub struct PredictArgs {
     /// the nearest boundary particle's normal (a safeguard; not part of DLF's method).
     #[arg(long)]
     pub project_boundary: bool,
+    /// Stop when a particle gets faster than this (m/s): the rollout has diverged (as the
+    /// reference solver's `max_speed`).
+    #[arg(long, default_value_t = 200.0)]
+    pub max_speed: f32,
 }
 
 #[derive(serde::Serialize)]
@@ -522,6 +526,17 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         step_s += t.elapsed().as_secs_f64();
         if nx.iter().flatten().any(|c| !c.is_finite()) {
             status = format!("stopped: non-finite positions at frame {k}");
+            break;
+        }
+        let top = nv
+            .iter()
+            .map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt())
+            .fold(0.0f32, f32::max);
+        if top > args.max_speed {
+            status = format!(
+                "stopped: the rollout diverged at frame {k} (a particle reached {top:.0} m/s, above --max-speed {})",
+                args.max_speed
+            );
             break;
         }
         x = nx;

@@ -203,6 +203,22 @@ fn bad_inputs_give_clear_errors() {
     );
     assert!(!d.join("o3").exists(), "no output for a refused input");
 
+    // A diverging rollout stops with the frame named and keeps the frames before it.
+    let o4 = d.join("o4");
+    let (ok, text) = run(&[
+        "predict",
+        "--scene",
+        p(&scene),
+        "--frames",
+        "3",
+        "--max-speed",
+        "0.01",
+        "--out",
+        p(&o4),
+    ]);
+    assert!(!ok && text.contains("diverged at frame 1"), "{text}");
+    assert!(o4.join("fluid_00000.ply").exists() && o4.join("summary.json").exists());
+
     // A dataset whose record lacks a field.
     let data = d.join("data");
     let (ok, text) = run(&[
