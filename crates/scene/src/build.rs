@@ -68,12 +68,14 @@ impl SceneParticles {
     }
 }
 
+/// Whether `p` lies outside the box `bounds`.
+fn outside((min, max): (Vec3, Vec3), p: Vec3) -> bool {
+    p.cmplt(min).any() || p.cmpgt(max).any()
+}
+
 /// How many of `positions` lie outside the box `bounds`.
-fn count_outside((min, max): (Vec3, Vec3), positions: &[Vec3]) -> usize {
-    positions
-        .iter()
-        .filter(|p| p.cmplt(min).any() || p.cmpgt(max).any())
-        .count()
+fn count_outside(bounds: (Vec3, Vec3), positions: &[Vec3]) -> usize {
+    positions.iter().filter(|p| outside(bounds, **p)).count()
 }
 
 /// The static part of a scene.
@@ -83,6 +85,16 @@ pub struct SceneBoundary {
     pub bounds: (Vec3, Vec3),
     /// The obstacles, for inside tests.
     pub solids: Vec<SolidRef>,
+}
+
+impl SceneBoundary {
+    /// How many of `positions` lie outside the container's bounds or inside an obstacle.
+    pub fn count_penetrations(&self, positions: &[Vec3]) -> usize {
+        positions
+            .iter()
+            .filter(|p| outside(self.bounds, **p) || self.solids.iter().any(|s| s.contains(**p)))
+            .count()
+    }
 }
 
 /// A solid surface named by its scene table (`[container]`, `obstacle[0]`, ...).

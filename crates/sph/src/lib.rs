@@ -21,6 +21,6 @@ pub mod viscosity;
 
 pub use driver::{run_frames, run_frames_from, RunError, RunFailure, RunStats};
 pub use solver::{
-    Dfsph, FluidInit, PhaseTimes, SolverError, SolverSettings, SolverState, StepStats,
-    ViscosityMethod, MAX_STEP_RETRIES,
+    boundary_volumes, Dfsph, FluidInit, PhaseTimes, SolverError, SolverSettings, SolverState,
+    StepStats, ViscosityMethod, MAX_STEP_RETRIES,
 };

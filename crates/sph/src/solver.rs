@@ -21,6 +21,29 @@ use rivulet_neighbors::{CellList, NeighborLists};
 use crate::kernel::CubicSpline;
 use crate::viscosity::ViscosityOperator;
 
+/// Akinci et al. 2012 boundary volumes, V_b = 1 / Σ_k W(x_b − x_k) over the boundary
+/// neighbours k of b, itself included, with the cell list of the boundary at the kernel's
+/// support; `None` for an empty boundary.
+pub fn boundary_volumes(boundary: &[Vec3], kernel: &CubicSpline) -> Option<(CellList, Vec<f32>)> {
+    if boundary.is_empty() {
+        return None;
+    }
+    let h = kernel.support_radius();
+    let cells = CellList::new(boundary, h);
+    let nb = cells.neighbors(boundary, h, true);
+    let vol = (0..boundary.len())
+        .into_par_iter()
+        .map(|b| {
+            let mut sum = kernel.w_zero();
+            for &k in nb.of(b) {
+                sum += kernel.w((boundary[b] - boundary[k as usize]).length());
+            }
+            1.0 / sum
+        })
+        .collect();
+    Some((cells, vol))
+}
+
 /// Particles per rayon task in the pair loops.
 const PARTICLE_CHUNK: usize = 256;
 
@@ -354,23 +377,9 @@ impl Dfsph {
         let any_viscosity = settings.viscosity_method != ViscosityMethod::None
             && fluid.viscosity.iter().any(|&nu| nu > 0.0);
 
-        // Akinci 2012: V_b = 1 / Σ_k W(x_b − x_k) over boundary neighbours k, itself included.
-        let (boundary_cells, boundary_volume) = if boundary.is_empty() {
-            (None, Vec::new())
-        } else {
-            let cells = CellList::new(boundary, h);
-            let nb = cells.neighbors(boundary, h, true);
-            let vol = (0..boundary.len())
-                .into_par_iter()
-                .map(|b| {
-                    let mut sum = kernel.w_zero();
-                    for &k in nb.of(b) {
-                        sum += kernel.w((boundary[b] - boundary[k as usize]).length());
-                    }
-                    1.0 / sum
-                })
-                .collect();
-            (Some(cells), vol)
+        let (boundary_cells, boundary_volume) = match boundary_volumes(boundary, &kernel) {
+            Some((cells, vol)) => (Some(cells), vol),
+            None => (None, Vec::new()),
         };
 
         let solver = Self {
