@@ -130,8 +130,9 @@ pub fn run(repeats: usize) -> BenchReport {
         std::hint::black_box(small.forward(&pairs, &filter4, &bias4, &feats4));
     });
 
+    let r = arch.particle_radius;
     let net = CConvNet::new(arch, 0).expect("valid architecture");
-    let (fluid, boundary) = box_scene(25, 16, 25, arch_radius());
+    let (fluid, boundary) = box_scene(25, 16, 25, r);
     let v = vec![[0.0f32; 3]; fluid.len()];
     let network = time_ms(repeats, || {
         std::hint::black_box(net.step(&fluid, &v, None, &boundary, false));
@@ -149,10 +150,6 @@ pub fn run(repeats: usize) -> BenchReport {
         repeats,
         threads: rayon::current_num_threads(),
     }
-}
-
-fn arch_radius() -> f32 {
-    Architecture::reference().particle_radius
 }
 
 /// One point of the scale series: a network step on a fluid block in a box.

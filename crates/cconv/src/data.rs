@@ -78,16 +78,17 @@ pub fn load_split(dir: &Path, split: Split) -> Result<Scenes, DataError> {
 
 fn load_rivulet(dir: &Path, split: Split) -> Result<Scenes, DataError> {
     let manifest_path = dir.join(MANIFEST);
-    let manifest =
-        Manifest::read(&manifest_path).map_err(|e| invalid(&manifest_path, e.to_string()))?;
     let want = match split {
         Split::Train => "train",
         Split::Validation => "val",
     };
+    // Read once: the same bytes give the manifest and the dataset's hash.
     let bytes = std::fs::read(&manifest_path).map_err(|source| DataError::Io {
         path: manifest_path.clone(),
         source,
     })?;
+    let manifest: Manifest = serde_json::from_slice(&bytes)
+        .map_err(|e| invalid(&manifest_path, format!("corrupt manifest: {e}")))?;
     let dataset_hash = hex(&Sha256::digest(&bytes));
     let mut records = Vec::new();
     let mut sources = Vec::new();

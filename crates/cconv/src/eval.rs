@@ -21,6 +21,7 @@ use rayon::prelude::*;
 use rivulet_dataset::SceneRecord;
 use rivulet_neighbors::CellList;
 use rivulet_scene::{Scene, SceneBoundary};
+use rivulet_sph::boundary_volumes;
 use rivulet_sph::kernel::CubicSpline;
 use serde::Serialize;
 
@@ -151,30 +152,47 @@ fn boundary_of(record: &SceneRecord, a: &Architecture) -> BoundaryParticles {
     )
 }
 
-/// err_n1, err_n2 for a predictor, from every `stride`-th frame.
-pub fn step_errors_of(p: Predictor, records: &[SceneRecord], stride: usize) -> StepErrors {
+/// Sums of the one- and two-step mean distances over a record's start frames (every
+/// `stride`-th), and their count.
+fn record_step_errors(
+    p: Predictor,
+    r: &SceneRecord,
+    boundary: &BoundaryParticles,
+    stride: usize,
+) -> (f64, f64, usize) {
     let (mut e1, mut e2, mut count) = (0.0, 0.0, 0);
-    for r in records {
-        let boundary = boundary_of(r, p.architecture());
-        for k in (0..r.frames.saturating_sub(2)).step_by(stride.max(1)) {
-            let (x1, v1) = p.step(
-                r.frame_positions(k),
-                r.frame_velocities(k),
-                &r.viscosity,
-                &boundary,
-            );
-            let (x2, _) = p.step(&x1, &v1, &r.viscosity, &boundary);
-            e1 += mean_distance(&x1, r.frame_positions(k + 1));
-            e2 += mean_distance(&x2, r.frame_positions(k + 2));
-            count += 1;
-        }
+    for k in (0..r.frames.saturating_sub(2)).step_by(stride.max(1)) {
+        let (x1, v1) = p.step(
+            r.frame_positions(k),
+            r.frame_velocities(k),
+            &r.viscosity,
+            boundary,
+        );
+        let (x2, _) = p.step(&x1, &v1, &r.viscosity, boundary);
+        e1 += mean_distance(&x1, r.frame_positions(k + 1));
+        e2 += mean_distance(&x2, r.frame_positions(k + 2));
+        count += 1;
     }
+    (e1, e2, count)
+}
+
+fn step_errors_from(sums: impl Iterator<Item = (f64, f64, usize)>) -> StepErrors {
+    let (e1, e2, count) = sums.fold((0.0, 0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1, a.2 + b.2));
     let c = count.max(1) as f64;
     StepErrors {
         err_n1: e1 / c,
         err_n2: e2 / c,
         samples: count,
     }
+}
+
+/// err_n1, err_n2 for a predictor, from every `stride`-th frame.
+pub fn step_errors_of(p: Predictor, records: &[SceneRecord], stride: usize) -> StepErrors {
+    step_errors_from(
+        records
+            .iter()
+            .map(|r| record_step_errors(p, r, &boundary_of(r, p.architecture()), stride)),
+    )
 }
 
 /// err_n1, err_n2 of a network.
@@ -196,30 +214,17 @@ impl DensityProbe {
         let support = 4.0 * particle_radius;
         let kernel = CubicSpline::new(support);
         let pts: Vec<Vec3> = boundary.iter().map(|p| Vec3::from(*p)).collect();
-        let index = (!pts.is_empty()).then(|| CellList::new(&pts, support));
-        // Akinci et al. 2012: V_b = 1 / Σ_b' W(x_b − x_b').
-        let boundary_volume = match &index {
-            Some(list) => {
-                let lists = list.neighbors(&pts, support, false);
-                (0..pts.len())
-                    .map(|b| {
-                        let s: f32 = lists
-                            .of(b)
-                            .iter()
-                            .map(|&c| kernel.w((pts[b] - pts[c as usize]).length()))
-                            .sum();
-                        1.0 / s.max(1e-6)
-                    })
-                    .collect()
-            }
-            None => Vec::new(),
+        // The reference solver's own boundary volumes (Akinci et al. 2012).
+        let (boundary_index, boundary_volume) = match boundary_volumes(&pts, &kernel) {
+            Some((list, vol)) => (Some(list), vol),
+            None => (None, Vec::new()),
         };
         DensityProbe {
             kernel,
             volume: (2.0 * particle_radius).powi(3),
             boundary: pts,
             boundary_volume,
-            boundary_index: index,
+            boundary_index,
         }
     }
 
@@ -288,16 +293,14 @@ impl Solids {
 
     /// Particles outside the container or inside an obstacle.
     pub fn count_penetrations(&self, x: &[[f32; 3]]) -> usize {
-        let (lo, hi, solids) = match self {
-            Solids::Scene(b) => (b.bounds.0, b.bounds.1, b.solids.as_slice()),
-            Solids::Bounds(lo, hi) => (*lo, *hi, &[][..]),
-        };
-        x.iter()
-            .filter(|p| {
-                let p = Vec3::from(**p);
-                p.cmplt(lo).any() || p.cmpgt(hi).any() || solids.iter().any(|s| s.contains(p))
-            })
-            .count()
+        let pts: Vec<Vec3> = x.iter().map(|p| Vec3::from(*p)).collect();
+        match self {
+            Solids::Scene(b) => b.count_penetrations(&pts),
+            Solids::Bounds(lo, hi) => pts
+                .iter()
+                .filter(|p| p.cmplt(*lo).any() || p.cmpgt(*hi).any())
+                .count(),
+        }
     }
 }
 
@@ -314,9 +317,12 @@ pub struct RolloutMetrics {
 }
 
 /// Rolls out from frame 0 over the whole record.
-pub fn rollout(p: Predictor, record: &SceneRecord, stride: usize) -> RolloutMetrics {
-    let a = p.architecture();
-    let boundary = boundary_of(record, a);
+pub fn rollout(
+    p: Predictor,
+    record: &SceneRecord,
+    boundary: &BoundaryParticles,
+    stride: usize,
+) -> RolloutMetrics {
     let probe = DensityProbe::new(&record.boundary_positions, record.particle_radius);
     let solids = Solids::of(record);
     let mut x = record.frame_positions(0).to_vec();
@@ -330,7 +336,7 @@ pub fn rollout(p: Predictor, record: &SceneRecord, stride: usize) -> RolloutMetr
     for k in 0..record.frames {
         if k > 0 {
             let t = Instant::now();
-            let (nx, nv) = p.step(&x, &v, &record.viscosity, &boundary);
+            let (nx, nv) = p.step(&x, &v, &record.viscosity, boundary);
             m.step_seconds += t.elapsed().as_secs_f64();
             x = nx;
             v = nv;
@@ -383,18 +389,18 @@ pub fn evaluate(
     stride: usize,
     mut report: impl FnMut(usize),
 ) -> EvalReport {
-    let steps = step_errors_of(p, records, stride);
     let mut r = EvalReport {
-        err_n1: steps.err_n1,
-        err_n2: steps.err_n2,
-        step_samples: steps.samples,
         scenes: records.len(),
         ..Default::default()
     };
     let (mut seconds, mut step_count) = (0.0, 0usize);
     let mut dens_weighted = 0.0;
+    let mut sums = Vec::with_capacity(records.len());
     for (k, rec) in records.iter().enumerate() {
-        let m = rollout(p, rec, stride);
+        // One boundary index per record, shared by the step errors and the rollout.
+        let boundary = boundary_of(rec, p.architecture());
+        sums.push(record_step_errors(p, rec, &boundary, stride));
+        let m = rollout(p, rec, &boundary, stride);
         r.whole_seq += m.whole_seq / records.len() as f64;
         r.mse_t += m.mse_t / records.len() as f64;
         let pf = rec.particles * (rec.frames - 1);
@@ -406,6 +412,10 @@ pub fn evaluate(
         step_count += rec.frames - 1;
         report(k);
     }
+    let steps = step_errors_from(sums.into_iter());
+    r.err_n1 = steps.err_n1;
+    r.err_n2 = steps.err_n2;
+    r.step_samples = steps.samples;
     r.density_error_avg_pct = dens_weighted / r.particle_frames.max(1) as f64;
     r.ms_per_step = 1000.0 * seconds / step_count.max(1) as f64;
     r

@@ -417,11 +417,10 @@ impl CConvNet {
 
         let w0 = a.layer0_width;
         let (f, b) = self.conv_params(&self.conv0_obstacle);
-        let normals: Vec<f32> = boundary.normals.iter().flatten().copied().collect();
-        let h_obs = self
-            .conv0_obstacle
-            .op
-            .forward(&boundary_pairs, f, b, &normals);
+        let h_obs =
+            self.conv0_obstacle
+                .op
+                .forward(&boundary_pairs, f, b, boundary.normals.as_flattened());
         let (f, b) = self.conv_params(&self.conv0_fluid);
         let h_fluid = self.conv0_fluid.op.forward(&fluid_pairs, f, b, &features0);
         let (w, b) = self.dense_params(&self.dense0);
@@ -573,14 +572,13 @@ impl CConvNet {
             d_fluid.extend_from_slice(&row[w0..2 * w0]);
             d_dense.extend_from_slice(&row[2 * w0..]);
         }
-        let normals: Vec<f32> = boundary.normals.iter().flatten().copied().collect();
         let s = self.conv0_obstacle;
         let (filter, _) = self.conv_params(&s);
         let (gf, gb) = split_two(grad, s.filter, s.op.filter_len(), s.bias, s.op.cout);
         let obs = s.op.backward(
             &tape.boundary_pairs,
             filter,
-            &normals,
+            boundary.normals.as_flattened(),
             &d_obs,
             gf,
             gb,

@@ -7,7 +7,6 @@
 //! Adam moments restored bit for bit, it continues bit for bit.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use glam::{Mat3, Vec3};
 use rand::{RngExt, SeedableRng};
@@ -270,7 +269,8 @@ pub struct TrainState {
     pub iteration: usize,
 }
 
-fn info_for(
+/// The record of a model trained with `config` on the dataset `dataset_hash`.
+pub fn model_info(
     config: &TrainConfig,
     dataset_hash: &str,
     iteration: usize,
@@ -293,7 +293,7 @@ pub fn save_checkpoint(
     config: &TrainConfig,
     dataset_hash: &str,
 ) -> Result<(), String> {
-    let mut info = info_for(config, dataset_hash, state.iteration, &state.net);
+    let mut info = model_info(config, dataset_hash, state.iteration, &state.net);
     info.notes
         .insert("adam_step".into(), state.adam.step.to_string());
     model::save(
@@ -469,14 +469,4 @@ pub fn train(
         });
     }
     Ok(())
-}
-
-/// The final model's record.
-pub fn model_info(config: &TrainConfig, dataset_hash: &str, state: &TrainState) -> ModelInfo {
-    info_for(config, dataset_hash, state.iteration, &state.net)
-}
-
-/// Wall-clock helper for progress messages.
-pub fn elapsed_s(start: Instant) -> f64 {
-    start.elapsed().as_secs_f64()
 }

@@ -24,6 +24,14 @@ pub const SCENES: &[(&str, &str)] = &[
     ),
 ];
 
+/// The four falling shapes of the paper's Tables 1 and 2.
+pub const FALLING_SHAPES: [&str; 4] = [
+    "falling_hemisphere",
+    "falling_block",
+    "falling_donut",
+    "falling_wedge",
+];
+
 pub fn find(name: &str) -> Option<&'static str> {
     SCENES.iter().find(|(n, _)| *n == name).map(|(_, t)| *t)
 }

@@ -145,7 +145,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         );
         return Ok(());
     }
-    let mut info = train::model_info(&config, &hash, &state);
+    let mut info = train::model_info(&config, &hash, state.iteration, &state.net);
     if let Some((a, b)) = last_val {
         info.notes
             .insert("validation_err_n1".into(), format!("{a:.6e}"));

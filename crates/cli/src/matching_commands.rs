@@ -429,14 +429,7 @@ pub fn eval_velocity(args: &EvalVelocityArgs) -> Result<()> {
     let fps = 50.0;
     let dt = 1.0 / fps;
     let names: Vec<String> = if args.scenes.is_empty() {
-        [
-            "falling_hemisphere",
-            "falling_block",
-            "falling_donut",
-            "falling_wedge",
-        ]
-        .map(String::from)
-        .to_vec()
+        crate::builtin::FALLING_SHAPES.map(String::from).to_vec()
     } else {
         args.scenes.clone()
     };

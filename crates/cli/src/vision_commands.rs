@@ -785,14 +785,7 @@ fn lattice_floor(truth: &[Vec3], r: f32) -> Vec<Vec3> {
 /// `rivulet eval-recon`: Table 1 for our data.
 pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
     let shapes: Vec<String> = if args.shapes.is_empty() {
-        [
-            "falling_hemisphere",
-            "falling_block",
-            "falling_donut",
-            "falling_wedge",
-        ]
-        .map(String::from)
-        .to_vec()
+        crate::builtin::FALLING_SHAPES.map(String::from).to_vec()
     } else {
         args.shapes.clone()
     };
