@@ -429,7 +429,6 @@ struct PredictSummary {
 }
 
 pub fn predict(args: PredictArgs) -> Result<()> {
-    use rivulet_cconv::eval::Solids;
     use rivulet_particles::{FrameFormat, FrameWriter, ParticleSet};
     let format: FrameFormat = args.format.parse().map_err(anyhow::Error::msg)?;
     let m = model::load(&args.model)?;
@@ -474,11 +473,11 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             )
         }
     };
-    let solids = Solids::Scene(Box::new(built_boundary));
-    let Solids::Scene(sb) = &solids else {
-        unreachable!()
+    let penetrating = |x: &[[f32; 3]]| {
+        let pts: Vec<glam::Vec3> = x.iter().map(|p| glam::Vec3::from(*p)).collect();
+        built_boundary.count_penetrations(&pts)
     };
-    let outside = solids.count_penetrations(&x0);
+    let outside = penetrating(&x0);
     if outside > 0 {
         bail!(
             "{init_name}: {outside} of {} particles lie outside the scene's container or inside an obstacle",
@@ -486,8 +485,18 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         );
     }
     let boundary = rivulet_cconv::BoundaryParticles::new(
-        sb.boundary.positions.iter().map(|p| (*p).into()).collect(),
-        sb.boundary.normals.iter().map(|p| (*p).into()).collect(),
+        built_boundary
+            .boundary
+            .positions
+            .iter()
+            .map(|p| (*p).into())
+            .collect(),
+        built_boundary
+            .boundary
+            .normals
+            .iter()
+            .map(|p| (*p).into())
+            .collect(),
         arch.conv_radius,
     );
     crate::output::prepare_output_dir(&args.out, args.force, false)?;
@@ -541,7 +550,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         }
         x = nx;
         v = nv;
-        penetrations += solids.count_penetrations(&x);
+        penetrations += penetrating(&x);
         writer.write_frame(k, k as f64 * dt, &set_of(&x, &v))?;
         pb.inc(1);
         pb.set_message(format!("{penetrations} penetrations"));
