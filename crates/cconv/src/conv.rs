@@ -12,7 +12,7 @@
 //! Every reduction runs in a fixed order, so results do not depend on the thread count.
 
 use rayon::prelude::*;
-use rivulet_neighbors::{CellList, NeighborLists};
+use rivulet_neighbors::{split_by_offsets, CellList, NeighborLists};
 
 use crate::gemm;
 use crate::mapping::{taps, taps_with_gradient, Taps, FILTER_CELLS};
@@ -81,21 +81,13 @@ impl ConvPairs {
         let mut targets = vec![0u32; pairs];
         // Split the pair arrays at output-point boundaries so each task owns its rows.
         let chunk = 256;
-        let mut rel_rest = relative.as_mut_slice();
-        let mut tap_rest = pair_taps.as_mut_slice();
-        let mut tgt_rest = targets.as_mut_slice();
-        let mut jobs = Vec::new();
-        for start in (0..n_out).step_by(chunk) {
-            let end = (start + chunk).min(n_out);
-            let len = (offsets[end] - offsets[start]) as usize;
-            let (r, rr) = rel_rest.split_at_mut(len);
-            let (t, tr) = tap_rest.split_at_mut(len);
-            let (g, gr) = tgt_rest.split_at_mut(len);
-            rel_rest = rr;
-            tap_rest = tr;
-            tgt_rest = gr;
-            jobs.push((start, end, r, t, g));
-        }
+        let jobs: Vec<_> = split_by_offsets(&offsets, &mut relative, chunk)
+            .into_iter()
+            .zip(split_by_offsets(&offsets, &mut pair_taps, chunk))
+            .zip(split_by_offsets(&offsets, &mut targets, chunk))
+            .enumerate()
+            .map(|(c, ((r, t), g))| (c * chunk, ((c + 1) * chunk).min(n_out), r, t, g))
+            .collect();
         jobs.into_par_iter()
             .for_each(|(start, end, rel, tps, tgt)| {
                 let base = offsets[start] as usize;
@@ -435,19 +427,13 @@ impl ContinuousConv {
         let inv_r = 1.0 / pairs.radius;
         let mut pair_grad = vec![[0.0f32; 3]; pairs.len()];
         let mut d_out = vec![[0.0f32; 3]; n_out];
-        // Split pair gradients at block boundaries so each task owns its pairs.
-        let mut jobs = Vec::new();
-        let mut rest = pair_grad.as_mut_slice();
-        let mut out_rest = d_out.as_mut_slice();
-        for start in (0..n_out).step_by(block) {
-            let end = (start + block).min(n_out);
-            let len = (pairs.offsets[end] - pairs.offsets[start]) as usize;
-            let (g, gr) = rest.split_at_mut(len);
-            let (o, or) = out_rest.split_at_mut(end - start);
-            rest = gr;
-            out_rest = or;
-            jobs.push((start, end, g, o));
-        }
+        // Pair gradients split at block boundaries, so each task owns its pairs.
+        let jobs: Vec<_> = split_by_offsets(&pairs.offsets, &mut pair_grad, block)
+            .into_iter()
+            .zip(d_out.chunks_mut(block))
+            .enumerate()
+            .map(|(b, (g, o))| (b * block, ((b + 1) * block).min(n_out), g, o))
+            .collect();
         jobs.into_par_iter().for_each(|(start, end, g, o)| {
             let rows = end - start;
             with_scratch(rows * row_len, |da| {

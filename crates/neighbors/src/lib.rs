@@ -395,6 +395,28 @@ pub fn brute_force_neighbors(
     NeighborLists { offsets, indices }
 }
 
+/// Splits per-pair data of CSR lists (`offsets`, as [`NeighborLists::offsets`]) into the
+/// slices that belong to consecutive chunks of `chunk` queries, so each task writes its
+/// own pairs without synchronisation.
+pub fn split_by_offsets<'a, T>(
+    offsets: &[u32],
+    mut data: &'a mut [T],
+    chunk: usize,
+) -> Vec<&'a mut [T]> {
+    let n = offsets.len() - 1;
+    let mut out = Vec::with_capacity(n.div_ceil(chunk));
+    let mut start = 0;
+    while start < n {
+        let end = (start + chunk).min(n);
+        let len = (offsets[end] - offsets[start]) as usize;
+        let (head, tail) = data.split_at_mut(len);
+        out.push(head);
+        data = tail;
+        start = end;
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

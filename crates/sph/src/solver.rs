@@ -16,7 +16,7 @@ use std::time::Instant;
 
 use glam::Vec3;
 use rayon::prelude::*;
-use rivulet_neighbors::{CellList, NeighborLists};
+use rivulet_neighbors::{split_by_offsets, CellList, NeighborLists};
 
 use crate::kernel::CubicSpline;
 use crate::viscosity::ViscosityOperator;
@@ -46,23 +46,6 @@ pub fn boundary_volumes(boundary: &[Vec3], kernel: &CubicSpline) -> Option<(Cell
 
 /// Particles per rayon task in the pair loops.
 const PARTICLE_CHUNK: usize = 256;
-
-/// Splits per-pair data into the slices that belong to consecutive chunks of `chunk`
-/// particles, so each task writes its own pairs without synchronisation.
-fn split_pairs<'a, T>(offsets: &[u32], mut data: &'a mut [T], chunk: usize) -> Vec<&'a mut [T]> {
-    let n = offsets.len() - 1;
-    let mut out = Vec::with_capacity(n.div_ceil(chunk));
-    let mut start = 0;
-    while start < n {
-        let end = (start + chunk).min(n);
-        let len = (offsets[end] - offsets[start]) as usize;
-        let (head, tail) = data.split_at_mut(len);
-        out.push(head);
-        data = tail;
-        start = end;
-    }
-    out
-}
 
 /// The fraction of last step's stiffness that warm-starts the solvers.
 const WARM_START: f32 = 0.5;
@@ -609,7 +592,7 @@ impl Dfsph {
         let (bx, bv) = (&self.boundary_x, &self.boundary_volume);
         let w0 = kernel.w_zero();
         self.pair_grad.resize(pairs.pair_count(), Vec3::ZERO);
-        let pair_chunks = split_pairs(&pairs.offsets, &mut self.pair_grad, PARTICLE_CHUNK);
+        let pair_chunks = split_by_offsets(&pairs.offsets, &mut self.pair_grad, PARTICLE_CHUNK);
         let (err_sum, err_max) = self
             .rho
             .par_chunks_mut(PARTICLE_CHUNK)
@@ -934,7 +917,7 @@ impl Dfsph {
         let pairs = &self.fluid_pairs;
         let (x, nu, mass, rho) = (&self.x, &self.nu, &self.mass, &self.rho);
         let mut beta = vec![0.0f32; pairs.pair_count()];
-        let chunks = split_pairs(&pairs.offsets, &mut beta, PARTICLE_CHUNK);
+        let chunks = split_by_offsets(&pairs.offsets, &mut beta, PARTICLE_CHUNK);
         chunks.into_par_iter().enumerate().for_each(|(c, out)| {
             let first = c * PARTICLE_CHUNK;
             let last = (first + PARTICLE_CHUNK).min(x.len());
