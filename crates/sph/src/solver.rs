@@ -67,6 +67,8 @@ struct StepSnapshot {
     nu: Vec<f32>,
     kappa_warm: Vec<f32>,
     kappa_v_warm: Vec<f32>,
+    kappa_warm_dt: f32,
+    kappa_v_warm_dt: f32,
 }
 
 /// How viscosity is integrated.
@@ -245,6 +247,12 @@ pub struct SolverState {
     pub viscosity: Vec<f32>,
     pub kappa_warm: Vec<f32>,
     pub kappa_v_warm: Vec<f32>,
+    /// The time steps `kappa_warm` and `kappa_v_warm` were computed with (0: unknown, as
+    /// in checkpoints written before they were recorded).
+    #[serde(default)]
+    pub kappa_warm_dt: f32,
+    #[serde(default)]
+    pub kappa_v_warm_dt: f32,
 }
 
 /// Wall time spent in each phase of the step, summed over steps (seconds).
@@ -282,10 +290,12 @@ pub struct Dfsph {
     grad_boundary: Vec<Vec3>,
     boundary_count: Vec<u32>,
     /// Warm starts: the stiffnesses κ and κv accumulated over the previous step's
-    /// iterations. Stored as κ (not κ·dt² as SPlisHSPlasH does) so that a change of dt
-    /// between steps does not scale the warm-start velocity change by (dt_old/dt_new)².
+    /// iterations, and the time steps they were computed with (see [`Dfsph::warm_start`]
+    /// for how a change of time step is handled).
     kappa_warm: Vec<f32>,
     kappa_v_warm: Vec<f32>,
+    kappa_warm_dt: f32,
+    kappa_v_warm_dt: f32,
     // Boundary.
     boundary_x: Vec<Vec3>,
     boundary_volume: Vec<f32>,
@@ -385,6 +395,8 @@ impl Dfsph {
             boundary_count: vec![0; n],
             kappa_warm: vec![0.0; n],
             kappa_v_warm: vec![0.0; n],
+            kappa_warm_dt: 0.0,
+            kappa_v_warm_dt: 0.0,
             boundary_x: boundary.to_vec(),
             boundary_volume,
             boundary_cells,
@@ -412,6 +424,8 @@ impl Dfsph {
             viscosity: self.nu.clone(),
             kappa_warm: self.kappa_warm.clone(),
             kappa_v_warm: self.kappa_v_warm.clone(),
+            kappa_warm_dt: self.kappa_warm_dt,
+            kappa_v_warm_dt: self.kappa_v_warm_dt,
         }
     }
 
@@ -479,6 +493,8 @@ impl Dfsph {
         solver.id = state.id;
         solver.kappa_warm = state.kappa_warm;
         solver.kappa_v_warm = state.kappa_v_warm;
+        solver.kappa_warm_dt = state.kappa_warm_dt;
+        solver.kappa_v_warm_dt = state.kappa_v_warm_dt;
         Ok(solver)
     }
 
@@ -686,25 +702,45 @@ impl Dfsph {
         });
     }
 
-    /// Applies `WARM_START` of last step's accumulated stiffness `stored` to the particles
-    /// marked `active`, and returns the κ/ρ applied (the first iterate), the κ applied
-    /// (the start of this step's accumulation) and whether any velocity changed.
+    /// Applies `WARM_START` of last step's accumulated stiffness `stored`, computed with
+    /// the time step `stored_dt`, to the particles marked `active`, and returns the κ/ρ
+    /// applied (the first iterate), the κ applied (the start of this step's accumulation)
+    /// and whether any velocity changed.
+    ///
+    /// A change of time step between the two solves needs care either way. Re-applying κ
+    /// as it is (κ carries the old step's 1/Δt, 1/Δt² for the density solve) makes the
+    /// warm start's velocity change Δt·κ grow with Δt_new/Δt_old: when the CFL step jumped
+    /// 6.6× (a fast particle stopped at a wall: random scene 0 of seed 0 at t = 1.008 s),
+    /// it threw that particle out at 260 m/s. SPlisHSPlasH's `TimeStepDFSPH` stores κ·Δt²
+    /// and κv·Δt instead and divides by the new step, which re-applies the same
+    /// displacement; but then the velocity change grows like (Δt_old/Δt_new)² when the
+    /// step shrinks, and on the initial lattice of the hydrostatic test (5 ms, then 1.9 ms,
+    /// then 0.5 ms) that feeds back into ever smaller steps and blows up at step 4. So κ
+    /// is scaled by min(1, Δt_old/Δt_new): the warm start never applies a larger velocity
+    /// change than the previous step's stiffness did, and a steady pressure (hydrostatic,
+    /// constant Δt) is re-applied unchanged.
     fn warm_start(
         &mut self,
         stored: &[f32],
+        stored_dt: f32,
         active: &[bool],
         dt: f32,
     ) -> (Vec<f32>, Vec<f32>, bool) {
-        if self.cold_start {
-            let n = stored.len();
+        let n = active.len();
+        if self.cold_start || stored.len() != n {
             return (vec![0.0; n], vec![0.0; n], false);
         }
+        let scale = if stored_dt > 0.0 {
+            WARM_START * (stored_dt / dt).min(1.0)
+        } else {
+            WARM_START
+        };
         let rho = &self.rho;
-        let k: Vec<f32> = (0..stored.len())
+        let k: Vec<f32> = (0..n)
             .into_par_iter()
             .map(|i| {
                 if active[i] {
-                    WARM_START * stored[i] / rho[i]
+                    scale * stored[i] / rho[i]
                 } else {
                     0.0
                 }
@@ -732,13 +768,25 @@ impl Dfsph {
             .into_par_iter()
             .map(|i| self.fluid_pairs.of(i).len() + (self.boundary_count[i] as usize) >= 20)
             .collect();
-        // Warm start with a fraction of last step's accumulated stiffness.
+        // Warm start with a fraction of last step's accumulated stiffness, only where the
+        // density is increasing (Dρ/Dt > 0), as SPlisHSPlasH's warmstartDivergenceSolve: a
+        // particle that the last step stopped at a wall is not pushed again.
+        self.density_change(&mut d);
+        let active: Vec<bool> = (0..n)
+            .into_par_iter()
+            .map(|i| corrected[i] && d[i] > 0.0)
+            .collect();
         let warm = std::mem::take(&mut self.kappa_v_warm);
-        let (mut k, mut acc, _) = self.warm_start(&warm, &corrected, dt);
+        let (mut k, mut acc, applied) = self.warm_start(&warm, self.kappa_v_warm_dt, &active, dt);
+        // `d` is still current when the warm start changed no velocity.
+        let mut d_current = !applied;
         let eta = self.settings.max_error_v_pct as f64 * 0.01;
         let mut iterations = 0;
         loop {
-            self.density_change(&mut d);
+            if !d_current {
+                self.density_change(&mut d);
+            }
+            d_current = false;
             let (alpha, rho, rho0) = (&self.alpha, &self.rho, &self.rho0);
             let err: f64 = k
                 .par_iter_mut()
@@ -764,6 +812,7 @@ impl Dfsph {
             iterations += 1;
         }
         self.kappa_v_warm = acc;
+        self.kappa_v_warm_dt = dt;
         iterations
     }
 
@@ -781,7 +830,7 @@ impl Dfsph {
             .map(|i| self.rho[i] + dt * d[i] > self.rho0[i])
             .collect();
         let warm = std::mem::take(&mut self.kappa_warm);
-        let (mut k, mut acc, applied) = self.warm_start(&warm, &active, dt);
+        let (mut k, mut acc, applied) = self.warm_start(&warm, self.kappa_warm_dt, &active, dt);
         let eta = self.settings.max_error_pct as f64 * 0.01;
         let mut iterations = 0;
         // `d` is still current when the warm start changed no velocity.
@@ -818,6 +867,7 @@ impl Dfsph {
         }
         // κ accumulates pressure, never tension.
         self.kappa_warm = acc.into_par_iter().map(|a| a.max(0.0)).collect();
+        self.kappa_warm_dt = dt;
         iterations
     }
 
@@ -955,25 +1005,11 @@ impl Dfsph {
     /// cold, then also with half the time step that failed each time (not below
     /// `min_time_step`). [`StepStats::retries`] counts the retakes.
     ///
-    /// Why: the warm starts keep last step's accumulated stiffness κ, which carries that
-    /// step's 1/Δt (1/Δt² for the density solve), and re-apply it with this step's Δt.
-    /// SPlisHSPlasH's `TimeStepDFSPH` removes the time step from the stored values ("to
-    /// make the stiffness value independent of the time step size": κv·Δt, κ·Δt²) and
-    /// divides by the new one, so its divergence warm start re-applies the same velocity
-    /// change whatever Δt does, and it warm-starts only where Dρ/Dt > 0. Here the
-    /// divergence warm start's velocity change grows with Δt_new/Δt_old (the density
-    /// solve's displacement with its square). Normally that ratio is near one, but when
-    /// the CFL step jumps (a fast
-    /// particle is stopped by the divergence solve at a wall, and the next step is 6.6
-    /// times longer: random scene 0 of seed 0 at t = 1.008 s), the warm start throws an
-    /// isolated particle (no fluid neighbours, 22 boundary neighbours) out of the wall at
-    /// 0.5 · 6.6 · 79 m/s = 260 m/s. The warm start is only an accelerator (Bender &
-    /// Koschier 2017, §4.4): the solvers converge to the same tolerance without it, so a
-    /// cold retake is still a DFSPH step. Making the warm start Δt-consistent everywhere
-    /// would change every step of every scene (and the data already generated and the
-    /// model trained on it), so it is applied only to steps that would otherwise fail. A
-    /// healthy step runs exactly once, as before, and gives the same bits (the snapshot
-    /// is only read back after a failure).
+    /// This is the last line of defence: the warm starts no longer amplify a change of
+    /// time step (see [`Dfsph::warm_start`]), and a warm start is only an accelerator
+    /// (Bender & Koschier 2017, §4.4): the solvers converge to the same tolerance without
+    /// it, so a cold retake is still a DFSPH step. A healthy step runs exactly once (the
+    /// snapshot is only read back after a failure).
     pub fn step_limited(&mut self, limit: f32) -> Result<StepStats, SolverError> {
         let snapshot = self.snapshot();
         let mut limit = limit;
@@ -1022,6 +1058,8 @@ impl Dfsph {
             nu: self.nu.clone(),
             kappa_warm: self.kappa_warm.clone(),
             kappa_v_warm: self.kappa_v_warm.clone(),
+            kappa_warm_dt: self.kappa_warm_dt,
+            kappa_v_warm_dt: self.kappa_v_warm_dt,
         }
     }
 
@@ -1037,6 +1075,8 @@ impl Dfsph {
         self.nu.clone_from(&s.nu);
         self.kappa_warm.clone_from(&s.kappa_warm);
         self.kappa_v_warm.clone_from(&s.kappa_v_warm);
+        self.kappa_warm_dt = s.kappa_warm_dt;
+        self.kappa_v_warm_dt = s.kappa_v_warm_dt;
     }
 
     /// One attempt at a step of at most `limit` seconds.
