@@ -61,7 +61,14 @@ impl ViscosityOperator<'_> {
     }
 
     /// Solves `(I − dt L) v = rhs` by preconditioned conjugate gradients, starting from
-    /// `v`. Returns the iterations taken; stops at relative residual `tolerance`.
+    /// `v`. Returns the iterations taken.
+    ///
+    /// Stops once the residual is `tolerance` times the initial residual, i.e. once the
+    /// viscous velocity change is resolved to that relative accuracy (or the residual is at
+    /// f32 round-off of the velocities, 1e-6 ‖rhs‖). A residual relative to ‖rhs‖, as Eigen's
+    /// CG in SPlisHSPlasH's `Viscosity_Weiler2018` uses, makes the solve inert at water-like
+    /// viscosities: starting from the inviscid velocity, the initial residual dt·ν·Lv is far
+    /// below 1 % of ‖v‖, so it stops after 0 iterations and no viscosity is applied.
     pub fn solve_implicit(
         &self,
         dt: f32,
@@ -91,13 +98,14 @@ impl ViscosityOperator<'_> {
         let mut ax = vec![Vec3::ZERO; n];
         apply_a(v, &mut ax, &mut lv);
         let mut r: Vec<Vec3> = rhs.iter().zip(&ax).map(|(b, a)| *b - *a).collect();
-        let norm_b = dot(rhs, rhs).sqrt().max(1e-30);
+        let norm_b = dot(rhs, rhs).sqrt();
+        let stop = (tolerance as f64 * dot(&r, &r).sqrt()).max(1e-6 * norm_b);
         let mut z: Vec<Vec3> = r.iter().zip(&inv_diag).map(|(ri, d)| *d * *ri).collect();
         let mut p = z.clone();
         let mut rz = dot(&r, &z);
         let mut iterations = 0;
         while iterations < max_iterations {
-            if dot(&r, &r).sqrt() <= tolerance as f64 * norm_b {
+            if dot(&r, &r).sqrt() <= stop {
                 break;
             }
             apply_a(&p, &mut ax, &mut lv);
@@ -210,5 +218,43 @@ mod tests {
         for (a, b) in v.iter().zip(&truth) {
             assert!((*a - *b).length() < 1e-3, "{a} vs {b}");
         }
+    }
+
+    /// Water-like: the viscous change is tiny next to the velocity itself (a fast uniform
+    /// flow), and the solve must still resolve it to the tolerance, not stop at once.
+    #[test]
+    fn small_viscous_change_is_resolved() {
+        let (o, idx, xs, beta) = chain(50);
+        let op = ViscosityOperator {
+            offsets: &o,
+            indices: &idx,
+            directions: &xs,
+            beta: &beta,
+        };
+        let truth: Vec<Vec3> = (0..50)
+            .map(|i| Vec3::new(10.0 + 0.3 * (i as f32 * 0.4).sin(), -5.0, 0.0))
+            .collect();
+        let dt = 1e-4;
+        let mut lv = vec![Vec3::ZERO; 50];
+        op.apply(&truth, &mut lv);
+        let rhs: Vec<Vec3> = truth.iter().zip(&lv).map(|(t, l)| *t - *l * dt).collect();
+        let change: f32 = rhs
+            .iter()
+            .zip(&truth)
+            .map(|(b, t)| (*b - *t).length_squared())
+            .sum::<f32>()
+            .sqrt();
+        let rhs_norm: f32 = rhs.iter().map(|b| b.length_squared()).sum::<f32>().sqrt();
+        assert!(change < 1e-3 * rhs_norm, "the change must be small: {change}");
+        let mut v = rhs.clone();
+        let it = op.solve_implicit(dt, &rhs, &mut v, 0.01, 100);
+        assert!(it >= 1);
+        let error: f32 = v
+            .iter()
+            .zip(&truth)
+            .map(|(a, t)| (*a - *t).length_squared())
+            .sum::<f32>()
+            .sqrt();
+        assert!(error < 0.05 * change, "error {error} of a change of {change}");
     }
 }
