@@ -2,12 +2,21 @@
 //!
 //! - rivulet's (`rivulet dataset`): `manifest.json` plus one safetensors record per scene,
 //!   split into `train` and `val`;
-//! - DeepLagrangianFluids' (DESIGN.md §8): `train/` and `valid/` folders of
-//!   `sim_XXXX_NN.msgpack.zst` files, each a zstd-compressed msgpack list of frame dicts
-//!   (`pos`, `vel`, `m`, `viscosity`, `frame_id`, `scene_id`, and `box`, `box_normals` in
-//!   the first frame of a file) whose arrays are msgpack-numpy maps
-//!   (`nd`, `type`, `shape`, `data`). The files `sim_XXXX_00`, `_01`, … of one simulation
-//!   are consecutive chunks of its frames.
+//! - DeepLagrangianFluids' (DLF): `sim_XXXX_NN.msgpack.zst` files as its
+//!   `datasets/create_physics_records.py` writes them, either in `train/` and `valid/`
+//!   folders or directly in the folder given. A folder of such files with neither subfolder
+//!   serves all its simulations as both the training and the validation scenes, and
+//!   [`Scenes::note`] says so.
+//!
+//! A DLF file is a zstd-compressed msgpack list of frame dicts, written with
+//! `msgpack_numpy.patch()` (see [`crate::msgpack_numpy`] for the array and scalar maps):
+//! `pos`, `vel` (N×3 float32), `m` (per-particle mass, density0·(2r)³), `viscosity`,
+//! `frame_id` (an `np.int64` scalar), `scene_id` (a str), and `box`, `box_normals` (the
+//! boundary particles and their inward normals) in the first frame of each file. The files
+//! `sim_XXXX_00`, `_01`, … of one simulation are consecutive chunks of its frames
+//! (`np.array_split`); they are joined into one scene in `frame_id` order and must agree on
+//! `scene_id` and the particle count, with no frame missing or repeated. The particle radius
+//! is DLF's `PARTICLE_RADIUS`, 0.025 m, so a particle's rest density is `m / (2r)³`.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -15,6 +24,8 @@ use std::path::{Path, PathBuf};
 use rivulet_dataset::{Manifest, SceneRecord, MANIFEST};
 use rmpv::Value;
 use sha2::{Digest, Sha256};
+
+use crate::msgpack_numpy::{self as npy, NumpyValue};
 
 /// A data error, naming the file or folder.
 #[derive(Debug, thiserror::Error)]
@@ -50,6 +61,8 @@ pub struct Scenes {
     pub sources: Vec<PathBuf>,
     /// sha256 of the manifest (rivulet) or of the sorted file names and sizes (DLF).
     pub dataset_hash: String,
+    /// What the caller should tell the user about how the split was chosen.
+    pub note: Option<String>,
 }
 
 /// Loads one split of the dataset in `dir`, detecting its layout.
@@ -64,14 +77,31 @@ pub fn load_split(dir: &Path, split: Split) -> Result<Scenes, DataError> {
         Split::Train => "train",
         Split::Validation => "valid",
     };
-    if dir.join(sub).is_dir() {
+    // DLF's train/ and valid/ layout, where either folder is present.
+    if dir.join("train").is_dir() || dir.join("valid").is_dir() {
+        if !dir.join(sub).is_dir() {
+            return Err(invalid(
+                dir,
+                format!("a DeepLagrangianFluids dataset without a `{sub}/` folder"),
+            ));
+        }
         return load_dlf(&dir.join(sub));
+    }
+    if !dlf_files(dir)?.is_empty() {
+        let mut scenes = load_dlf(dir)?;
+        scenes.note = Some(format!(
+            "{}: *.msgpack.zst files with no train/ or valid/ folder; all {} simulations \
+             serve as both training and validation scenes",
+            dir.display(),
+            scenes.records.len()
+        ));
+        return Ok(scenes);
     }
     Err(invalid(
         dir,
         format!(
             "neither a rivulet dataset ({MANIFEST}) nor a DeepLagrangianFluids dataset \
-             (a `{sub}/` folder of *.msgpack.zst files)"
+             (*.msgpack.zst files, in a `{sub}/` folder or in this one)"
         ),
     ))
 }
@@ -109,6 +139,7 @@ fn load_rivulet(dir: &Path, split: Split) -> Result<Scenes, DataError> {
         records,
         sources,
         dataset_hash,
+        note: None,
     })
 }
 
@@ -150,6 +181,7 @@ pub type BoundarySamples = (Vec<[f32; 3]>, Vec<[f32; 3]>);
 pub struct DlfFrame {
     pub pos: Vec<[f32; 3]>,
     pub vel: Vec<[f32; 3]>,
+    /// Per-particle mass, density0·(2r)³ (kg).
     pub m: Vec<f32>,
     pub viscosity: Vec<f32>,
     pub frame_id: i64,
@@ -158,89 +190,48 @@ pub struct DlfFrame {
     pub boundary: Option<BoundarySamples>,
 }
 
-fn key_name(v: &Value) -> Option<&str> {
-    match v {
-        Value::String(s) => s.as_str(),
-        Value::Binary(b) => std::str::from_utf8(b).ok(),
-        _ => None,
+/// DLF's `PARTICLE_RADIUS` (`create_physics_scenes.py`), which its files do not store.
+pub const DLF_PARTICLE_RADIUS: f32 = 0.025;
+
+fn array<'a>(v: &'a Value, what: &str) -> Result<NumpyValue<'a>, String> {
+    match NumpyValue::decode(v, what)? {
+        Some(a) if a.shape.is_some() => Ok(a),
+        Some(a) => Err(format!(
+            "`{what}` is a numpy scalar ({}); expected an array",
+            a.dtype.text
+        )),
+        None => Err(format!("`{what}` is {v}, not a msgpack-numpy array")),
     }
 }
 
-fn map_get<'a>(map: &'a [(Value, Value)], key: &str) -> Option<&'a Value> {
-    map.iter()
-        .find(|(k, _)| key_name(k) == Some(key))
-        .map(|(_, v)| v)
-}
-
-/// Decodes a msgpack-numpy array of little-endian f32 (`<f4`) or f64 (`<f8`).
-fn decode_array(v: &Value, what: &str) -> Result<(Vec<f32>, Vec<usize>), String> {
-    let map = v
-        .as_map()
-        .ok_or_else(|| format!("`{what}` is not a msgpack-numpy array"))?;
-    let ty = map_get(map, "type")
-        .and_then(key_name)
-        .ok_or_else(|| format!("`{what}` has no dtype"))?;
-    let shape: Vec<usize> = map_get(map, "shape")
-        .and_then(|s| s.as_array())
-        .ok_or_else(|| format!("`{what}` has no shape"))?
-        .iter()
-        .map(|d| d.as_u64().map(|x| x as usize))
-        .collect::<Option<_>>()
-        .ok_or_else(|| format!("`{what}` has a bad shape"))?;
-    let data = match map_get(map, "data") {
-        Some(Value::Binary(b)) => b.as_slice(),
-        Some(Value::String(s)) => s.as_bytes(),
-        _ => return Err(format!("`{what}` has no data")),
-    };
-    let count: usize = shape.iter().product();
-    let values: Vec<f32> = match ty {
-        "<f4" | "f4" | "float32" => {
-            if data.len() != 4 * count {
-                return Err(format!(
-                    "`{what}`: {} bytes for shape {shape:?} of f32",
-                    data.len()
-                ));
-            }
-            data.chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect()
-        }
-        "<f8" | "f8" | "float64" => {
-            if data.len() != 8 * count {
-                return Err(format!(
-                    "`{what}`: {} bytes for shape {shape:?} of f64",
-                    data.len()
-                ));
-            }
-            data.chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
-                .collect()
-        }
-        other => return Err(format!("`{what}` has dtype {other}; expected <f4 or <f8")),
-    };
-    Ok((values, shape))
-}
-
 fn vec3(v: &Value, what: &str) -> Result<Vec<[f32; 3]>, String> {
-    let (data, shape) = decode_array(v, what)?;
+    let a = array(v, what)?;
+    let shape = a.shape.as_deref().unwrap_or_default();
     if shape.len() != 2 || shape[1] != 3 {
         return Err(format!("`{what}` has shape {shape:?}; expected [N, 3]"));
+    }
+    let data = a.to_f32(what)?;
+    if let Some(i) = data.iter().position(|x| !x.is_finite()) {
+        return Err(format!("`{what}` of particle {} is not finite", i / 3));
     }
     Ok(data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
 }
 
-fn scalar_array(v: &Value, what: &str, n: usize) -> Result<Vec<f32>, String> {
-    let (data, _) = decode_array(v, what)?;
+fn per_particle(v: &Value, what: &str, n: usize) -> Result<Vec<f32>, String> {
+    let data = array(v, what)?.to_f32(what)?;
     if data.len() != n {
         return Err(format!(
-            "`{what}` has {} values for {n} particles",
+            "`{what}` has {} values for the {n} particles of `pos`",
             data.len()
         ));
+    }
+    if let Some(i) = data.iter().position(|x| !x.is_finite()) {
+        return Err(format!("`{what}` of particle {i} is not finite"));
     }
     Ok(data)
 }
 
-/// Reads one `*.msgpack.zst` file.
+/// Reads one `*.msgpack.zst` file; an error names the file and the frame.
 pub fn read_dlf_file(path: &Path) -> Result<Vec<DlfFrame>, DataError> {
     let raw = std::fs::read(path).map_err(|source| DataError::Io {
         path: path.to_path_buf(),
@@ -253,45 +244,57 @@ pub fn read_dlf_file(path: &Path) -> Result<Vec<DlfFrame>, DataError> {
     let frames = value
         .as_array()
         .ok_or_else(|| invalid(path, "expected a msgpack list of frames"))?;
-    let mut out = Vec::with_capacity(frames.len());
-    for (k, f) in frames.iter().enumerate() {
-        let frame = decode_frame(f).map_err(|m| invalid(path, format!("frame {k}: {m}")))?;
-        out.push(frame);
-    }
+    let out = frames
+        .iter()
+        .enumerate()
+        .map(|(k, f)| decode_frame(f, k).map_err(|m| invalid(path, m)))
+        .collect::<Result<Vec<_>, _>>()?;
     if out.is_empty() {
         return Err(invalid(path, "no frames"));
     }
     Ok(out)
 }
 
-fn decode_frame(f: &Value) -> Result<DlfFrame, String> {
-    let map = f.as_map().ok_or("not a dict")?;
-    let need = |key: &str| map_get(map, key).ok_or_else(|| format!("missing field `{key}`"));
+/// Frame `index` of a file; the message names it by index and, once read, `frame_id`.
+fn decode_frame(f: &Value, index: usize) -> Result<DlfFrame, String> {
+    let map = f
+        .as_map()
+        .ok_or_else(|| format!("frame {index}: not a dict"))?;
+    let frame_id = match npy::map_get(map, "frame_id") {
+        Some(v) => npy::integer(v, "frame_id").map_err(|e| format!("frame {index}: {e}"))?,
+        None => return Err(format!("frame {index}: missing field `frame_id`")),
+    };
+    decode_fields(map, frame_id).map_err(|e| format!("frame {index} (frame_id {frame_id}): {e}"))
+}
+
+fn decode_fields(map: &[(Value, Value)], frame_id: i64) -> Result<DlfFrame, String> {
+    let need = |key: &str| npy::map_get(map, key).ok_or_else(|| format!("missing field `{key}`"));
     let pos = vec3(need("pos")?, "pos")?;
     let vel = vec3(need("vel")?, "vel")?;
-    if vel.len() != pos.len() {
+    let n = pos.len();
+    if vel.len() != n {
+        return Err(format!("`vel` has {} rows, `pos` {n}", vel.len()));
+    }
+    let m = per_particle(need("m")?, "m", n)?;
+    if let Some(i) = m.iter().position(|&x| x <= 0.0) {
         return Err(format!(
-            "{} velocities for {} positions",
-            vel.len(),
-            pos.len()
+            "`m` of particle {i} is {}; masses are positive",
+            m[i]
         ));
     }
-    let n = pos.len();
-    let m = scalar_array(need("m")?, "m", n)?;
-    let viscosity = scalar_array(need("viscosity")?, "viscosity", n)?;
-    let frame_id = need("frame_id")?
-        .as_i64()
-        .ok_or("`frame_id` is not an integer")?;
-    let scene_id = match need("scene_id")? {
-        v if key_name(v).is_some() => key_name(v).unwrap_or_default().to_string(),
-        v => v.to_string(),
-    };
-    let boundary = match (map_get(map, "box"), map_get(map, "box_normals")) {
+    let viscosity = per_particle(need("viscosity")?, "viscosity", n)?;
+    let scene_id = need("scene_id")?;
+    let scene_id = npy::text(scene_id).map_or_else(|| scene_id.to_string(), str::to_string);
+    let boundary = match (npy::map_get(map, "box"), npy::map_get(map, "box_normals")) {
         (Some(b), Some(nrm)) => {
             let b = vec3(b, "box")?;
             let nrm = vec3(nrm, "box_normals")?;
             if b.len() != nrm.len() {
-                return Err("`box` and `box_normals` differ in length".into());
+                return Err(format!(
+                    "`box` has {} rows, `box_normals` {}",
+                    b.len(),
+                    nrm.len()
+                ));
             }
             Some((b, nrm))
         }
@@ -309,42 +312,33 @@ fn decode_frame(f: &Value) -> Result<DlfFrame, String> {
     })
 }
 
-fn array_value(data: &[f32], shape: &[usize]) -> Value {
-    let bytes: Vec<u8> = data.iter().flat_map(|x| x.to_le_bytes()).collect();
-    Value::Map(vec![
-        (Value::from("nd"), Value::Boolean(true)),
-        (Value::from("type"), Value::from("<f4")),
-        (Value::from("kind"), Value::from("")),
-        (
-            Value::from("shape"),
-            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
-        ),
-        (Value::from("data"), Value::Binary(bytes)),
-    ])
-}
-
-/// Writes frames in DeepLagrangianFluids' layout (for tests and for exporting).
+/// Writes frames as DLF's `create_physics_records.py` does: msgpack-numpy maps with bin keys,
+/// `frame_id` an `np.int64` scalar, the fields in its order (for tests and exporting).
 pub fn write_dlf_file(path: &Path, frames: &[DlfFrame]) -> Result<(), DataError> {
     let flat = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
     let list: Vec<Value> = frames
         .iter()
         .map(|f| {
             let n = f.pos.len();
-            let mut m = vec![
-                (Value::from("pos"), array_value(&flat(&f.pos), &[n, 3])),
-                (Value::from("vel"), array_value(&flat(&f.vel), &[n, 3])),
-                (Value::from("m"), array_value(&f.m, &[n])),
-                (Value::from("viscosity"), array_value(&f.viscosity, &[n])),
-                (Value::from("frame_id"), Value::from(f.frame_id)),
-                (Value::from("scene_id"), Value::from(f.scene_id.as_str())),
-            ];
+            let mut m = Vec::new();
             if let Some((b, nrm)) = &f.boundary {
-                m.push((Value::from("box"), array_value(&flat(b), &[b.len(), 3])));
+                m.push((Value::from("box"), npy::encode_f32(&flat(b), &[b.len(), 3])));
                 m.push((
                     Value::from("box_normals"),
-                    array_value(&flat(nrm), &[nrm.len(), 3]),
+                    npy::encode_f32(&flat(nrm), &[nrm.len(), 3]),
                 ));
             }
+            m.extend([
+                (Value::from("frame_id"), npy::encode_i64_scalar(f.frame_id)),
+                (Value::from("scene_id"), Value::from(f.scene_id.as_str())),
+                (Value::from("pos"), npy::encode_f32(&flat(&f.pos), &[n, 3])),
+                (Value::from("vel"), npy::encode_f32(&flat(&f.vel), &[n, 3])),
+                (Value::from("m"), npy::encode_f32(&f.m, &[f.m.len()])),
+                (
+                    Value::from("viscosity"),
+                    npy::encode_f32(&f.viscosity, &[f.viscosity.len()]),
+                ),
+            ]);
             Value::Map(m)
         })
         .collect();
@@ -359,17 +353,23 @@ pub fn write_dlf_file(path: &Path, frames: &[DlfFrame]) -> Result<(), DataError>
         .map_err(|e| invalid(path, e.to_string()))
 }
 
-/// Loads a folder of DLF files, one scene per simulation (`sim_XXXX_NN` chunks joined).
-fn load_dlf(dir: &Path) -> Result<Scenes, DataError> {
+/// The `*.msgpack.zst` files directly in `dir`, sorted.
+fn dlf_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     let entries = std::fs::read_dir(dir).map_err(|source| DataError::Io {
         path: dir.to_path_buf(),
         source,
     })?;
     let mut files: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.to_string_lossy().ends_with(".msgpack.zst"))
+        .filter(|p| p.is_file() && p.to_string_lossy().ends_with(".msgpack.zst"))
         .collect();
     files.sort();
+    Ok(files)
+}
+
+/// Loads a folder of DLF files, one scene per simulation (`sim_XXXX_NN` chunks joined).
+fn load_dlf(dir: &Path) -> Result<Scenes, DataError> {
+    let files = dlf_files(dir)?;
     if files.is_empty() {
         return Err(invalid(dir, "no *.msgpack.zst files"));
     }
@@ -397,59 +397,119 @@ fn load_dlf(dir: &Path) -> Result<Scenes, DataError> {
     }
     let mut records = Vec::new();
     let mut sources = Vec::new();
-    for (name, chunks) in groups {
-        let mut frames = Vec::new();
-        let mut boundary = None;
-        for c in &chunks {
-            let mut fr = read_dlf_file(c)?;
-            if boundary.is_none() {
-                boundary = fr.iter().find_map(|f| f.boundary.clone());
-            }
-            frames.append(&mut fr);
-        }
-        frames.sort_by_key(|f| f.frame_id);
-        let first = &chunks[0];
-        let (bp, bn) =
-            boundary.ok_or_else(|| invalid(first, "no `box`/`box_normals` in any frame"))?;
-        let n = frames[0].pos.len();
-        if let Some(f) = frames.iter().find(|f| f.pos.len() != n) {
-            return Err(invalid(
-                first,
-                format!(
-                    "frame {} has {} particles, frame 0 has {n}",
-                    f.frame_id,
-                    f.pos.len()
-                ),
-            ));
-        }
-        let radius = 0.025f32;
-        let volume = (2.0 * radius).powi(3);
-        let mut metadata = BTreeMap::new();
-        metadata.insert(
-            "source".into(),
-            format!("DeepLagrangianFluids {}", first.display()),
-        );
-        let record = SceneRecord {
-            name,
-            fps: DATA_FPS,
-            particle_radius: radius,
-            frames: frames.len(),
-            particles: n,
-            positions: frames.iter().flat_map(|f| f.pos.iter().copied()).collect(),
-            velocities: frames.iter().flat_map(|f| f.vel.iter().copied()).collect(),
-            boundary_positions: bp,
-            boundary_normals: bn,
-            rest_density: frames[0].m.iter().map(|m| m / volume).collect(),
-            viscosity: frames[0].viscosity.clone(),
-            metadata,
-        };
-        check_record(&record, first)?;
+    for (key, chunks) in groups {
+        let record = join_chunks(&key, &chunks)?;
+        check_record(&record, &chunks[0])?;
         records.push(record);
-        sources.push(first.clone());
+        sources.push(chunks[0].clone());
     }
     Ok(Scenes {
         records,
         sources,
         dataset_hash: hex(&hasher.finalize()),
+        note: None,
+    })
+}
+
+/// One simulation from its chunk files; errors name the file and the frame.
+fn join_chunks(key: &str, chunks: &[PathBuf]) -> Result<SceneRecord, DataError> {
+    // (chunk, index in its file, frame)
+    let mut frames: Vec<(usize, usize, DlfFrame)> = Vec::new();
+    for (c, path) in chunks.iter().enumerate() {
+        let read = read_dlf_file(path)?;
+        frames.extend(read.into_iter().enumerate().map(|(k, f)| (c, k, f)));
+    }
+    frames.sort_by_key(|(_, _, f)| f.frame_id);
+    let where_ = |c: usize, k: usize, f: &DlfFrame| {
+        format!(
+            "{} frame {k} (frame_id {})",
+            chunks[c].display(),
+            f.frame_id
+        )
+    };
+    let (c0, k0, first) = &frames[0];
+    let n = first.pos.len();
+    for pair in frames.windows(2) {
+        let ((ca, ka, a), (cb, kb, b)) = (&pair[0], &pair[1]);
+        if a.frame_id.checked_add(1) != Some(b.frame_id) {
+            let what = if a.frame_id == b.frame_id {
+                "repeats the frame_id of"
+            } else {
+                "does not follow on (a chunk is missing?) from"
+            };
+            return Err(invalid(
+                &chunks[*cb],
+                format!(
+                    "frame {kb} (frame_id {}) {what} {}",
+                    b.frame_id,
+                    where_(*ca, *ka, a)
+                ),
+            ));
+        }
+    }
+    for (c, k, f) in &frames {
+        if f.pos.len() != n {
+            return Err(invalid(
+                &chunks[*c],
+                format!(
+                    "frame {k} (frame_id {}) has {} particles, {} has {n}",
+                    f.frame_id,
+                    f.pos.len(),
+                    where_(*c0, *k0, first)
+                ),
+            ));
+        }
+        if f.scene_id != first.scene_id {
+            return Err(invalid(
+                &chunks[*c],
+                format!(
+                    "frame {k} (frame_id {}) has scene_id `{}`, {} has `{}`",
+                    f.frame_id,
+                    f.scene_id,
+                    where_(*c0, *k0, first),
+                    first.scene_id
+                ),
+            ));
+        }
+    }
+    // DLF's reader takes the box from the first frame of a file.
+    let (bp, bn) = frames
+        .iter()
+        .find_map(|(_, _, f)| f.boundary.clone())
+        .ok_or_else(|| invalid(&chunks[0], "no `box`/`box_normals` in any frame"))?;
+    let radius = DLF_PARTICLE_RADIUS;
+    // m = density0·(2r)³ in create_physics_records.py, so density0 = m/(2r)³.
+    let volume = (2.0 * radius).powi(3);
+    let rest_density = first.m.iter().map(|m| m / volume).collect();
+    let viscosity = first.viscosity.clone();
+    let name = if first.scene_id.is_empty() {
+        key.to_string()
+    } else {
+        first.scene_id.clone()
+    };
+    let mut metadata = BTreeMap::new();
+    metadata.insert(
+        "source".into(),
+        format!("DeepLagrangianFluids {}", chunks[0].display()),
+    );
+    Ok(SceneRecord {
+        name,
+        fps: DATA_FPS,
+        particle_radius: radius,
+        frames: frames.len(),
+        particles: n,
+        positions: frames
+            .iter()
+            .flat_map(|(_, _, f)| f.pos.iter().copied())
+            .collect(),
+        velocities: frames
+            .iter()
+            .flat_map(|(_, _, f)| f.vel.iter().copied())
+            .collect(),
+        boundary_positions: bp,
+        boundary_normals: bn,
+        rest_density,
+        viscosity,
+        metadata,
     })
 }

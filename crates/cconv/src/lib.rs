@@ -9,7 +9,7 @@
 //! - [`network`]: the [`CConvNet`] of DESIGN.md §4, one step forward and backward;
 //! - [`model`]: model files (safetensors with metadata) and the shipped default model;
 //! - [`data`]: training scenes from rivulet datasets and DeepLagrangianFluids'
-//!   `*.msgpack.zst` layout;
+//!   `*.msgpack.zst` files, whose numpy arrays [`msgpack_numpy`] decodes;
 //! - [`train`]: the loss, Adam, the schedule, checkpoints and resume;
 //! - [`eval`]: err_n1, err_n2, whole_seq, mse_T, density error and penetrations;
 //! - [`bench`]: the timings of `rivulet bench cconv`.
@@ -21,6 +21,7 @@ pub mod eval;
 mod gemm;
 pub mod mapping;
 pub mod model;
+pub mod msgpack_numpy;
 pub mod network;
 pub mod train;
 

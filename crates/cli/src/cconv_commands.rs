@@ -15,7 +15,8 @@ use crate::commands::bar;
 #[derive(clap::Args)]
 pub struct TrainArgs {
     /// Dataset folder: a rivulet dataset (manifest.json) or DeepLagrangianFluids'
-    /// layout (train/ and valid/ folders of *.msgpack.zst).
+    /// *.msgpack.zst files, in train/ and valid/ folders or directly in it (then all
+    /// serve both for training and validation).
     #[arg(long)]
     pub data: PathBuf,
     /// The model file to write (.safetensors); the checkpoint goes beside it.
@@ -49,6 +50,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
     }
     let t0 = Instant::now();
     let train_set = load_split(&args.data, Split::Train)?;
+    if let Some(note) = &train_set.note {
+        eprintln!("note: {note}");
+    }
     let val_set = match load_split(&args.data, Split::Validation) {
         Ok(v) => v.records,
         Err(e) => {
@@ -250,7 +254,8 @@ pub struct EvalArgs {
     /// A model file, or `default` for the shipped model.
     #[arg(long, default_value = "default")]
     pub model: String,
-    /// Dataset folder (its validation scenes are evaluated).
+    /// Dataset folder (its validation scenes are evaluated: rivulet's `val`, DLF's `valid/`,
+    /// or every *.msgpack.zst file directly in it).
     #[arg(long)]
     pub data: PathBuf,
     /// Write the figures as JSON.
@@ -283,6 +288,9 @@ struct EvalJson<'a> {
 pub fn eval(args: EvalArgs) -> Result<()> {
     let m = model::load(&args.model)?;
     let mut val = load_split(&args.data, Split::Validation)?;
+    if let Some(note) = &val.note {
+        eprintln!("note: {note}");
+    }
     if let Some(k) = args.scenes {
         val.records.truncate(k.max(1));
     }
