@@ -89,11 +89,12 @@ pub fn load_split(dir: &Path, split: Split) -> Result<Scenes, DataError> {
     }
     if !dlf_files(dir)?.is_empty() {
         let mut scenes = load_dlf(dir)?;
+        let n = scenes.records.len();
         scenes.note = Some(format!(
-            "{}: *.msgpack.zst files with no train/ or valid/ folder; all {} simulations \
-             serve as both training and validation scenes",
+            "{}: *.msgpack.zst files with no train/ or valid/ folder; using its {n} \
+             simulation{} as both training and validation scenes",
             dir.display(),
-            scenes.records.len()
+            if n == 1 { "" } else { "s" }
         ));
         return Ok(scenes);
     }

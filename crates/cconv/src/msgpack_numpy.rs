@@ -63,7 +63,7 @@ impl Dtype {
                 _ => "an unsupported kind",
             };
             return Err(format!(
-                "dtype `{text}` ({what}); expected floats (<f4, <f8) or integers"
+                "dtype `{text}` ({what}) is not read; f4, f8 and integer dtypes are"
             ));
         }
         Ok(Dtype {

@@ -303,7 +303,8 @@ fn refused_encodings_name_the_file_frame_and_dtype() {
 fn chunks_that_do_not_join_are_refused_with_the_file_and_frame() {
     let first = read_dlf_file(&flat("sim_0001_00.msgpack.zst")).unwrap();
     let second = read_dlf_file(&flat("sim_0001_01.msgpack.zst")).unwrap();
-    let cases: Vec<(&str, Box<dyn Fn(&mut DlfFrame)>, &str)> = vec![
+    type Change = Box<dyn Fn(&mut DlfFrame)>;
+    let cases: Vec<(&str, Change, &str)> = vec![
         (
             "gap",
             Box::new(|f| f.frame_id += 1),
@@ -334,7 +335,7 @@ fn chunks_that_do_not_join_are_refused_with_the_file_and_frame() {
         let dir = tempfile::tempdir().unwrap();
         write_dlf_file(&dir.path().join("sim_0001_00.msgpack.zst"), &first).unwrap();
         let mut frames = second.clone();
-        frames.iter_mut().for_each(|f| change(f));
+        frames.iter_mut().for_each(&change);
         let path = dir.path().join("sim_0001_01.msgpack.zst");
         write_dlf_file(&path, &frames).unwrap();
         let e = load_split(dir.path(), Split::Train)

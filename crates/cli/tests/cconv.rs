@@ -252,3 +252,82 @@ fn bad_inputs_give_clear_errors() {
         "{text}"
     );
 }
+
+/// DLF files written by the real msgpack-numpy (crates/cconv/tests/fixtures/dlf).
+fn dlf_fixtures() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../cconv/tests/fixtures/dlf")
+}
+
+#[test]
+fn train_and_eval_on_deeplagrangianfluids_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let flat = dlf_fixtures().join("flat");
+    std::fs::write(d.join("train.toml"), TINY_TRAINING).unwrap();
+    let model = d.join("m.safetensors");
+    let (ok, text) = run(&[
+        "train",
+        "--data",
+        p(&flat),
+        "--out",
+        p(&model),
+        "--config",
+        p(&d.join("train.toml")),
+    ]);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("using its 2 simulations as both training and validation scenes")
+            && text.contains("loaded 2 training scenes")
+            && text.contains("validation err_n1"),
+        "{text}"
+    );
+
+    // DLF's own layout: train/ and valid/ folders.
+    let data = d.join("dlf");
+    for (split, names) in [
+        ("train", &["sim_0001_00", "sim_0001_01"][..]),
+        ("valid", &["sim_0002_00"][..]),
+    ] {
+        std::fs::create_dir_all(data.join(split)).unwrap();
+        for n in names {
+            let name = format!("{n}.msgpack.zst");
+            std::fs::copy(flat.join(&name), data.join(split).join(&name)).unwrap();
+        }
+    }
+    for (folder, scenes) in [(&flat, 2), (&data, 1)] {
+        let json = d.join("eval.json");
+        let (ok, text) = run(&[
+            "eval",
+            "--model",
+            p(&model),
+            "--data",
+            p(folder),
+            "--json",
+            p(&json),
+        ]);
+        assert!(ok, "{text}");
+        assert_eq!(text.contains("note: "), folder == &flat, "{text}");
+        let j: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(j["scenes"], scenes, "{j}");
+        assert!(j["err_n1"].as_f64().unwrap() > 0.0, "{j}");
+        // The fixtures fall freely, which the integration alone reproduces.
+        assert!(j["inertial"]["err_n1"].as_f64().unwrap() < 1e-6, "{j}");
+    }
+
+    for (case, want) in [
+        ("missing_pos", "frame 1 (frame_id 1): missing field `pos`"),
+        ("missing_vel", "frame 2 (frame_id 2): missing field `vel`"),
+        (
+            "mismatched",
+            "frame 3 (frame_id 3): `vel` has 123 rows, `pos` 124",
+        ),
+    ] {
+        let folder = dlf_fixtures().join("broken").join(case);
+        let (ok, text) = run(&["eval", "--data", p(&folder)]);
+        assert!(
+            !ok && text.contains(&format!("sim_0003_00.msgpack.zst: {want}")),
+            "{case}: {text}"
+        );
+    }
+}
