@@ -1,0 +1,561 @@
+//! The constraints at candidate positions p = x + Y: the PBD density constraint (eq. 5–6)
+//! and the boundary non-penetration constraint, their energies and exact gradients.
+
+use glam::Vec3;
+use rayon::prelude::*;
+use rivulet_neighbors::{CellList, NeighborLists};
+use rivulet_sph::{boundary_volumes, kernel::CubicSpline};
+
+use crate::kernel::{Poly6, SpikyGrad};
+use crate::{EnergyError, JacobiGradient, SolverConfig};
+
+/// Static boundary particles: positions, unit normals pointing into the fluid, and
+/// Akinci et al. 2012 volumes.
+#[derive(Clone, Debug)]
+pub struct BoundarySet {
+    positions: Vec<Vec3>,
+    normals: Vec<Vec3>,
+    volumes: Vec<f32>,
+    cells: Option<CellList>,
+    scale: f32,
+}
+
+impl BoundarySet {
+    /// Checks the particles and computes their volumes and cell list for `config`.
+    pub fn new(
+        positions: &[Vec3],
+        normals: &[Vec3],
+        config: &SolverConfig,
+    ) -> Result<Self, EnergyError> {
+        config.validate()?;
+        if normals.len() != positions.len() {
+            return Err(EnergyError::Length {
+                what: "boundary normals",
+                got: normals.len(),
+                expected: positions.len(),
+                per: "boundary particle",
+            });
+        }
+        check_finite("boundary positions", positions)?;
+        check_finite("boundary normals", normals)?;
+        if let Some((index, n)) = normals
+            .iter()
+            .enumerate()
+            .find(|(_, n)| (n.length() - 1.0).abs() > 1e-3)
+        {
+            return Err(EnergyError::BadNormal {
+                index,
+                length: n.length(),
+            });
+        }
+        // Akinci volumes V_b = 1/Σ_k W_bk, with rivulet-sph's cubic spline of the same
+        // support (a volume is a property of the sampling; poly6 gives ~14 % more).
+        let Some((_, akinci)) =
+            boundary_volumes(positions, &CubicSpline::new(config.kernel_radius))
+        else {
+            return Ok(Self::empty());
+        };
+        let cells = CellList::new(positions, search_radius(config));
+        let scale = rest_boundary_scale(config, positions, normals, &akinci, &cells);
+        let volumes = akinci.iter().map(|v| v * scale).collect();
+        Ok(Self {
+            positions: positions.to_vec(),
+            normals: normals.to_vec(),
+            volumes,
+            cells: Some(cells),
+            scale,
+        })
+    }
+
+    /// No boundary.
+    pub fn empty() -> Self {
+        Self {
+            positions: Vec::new(),
+            normals: Vec::new(),
+            volumes: Vec::new(),
+            cells: None,
+            scale: 1.0,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+
+    pub fn positions(&self) -> &[Vec3] {
+        &self.positions
+    }
+
+    pub fn normals(&self) -> &[Vec3] {
+        &self.normals
+    }
+
+    /// The volume of each boundary particle in the density (m³): its Akinci volume times
+    /// [`BoundarySet::rest_scale`].
+    pub fn volumes(&self) -> &[f32] {
+        &self.volumes
+    }
+
+    /// The factor on the Akinci volumes that puts a fluid particle 2r in front of a flat
+    /// wall, in a lattice of spacing 2r, at rest density.
+    pub fn rest_scale(&self) -> f32 {
+        self.scale
+    }
+}
+
+pub(crate) fn check_finite(what: &'static str, v: &[Vec3]) -> Result<(), EnergyError> {
+    match v.iter().position(|p| !p.is_finite()) {
+        None => Ok(()),
+        Some(index) => Err(EnergyError::NonFinite {
+            what,
+            index,
+            value: format!("{}", v[index]),
+        }),
+    }
+}
+
+/// Verlet skin: neighbour lists are built at h + skin and reused until some particle has
+/// moved skin/2, so the lists stay exact (every pair closer than h is listed) across
+/// iterations, as PBF searches once per step.
+fn skin(config: &SolverConfig) -> f32 {
+    0.5 * config.particle_radius
+}
+
+fn search_radius(config: &SolverConfig) -> f32 {
+    config.kernel_radius.max(config.boundary_search) + skin(config)
+}
+
+/// The density constraint of eq. 5–6: C_i = ρ_i/ρ0 − 1 with
+/// ρ_i/ρ0 = V_f·Σ_j W(p_i − p_j) + Σ_b V_b·W(p_i − b) (j over fluid, self included; b over
+/// boundary), W = poly6.
+///
+/// Rest normalisation: V_f = 1/Σ_lattice W, the sum over a cubic lattice of spacing 2r
+/// around a particle (itself included), so that a particle inside a lattice at spacing 2r
+/// has C = 0 exactly, as PBF implementations calibrate ρ0 to the initial sampling. (For
+/// poly6 at h = 4r this V_f is 0.5 % below (2r)³.)
+#[derive(Clone, Copy, Debug)]
+pub struct DensityConstraint {
+    pub(crate) poly6: Poly6,
+    pub(crate) spiky: SpikyGrad,
+    pub(crate) fluid_volume: f32,
+    pub(crate) unilateral: bool,
+}
+
+impl DensityConstraint {
+    pub fn new(config: &SolverConfig) -> Self {
+        let sum = rest_lattice_sum(config.particle_radius, config.kernel_radius);
+        Self {
+            poly6: Poly6::new(config.kernel_radius),
+            spiky: SpikyGrad::new(config.kernel_radius),
+            fluid_volume: (1.0 / sum) as f32,
+            unilateral: config.unilateral,
+        }
+    }
+
+    /// V_f, the fluid particle volume that puts the rest lattice at rest density.
+    pub fn fluid_volume(&self) -> f32 {
+        self.fluid_volume
+    }
+
+    /// C_i from the density ratio ρ_i/ρ0: `max(d − 1, 0)` when unilateral.
+    #[inline]
+    pub fn violation(&self, ratio: f32) -> f32 {
+        let c = ratio - 1.0;
+        if self.unilateral {
+            c.max(0.0)
+        } else {
+            c
+        }
+    }
+}
+
+/// Σ W_poly6 over the cubic lattice of spacing 2r around the origin (origin included), in f64.
+pub fn rest_lattice_sum(particle_radius: f32, kernel_radius: f32) -> f64 {
+    lattice_sum(particle_radius, kernel_radius, i64::MAX)
+}
+
+/// Σ W_poly6 over the lattice points with y index ≤ `max_j`.
+fn lattice_sum(particle_radius: f32, kernel_radius: f32, max_j: i64) -> f64 {
+    let s = 2.0 * particle_radius as f64;
+    let h = kernel_radius as f64;
+    let k = 315.0 / (64.0 * std::f64::consts::PI * h.powi(9));
+    let m = (h / s).ceil() as i64;
+    let mut sum = 0.0;
+    for i in -m..=m {
+        for j in -m..=m.min(max_j) {
+            for l in -m..=m {
+                let r2 = s * s * (i * i + j * j + l * l) as f64;
+                if r2 < h * h {
+                    sum += k * (h * h - r2).powi(3);
+                }
+            }
+        }
+    }
+    sum
+}
+
+/// Akinci's boundary over-fills the density next to a wall: a single layer of boundary
+/// particles adds ~0.28 ρ0 to a lattice particle 2r from a flat wall, where the missing
+/// fluid (the lattice layer at distance 2r) is worth ~0.19 ρ0 (poly6, h = 4r), so fluid
+/// resting 2r from a wall would read 9 % compressed and be pushed off it every step. As the
+/// fluid's ρ0 is calibrated on the lattice, the boundary volumes are scaled by
+/// s = (missing lattice density) / (median boundary density at the probes b + 2r·n_b of the
+/// flat boundary particles: those whose neighbours within h share their normal to 0.99).
+/// Without flat particles (small, curved obstacles only) s = 1.
+fn rest_boundary_scale(
+    config: &SolverConfig,
+    positions: &[Vec3],
+    normals: &[Vec3],
+    volumes: &[f32],
+    cells: &CellList,
+) -> f32 {
+    let (r, h) = (config.particle_radius, config.kernel_radius);
+    let missing = lattice_sum(r, h, -1) / rest_lattice_sum(r, h);
+    let w = Poly6::new(h);
+    let mut probes: Vec<f64> = (0..positions.len())
+        .into_par_iter()
+        .filter_map(|b| {
+            let mut near = Vec::new();
+            cells.query(positions[b], h, &mut near);
+            if near
+                .iter()
+                .any(|&k| normals[k as usize].dot(normals[b]) < 0.99)
+            {
+                return None;
+            }
+            let q = positions[b] + normals[b] * (2.0 * r);
+            near.clear();
+            cells.query(q, h, &mut near);
+            Some(
+                near.iter()
+                    .map(|&k| {
+                        let k = k as usize;
+                        volumes[k] as f64 * w.w((q - positions[k]).length_squared()) as f64
+                    })
+                    .sum::<f64>(),
+            )
+        })
+        .collect();
+    if probes.is_empty() {
+        return 1.0;
+    }
+    probes.sort_unstable_by(f64::total_cmp);
+    let median = probes[probes.len() / 2];
+    if median > 0.0 {
+        (missing / median) as f32
+    } else {
+        1.0
+    }
+}
+
+/// Neighbour lists at candidate positions, built with a skin and reused while valid.
+#[derive(Clone, Debug)]
+pub struct Neighborhood {
+    /// Fluid neighbours of each fluid particle within h + skin (self excluded).
+    pub(crate) fluid: NeighborLists,
+    /// Boundary neighbours of each fluid particle within h + skin.
+    pub(crate) boundary: NeighborLists,
+    /// The boundary particles of each fluid particle's non-penetration constraint.
+    pub(crate) walls: NeighborLists,
+    built_at: Vec<Vec3>,
+    skin: f32,
+}
+
+fn empty_lists(n: usize) -> NeighborLists {
+    NeighborLists {
+        offsets: vec![0; n + 1],
+        indices: Vec::new(),
+    }
+}
+
+impl Neighborhood {
+    /// Lists for fluid starting at `x` with candidate positions `p`.
+    ///
+    /// The wall pairs of particle i are the boundary particles b within `boundary_search`
+    /// of its path from x_i to p_i (sampled every boundary_search/2, so a particle that
+    /// would cross a wall in one step still sees it), whose tangent plane x_i is not more
+    /// than d_min behind: boundary particles facing away (the far side of an obstacle or
+    /// of a thin wall) belong to another side and are left out.
+    pub(crate) fn build(
+        config: &SolverConfig,
+        boundary: &BoundarySet,
+        x: &[Vec3],
+        p: &[Vec3],
+    ) -> Self {
+        let n = p.len();
+        let sk = skin(config);
+        let radius = config.kernel_radius + sk;
+        let fluid = if n == 0 {
+            empty_lists(0)
+        } else {
+            CellList::new(p, radius).neighbors(p, radius, true)
+        };
+        let (bnd, walls) = match &boundary.cells {
+            None => (empty_lists(n), empty_lists(n)),
+            Some(cells) => {
+                let bnd = cells.neighbors(p, radius, false);
+                let rs = config.boundary_search;
+                let dmin = config.boundary_distance;
+                let per: Vec<Vec<u32>> = (0..n)
+                    .into_par_iter()
+                    .map(|i| {
+                        let seg = p[i] - x[i];
+                        let k = (seg.length() / (0.5 * rs)).ceil().max(1.0) as usize;
+                        let mut out = Vec::new();
+                        for s in 0..=k {
+                            cells.query(x[i] + seg * (s as f32 / k as f32), rs, &mut out);
+                        }
+                        out.sort_unstable();
+                        out.dedup();
+                        out.retain(|&b| {
+                            let b = b as usize;
+                            boundary.normals[b].dot(x[i] - boundary.positions[b]) >= -dmin
+                        });
+                        out
+                    })
+                    .collect();
+                let mut offsets = Vec::with_capacity(n + 1);
+                offsets.push(0u32);
+                let mut indices = Vec::new();
+                for v in per {
+                    indices.extend_from_slice(&v);
+                    offsets.push(indices.len() as u32);
+                }
+                (bnd, NeighborLists { offsets, indices })
+            }
+        };
+        Self {
+            fluid,
+            boundary: bnd,
+            walls,
+            built_at: p.to_vec(),
+            skin: sk,
+        }
+    }
+
+    /// Whether some particle has moved more than skin/2 since the lists were built.
+    pub(crate) fn stale(&self, p: &[Vec3]) -> bool {
+        let lim = (0.5 * self.skin).powi(2);
+        p.par_iter()
+            .zip(&self.built_at)
+            .any(|(a, b)| (*a - *b).length_squared() > lim)
+    }
+}
+
+/// The constraint set of one solve: density and boundary, with their weights.
+#[derive(Clone, Debug)]
+pub(crate) struct Constraints<'a> {
+    pub config: &'a SolverConfig,
+    pub density: &'a DensityConstraint,
+    pub boundary: &'a BoundarySet,
+}
+
+impl Constraints<'_> {
+    /// ρ_i/ρ0 at positions p (eq. 6, normalised).
+    pub fn density_ratios(&self, p: &[Vec3], nb: &Neighborhood) -> Vec<f32> {
+        let w = &self.density.poly6;
+        let vf = self.density.fluid_volume;
+        let b = self.boundary;
+        (0..p.len())
+            .into_par_iter()
+            .map(|i| {
+                let pi = p[i];
+                let mut s = w.w(0.0);
+                for &j in nb.fluid.of(i) {
+                    s += w.w((pi - p[j as usize]).length_squared());
+                }
+                let mut sb = 0.0;
+                for &k in nb.boundary.of(i) {
+                    let k = k as usize;
+                    sb += b.volumes[k] * w.w((pi - b.positions[k]).length_squared());
+                }
+                vf * s + sb
+            })
+            .collect()
+    }
+
+    pub fn violations(&self, ratios: &[f32]) -> Vec<f32> {
+        ratios.iter().map(|&d| self.density.violation(d)).collect()
+    }
+
+    /// φ_ib = max(0, d_min − n_b·(p_i − b)) for each wall pair of particle i, with b.
+    #[inline]
+    fn wall_violations<'b>(
+        &'b self,
+        i: usize,
+        pi: Vec3,
+        nb: &'b Neighborhood,
+    ) -> impl Iterator<Item = (f32, Vec3)> + 'b {
+        let b = self.boundary;
+        let dmin = self.config.boundary_distance;
+        nb.walls.of(i).iter().map(move |&k| {
+            let k = k as usize;
+            let n = b.normals[k];
+            ((dmin - n.dot(pi - b.positions[k])).max(0.0), n)
+        })
+    }
+
+    /// w_ρ·Σ_i C_i², summed in index order in f64 (the same bits on any thread count).
+    pub fn density_energy(&self, c: &[f32]) -> f64 {
+        self.config.density_weight * c.iter().map(|&c| (c as f64) * (c as f64)).sum::<f64>()
+    }
+
+    /// w_b·Σ_(i,b) φ_ib², in index order in f64.
+    pub fn boundary_energy(&self, p: &[Vec3], nb: &Neighborhood) -> f64 {
+        if self.config.boundary_weight == 0.0 {
+            return 0.0;
+        }
+        let per: Vec<f64> = (0..p.len())
+            .into_par_iter()
+            .map(|i| {
+                self.wall_violations(i, p[i], nb)
+                    .map(|(v, _)| (v as f64) * (v as f64))
+                    .sum::<f64>()
+            })
+            .collect();
+        self.config.boundary_weight * per.iter().sum::<f64>()
+    }
+
+    /// ∇_p of w_ρ·Σ_i C_i² with the exact poly6 gradient:
+    /// g_k = 2w_ρ·[V_f·Σ_j (C_k + C_j)·∇W(p_k − p_j) + C_k·Σ_b V_b·∇W(p_k − b)]
+    /// (the self term of ∂C_k/∂p_k and the neighbour terms ∂C_j/∂p_k, with
+    /// ∇W(p_j − p_k) = −∇W(p_k − p_j)).
+    pub fn density_gradient(&self, p: &[Vec3], nb: &Neighborhood, c: &[f32]) -> Vec<Vec3> {
+        let w = &self.density.poly6;
+        let vf = self.density.fluid_volume;
+        let b = self.boundary;
+        let scale = (2.0 * self.config.density_weight) as f32;
+        (0..p.len())
+            .into_par_iter()
+            .map(|k| {
+                let pk = p[k];
+                let ck = c[k];
+                let mut g = Vec3::ZERO;
+                for &j in nb.fluid.of(k) {
+                    let j = j as usize;
+                    let s = ck + c[j];
+                    if s != 0.0 {
+                        g += w.grad(pk - p[j]) * s;
+                    }
+                }
+                let mut gb = Vec3::ZERO;
+                if ck != 0.0 {
+                    for &m in nb.boundary.of(k) {
+                        let m = m as usize;
+                        gb += w.grad(pk - b.positions[m]) * b.volumes[m];
+                    }
+                }
+                (g * vf + gb * ck) * scale
+            })
+            .collect()
+    }
+
+    /// Adds ∇_p of w_b·Σ φ_ib² to `g`: −2w_b·Σ_b φ_ib·n_b.
+    pub fn add_boundary_gradient(&self, p: &[Vec3], nb: &Neighborhood, g: &mut [Vec3]) {
+        let s = (2.0 * self.config.boundary_weight) as f32;
+        if s == 0.0 {
+            return;
+        }
+        g.par_iter_mut().enumerate().for_each(|(i, gi)| {
+            for (v, n) in self.wall_violations(i, p[i], nb) {
+                *gi -= n * (s * v);
+            }
+        });
+    }
+
+    /// One PBD Jacobi step on the density constraints (eq. 7–9) with inverse masses `w`:
+    /// λ_i = −C_i / (Σ_k w_k‖∇_k C_i‖² + ε), and
+    /// Δp_k = w_k·[V_f·Σ_j (λ_k + λ_j)·∇W(p_k − p_j) + λ_k·Σ_b V_b·∇W(p_k − b)],
+    /// where ∇W is the spiky gradient (Macklin & Müller 2013; not the exact gradient of the
+    /// poly6 energy) or the exact poly6 one, by config. Corrections longer than
+    /// `max_step` are shortened.
+    pub fn jacobi_density(
+        &self,
+        p: &[Vec3],
+        nb: &Neighborhood,
+        c: &[f32],
+        inv_mass: &[f32],
+    ) -> Vec<Vec3> {
+        let vf = self.density.fluid_volume;
+        let b = self.boundary;
+        let (poly6, spiky) = (self.density.poly6, self.density.spiky);
+        let grad = |x: Vec3| match self.config.jacobi_gradient {
+            JacobiGradient::Spiky => spiky.grad(x),
+            JacobiGradient::Poly6 => poly6.grad(x),
+        };
+        let eps = self.config.epsilon;
+        let lambda: Vec<f32> = (0..p.len())
+            .into_par_iter()
+            .map(|i| {
+                if c[i] == 0.0 {
+                    return 0.0;
+                }
+                let pi = p[i];
+                let mut gi = Vec3::ZERO;
+                let mut others = 0.0f64;
+                for &j in nb.fluid.of(i) {
+                    let j = j as usize;
+                    let g = grad(pi - p[j]) * vf;
+                    gi += g;
+                    others += inv_mass[j] as f64 * g.length_squared() as f64;
+                }
+                for &m in nb.boundary.of(i) {
+                    let m = m as usize;
+                    gi += grad(pi - b.positions[m]) * b.volumes[m];
+                }
+                let denom = inv_mass[i] as f64 * gi.length_squared() as f64 + others + eps;
+                (-(c[i] as f64) / denom) as f32
+            })
+            .collect();
+        let max_step = self.config.max_step;
+        (0..p.len())
+            .into_par_iter()
+            .map(|k| {
+                let pk = p[k];
+                let lk = lambda[k];
+                let mut d = Vec3::ZERO;
+                for &j in nb.fluid.of(k) {
+                    let j = j as usize;
+                    let s = lk + lambda[j];
+                    if s != 0.0 {
+                        d += grad(pk - p[j]) * (vf * s);
+                    }
+                }
+                if lk != 0.0 {
+                    for &m in nb.boundary.of(k) {
+                        let m = m as usize;
+                        d += grad(pk - b.positions[m]) * (b.volumes[m] * lk);
+                    }
+                }
+                clamp_length(d * inv_mass[k], max_step)
+            })
+            .collect()
+    }
+
+    /// Projects each particle onto its most violated wall half-space, n_b·(p − b) ≥ d_min
+    /// (the boundary is static, so the whole correction goes to the fluid particle).
+    pub fn project_walls(&self, p: &mut [Vec3], nb: &Neighborhood) {
+        p.par_iter_mut().enumerate().for_each(|(i, pi)| {
+            let worst = self
+                .wall_violations(i, *pi, nb)
+                .fold((0.0f32, Vec3::ZERO), |a, b| if b.0 > a.0 { b } else { a });
+            if worst.0 > 0.0 {
+                *pi += worst.1 * worst.0;
+            }
+        });
+    }
+}
+
+#[inline]
+pub(crate) fn clamp_length(v: Vec3, max: f32) -> Vec3 {
+    let l2 = v.length_squared();
+    if l2 > max * max {
+        v * (max / l2.sqrt())
+    } else {
+        v
+    }
+}

@@ -1,0 +1,138 @@
+//! The PBF kernels of Müller et al. 2003, as Position Based Fluids (Macklin & Müller 2013)
+//! uses them: poly6 for the density (eq. 6) and the spiky gradient for the Jacobi
+//! constraint gradients (eq. 7–9). `h` is the support radius.
+//!
+//! Hand-written (a few lines each) because no maintained crate ships SPH kernels in glam
+//! types; `rivulet-sph` has the cubic spline only.
+
+use glam::Vec3;
+
+/// The poly6 kernel `W(x) = 315/(64π h⁹)·(h² − |x|²)³` for |x| < h, 0 beyond.
+#[derive(Clone, Copy, Debug)]
+pub struct Poly6 {
+    h2: f32,
+    k: f32,
+}
+
+impl Poly6 {
+    pub fn new(h: f32) -> Self {
+        let k = 315.0 / (64.0 * std::f64::consts::PI * (h as f64).powi(9));
+        Self {
+            h2: h * h,
+            k: k as f32,
+        }
+    }
+
+    /// W at squared distance `r2`.
+    #[inline]
+    pub fn w(&self, r2: f32) -> f32 {
+        if r2 >= self.h2 {
+            0.0
+        } else {
+            let d = self.h2 - r2;
+            self.k * d * d * d
+        }
+    }
+
+    /// The exact gradient ∇W with respect to the first point, at offset `x = x_i − x_j`:
+    /// `−6·k·(h² − |x|²)²·x`. It vanishes at |x| = 0, which is why PBF uses the spiky
+    /// gradient in its Jacobi step instead.
+    #[inline]
+    pub fn grad(&self, x: Vec3) -> Vec3 {
+        let r2 = x.length_squared();
+        if r2 >= self.h2 {
+            Vec3::ZERO
+        } else {
+            let d = self.h2 - r2;
+            x * (-6.0 * self.k * d * d)
+        }
+    }
+}
+
+/// The gradient of the spiky kernel `W(x) = 15/(π h⁶)·(h − |x|)³`:
+/// `∇W = −45/(π h⁶)·(h − |x|)²·x/|x|`, nonzero as |x| → 0 (no clustering of particles
+/// in the PBF Jacobi step, Macklin & Müller 2013 §3). It is not the gradient of poly6.
+#[derive(Clone, Copy, Debug)]
+pub struct SpikyGrad {
+    h: f32,
+    k: f32,
+}
+
+impl SpikyGrad {
+    pub fn new(h: f32) -> Self {
+        let k = 45.0 / (std::f64::consts::PI * (h as f64).powi(6));
+        Self { h, k: k as f32 }
+    }
+
+    /// ∇W at offset `x = x_i − x_j`; zero beyond the support and at |x| = 0 (no direction).
+    #[inline]
+    pub fn grad(&self, x: Vec3) -> Vec3 {
+        let r = x.length();
+        if r >= self.h || r <= 1e-9 * self.h {
+            Vec3::ZERO
+        } else {
+            let d = self.h - r;
+            x * (-self.k * d * d / r)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn poly6_integrates_to_one_and_its_gradient_matches_finite_differences() {
+        let h = 0.1f32;
+        let w = Poly6::new(h);
+        let n = 100;
+        let dx = 2.0 * h as f64 / n as f64;
+        let mut sum = 0.0f64;
+        for i in 0..n {
+            for j in 0..n {
+                for k in 0..n {
+                    let c = |a: usize| -h as f64 + (a as f64 + 0.5) * dx;
+                    sum += w.w((c(i).powi(2) + c(j).powi(2) + c(k).powi(2)) as f32) as f64;
+                }
+            }
+        }
+        assert!(
+            (sum * dx.powi(3) - 1.0).abs() < 2e-3,
+            "∫W = {}",
+            sum * dx.powi(3)
+        );
+        let e = 1e-4f32;
+        for x in [Vec3::new(0.01, 0.02, -0.015), Vec3::new(0.04, -0.03, 0.05)] {
+            let f = |y: Vec3| w.w(y.length_squared()) as f64;
+            let fd = Vec3::new(
+                ((f(x + Vec3::X * e) - f(x - Vec3::X * e)) / (2.0 * e as f64)) as f32,
+                ((f(x + Vec3::Y * e) - f(x - Vec3::Y * e)) / (2.0 * e as f64)) as f32,
+                ((f(x + Vec3::Z * e) - f(x - Vec3::Z * e)) / (2.0 * e as f64)) as f32,
+            );
+            let g = w.grad(x);
+            assert!((g - fd).length() < 1e-2 * g.length(), "{g} vs {fd}");
+        }
+        assert_eq!(w.w(h * h), 0.0);
+        assert_eq!(w.grad(Vec3::new(h, 0.0, 0.0)), Vec3::ZERO);
+    }
+
+    #[test]
+    fn spiky_gradient_is_the_derivative_of_the_spiky_kernel() {
+        let h = 0.1f32;
+        let g = SpikyGrad::new(h);
+        let spiky =
+            |r: f64| 15.0 / (std::f64::consts::PI * (h as f64).powi(6)) * (h as f64 - r).powi(3);
+        for r in [0.01f64, 0.05, 0.09] {
+            let e = 1e-6;
+            let dwdr = (spiky(r + e) - spiky(r - e)) / (2.0 * e);
+            let a = g.grad(Vec3::new(0.0, r as f32, 0.0));
+            assert!(
+                (a.y as f64 - dwdr).abs() < 1e-3 * dwdr.abs(),
+                "{} vs {dwdr}",
+                a.y
+            );
+        }
+        assert_eq!(g.grad(Vec3::ZERO), Vec3::ZERO);
+        assert_eq!(g.grad(Vec3::new(0.0, 0.2, 0.0)), Vec3::ZERO);
+    }
+}

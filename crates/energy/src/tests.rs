@@ -1,0 +1,598 @@
+//! Tests against slow, obvious references: O(n²) densities in f64, central finite
+//! differences of an f64 energy, brute-force checks of the solve's end state.
+
+use glam::{DVec3, Vec3};
+use rivulet_geometry::{sample_surface, TriMesh};
+
+use crate::*;
+
+const R: f32 = 0.025;
+const S: f32 = 2.0 * R;
+
+/// An nx×ny×nz lattice at spacing `spacing` with its lowest corner at `min`.
+fn block(min: Vec3, n: [usize; 3], spacing: f32) -> Vec<Vec3> {
+    let mut v = Vec::new();
+    for k in 0..n[2] {
+        for j in 0..n[1] {
+            for i in 0..n[0] {
+                v.push(min + Vec3::new(i as f32, j as f32, k as f32) * spacing);
+            }
+        }
+    }
+    v
+}
+
+/// Deterministic pseudo-random offsets in [−a, a]³ (a small LCG: no dependency needed
+/// for test jitter).
+fn jitter(points: &mut [Vec3], a: f32, seed: u64) {
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    let mut next = || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    };
+    for p in points {
+        *p += Vec3::new(next(), next(), next()) * a;
+    }
+}
+
+/// Boundary particles of a closed box container from `min` to `max`, normals inward, as
+/// the scene crate samples containers.
+fn container(min: Vec3, max: Vec3) -> (Vec<Vec3>, Vec<Vec3>) {
+    let s = sample_surface(&TriMesh::box_mesh(min, max), R, 7);
+    (s.positions, s.normals.iter().map(|n| -*n).collect())
+}
+
+fn solver(config: SolverConfig, b: &(Vec<Vec3>, Vec<Vec3>)) -> Solver {
+    Solver::new(config, &b.0, &b.1).unwrap()
+}
+
+fn free_solver(config: SolverConfig) -> Solver {
+    Solver::new(config, &[], &[]).unwrap()
+}
+
+fn zeros(n: usize) -> Vec<Vec3> {
+    vec![Vec3::ZERO; n]
+}
+
+/// poly6 in f64, written out again for the references.
+fn poly6(h: f64, r2: f64) -> f64 {
+    if r2 >= h * h {
+        0.0
+    } else {
+        315.0 / (64.0 * std::f64::consts::PI * h.powi(9)) * (h * h - r2).powi(3)
+    }
+}
+
+/// ρ_i/ρ0 by brute force over all fluid and boundary particles, in f64.
+fn reference_ratios(s: &Solver, p: &[DVec3]) -> Vec<f64> {
+    let h = s.config().kernel_radius as f64;
+    let vf = 1.0 / rest_lattice_sum(s.config().particle_radius, s.config().kernel_radius);
+    let b = s.boundary();
+    p.iter()
+        .map(|&pi| {
+            let f: f64 = p
+                .iter()
+                .map(|&pj| poly6(h, (pi - pj).length_squared()))
+                .sum();
+            let w: f64 = b
+                .positions()
+                .iter()
+                .zip(b.volumes())
+                .map(|(&q, &v)| v as f64 * poly6(h, (pi - q.as_dvec3()).length_squared()))
+                .sum();
+            vf * f + w
+        })
+        .collect()
+}
+
+fn to_d(v: &[Vec3]) -> Vec<DVec3> {
+    v.iter().map(|p| p.as_dvec3()).collect()
+}
+
+fn add(x: &[Vec3], y: &[Vec3]) -> Vec<Vec3> {
+    x.iter().zip(y).map(|(a, b)| *a + *b).collect()
+}
+
+#[test]
+fn an_interior_lattice_particle_is_at_rest() {
+    let s = free_solver(SolverConfig::default());
+    let x = block(Vec3::ZERO, [9, 9, 9], S);
+    let d = s.density_ratios(&x, &zeros(x.len())).unwrap();
+    let centre = 4 + 9 * 4 + 81 * 4;
+    assert!((d[centre] - 1.0).abs() < 1e-5, "ρ/ρ0 = {}", d[centre]);
+    // A corner particle has a fraction of the neighbours: well below rest.
+    assert!(d[0] < 0.6, "{}", d[0]);
+    // The calibrated particle volume is close to (2r)³ (poly6 integrates to 1).
+    let vf = s.density_constraint().fluid_volume() / S.powi(3);
+    assert!((vf - 1.0).abs() < 0.02, "V_f/(2r)³ = {vf}");
+}
+
+#[test]
+fn densities_match_the_brute_force_reference() {
+    let (lo, hi) = (Vec3::splat(0.0), Vec3::new(0.5, 0.6, 0.4));
+    let b = container(lo, hi);
+    let s = solver(SolverConfig::default(), &b);
+    // A jittered block touching the floor and a wall, some particles closer than 2r.
+    let mut x = block(Vec3::new(0.03, 0.03, 0.03), [7, 6, 5], 0.9 * S);
+    jitter(&mut x, 0.3 * R, 1);
+    let mut y = zeros(x.len());
+    jitter(&mut y, 0.2 * R, 2);
+    let d = s.density_ratios(&x, &y).unwrap();
+    let want = reference_ratios(&s, &to_d(&add(&x, &y)));
+    let worst = d
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (*a as f64 - b).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 2e-5, "largest difference {worst}");
+    // The test is not vacuous: the boundary contributes and some particles are compressed.
+    assert!(want.iter().any(|&v| v > 1.1));
+    let no_wall = reference_ratios(&free_solver(SolverConfig::default()), &to_d(&add(&x, &y)));
+    assert!(want.iter().zip(&no_wall).any(|(a, b)| a - b > 0.1));
+}
+
+/// The total energy c + metric in f64 at positions p, with the wall pairs `walls` (the
+/// boundary constraint's pair set is fixed for a solve; it is part of the energy's
+/// definition, not of its numerics).
+fn reference_energy(
+    s: &Solver,
+    x: &[DVec3],
+    y: &[DVec3],
+    y_hat: &[Vec3],
+    a: &[f32],
+    walls: &[Vec<u32>],
+) -> [f64; 3] {
+    let cfg = s.config();
+    let p: Vec<DVec3> = x.iter().zip(y).map(|(a, b)| *a + *b).collect();
+    let density: f64 = reference_ratios(s, &p)
+        .iter()
+        .map(|&d| {
+            let c = if cfg.unilateral {
+                (d - 1.0).max(0.0)
+            } else {
+                d - 1.0
+            };
+            c * c
+        })
+        .sum::<f64>()
+        * cfg.density_weight;
+    let b = s.boundary();
+    let mut boundary = 0.0;
+    for (i, w) in walls.iter().enumerate() {
+        for &k in w {
+            let n = b.normals()[k as usize].as_dvec3();
+            let q = b.positions()[k as usize].as_dvec3();
+            let v = (cfg.boundary_distance as f64 - n.dot(p[i] - q)).max(0.0);
+            boundary += v * v;
+        }
+    }
+    let metric: f64 = (0..y.len())
+        .map(|i| a[i] as f64 * (y[i] - y_hat[i].as_dvec3()).length_squared())
+        .sum();
+    [density, boundary * cfg.boundary_weight, metric]
+}
+
+fn walls_of(s: &Solver, x: &[Vec3], y: &[Vec3]) -> Vec<Vec<u32>> {
+    let nb = s.neighborhood(x, &add(x, y));
+    (0..x.len()).map(|i| nb.walls.of(i).to_vec()).collect()
+}
+
+fn check_gradients(config: SolverConfig) {
+    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.4, 0.4, 0.4));
+    let b = container(lo, hi);
+    let s = solver(config, &b);
+    // A compressed, jittered block pressed into the floor corner, some particles past
+    // the walls' d_min.
+    let mut x = block(Vec3::new(0.03, 0.03, 0.03), [4, 4, 3], 0.8 * S);
+    jitter(&mut x, 0.2 * R, 3);
+    let mut y = zeros(x.len());
+    jitter(&mut y, 0.4 * R, 4);
+    for yi in y.iter_mut().take(6) {
+        yi.y -= 0.8 * R;
+    }
+    let mut y_hat = y.clone();
+    jitter(&mut y_hat, 0.3 * R, 5);
+    let a: Vec<f32> = (0..x.len()).map(|i| 0.5 + (i % 5) as f32).collect();
+    let (terms, grads) = s.gradient(&x, &y, &y_hat, Some(&a)).unwrap();
+    let walls = walls_of(&s, &x, &y);
+    let (xd, yd) = (to_d(&x), to_d(&y));
+    let reference = reference_energy(&s, &xd, &yd, &y_hat, &a, &walls);
+    let got = [terms.density, terms.boundary, terms.metric];
+    for t in 0..3 {
+        assert!(
+            (got[t] - reference[t]).abs() <= 1e-4 * reference[t].abs() + 1e-12,
+            "term {t}: {} vs reference {}",
+            got[t],
+            reference[t]
+        );
+    }
+    assert!(
+        reference[0] > 1e-2 && reference[1] > 1e-6 && reference[2] > 1e-6,
+        "every term is active: {reference:?}"
+    );
+    let e = 1e-7;
+    for (t, g) in [&grads.density, &grads.boundary, &grads.metric]
+        .iter()
+        .enumerate()
+    {
+        let scale = g.iter().map(|v| v.length()).fold(0.0f32, f32::max) as f64;
+        assert!(scale > 0.0, "term {t} has a zero gradient");
+        for i in 0..x.len() {
+            for axis in 0..3 {
+                let mut yp = yd.clone();
+                let mut ym = yd.clone();
+                yp[i][axis] += e;
+                ym[i][axis] -= e;
+                let fd = (reference_energy(&s, &xd, &yp, &y_hat, &a, &walls)[t]
+                    - reference_energy(&s, &xd, &ym, &y_hat, &a, &walls)[t])
+                    / (2.0 * e);
+                let an = g[i][axis] as f64;
+                assert!(
+                    (an - fd).abs() <= 2e-3 * scale,
+                    "term {t}, particle {i}, axis {axis}: analytic {an}, finite difference {fd} (scale {scale})"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn gradients_match_finite_differences_unilateral() {
+    check_gradients(SolverConfig::default());
+}
+
+#[test]
+fn gradients_match_finite_differences_bilateral_and_weighted() {
+    check_gradients(SolverConfig {
+        unilateral: false,
+        density_weight: 3.0,
+        boundary_weight: 200.0,
+        kernel_radius: 3.0 * R,
+        ..Default::default()
+    });
+}
+
+/// A block of 8×8×8 particles squeezed by 10 % along every axis, no boundary.
+fn squeezed() -> Vec<Vec3> {
+    block(Vec3::ZERO, [8, 8, 8], 0.9 * S)
+}
+
+fn assert_monotone(history: &[f64], what: &str) {
+    assert!(history.len() > 2, "{what}: {history:?}");
+    for w in history.windows(2) {
+        assert!(
+            w[1] < w[0],
+            "{what}: c rose from {} to {}: {history:?}",
+            w[0],
+            w[1]
+        );
+    }
+}
+
+#[test]
+fn c_falls_monotonically_on_a_squeezed_block_for_every_method() {
+    let x = squeezed();
+    for (method, grad) in [
+        (Method::Global, JacobiGradient::Spiky),
+        (Method::Jacobi, JacobiGradient::Spiky),
+        (Method::Jacobi, JacobiGradient::Poly6),
+    ] {
+        let cfg = SolverConfig {
+            method,
+            jacobi_gradient: grad,
+            max_iterations: 200,
+            ..Default::default()
+        };
+        let s = free_solver(cfg.clone());
+        let sol = s.solve_dynamics(&x, &zeros(x.len()), None).unwrap();
+        let what = format!("{method:?}/{grad:?}");
+        assert_monotone(&sol.history, &what);
+        assert!(sol.converged, "{what}: {:?}", sol.history);
+        assert!(
+            sol.history[0] > 100.0 * cfg.c_threshold,
+            "{what}: starts violated"
+        );
+        // The end state satisfies the density constraint to c_threshold, by brute force.
+        let p = to_d(&add(&x, &sol.y));
+        let c: f64 = reference_ratios(&s, &p)
+            .iter()
+            .map(|d| (d - 1.0).max(0.0).powi(2))
+            .sum();
+        assert!(c < cfg.c_threshold, "{what}: reference c = {c}");
+        assert!((sol.terms.constraint() - c).abs() < 1e-6);
+        eprintln!(
+            "{what}: {} iterations, c {:.3e} → {:.3e}",
+            sol.iterations, sol.history[0], c
+        );
+    }
+}
+
+#[test]
+fn the_printed_algorithm_2_step_climbs_and_the_corrected_one_descends() {
+    let x = squeezed();
+    let s = free_solver(SolverConfig {
+        method: Method::Global,
+        max_iterations: 1,
+        ..Default::default()
+    });
+    let y0 = zeros(x.len());
+    let (t, g) = s.gradient(&x, &y0, &y0, None).unwrap();
+    let c = t.constraint();
+    let gg: f64 = g.density.iter().map(|v| v.length_squared() as f64).sum();
+    let lambda = (-c / (gg + s.config().epsilon)) as f32;
+    // A small fraction of the step, so the comparison is about the direction.
+    let step = |sign: f32| -> f64 {
+        let y: Vec<Vec3> = g
+            .density
+            .iter()
+            .map(|g| *g * (sign * 0.1 * lambda))
+            .collect();
+        s.energy(&x, &y, &y, None).unwrap().constraint()
+    };
+    assert!(step(-1.0) > c, "line 8 as printed, ΔY = −λ∇f_c, raises c");
+    assert!(step(1.0) < c, "ΔY = +λ∇f_c lowers c");
+    let sol = s.solve_dynamics(&x, &y0, None).unwrap();
+    assert_eq!(sol.iterations, 1);
+    assert!(sol.terms.constraint() < c);
+}
+
+#[test]
+fn a_fast_particle_aimed_at_a_wall_ends_on_the_fluid_side() {
+    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.6, 0.6, 0.6));
+    let b = container(lo, hi);
+    let dt = 0.02;
+    // Two particles: one falling at 15 m/s onto the floor from 3r above it, one flying
+    // diagonally at a side wall at 20 m/s; either would end 0.2–0.3 m past the wall.
+    let x = vec![Vec3::new(0.3, 3.0 * R, 0.3), Vec3::new(0.5, 0.3, 0.3)];
+    let v = [Vec3::new(0.0, -15.0, 0.0), Vec3::new(16.0, -12.0, 0.0)];
+    let y0: Vec<Vec3> = v.iter().map(|v| *v * dt).collect();
+    assert!(add(&x, &y0).iter().all(|p| p.y < 0.0 || p.x > 0.6));
+    for method in [Method::Global, Method::Jacobi] {
+        let cfg = SolverConfig {
+            method,
+            max_iterations: 100,
+            c_threshold: 1e-8,
+            ..Default::default()
+        };
+        let d_min = cfg.boundary_distance;
+        let s = solver(cfg, &b);
+        let sol = s.solve_dynamics(&x, &y0, None).unwrap();
+        let (xn, _) = update(&x, &sol.y, dt).unwrap();
+        assert!(sol.converged, "{method:?}: {:?}", sol.history);
+        // Inside the box by about d_min (up to the blue-noise sampling's tangent planes).
+        for p in &xn {
+            let inside = (p.x.min(p.y).min(p.z)).min((Vec3::splat(0.6) - *p).min_element());
+            assert!(inside > 0.9 * d_min, "{method:?}: {p} is {inside} m inside");
+        }
+    }
+}
+
+#[test]
+fn a_free_surface_block_at_rest_is_left_almost_untouched() {
+    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.8, 0.8, 0.8));
+    let b = container(lo, hi);
+    // At spacing 2r, 2r from the floor and the walls (the scene crate's fluid gap).
+    let x = block(Vec3::splat(S), [8, 6, 8], S);
+    for method in [Method::Global, Method::Jacobi] {
+        let cfg = SolverConfig {
+            method,
+            ..Default::default()
+        };
+        let s = solver(cfg.clone(), &b);
+        let sol = s.solve_dynamics(&x, &zeros(x.len()), None).unwrap();
+        let moved = sol.y.iter().map(|y| y.length()).fold(0.0f32, f32::max);
+        eprintln!(
+            "{method:?}: c0 {:.3e}, {} iterations, moved {moved}",
+            sol.history[0], sol.iterations
+        );
+        assert!(sol.converged);
+        assert!(moved < 0.05 * R, "{method:?}: a particle moved {moved} m");
+    }
+    // Bilaterally, the free surface is under-dense and gets pulled in.
+    let s = solver(
+        SolverConfig {
+            unilateral: false,
+            ..Default::default()
+        },
+        &b,
+    );
+    let e = s
+        .energy(&x, &zeros(x.len()), &zeros(x.len()), None)
+        .unwrap();
+    assert!(e.density > 1.0, "{e:?}");
+}
+
+#[test]
+fn confident_particles_move_less() {
+    // Two particles at half the rest spacing; particle 0 is 9× as confident.
+    let x = vec![Vec3::ZERO, Vec3::new(0.5 * S, 0.0, 0.0)];
+    let a = [9.0f32, 1.0];
+    for method in [Method::Global, Method::Jacobi] {
+        let cfg = SolverConfig {
+            method,
+            max_iterations: 1,
+            kernel_radius: 2.5 * R,
+            unilateral: false,
+            ..Default::default()
+        };
+        let s = free_solver(cfg);
+        let sol = s.solve_dynamics(&x, &zeros(2), Some(&a)).unwrap();
+        let (m0, m1) = (sol.y[0].length(), sol.y[1].length());
+        assert!(m1 > 0.0);
+        assert!(
+            (m0 / m1 - 1.0 / 9.0).abs() < 1e-3,
+            "{method:?}: {m0} vs {m1}"
+        );
+        // And they are pushed apart.
+        assert!(sol.y[0].x < 0.0 && sol.y[1].x > 0.0);
+    }
+}
+
+#[test]
+fn non_finite_and_mismatched_input_is_refused() {
+    let s = free_solver(SolverConfig::default());
+    let x = block(Vec3::ZERO, [3, 3, 3], S);
+    let y = zeros(x.len());
+    let mut bad = x.clone();
+    bad[4].y = f32::NAN;
+    assert!(matches!(
+        s.solve_dynamics(&bad, &y, None),
+        Err(EnergyError::NonFinite {
+            what: "positions",
+            index: 4,
+            ..
+        })
+    ));
+    let mut bad = y.clone();
+    bad[2].z = f32::INFINITY;
+    assert!(matches!(
+        s.solve_dynamics(&x, &bad, None),
+        Err(EnergyError::NonFinite {
+            what: "Y",
+            index: 2,
+            ..
+        })
+    ));
+    let mut a = vec![1.0f32; x.len()];
+    a[1] = f32::NAN;
+    assert!(matches!(
+        s.solve_dynamics(&x, &y, Some(&a)),
+        Err(EnergyError::NonFinite {
+            what: "confidences",
+            index: 1,
+            ..
+        })
+    ));
+    a[1] = -1.0;
+    assert!(matches!(
+        s.solve_dynamics(&x, &y, Some(&a)),
+        Err(EnergyError::NegativeConfidence { index: 1, .. })
+    ));
+    assert!(matches!(
+        s.solve_dynamics(&x, &y[1..], None),
+        Err(EnergyError::Length { what: "Y", .. })
+    ));
+    assert!(matches!(
+        s.energy(&x, &y, &y[1..], None),
+        Err(EnergyError::Length { what: "Ŷ", .. })
+    ));
+    let cfg = SolverConfig::default();
+    assert!(matches!(
+        Solver::new(cfg.clone(), &[Vec3::new(0.0, f32::NAN, 0.0)], &[Vec3::Y]),
+        Err(EnergyError::NonFinite {
+            what: "boundary positions",
+            ..
+        })
+    ));
+    assert!(matches!(
+        Solver::new(cfg.clone(), &[Vec3::ZERO], &[Vec3::new(0.0, 2.0, 0.0)]),
+        Err(EnergyError::BadNormal { index: 0, .. })
+    ));
+    assert!(matches!(
+        Solver::new(cfg.clone(), &[Vec3::ZERO], &[]),
+        Err(EnergyError::Length { .. })
+    ));
+    assert!(matches!(
+        Solver::new(
+            SolverConfig {
+                epsilon: -1.0,
+                ..cfg
+            },
+            &[],
+            &[]
+        ),
+        Err(EnergyError::Config {
+            field: "epsilon",
+            ..
+        })
+    ));
+    assert_eq!(update(&x, &y, 0.0), Err(EnergyError::TimeStep(0.0)));
+    assert!(update(&x, &y, f32::NAN).is_err());
+    // Zero confidence is allowed (the particle is free to move) and gives finite output.
+    let xs = squeezed();
+    let a: Vec<f32> = (0..xs.len()).map(|i| (i % 2) as f32).collect();
+    let sol = free_solver(SolverConfig::default())
+        .solve_dynamics(&xs, &zeros(xs.len()), Some(&a))
+        .unwrap();
+    assert!(sol.y.iter().all(|y| y.is_finite()) && sol.terms.total().is_finite());
+}
+
+#[test]
+fn update_is_eq_10() {
+    let x = vec![Vec3::new(1.0, 2.0, 3.0), Vec3::ZERO];
+    let y = vec![Vec3::new(0.02, -0.04, 0.0), Vec3::new(0.0, 0.0, 0.1)];
+    let (xn, v) = update(&x, &y, 0.02).unwrap();
+    assert_eq!(
+        xn,
+        vec![Vec3::new(1.02, 1.96, 3.0), Vec3::new(0.0, 0.0, 0.1)]
+    );
+    assert!((v[0] - Vec3::new(1.0, -2.0, 0.0)).length() < 1e-5);
+    assert!((v[1] - Vec3::new(0.0, 0.0, 5.0)).length() < 1e-5);
+}
+
+#[test]
+fn results_do_not_depend_on_the_thread_count() {
+    let b = container(Vec3::ZERO, Vec3::splat(0.6));
+    let mut x = block(Vec3::splat(0.03), [10, 8, 10], 0.9 * S);
+    jitter(&mut x, 0.1 * R, 9);
+    let y0: Vec<Vec3> = x
+        .iter()
+        .map(|p| Vec3::new(0.0, -0.02 - 0.01 * p.x, 0.0))
+        .collect();
+    for method in [Method::Global, Method::Jacobi] {
+        let s = solver(
+            SolverConfig {
+                method,
+                max_iterations: 10,
+                ..Default::default()
+            },
+            &b,
+        );
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| s.solve_dynamics(&x, &y0, None).unwrap())
+        };
+        let (one, three) = (run(1), run(3));
+        assert_eq!(one.y, three.y, "{method:?}");
+        assert_eq!(one.history, three.history, "{method:?}");
+        assert!(one.iterations > 1);
+    }
+}
+
+#[test]
+fn a_stretched_block_is_not_a_violation_when_unilateral() {
+    let x = block(Vec3::ZERO, [6, 6, 6], 1.1 * S);
+    let s = free_solver(SolverConfig::default());
+    let sol = s.solve_dynamics(&x, &zeros(x.len()), None).unwrap();
+    assert!(sol.converged && sol.iterations == 0 && sol.terms.constraint() == 0.0);
+    assert!(sol.y.iter().all(|y| *y == Vec3::ZERO));
+}
+
+#[test]
+fn fluid_2r_from_a_flat_wall_is_at_rest() {
+    let b = container(Vec3::ZERO, Vec3::splat(0.8));
+    let x = block(Vec3::splat(S), [8, 6, 8], S);
+    let s = solver(SolverConfig::default(), &b);
+    let d = s.density_ratios(&x, &zeros(x.len())).unwrap();
+    let idx = |i: usize, j: usize, k: usize| i + 8 * j + 48 * k;
+    // Away from edges the blue-noise sampling leaves ±1 %; without the volume scale the
+    // floor layer reads 1.09 (the scale is ~2/3).
+    for (name, i) in [
+        ("floor", idx(4, 0, 4)),
+        ("side", idx(0, 3, 4)),
+        ("interior", idx(4, 3, 4)),
+    ] {
+        assert!((d[i] - 1.0).abs() < 0.01, "{name}: ρ/ρ0 = {}", d[i]);
+    }
+    let scale = s.boundary().rest_scale();
+    assert!((0.55..0.8).contains(&scale), "{scale}");
+    // The free surface at the top is under-dense.
+    assert!(d[idx(4, 5, 4)] < 0.85);
+}
