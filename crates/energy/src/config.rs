@@ -59,6 +59,12 @@ pub struct SolverConfig {
     /// The largest displacement of any particle in one iteration (a guard against the
     /// c/ε blow-up of a step where the gradient nearly vanishes).
     pub max_step: f32,
+    /// Verlet skin: neighbour lists are built at radius h + skin and reused until some
+    /// particle has moved skin/2 (exact, since no pair can come closer than h unlisted).
+    pub skin: f32,
+    /// How many times a step that does not lower c is halved before it is taken anyway
+    /// (0: the plain λ step of Algorithm 2 / eq. 9).
+    pub backtracking: u32,
     /// Confidences a_i below this count as this in the inverse masses w_i = 1/a_i.
     pub min_confidence: f32,
 }
@@ -80,6 +86,8 @@ impl Default for SolverConfig {
             method: Method::Jacobi,
             jacobi_gradient: JacobiGradient::Spiky,
             max_step: r,
+            backtracking: 0,
+            skin: 0.5 * r,
             min_confidence: 1e-6,
         }
     }
@@ -159,6 +167,13 @@ impl SolverConfig {
         let m = self.max_step;
         if !(m.is_finite() && m > 0.0 && m <= h) {
             return Err(bad("max_step", m, format!("0 < max_step ≤ h = {h} m")));
+        }
+        let k = self.skin;
+        if !(k.is_finite() && k > 0.0 && k <= h) {
+            return Err(bad("skin", k, format!("0 < skin ≤ h = {h} m")));
+        }
+        if self.backtracking > 30 {
+            return Err(bad("backtracking", self.backtracking, "0 to 30".into()));
         }
         let a = self.min_confidence;
         if !(a.is_finite() && a > 0.0 && a <= 1.0) {

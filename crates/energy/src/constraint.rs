@@ -122,7 +122,7 @@ pub(crate) fn check_finite(what: &'static str, v: &[Vec3]) -> Result<(), EnergyE
 /// moved skin/2, so the lists stay exact (every pair closer than h is listed) across
 /// iterations, as PBF searches once per step.
 fn skin(config: &SolverConfig) -> f32 {
-    0.5 * config.particle_radius
+    config.skin
 }
 
 fn search_radius(config: &SolverConfig) -> f32 {

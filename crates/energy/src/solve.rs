@@ -50,6 +50,8 @@ pub struct Solution {
     pub terms: EnergyTerms,
     /// Whether c fell below c_threshold.
     pub converged: bool,
+    /// How many times the neighbour lists were rebuilt (see [`SolverConfig::skin`]).
+    pub rebuilds: u32,
     /// c after every evaluation, the initial guess first (for convergence plots and tests).
     pub history: Vec<f64>,
 }
@@ -258,24 +260,33 @@ impl Solver {
         let k = self.constraints();
         let cfg = &self.config;
         let mut y = y0.to_vec();
-        let mut p = add(x, &y);
-        let mut nb = self.neighborhood(x, &p);
-        let mut best: Option<(f64, Vec<Vec3>)> = None;
+        let mut nb = self.neighborhood(x, &add(x, &y));
+        // c and the density violations at Y, refreshing the neighbour lists when stale.
+        let rebuilds = std::cell::Cell::new(0u32);
+        let eval = |y: &[Vec3], nb: &mut Neighborhood| -> Result<_, EnergyError> {
+            let p = add(x, y);
+            if nb.stale(&p) {
+                *nb = self.neighborhood(x, &p);
+                rebuilds.set(rebuilds.get() + 1);
+            }
+            let cv = k.violations(&k.density_ratios(&p, nb));
+            let parts = (k.density_energy(&cv), k.boundary_energy(&p, nb));
+            if !(parts.0 + parts.1).is_finite() {
+                return Err(EnergyError::Overflow("energy"));
+            }
+            Ok((parts, cv, p))
+        };
+        let (mut parts, mut cv, mut p) = eval(&y, &mut nb)?;
+        // (c, its parts, Y) of the lowest c so far.
+        let mut best: Option<(f64, (f64, f64), Vec<Vec3>)> = None;
         let mut history = Vec::new();
         let mut iterations = 0u32;
         let mut converged = false;
         loop {
-            if nb.stale(&p) {
-                nb = self.neighborhood(x, &p);
-            }
-            let cv = k.violations(&k.density_ratios(&p, &nb));
-            let c = k.density_energy(&cv) + k.boundary_energy(&p, &nb);
-            if !c.is_finite() {
-                return Err(EnergyError::Overflow("energy"));
-            }
+            let c = parts.0 + parts.1;
             history.push(c);
             if best.as_ref().is_none_or(|b| c < b.0) {
-                best = Some((c, y.clone()));
+                best = Some((c, parts, y.clone()));
             }
             if c < cfg.c_threshold {
                 converged = true;
@@ -284,7 +295,7 @@ impl Solver {
             if iterations >= cfg.max_iterations {
                 break;
             }
-            match cfg.method {
+            let mut step: Vec<Vec3> = match cfg.method {
                 Method::Global => {
                     let mut g = k.density_gradient(&p, &nb, &cv);
                     k.add_boundary_gradient(&p, &nb, &mut g);
@@ -313,36 +324,46 @@ impl Solver {
                         let s = cfg.max_step / longest;
                         step.iter_mut().for_each(|d| *d *= s);
                     }
-                    for (yi, d) in y.iter_mut().zip(&step) {
-                        *yi += *d;
-                    }
-                    p = add(x, &y);
+                    step
                 }
                 Method::Jacobi => {
                     let d = k.jacobi_density(&p, &nb, &cv, &input.inv_mass);
-                    for (pi, d) in p.iter_mut().zip(&d) {
-                        *pi += *d;
-                    }
-                    k.project_walls(&mut p, &nb);
-                    y = p.iter().zip(x).map(|(p, x)| *p - *x).collect();
+                    let mut moved: Vec<Vec3> = p.iter().zip(&d).map(|(p, d)| *p + *d).collect();
+                    k.project_walls(&mut moved, &nb);
+                    moved.iter().zip(&p).map(|(a, b)| *a - *b).collect()
                 }
-            }
+            };
+            // Backtracking: halve a step that does not lower c (the λ step overshoots
+            // where the constraints are ill-conditioned, e.g. a block pressed on a floor).
+            let mut halvings = 0;
+            let (parts1, cv1, p1, y1) = loop {
+                let y1: Vec<Vec3> = y.iter().zip(&step).map(|(y, d)| *y + *d).collect();
+                let (parts1, cv1, p1) = eval(&y1, &mut nb)?;
+                if parts1.0 + parts1.1 < c || halvings >= cfg.backtracking {
+                    break (parts1, cv1, p1, y1);
+                }
+                step.iter_mut().for_each(|d| *d *= 0.5);
+                halvings += 1;
+            };
+            (parts, cv, p, y) = (parts1, cv1, p1, y1);
             iterations += 1;
         }
-        let y = if converged {
-            y
-        } else {
-            best.map(|b| b.1).unwrap_or(y)
-        };
+        // Converged: the last iterate is also the best (every earlier c ≥ c_threshold).
+        let (_, (density, boundary), y) = best.expect("one evaluation");
         check_finite("Y", &y).map_err(|_| EnergyError::Overflow("update"))?;
-        let p = add(x, &y);
-        let nb = self.neighborhood(x, &p);
-        let terms = self.terms(&input, &y, &p, &nb);
+        // The terms with the wall pairs the solve used (they are chosen when the lists are
+        // built, from the path x → x + Y at that time), so they match `history`.
+        let terms = EnergyTerms {
+            density,
+            boundary,
+            metric: metric_energy(&input, &y),
+        };
         Ok(Solution {
             y,
             iterations,
             terms,
             converged,
+            rebuilds: rebuilds.get(),
             history,
         })
     }

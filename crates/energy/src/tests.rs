@@ -596,3 +596,32 @@ fn fluid_2r_from_a_flat_wall_is_at_rest() {
     // The free surface at the top is under-dense.
     assert!(d[idx(4, 5, 4)] < 0.85);
 }
+
+#[test]
+fn backtracking_keeps_c_falling_for_a_block_pressed_on_a_floor() {
+    // Squeezed by 10 % and resting on the floor of a tank: the plain λ steps overshoot
+    // here (c rises on some iterations); halving them restores a monotone descent.
+    let b = container(Vec3::ZERO, Vec3::new(0.8, 0.6, 0.8));
+    let x = block(Vec3::splat(S), [10, 8, 10], 0.9 * S);
+    for method in [Method::Global, Method::Jacobi] {
+        let run = |backtracking| {
+            let cfg = SolverConfig {
+                method,
+                backtracking,
+                max_iterations: 25,
+                ..Default::default()
+            };
+            solver(cfg, &b)
+                .solve_dynamics(&x, &zeros(x.len()), None)
+                .unwrap()
+        };
+        let plain = run(0);
+        let rises = plain.history.windows(2).filter(|w| w[1] >= w[0]).count();
+        eprintln!("{method:?}: plain steps raise c {rises} times");
+        let safe = run(10);
+        assert_monotone(&safe.history, &format!("{method:?} with backtracking"));
+        // The best iterate is returned when not converged.
+        let lowest = safe.history.iter().cloned().fold(f64::INFINITY, f64::min);
+        assert!(!safe.converged && (safe.terms.constraint() - lowest).abs() < 1e-9 * lowest);
+    }
+}
