@@ -10,7 +10,7 @@
 //! Baselines, timed in the same loop: one neighbour search of the block and one 1/50 s frame
 //! of the reference DFSPH solver on it.
 //!
-//! Run: `cargo run --release -p rivulet-energy --example solve_bench [repeats]`
+//! Run: `cargo run --release -p rivulet-energy --example solve_bench [repeats [c_per_particle]]`
 //! (set `RAYON_NUM_THREADS=1` for single-thread figures).
 
 use std::time::Instant;
@@ -85,10 +85,16 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(5)
         .max(1);
+    // Optional: c_threshold per particle (c_threshold = n × this), instead of the default.
+    let per_particle: Option<f64> = std::env::args().nth(2).and_then(|s| s.parse().ok());
     println!(
-        "threads {}, medians of {repeats}; baselines in the same loop: one neighbour search \
+        "threads {}, medians of {repeats}, c_threshold {}; baselines in the same loop: one neighbour search \
          (CellList at h) and one DFSPH frame (1/50 s) of the same block",
-        rayon::current_num_threads()
+        rayon::current_num_threads(),
+        per_particle.map_or(
+            format!("{}", SolverConfig::default().c_threshold),
+            |t| format!("n × {t}")
+        )
     );
     println!(
         "{:>6} {:>9} {:>7} {:>5} {:>4} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8} {:>8}",
@@ -126,13 +132,12 @@ fn main() {
                 (rest.clone(), y0)
             };
             let p: Vec<Vec3> = x.iter().zip(&y0).map(|(a, b)| *a + *b).collect();
-            if std::env::var("ONLY").is_ok_and(|o| o != guess) {
-                continue;
-            }
             for method in [Method::Global, Method::Jacobi] {
+                let defaults = SolverConfig::default();
                 let config = SolverConfig {
                     method,
-                    ..Default::default()
+                    c_threshold: per_particle.map_or(defaults.c_threshold, |t| t * x.len() as f64),
+                    ..defaults
                 };
                 let h = config.kernel_radius;
                 let solver = Solver::new(config, &s.positions, &normals).expect("valid scene");
@@ -148,6 +153,10 @@ fn main() {
                     dfsph.push(dfsph_frame(&rest, &s.positions));
                 }
                 let sol = last.expect("one repeat");
+                // Ratios per repeat (each solve against the baselines timed right after it),
+                // then their median: slow spells of the shared machine hit both sides.
+                let rs = median(solve.iter().zip(&search).map(|(a, b)| a / b).collect());
+                let rd = median(solve.iter().zip(&dfsph).map(|(a, b)| a / b).collect());
                 let (a, b, d) = (median(solve), median(search), median(dfsph));
                 println!(
                     "{:>6} {:>9} {:>7} {:>5} {:>4} {:>9.2e} {:>9.2e} {:>9.1} {:>9.2} {:>9.1} {:>8.1} {:>8.2}{}",
@@ -161,8 +170,8 @@ fn main() {
                     a,
                     b,
                     d,
-                    a / b,
-                    a / d,
+                    rs,
+                    rd,
                     if sol.converged { "" } else { "  not converged" }
                 );
             }

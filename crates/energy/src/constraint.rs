@@ -136,7 +136,7 @@ fn search_radius(config: &SolverConfig) -> f32 {
 /// Rest normalisation: V_f = 1/Σ_lattice W, the sum over a cubic lattice of spacing 2r
 /// around a particle (itself included), so that a particle inside a lattice at spacing 2r
 /// has C = 0 exactly, as PBF implementations calibrate ρ0 to the initial sampling. (For
-/// poly6 at h = 4r this V_f is 0.5 % below (2r)³.)
+/// poly6 at h = 4r this V_f is 1.0 % below (2r)³.)
 #[derive(Clone, Copy, Debug)]
 pub struct DensityConstraint {
     pub(crate) poly6: Poly6,
@@ -146,14 +146,16 @@ pub struct DensityConstraint {
 }
 
 impl DensityConstraint {
-    pub fn new(config: &SolverConfig) -> Self {
+    /// The constraint for `config`'s radii and sidedness (the config is validated).
+    pub fn new(config: &SolverConfig) -> Result<Self, EnergyError> {
+        config.validate()?;
         let sum = rest_lattice_sum(config.particle_radius, config.kernel_radius);
-        Self {
+        Ok(Self {
             poly6: Poly6::new(config.kernel_radius),
             spiky: SpikyGrad::new(config.kernel_radius),
             fluid_volume: (1.0 / sum) as f32,
             unilateral: config.unilateral,
-        }
+        })
     }
 
     /// V_f, the fluid particle volume that puts the rest lattice at rest density.

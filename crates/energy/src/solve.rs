@@ -52,7 +52,7 @@ pub struct Solution {
     pub converged: bool,
     /// How many times the neighbour lists were rebuilt (see [`SolverConfig::skin`]).
     pub rebuilds: u32,
-    /// c after every evaluation, the initial guess first (for convergence plots and tests).
+    /// c of every iterate, the initial guess first (for convergence plots and tests).
     pub history: Vec<f64>,
 }
 
@@ -82,7 +82,7 @@ impl Solver {
     ) -> Result<Self, EnergyError> {
         let boundary = BoundarySet::new(boundary, normals, &config)?;
         Ok(Self {
-            density: DensityConstraint::new(&config),
+            density: DensityConstraint::new(&config)?,
             config,
             boundary,
         })

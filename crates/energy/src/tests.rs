@@ -625,3 +625,47 @@ fn backtracking_keeps_c_falling_for_a_block_pressed_on_a_floor() {
         assert!(!safe.converged && (safe.terms.constraint() - lowest).abs() < 1e-9 * lowest);
     }
 }
+
+#[test]
+fn the_exact_jacobi_step_solves_the_linearised_constraint_and_spiky_does_not() {
+    // A particle with six neighbours at 0.03 m on the axes: only it is compressed
+    // (ρ/ρ0 ≈ 1.07; the arms ≈ 0.82), so one λ is active and eq. 7–9 predict
+    // C(p + tΔp) ≈ (1 − t)·C for small t when ∇W is the exact gradient of the density.
+    let d = 0.03;
+    let mut x = vec![Vec3::ZERO];
+    for a in [Vec3::X, Vec3::Y, Vec3::Z] {
+        x.push(a * d);
+        x.push(-a * d);
+    }
+    let a: Vec<f32> = (0..7).map(|i| 1.0 + i as f32).collect();
+    let w: Vec<f32> = a.iter().map(|a| 1.0 / a).collect();
+    let rate = |gradient| {
+        let s = free_solver(SolverConfig {
+            method: Method::Jacobi,
+            jacobi_gradient: gradient,
+            ..Default::default()
+        });
+        let nb = s.neighborhood(&x, &x);
+        let k = s.constraints();
+        let c = k.violations(&k.density_ratios(&x, &nb));
+        assert!(c[0] > 0.05 && c[1..].iter().all(|&c| c == 0.0), "{c:?}");
+        let step = k.jacobi_density(&x, &nb, &c, &w);
+        let t = 1e-3;
+        let moved: Vec<DVec3> = x
+            .iter()
+            .zip(&step)
+            .map(|(x, d)| x.as_dvec3() + d.as_dvec3() * t)
+            .collect();
+        let c0 = reference_ratios(&s, &to_d(&x))[0] - 1.0;
+        let c1 = reference_ratios(&s, &moved)[0] - 1.0;
+        // Inverse masses: particle i moves in proportion to w_i (the neighbours are symmetric).
+        let ratio = step[6].length() / step[1].length();
+        assert!((ratio - w[6] / w[1]).abs() < 1e-3 * ratio, "{ratio}");
+        (c1 - c0) / (t * c0)
+    };
+    let exact = rate(JacobiGradient::Poly6);
+    assert!((exact + 1.0).abs() < 2e-3, "poly6: dC/dt = {exact}·C");
+    let spiky = rate(JacobiGradient::Spiky);
+    assert!((spiky + 1.0).abs() > 0.05, "spiky: dC/dt = {spiky}·C");
+    eprintln!("linearised rate: poly6 {exact}, spiky {spiky}");
+}
