@@ -7,7 +7,9 @@
 //!   SPH estimator ρ_i = Σ_j W(p_i − p_j, h) (eq. 6, poly6, support h = 4r as Position Based
 //!   Fluids, Macklin & Müller 2013), Akinci boundary particles included, unilateral
 //!   (max(C_i, 0)) for free surfaces by default. ρ0 is calibrated so that a particle inside
-//!   a lattice of spacing 2r is exactly at rest (see [`rest_lattice_sum`]).
+//!   a lattice of spacing 2r is exactly at rest (see [`rest_lattice_sum`]), and the Akinci
+//!   boundary volumes are scaled so that fluid 2r in front of a flat wall is too
+//!   ([`BoundarySet::rest_scale`]).
 //! - A boundary non-penetration constraint: each fluid particle keeps a distance d_min
 //!   (default r) in front of the tangent plane of every boundary particle b near its path,
 //!   φ_ib = max(0, d_min − n_b·(p_i − b)) with n_b the inward normal.

@@ -669,3 +669,31 @@ fn the_exact_jacobi_step_solves_the_linearised_constraint_and_spiky_does_not() {
     assert!((spiky + 1.0).abs() > 0.05, "spiky: dC/dt = {spiky}·C");
     eprintln!("linearised rate: poly6 {exact}, spiky {spiky}");
 }
+
+#[test]
+fn vanishing_gradients_neither_blow_up_nor_produce_nan() {
+    // Two particles 1e-5 m apart inside a squeezed cluster (the poly6 gradient between
+    // them is ~0, so c/(‖g‖² + ε) is large), and two exactly coincident ones (no
+    // direction at all).
+    let mut x = block(Vec3::ZERO, [3, 3, 3], 0.6 * S);
+    x.push(x[13] + Vec3::new(1e-5, 0.0, 0.0));
+    x.push(x[4]);
+    for method in [Method::Global, Method::Jacobi] {
+        let cfg = SolverConfig {
+            method,
+            max_iterations: 1,
+            ..Default::default()
+        };
+        let max_step = cfg.max_step;
+        let sol = free_solver(cfg)
+            .solve_dynamics(&x, &zeros(x.len()), None)
+            .unwrap();
+        assert!(sol.terms.total().is_finite() && sol.y.iter().all(|y| y.is_finite()));
+        let longest = sol.y.iter().map(|y| y.length()).fold(0.0f32, f32::max);
+        assert!(
+            longest > 0.0 && longest <= max_step * (1.0 + 1e-5),
+            "{method:?}: {longest}"
+        );
+        assert!(sol.terms.constraint() < sol.history[0]);
+    }
+}
