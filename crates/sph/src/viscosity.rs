@@ -245,7 +245,10 @@ mod tests {
             .sum::<f32>()
             .sqrt();
         let rhs_norm: f32 = rhs.iter().map(|b| b.length_squared()).sum::<f32>().sqrt();
-        assert!(change < 1e-3 * rhs_norm, "the change must be small: {change}");
+        assert!(
+            change < 1e-3 * rhs_norm,
+            "the change must be small: {change}"
+        );
         let mut v = rhs.clone();
         let it = op.solve_implicit(dt, &rhs, &mut v, 0.01, 100);
         assert!(it >= 1);
@@ -255,6 +258,9 @@ mod tests {
             .map(|(a, t)| (*a - *t).length_squared())
             .sum::<f32>()
             .sqrt();
-        assert!(error < 0.05 * change, "error {error} of a change of {change}");
+        assert!(
+            error < 0.05 * change,
+            "error {error} of a change of {change}"
+        );
     }
 }
