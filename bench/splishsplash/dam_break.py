@@ -384,7 +384,14 @@ def main():
         "e_sum": 0.0, "e_count": 0, "e_max": 0.0, "step_means": [], "step_maxs": [],
         "times": [], "dts": [], "xmax": [], "x99": [], "iters": [], "iters_v": [],
         "prev": None, "fronts": {}, "init_density": None,
+        "fast_steps": np.zeros(n, bool), "fast_frames": np.zeros(n, bool), "next_frame": 1, "max_speed": 0.0,
     }
+    # fast particles (bench/fast_particles.py's measure): speed above 2 sqrt(v0^2 + 2 g H), with v0 the
+    # fastest initial speed and H the highest initial particle above the floor; over every step and
+    # over 50 fps frames (frame k = the state after the first step with t >= k/50)
+    v_init = np.array(fm.getFieldBuffer("velocity"), copy=True)[:n].astype(np.float64)
+    fast_thr = 2.0 * float(np.sqrt(np.linalg.norm(v_init, axis=1).max() ** 2
+                                   + 2 * 9.81 * (x_init[:, 1].max() - TANK_MIN[1])))
     pending = sorted(front_times)
 
     def pos_now():
@@ -426,6 +433,16 @@ def main():
                 "max_interior": float(rho0_sorted[~near].max()) if (~near).any() else None,
                 "e_mean_pct": 100 * em, "e_max_pct": 100 * float(e.max()),
             }
+        vel = np.array(fm.getFieldBuffer("velocity"), copy=False)[:n]
+        sp = np.linalg.norm(vel.astype(np.float64), axis=1)
+        ids_now = np.array(fm.getFieldBuffer("id"), copy=False)[:n]
+        fast_now = np.zeros(n, bool)
+        fast_now[ids_now] = sp > fast_thr
+        st["fast_steps"] |= fast_now
+        st["max_speed"] = max(st["max_speed"], float(sp.max()))
+        while t >= st["next_frame"] / 50.0 - 1e-9:
+            st["fast_frames"] |= fast_now
+            st["next_frame"] += 1
         x = pos_now()
         xs = x[:, 0].astype(np.float64)
         xmax = float(xs.max())
@@ -587,6 +604,13 @@ def main():
                                     "*_after_0.05s use only steps ending at t >= 0.05 s (past the start-up "
                                     "transient); step_max_median = median over steps of the per-step max",
         "initial_density": st["init_density"],
+        "fast_threshold": fast_thr,
+        "fast_per_1000_frames": 1000.0 * float(st["fast_frames"].mean()),
+        "fast_per_1000_steps": 1000.0 * float(st["fast_steps"].mean()),
+        "max_speed": st["max_speed"],
+        "fast_definition": "per 1,000 particles whose speed exceeds 2 sqrt(v0^2 + 2 g H) (v0 fastest initial speed, "
+                           "H highest initial particle above the floor) at any 50 fps frame (the state after the "
+                           "first step with t >= k/50) or at any step",
         "initial_fluid_lattice": init_info,
         "boundary_info": bnd_info,
         "loadavg_before": load0,
