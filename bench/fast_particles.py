@@ -493,6 +493,13 @@ def peer_child(rec_path, out_json, work, overrides):
                     "surface_tension": st_names.get(mat["surfaceTensionMethod"])},
     }
     np.save(os.path.join(work, "peer_frame_speeds.npy"), speeds.astype(np.float32))
+    if sim.numberOfBoundaryModels() > 0:
+        # SPlisHSPlasH's Akinci boundary particles (RegularTriangle sampling), for comparisons
+        bm = sim.getBoundaryModel(0)
+        b = np.array([np.asarray(bm.getPosition(i), dtype=np.float64).ravel()
+                      for i in range(int(bm.numberOfParticles()))])
+        np.save(os.path.join(work, "peer_boundary.npy"), b.astype(np.float32))
+        res["boundary_particles"] = int(len(b))
     base.cleanup()
     with open(out_json, "w") as f:
         json.dump(res, f, indent=1)
@@ -524,18 +531,42 @@ def dataset_table(label, rows):
 def side_table(pairs):
     out = ["| scene | particles | threshold m/s | rivulet max speed | rivulet per 1,000 (frames) "
            "| peer max speed (frames / steps) | peer per 1,000 (frames) | peer per 1,000 (steps) "
-           "| ratio rivulet/peer (frames) | peer steps | peer ρ err avg / max % | peer NaN at t |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| ratio rivulet/peer (frames) | ≤ 1.5× peer | ≤ 7 | peer steps | peer ρ err avg / max % | peer NaN at t |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, r, p in pairs:
         pf, ps = p["frames_stats"], p["steps_stats"]
         ratio = ("%.2f" % (r["per_1000"] / pf["per_1000"])) if pf["per_1000"] > 0 else (
             "-" if r["per_1000"] == 0 else "∞")
-        out.append("| %s %s | %d | %.2f | %.2f | %.1f | %.2f / %.2f | %.1f | %.1f | %s | %d | %.4f / %.2f | %s |" % (
+        nan = p.get("blew_up_at_t") is not None
+        goal = ("yes" if r["per_1000"] <= 1.5 * pf["per_1000"] + 1e-9 else "no") + (" (peer NaN)" if nan else "")
+        goal += " | " + ("yes" if r["per_1000"] <= 7.0 else "no")
+        out.append("| %s %s | %d | %.2f | %.2f | %.1f | %.2f / %.2f | %.1f | %.1f | %s | %s | %d | %.4f / %.2f | %s |" % (
             label, r["name"], r["particles"], r["threshold"], r["max_speed"], r["per_1000"],
-            pf["max_speed"], ps["max_speed"], pf["per_1000"], ps["per_1000"], ratio, p["steps"],
+            pf["max_speed"], ps["max_speed"], pf["per_1000"], ps["per_1000"], ratio, goal, p["steps"],
             p["density_error_avg_pct"], p["density_error_max_pct"],
             "-" if p.get("blew_up_at_t") is None else "%.3f s" % p["blew_up_at_t"]))
     return "\n".join(out)
+
+
+def render(result):
+    md = ["## Fast particles", "", "Made by `%s`." % result.get("command", "bench/fast_particles.py"), "",
+          "Measure: " + result["definition"] + ".", ""]
+    for label, d in result["datasets"].items():
+        md += [dataset_table("%s (`%s`)" % (label, d["folder"]), d["scenes"]), ""]
+    if result["peer"]:
+        pairs = []
+        for e in result["peer"]:
+            pairs.append((e["dataset"], e["rivulet"], e["peer"]))
+            # the other datasets' record of the same scene, against the same peer run
+            for label, d in result["datasets"].items():
+                if label == e["dataset"]:
+                    continue
+                pairs += [(label, r2, e["peer"]) for r2 in d["scenes"] if r2["name"] == e["rivulet"]["name"]]
+        md += ["### Side by side with SPlisHSPlasH 2.19 (same initial particles, container and settings)", "",
+               "Peer frames: the state after the first step with t ≥ k/50; peer steps: every simulation "
+               "step (step callback). A peer run that turned NaN counts only the states before it.", "",
+               side_table(pairs), ""]
+    return "\n".join(md)
 
 
 def choose_peer(rows, spec):
@@ -562,6 +593,8 @@ def main():
     ap.add_argument("--md")
     ap.add_argument("--peer-set", action="append", default=[], metavar="KEY=JSON",
                     help="override a SPlisHSPlasH Configuration/material key, e.g. viscosityMethod=1")
+    ap.add_argument("--from-json", default=None, metavar="FILE",
+                    help="only re-render the tables of a result JSON written by --json")
     ap.add_argument("--peer-child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
 
@@ -569,6 +602,16 @@ def main():
         if os.environ.get(CHILD_ENV) != "1":
             raise SystemExit("--peer-child is internal")
         peer_child(a.peer_child, a.json, a.work, parse_overrides(a.peer_set))
+        return
+
+    if a.from_json:
+        with open(a.from_json) as f:
+            result = json.load(f)
+        text = render(result)
+        print(text)
+        if a.md:
+            with open(a.md, "w") as f:
+                f.write(text + "\n")
         return
 
     labelled = []
@@ -583,21 +626,19 @@ def main():
                    "--seed", "11", "--threads", "1"]
             print("+", " ".join(cmd), file=sys.stderr)
             subprocess.run(cmd, check=True)
-    result = {"definition": "v0 = fastest initial speed, H = highest initial particle above the container floor, "
+    result = {"command": "python3 bench/fast_particles.py " + " ".join(sys.argv[1:]),
+              "definition": "v0 = fastest initial speed, H = highest initial particle above the container floor, "
                             "threshold = 2*sqrt(v0^2 + 2 g H); per_1000 = 1000 * share of particles whose speed "
                             "exceeds the threshold in any recorded frame (frame 0 included)",
               "datasets": {}, "peer": []}
-    md = ["## Fast particles", ""]
     for label, d in labelled:
         rows = [measure_record(p) for p in dataset_records(d)]
         result["datasets"][label] = {"folder": os.path.abspath(d), "scenes": rows}
-        md += [dataset_table("%s (`%s`)" % (label, d), rows), ""]
 
     first_label, first = labelled[0][0], result["datasets"][labelled[0][0]]["scenes"]
     chosen = choose_peer(first, a.peer)
     if chosen:
         work = a.work or tempfile.mkdtemp(prefix="fast_peer_")
-        pairs = []
         for r in chosen:
             wd = os.path.join(work, r["name"])
             os.makedirs(wd, exist_ok=True)
@@ -607,15 +648,7 @@ def main():
                   % (r["name"], r["particles"], p["steps"], time.perf_counter() - t0,
                      p["frames_stats"]["per_1000"], p["steps_stats"]["per_1000"], r["per_1000"]), file=sys.stderr)
             result["peer"].append({"dataset": first_label, "rivulet": r, "peer": p})
-            pairs.append((first_label, r, p))
-            # other datasets' record of the same scene, side by side
-            for label, _ in labelled[1:]:
-                for r2 in result["datasets"][label]["scenes"]:
-                    if r2["name"] == r["name"]:
-                        pairs.append((label, r2, p))
-        md += ["### Side by side with SPlisHSPlasH 2.19 (same initial particles, container and settings)", "",
-               side_table(pairs), ""]
-    text = "\n".join(md)
+    text = render(result)
     print(text)
     if a.md:
         with open(a.md, "w") as f:

@@ -22,7 +22,6 @@ Prints medians per configuration and ratios against SPlisHSPlasH at CFL 1 (Stand
 import argparse
 import json
 import os
-import re
 import statistics
 import subprocess
 import sys
