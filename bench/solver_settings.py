@@ -138,6 +138,14 @@ KEYS = ["wall_per_sim_s", "steps", "density_error_avg_pct", "density_error_max_p
 RATIO_KEYS = ["wall_per_sim_s", "steps", "density_error_avg_pct"]
 
 
+def header(argv, runs):
+    loads = [r["loadavg_after"] for v in runs.values() for r in v]
+    return ("Made by `python3 bench/solver_settings.py %s`: the shipped dam break, one thread per run, "
+            "runs interleaved, medians over repeats. Load average after the runs: %.1f–%.1f on this "
+            "machine (timings against the peer move with the load; compare rows of one table only).\n\n"
+            % (" ".join(argv), min(loads), max(loads)))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rivulet", default=os.path.join(ROOT, "target/release/rivulet"))
@@ -178,7 +186,7 @@ def main():
             name, m["wall_per_sim_s"], m["wall_per_sim_s_range"][0], m["wall_per_sim_s_range"][1], m["steps"],
             m["density_error_avg_pct"], m["density_error_max_pct"], m["front_x_0.25"], m["front_x_0.5"],
             m["front_x_0.75"], m["fast_per_1000"], m["max_speed"], " | ".join(ratios)))
-    text = "\n".join(lines)
+    text = header(sys.argv[1:], runs) + "\n".join(lines)
     print(text)
     if a.md:
         with open(a.md, "w") as f:
