@@ -564,7 +564,9 @@ def render(result):
                 pairs += [(label, r2, e["peer"]) for r2 in d["scenes"] if r2["name"] == e["rivulet"]["name"]]
         md += ["### Side by side with SPlisHSPlasH 2.19 (same initial particles, container and settings)", "",
                "Peer frames: the state after the first step with t ≥ k/50; peer steps: every simulation "
-               "step (step callback). A peer run that turned NaN counts only the states before it.", "",
+               "step (step callback). A peer run that turned NaN counts only the states before it." +
+               (" Peer overrides: %s." % ", ".join("`%s`" % o for o in result["peer_set"])
+                if result.get("peer_set") else ""), "",
                side_table(pairs), ""]
     return "\n".join(md)
 
@@ -630,7 +632,7 @@ def main():
               "definition": "v0 = fastest initial speed, H = highest initial particle above the container floor, "
                             "threshold = 2*sqrt(v0^2 + 2 g H); per_1000 = 1000 * share of particles whose speed "
                             "exceeds the threshold in any recorded frame (frame 0 included)",
-              "datasets": {}, "peer": []}
+              "datasets": {}, "peer": [], "peer_set": a.peer_set}
     for label, d in labelled:
         rows = [measure_record(p) for p in dataset_records(d)]
         result["datasets"][label] = {"folder": os.path.abspath(d), "scenes": rows}
