@@ -10,9 +10,11 @@ speed ever exceeds 2 v_ff. The share is fast particles per 1,000 particles, over
     share per 1,000.
 (b) For chosen records (--peer): the same scene in SPlisHSPlasH 2.19 (pysplishsplash, DFSPH):
     - the record's frame-0 positions and velocities as a partio BGEO particle file
-      (FluidModels/particleFile; SPlisHSPlasH reads `position` and `velocity` from it) and the
-      velocities also set per particle after init (and checked), since SPlisHSPlasH applies
-      the fluid model's `initialVelocity` on top of the file;
+      (FluidModels/particleFile; any extension but .obj is read by partio, `position` and
+      `velocity`). After init the positions match the record exactly but every velocity is 0
+      (SimulatorBase::initFluidData applies the model's `initialVelocity`, here 0, after
+      reading the file), so the script sets the velocities per particle through the Python API
+      and checks both (`initial_state_error` in the JSON);
     - the record's box container as a wall box (Akinci 2012 boundary particles);
     - the scene's density, viscosity and solver settings: maxError / maxErrorV / CFL factor /
       max step from the record's [solver] table (Liquid3D: 0.01 % / 0.1 % / 0.5 / 5 ms),
@@ -400,6 +402,9 @@ def peer_child(rec_path, out_json, work, overrides):
     ids = np.array(fm.getFieldBuffer("id"), copy=True)[:n]
     xb = np.array(fm.getFieldBuffer("position"), copy=True)[:n]
     pos_err = float(np.abs(xb - x0[ids]).max())
+    v_file = np.array(fm.getFieldBuffer("velocity"), copy=True)[:n]
+    vel_err_file = float(np.abs(v_file - v0[ids]).max())
+    vel_max_file = float(np.abs(v_file).max())
     # SPlisHSPlasH adds the model's initialVelocity to the file's velocities; set them exactly
     for i in range(n):
         fm.setVelocity(i, v0[ids[i]])
@@ -484,7 +489,9 @@ def peer_child(rec_path, out_json, work, overrides):
         "density_error_avg_pct": 100 * st["e_sum"] / max(1, st["e_cnt"]),
         "density_error_max_pct": 100 * st["e_max"],
         "wall_s": wall,
-        "initial_state_error": {"position": pos_err, "velocity": vel_err},
+        "initial_state_error": {"position": pos_err, "velocity": vel_err,
+                                "velocity_as_read_from_file": vel_err_file,
+                                "max_abs_velocity_as_read_from_file": vel_max_file},
         "fast_step_log": st["fast_step_log"],
         "scene": sc,
         "params_set": applied,
