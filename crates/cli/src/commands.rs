@@ -403,17 +403,48 @@ pub fn scenes(name: Option<&str>) -> Result<()> {
     Ok(())
 }
 
+/// `rivulet dataset`'s arguments.
+#[derive(clap::Args)]
+pub struct DatasetArgs {
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 200)]
+    train: usize,
+    #[arg(long, default_value_t = 20)]
+    val: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Simulated seconds per scene (Liquid3D: 16).
+    #[arg(long, default_value_t = 16.0)]
+    seconds: f64,
+    /// Random obstacles per scene: 0 to this many.
+    #[arg(long, default_value_t = rivulet_dataset::random_scene::MAX_OBSTACLES)]
+    max_obstacles: usize,
+    /// Fluid particles per scene at most (the dam break has 16,399).
+    #[arg(long, default_value_t = rivulet_dataset::random_scene::MAX_PARTICLES)]
+    max_particles: usize,
+    /// A folder of OBJ meshes to use as obstacles besides the primitives (random scale and
+    /// rotation).
+    #[arg(long)]
+    obstacles: Option<PathBuf>,
+    /// Only shard K of N (K from 0): the scenes whose index i (train first, then val) has
+    /// i mod N = K; merge the shards with `rivulet dataset-merge`.
+    #[arg(long, value_name = "K/N")]
+    shard: Option<rivulet_dataset::Shard>,
+}
+
 /// `rivulet dataset`.
-pub fn dataset(out: PathBuf, train: usize, val: usize, seed: u64, seconds: f64) -> Result<()> {
-    let opts = DatasetOptions {
-        out: out.clone(),
-        train,
-        val,
-        seed,
-        seconds,
-    };
+pub fn dataset(a: DatasetArgs) -> Result<()> {
+    let mut opts = DatasetOptions::new(a.out.clone(), a.train, a.val, a.seed, a.seconds);
+    opts.max_obstacles = a.max_obstacles;
+    opts.max_particles = a.max_particles;
+    opts.obstacles = a.obstacles;
+    opts.shard = a.shard;
+    let total = a
+        .shard
+        .map_or(a.train + a.val, |s| s.scenes_of(a.train + a.val));
     let pb = bar(
-        (train + val) as u64,
+        total as u64,
         "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} scenes ({eta} left) {msg}",
     );
     let report = generate(&opts, &|done, _total, name| {
@@ -421,12 +452,38 @@ pub fn dataset(out: PathBuf, train: usize, val: usize, seed: u64, seconds: f64) 
         pb.set_message(name.to_string());
     })?;
     pb.finish_and_clear();
+    if let Some(m) = &report.manifest {
+        print!("{}", rivulet_dataset::stats_table(&m.stats_rows()));
+    }
     eprintln!(
-        "dataset in {}: {} scenes simulated, {} already complete and verified",
-        out.display(),
+        "dataset in {}{}: {} scenes simulated, {} already complete and verified",
+        a.out.display(),
+        a.shard.map(|s| format!(" (shard {s})")).unwrap_or_default(),
         report.simulated.len(),
         report.skipped.len()
     );
+    Ok(())
+}
+
+/// `rivulet dataset-merge`.
+pub fn dataset_merge(out: &Path, shards: &[PathBuf]) -> Result<()> {
+    let report = rivulet_dataset::merge(out, shards)?;
+    eprintln!(
+        "merged {} shards into {}: {} scenes, every file's SHA-256 checked",
+        shards.len(),
+        out.display(),
+        report.scenes
+    );
+    Ok(())
+}
+
+/// `rivulet dataset-stats`.
+pub fn dataset_stats(dir: &Path, json: Option<&Path>) -> Result<()> {
+    let rows = rivulet_dataset::dataset_stats(dir)?;
+    print!("{}", rivulet_dataset::stats_table(&rows));
+    if let Some(path) = json {
+        rivulet_dataset::write_stats_json(dir, &rows, path)?;
+    }
     Ok(())
 }
 

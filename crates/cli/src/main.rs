@@ -65,19 +65,26 @@ enum Command {
     },
     /// Lists the built-in scenes, or prints one (`rivulet scenes dam_break`).
     Scenes { name: Option<String> },
-    /// Generates a Liquid3D-style dataset of random scenes (resumable).
-    Dataset {
+    /// Generates a Liquid3D-style dataset of random scenes (resumable), and prints each
+    /// scene's fast-particle statistics.
+    Dataset(commands::DatasetArgs),
+    /// Checks the shard folders of a `dataset --shard K/N` job (hashes, coverage) and
+    /// merges them into one dataset.
+    DatasetMerge {
+        /// The merged dataset's folder (absent or empty).
         #[arg(long)]
         out: PathBuf,
-        #[arg(long, default_value_t = 200)]
-        train: usize,
-        #[arg(long, default_value_t = 20)]
-        val: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Simulated seconds per scene (Liquid3D: 16).
-        #[arg(long, default_value_t = 16.0)]
-        seconds: f64,
+        /// The shards' --out folders.
+        #[arg(required = true)]
+        shards: Vec<PathBuf>,
+    },
+    /// Prints the container, obstacle and fast-particle statistics of an existing dataset
+    /// folder, computed from its records.
+    DatasetStats {
+        dir: PathBuf,
+        /// Also write them as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// Converts a particle file between formats (by extension: .ply, .vtu, .vtk, .bgeo,
     /// .bgeo.gz), e.g. a SPlisHSPlasH export to PLY; particles come out sorted by id.
@@ -173,13 +180,9 @@ fn main() {
             output,
             force,
         } => commands::convert(&input, &output, force),
-        Command::Dataset {
-            out,
-            train,
-            val,
-            seed,
-            seconds,
-        } => commands::dataset(out, train, val, seed, seconds),
+        Command::Dataset(args) => commands::dataset(args),
+        Command::DatasetMerge { out, shards } => commands::dataset_merge(&out, &shards),
+        Command::DatasetStats { dir, json } => commands::dataset_stats(&dir, json.as_deref()),
         Command::Train(args) => cconv_commands::train(args),
         Command::Bench { what } => cconv_commands::bench(what),
         Command::Eval(args) => cconv_commands::eval(args),

@@ -6,6 +6,11 @@
 //! manifest, and simulates the rest. Scenes are independent, so they run in parallel
 //! (rayon), which on two cores beats one scene on two threads (SPlisHSPlasH-style
 //! particle loops scale 1.3–1.4× there, independent scenes 2×).
+//!
+//! Sharding: `--shard K/N` (K from 0) simulates only the scenes whose global index i
+//! (train scenes first, then validation) has i mod N = K, into its own folder whose
+//! manifest records the shard and the whole job's options; [`merge`](crate::merge) joins
+//! the shards of a cluster job array into the dataset an unsharded run writes.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -15,8 +20,86 @@ use rivulet_particles::atomic_write;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::random_scene::random_scene;
+use crate::random_scene::{load_obstacle_meshes, random_scene, SceneOptions};
 use crate::record::{simulate_record, DatasetError};
+use crate::stats::{scene_stats, SceneStats, StatsRow};
+
+/// The random-scene generator a manifest's scenes come from: another value means other
+/// scenes for the same seed, so such a dataset is not resumed.
+pub const SCENE_GENERATOR: &str = "rivulet-random-scene/2";
+
+/// Shard `index` of `count` (`--shard K/N`, K counted from 0): the scenes whose global
+/// index i has i mod N = K.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+/// A `--shard` value that is not `K/N` with 0 ≤ K < N.
+#[derive(Debug, thiserror::Error)]
+#[error("{message}")]
+pub struct ShardSpecError {
+    pub spec: String,
+    pub message: String,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = ShardSpecError;
+    fn from_str(spec: &str) -> Result<Shard, ShardSpecError> {
+        let err = |message: String| ShardSpecError {
+            spec: spec.to_string(),
+            message,
+        };
+        let (k, n) = spec
+            .split_once('/')
+            .ok_or_else(|| err("expected K/N, e.g. 0/16 (K counts from 0)".into()))?;
+        let parse = |v: &str, what: &str| {
+            v.trim().parse::<usize>().map_err(|_| {
+                err(format!(
+                    "{what} {v:?} is not a non-negative whole number (expected K/N, e.g. 0/16)"
+                ))
+            })
+        };
+        let (index, count) = (parse(k, "K")?, parse(n, "N")?);
+        if count == 0 {
+            return Err(err("N must be at least 1".into()));
+        }
+        if index >= count {
+            return Err(err(format!(
+                "K must be below N: shards are numbered 0 to {} (with Slurm, --array=0-{})",
+                count - 1,
+                count - 1
+            )));
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+impl Shard {
+    /// Whether the scene with global index `i` belongs to this shard.
+    pub fn owns(&self, i: usize) -> bool {
+        i % self.count == self.index
+    }
+
+    /// How many of the scenes 0..total belong to this shard.
+    pub fn scenes_of(&self, total: usize) -> usize {
+        (total + self.count - 1 - self.index) / self.count
+    }
+}
+
+/// An OBJ obstacle of the job, by absolute path and content hash.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ObstacleFile {
+    pub path: PathBuf,
+    pub sha256: String,
+}
 
 /// The manifest's file name inside a dataset folder.
 pub const MANIFEST: &str = "manifest.json";
@@ -29,6 +112,31 @@ pub struct DatasetOptions {
     pub seed: u64,
     /// Simulated seconds per scene.
     pub seconds: f64,
+    /// Random obstacles per scene: 0 to this many.
+    pub max_obstacles: usize,
+    /// Fluid particles per scene at most.
+    pub max_particles: usize,
+    /// A folder of OBJ obstacles to pick from besides the primitives.
+    pub obstacles: Option<PathBuf>,
+    /// Only this shard's scenes.
+    pub shard: Option<Shard>,
+}
+
+impl DatasetOptions {
+    /// The defaults of `rivulet dataset` for the given folder and job size.
+    pub fn new(out: PathBuf, train: usize, val: usize, seed: u64, seconds: f64) -> Self {
+        DatasetOptions {
+            out,
+            train,
+            val,
+            seed,
+            seconds,
+            max_obstacles: crate::random_scene::MAX_OBSTACLES,
+            max_particles: crate::random_scene::MAX_PARTICLES,
+            obstacles: None,
+            shard: None,
+        }
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -43,6 +151,9 @@ pub struct ManifestEntry {
     pub fluid_particles: usize,
     pub boundary_particles: usize,
     pub wall_s: f64,
+    /// Container, obstacles and fast-particle statistics (absent in older manifests).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stats: Option<SceneStats>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -54,6 +165,18 @@ pub struct Manifest {
     pub val: usize,
     pub seconds: f64,
     pub fps: f64,
+    /// [`SCENE_GENERATOR`] (empty in manifests written before it existed).
+    #[serde(default)]
+    pub scene_generator: String,
+    #[serde(default)]
+    pub max_obstacles: usize,
+    #[serde(default)]
+    pub max_particles: usize,
+    #[serde(default)]
+    pub obstacle_meshes: Vec<ObstacleFile>,
+    /// Set in a shard's manifest: `scenes` then lists only this shard's scenes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
     pub scenes: Vec<ManifestEntry>,
 }
 
@@ -69,13 +192,76 @@ impl Manifest {
         atomic_write(path, |w| w.write_all(text.as_bytes())).map_err(|e| DatasetError::io(path, e))
     }
 
-    fn same_job(&self, other: &Manifest) -> bool {
+    /// Whether both describe the same scenes (shard aside).
+    pub(crate) fn same_job(&self, other: &Manifest) -> bool {
         self.format == other.format
+            && self.scene_generator == other.scene_generator
             && self.seed == other.seed
             && self.train == other.train
             && self.val == other.val
             && self.seconds == other.seconds
+            && self.fps == other.fps
+            && self.max_obstacles == other.max_obstacles
+            && self.max_particles == other.max_particles
+            && self.obstacle_meshes == other.obstacle_meshes
     }
+
+    /// The job's options, for messages.
+    pub(crate) fn describe(&self) -> String {
+        let mut s = format!(
+            "seed {}, train {}, val {}, seconds {}, max obstacles {}, max particles {}, {} OBJ obstacles, generator {:?}",
+            self.seed,
+            self.train,
+            self.val,
+            self.seconds,
+            self.max_obstacles,
+            self.max_particles,
+            self.obstacle_meshes.len(),
+            self.scene_generator
+        );
+        if let Some(sh) = self.shard {
+            s += &format!(", shard {sh}");
+        }
+        s
+    }
+
+    /// Every scene of the whole job: (split, global index, file relative to the folder).
+    pub(crate) fn jobs(&self) -> Vec<(String, u64, String)> {
+        job_list(self.train, self.val)
+    }
+
+    /// The stats table's rows of the scenes that have statistics.
+    pub fn stats_rows(&self) -> Vec<StatsRow> {
+        self.scenes
+            .iter()
+            .filter_map(|e| {
+                e.stats.clone().map(|stats| StatsRow {
+                    file: e.file.clone(),
+                    stats,
+                })
+            })
+            .collect()
+    }
+}
+
+/// The job list: global index i → (split, i, file); train scenes first, then validation.
+fn job_list(train: usize, val: usize) -> Vec<(String, u64, String)> {
+    (0..train)
+        .map(|i| {
+            (
+                "train".to_string(),
+                i as u64,
+                format!("train/scene_{i:04}.safetensors"),
+            )
+        })
+        .chain((0..val).map(|i| {
+            (
+                "val".to_string(),
+                (train + i) as u64,
+                format!("val/scene_{i:04}.safetensors"),
+            )
+        }))
+        .collect()
 }
 
 /// The SHA-256 of a file, as lowercase hex.
@@ -84,7 +270,7 @@ pub fn sha256_file(path: &Path) -> Result<String, DatasetError> {
     Ok(sha256_hex(&bytes))
 }
 
-fn sha256_hex(bytes: &[u8]) -> String {
+pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes)
         .iter()
         .map(|b| format!("{b:02x}"))
@@ -96,6 +282,8 @@ fn sha256_hex(bytes: &[u8]) -> String {
 pub struct GenerateReport {
     pub simulated: Vec<String>,
     pub skipped: Vec<String>,
+    /// The manifest as written at the end.
+    pub manifest: Option<Manifest>,
 }
 
 /// Runs the dataset job. `progress(done_scenes, total_scenes, name)` is called as scenes
@@ -116,6 +304,19 @@ pub fn generate(
             "nothing to do: --train and --val are both 0",
         ));
     }
+    let mut scene_opts = SceneOptions::new(opts.seconds);
+    scene_opts.max_obstacles = opts.max_obstacles;
+    scene_opts.max_particles = opts.max_particles;
+    let mut obstacle_meshes = Vec::new();
+    if let Some(dir) = &opts.obstacles {
+        scene_opts.obstacle_meshes = load_obstacle_meshes(dir)?;
+        for m in &scene_opts.obstacle_meshes {
+            obstacle_meshes.push(ObstacleFile {
+                path: m.path.clone(),
+                sha256: sha256_file(&m.path)?,
+            });
+        }
+    }
     let manifest_path = opts.out.join(MANIFEST);
     let fresh = Manifest {
         format: crate::RECORD_FORMAT.into(),
@@ -125,17 +326,22 @@ pub fn generate(
         val: opts.val,
         seconds: opts.seconds,
         fps: 50.0,
+        scene_generator: SCENE_GENERATOR.into(),
+        max_obstacles: opts.max_obstacles,
+        max_particles: opts.max_particles,
+        obstacle_meshes,
+        shard: opts.shard,
         scenes: Vec::new(),
     };
     let mut manifest = if manifest_path.exists() {
         let old = Manifest::read(&manifest_path)?;
-        if !old.same_job(&fresh) {
+        if !old.same_job(&fresh) || old.shard != fresh.shard {
             return Err(DatasetError::invalid(
                 &manifest_path,
                 format!(
-                    "holds a dataset made with other options (seed {}, train {}, val {}, seconds {}); \
+                    "holds a dataset made with other options ({}); \
                      choose another --out or repeat those options to resume",
-                    old.seed, old.train, old.val, old.seconds
+                    old.describe()
                 ),
             ));
         }
@@ -159,22 +365,10 @@ pub fn generate(
         std::fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;
     }
 
-    // The job list: global index i → (split, index within split).
-    let jobs: Vec<(String, u64, String)> = (0..opts.train)
-        .map(|i| {
-            (
-                "train".to_string(),
-                i as u64,
-                format!("train/scene_{i:04}.safetensors"),
-            )
-        })
-        .chain((0..opts.val).map(|i| {
-            (
-                "val".to_string(),
-                (opts.train + i) as u64,
-                format!("val/scene_{i:04}.safetensors"),
-            )
-        }))
+    let jobs: Vec<(String, u64, String)> = manifest
+        .jobs()
+        .into_iter()
+        .filter(|(_, i, _)| opts.shard.is_none_or(|s| s.owns(*i as usize)))
         .collect();
     let mut report = GenerateReport::default();
     let mut todo = Vec::new();
@@ -198,7 +392,7 @@ pub fn generate(
     let results: Vec<Result<String, DatasetError>> = todo
         .par_iter()
         .map(|(split, index, file)| {
-            let scene = random_scene(opts.seed, *index, opts.seconds);
+            let scene = random_scene(opts.seed, *index, &scene_opts);
             let t0 = std::time::Instant::now();
             let record = simulate_record(&scene, |_| {})?;
             let path = opts.out.join(file);
@@ -216,6 +410,7 @@ pub fn generate(
                 fluid_particles: record.particles,
                 boundary_particles: record.boundary_positions.len(),
                 wall_s: t0.elapsed().as_secs_f64(),
+                stats: Some(scene_stats(&record)),
             };
             {
                 let mut m = manifest.lock().expect("manifest lock");
@@ -232,5 +427,6 @@ pub fn generate(
     for r in results {
         report.simulated.push(r?);
     }
+    report.manifest = Some(manifest.into_inner().expect("manifest lock"));
     Ok(report)
 }

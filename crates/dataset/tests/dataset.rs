@@ -8,13 +8,10 @@ use rivulet_dataset::{
 use rivulet_particles::{formats, ParticleSet};
 
 fn opts(out: &Path) -> DatasetOptions {
-    DatasetOptions {
-        out: out.to_path_buf(),
-        train: 2,
-        val: 1,
-        seed: 11,
-        seconds: 0.06,
-    }
+    let mut o = DatasetOptions::new(out.to_path_buf(), 2, 1, 11, 0.06);
+    // Small scenes keep the test quick.
+    o.max_particles = 3000;
+    o
 }
 
 #[test]
