@@ -272,7 +272,10 @@ pub enum Solids {
 impl Solids {
     pub fn of(record: &SceneRecord) -> Solids {
         if let Some(text) = record.metadata.get("scene_toml") {
-            if let Ok(scene) = Scene::from_toml(text, std::path::Path::new(&record.name)) {
+            if let Ok(mut scene) = Scene::from_toml(text, std::path::Path::new(&record.name)) {
+                // An OBJ obstacle that has moved since the dataset was made: count against
+                // the container and the other obstacles.
+                scene.drop_missing_obstacle_meshes();
                 if let Ok(b) = scene.build_boundary() {
                     return Solids::Scene(Box::new(b));
                 }

@@ -430,3 +430,54 @@ pub fn generate(
     report.manifest = Some(manifest.into_inner().expect("manifest lock"));
     Ok(report)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shard_specs_parse_and_split_the_scenes_once() {
+        assert_eq!(
+            "0/1".parse::<Shard>().unwrap(),
+            Shard { index: 0, count: 1 }
+        );
+        assert_eq!(
+            "15/16".parse::<Shard>().unwrap(),
+            Shard {
+                index: 15,
+                count: 16
+            }
+        );
+        for (spec, want) in [
+            ("3/2", "K must be below N: shards are numbered 0 to 1"),
+            ("2/2", "K must be below N"),
+            ("0/0", "N must be at least 1"),
+            ("1/0", "N must be at least 1"),
+            ("a/b", "K \"a\" is not a non-negative whole number"),
+            ("1/b", "N \"b\" is not"),
+            ("-1/2", "K \"-1\""),
+            ("1/2/3", "N \"2/3\""),
+            ("3", "expected K/N"),
+            ("", "expected K/N"),
+        ] {
+            let e = spec.parse::<Shard>().unwrap_err();
+            assert!(e.to_string().contains(want), "{spec}: {e}");
+            assert_eq!(e.spec, spec);
+        }
+        // Against a brute-force count: every scene in exactly one shard.
+        for total in 0..20 {
+            for count in 1..7 {
+                let shards: Vec<Shard> = (0..count).map(|index| Shard { index, count }).collect();
+                for i in 0..total {
+                    assert_eq!(shards.iter().filter(|s| s.owns(i)).count(), 1);
+                }
+                for s in &shards {
+                    assert_eq!(
+                        s.scenes_of(total),
+                        (0..total).filter(|&i| s.owns(i)).count()
+                    );
+                }
+            }
+        }
+    }
+}

@@ -490,8 +490,10 @@ fn random_obstacles(
             } else {
                 let (shape, p) = random_obstacle_primitive(rng);
                 // Tessellated vertices lie on the true surface, so these bounds are tight
-                // (an obstacle "resting" on the floor touches it).
-                (shape, 1.0, p.to_mesh(32).vertices)
+                // (an obstacle "resting" on the floor touches it), and 256 segments bound
+                // every coarser tessellation the scene builder makes to within 1e-4 of a
+                // radius.
+                (shape, 1.0, p.to_mesh(256).vertices)
             };
             let (lo0, hi0) = rotated_bounds(&vertices, rotation);
             let (lo_c, hi_c) = (-lo0, size - hi0);
@@ -527,6 +529,45 @@ fn random_obstacles(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rivulet_geometry::sample_primitive_volume;
+
+    /// Checks one scene without simulating it: the fluid lattice (as the builder samples it)
+    /// stays out of every obstacle's bounds, and the obstacles stay in the container.
+    /// Returns how many obstacles rest on the floor.
+    fn check_layout(s: &Scene, i: u64) -> usize {
+        s.validate().unwrap();
+        let max = Vec3::from(s.container.max.unwrap());
+        let (meshes, _) = s.meshes().unwrap();
+        let mut resting = 0;
+        let boxes: Vec<(Vec3, Vec3)> = meshes[1..]
+            .iter()
+            .map(|(what, mesh)| {
+                let (lo, hi) = mesh.aabb();
+                assert!(
+                    lo.cmpge(Vec3::splat(-1e-4)).all() && hi.cmple(max + 1e-4).all(),
+                    "scene {i} {what}: {lo} {hi} in {max}"
+                );
+                resting += usize::from(lo.y.abs() < 2e-3);
+                (lo, hi)
+            })
+            .collect();
+        for (k, f) in s.fluids.iter().enumerate() {
+            let p = s.primitive("fluid", &f.shape).unwrap();
+            for x in sample_primitive_volume(&p, &f.transform.rigid(), 0.05) {
+                assert!(
+                    x.cmpgt(Vec3::ZERO).all() && x.cmplt(max).all(),
+                    "scene {i} fluid[{k}]"
+                );
+                for (lo, hi) in &boxes {
+                    assert!(
+                        x.cmplt(*lo).any() || x.cmpgt(*hi).any(),
+                        "scene {i}: fluid[{k}] at {x} inside an obstacle's bounds"
+                    );
+                }
+            }
+        }
+        resting
+    }
 
     #[test]
     fn random_scenes_are_deterministic_valid_and_varied() {
@@ -536,52 +577,50 @@ mod tests {
         assert_eq!(a, b);
         let mut shapes = std::collections::HashSet::new();
         let (mut blocks, mut obstacles, mut resting, mut big) = (0, 0, 0, 0);
-        for i in 0..40 {
+        for i in 0..100 {
             let s = random_scene(7, i, &opts);
-            s.validate().unwrap();
             assert!((1..=3).contains(&s.fluids.len()));
             assert!(s.obstacles.len() <= MAX_OBSTACLES);
+            let mut volume = 0.0;
             for f in &s.fluids {
                 shapes.insert(f.shape.shape.clone().unwrap());
                 assert!(f.velocity[0].abs() <= 2.0 && f.velocity[1].abs() <= 0.5);
                 blocks += usize::from(f.velocity == [0.0; 3] && f.shape.size.is_some());
+                volume += s.primitive("fluid", &f.shape).unwrap().volume();
             }
+            assert!(
+                volume / 0.05f32.powi(3) <= MAX_PARTICLES as f32 * 1.001,
+                "scene {i}"
+            );
             let max = Vec3::from(s.container.max.unwrap());
             assert!(max.cmpge(Vec3::splat(1.5)).all() && max.cmple(Vec3::new(4.0, 3.0, 2.5)).all());
+            assert!(max.x * max.z <= MAX_FLOOR_AREA + 1e-3);
             big += usize::from(max.x > 3.0 && max.y > 2.25);
-            let built = s.build().unwrap();
-            let n = built.fluid.positions.len();
-            assert!(
-                n > 50 && n <= MAX_PARTICLES * 21 / 20,
-                "scene {i} has {n} particles"
-            );
-            assert_eq!(built.count_outside(&built.fluid.positions), 0);
-            // Obstacles keep off the fluid: nothing was dropped, nothing starts inside one.
-            assert_eq!(built.dropped_in_obstacles, 0, "scene {i}");
-            let boundary = s.build_boundary().unwrap();
-            assert_eq!(boundary.count_penetrations(&built.fluid.positions), 0);
-            let (meshes, _) = s.meshes().unwrap();
-            for (what, mesh) in &meshes[1..] {
-                let (lo, hi) = mesh.aabb();
-                assert!(
-                    lo.cmpge(Vec3::splat(-1e-4)).all() && hi.cmple(max + 1e-4).all(),
-                    "scene {i} {what}"
-                );
-                resting += usize::from(lo.y.abs() < 1e-3);
-            }
+            resting += check_layout(&s, i);
             obstacles += s.obstacles.len();
         }
         assert!(shapes.len() >= 5, "{shapes:?}");
         assert!(
-            blocks >= 3 && obstacles >= 20 && resting >= 5 && big >= 2,
+            blocks >= 10 && obstacles >= 100 && resting >= 20 && big >= 10,
             "{blocks} {obstacles} {resting} {big}"
         );
+        // A few built, as the simulation gets them: nothing dropped inside an obstacle.
+        for i in 0..3 {
+            let built = random_scene(7, i, &opts).build().unwrap();
+            let n = built.fluid.positions.len();
+            assert!(
+                n > 50 && n <= MAX_PARTICLES * 21 / 20,
+                "scene {i}: {n} particles"
+            );
+            assert_eq!(built.count_outside(&built.fluid.positions), 0);
+            assert_eq!(built.dropped_in_obstacles, 0, "scene {i}");
+        }
     }
 
     #[test]
     fn obj_obstacles_come_from_the_folder_scaled_and_clear_of_the_fluid() {
         let dir = tempfile::tempdir().unwrap();
-        // A unit cube with its origin at a corner, 10 units on a side.
+        // A cube with its origin at a corner, 10 units on a side.
         let mut obj = String::new();
         for i in 0..8 {
             let c = |b: usize| if i & b == 0 { 0.0 } else { 10.0 };
@@ -603,10 +642,15 @@ mod tests {
         opts.obstacle_meshes = load_obstacle_meshes(dir.path()).unwrap();
         assert_eq!(opts.obstacle_meshes.len(), 1);
         let mut meshes = 0;
-        for i in 0..20 {
+        let mut built = 0;
+        for i in 0..40 {
             let s = random_scene(3, i, &opts);
+            let here = s
+                .obstacles
+                .iter()
+                .filter(|o| o.shape.mesh.is_some())
+                .count();
             for o in s.obstacles.iter().filter(|o| o.shape.mesh.is_some()) {
-                meshes += 1;
                 assert!(o.shape.mesh.as_ref().unwrap().is_absolute());
                 // Longest side 0.3–1 m.
                 assert!(
@@ -615,11 +659,15 @@ mod tests {
                     o.transform.scale
                 );
             }
-            let built = s.build().unwrap();
-            let boundary = s.build_boundary().unwrap();
-            assert_eq!(boundary.count_penetrations(&built.fluid.positions), 0);
+            check_layout(&s, i);
+            if here > 0 && built < 2 {
+                built += 1;
+                let b = s.build().unwrap();
+                assert_eq!(b.dropped_in_obstacles, 0, "scene {i}");
+            }
+            meshes += here;
         }
-        assert!(meshes >= 5, "{meshes}");
+        assert!(meshes >= 10, "{meshes}");
         let e = load_obstacle_meshes(&dir.path().join("missing")).unwrap_err();
         assert!(e.to_string().contains("missing"), "{e}");
         let empty = tempfile::tempdir().unwrap();

@@ -293,11 +293,11 @@ mod tests {
             [0.0, 0.0, 3.0],
             [0.0, 0.0, 0.0],
             [1.0, 0.0, 0.0],
-            // Frame 1: particle 1 at 14 m/s, just above the limit 2√(9 + 2·9.81·2) = 13.93.
+            // Frame 1: particle 1 at 14 m/s, just above the limit 2√(9 + 2·9.81·2) = 13.89.
             [0.0, -2.0, 0.0],
             [0.0, -14.0, 0.0],
             [0.0, -1.0, 0.0],
-            // Frame 2: particle 0 at exactly 13 m/s = √(5² + 12²), below the limit.
+            // Frame 2: particle 0 at exactly 13 m/s = √(5² + 12²), below it.
             [5.0, -12.0, 0.0],
             [0.0, -3.0, 0.0],
             [0.0, -1.0, 0.0],
@@ -329,7 +329,7 @@ mod tests {
         // The floor is the container's y = −1, not the boundary particle's −5.
         assert!((s.height - 2.0).abs() < 1e-6, "{}", s.height);
         let limit = 2.0 * (9.0f64 + 2.0 * 9.81 * 2.0).sqrt();
-        assert!((limit - 13.934).abs() < 1e-3);
+        assert!((limit - 13.891).abs() < 1e-3);
         assert!((s.speed_limit - limit).abs() < 1e-5);
         assert!((s.max_speed - 14.0).abs() < 1e-12);
         assert_eq!(s.fast_particles, 1);
@@ -364,6 +364,6 @@ mod tests {
         assert!((m.fast_per_mille_all - 1000.0 / 3.0).abs() < 1e-9);
         let t = stats_table(&rows);
         assert_eq!(t.lines().count(), 2 + 2 + 1, "{t}");
-        assert!(t.contains("| train/scene_0001.safetensors | 2.00×3.00×1.00 | 1 | 3 | 3.00 | 2.00 | 13.93 | 14.00 | 333.33 |"), "{t}");
+        assert!(t.contains("| train/scene_0001.safetensors | 2.00×3.00×1.00 | 1 | 3 | 3.00 | 2.00 | 13.89 | 14.00 | 333.33 |"), "{t}");
     }
 }

@@ -2,8 +2,11 @@
 
 use std::path::Path;
 
+use std::path::PathBuf;
+
 use rivulet_dataset::{
-    generate, import_splishsplash, DatasetOptions, ImportOptions, Manifest, SceneRecord, MANIFEST,
+    dataset_stats, generate, import_splishsplash, merge, DatasetOptions, ImportOptions, Manifest,
+    SceneRecord, Shard, MANIFEST,
 };
 use rivulet_particles::{formats, ParticleSet};
 
@@ -59,6 +62,156 @@ fn generates_verifies_and_resumes() {
     let e = generate(&other, &|_, _, _| {}).unwrap_err().to_string();
     assert!(
         e.contains("manifest.json") && e.contains("other options"),
+        "{e}"
+    );
+}
+
+/// Five tiny scenes, one with at most 3 obstacles.
+fn tiny(out: &Path, shard: Option<Shard>) -> DatasetOptions {
+    let mut o = DatasetOptions::new(out.to_path_buf(), 3, 2, 5, 0.04);
+    o.max_particles = 1500;
+    o.shard = shard;
+    o
+}
+
+fn without_wall_times(mut m: Manifest) -> Manifest {
+    for e in &mut m.scenes {
+        e.wall_s = 0.0;
+    }
+    m
+}
+
+#[test]
+fn shards_merge_into_the_unsharded_dataset_byte_for_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    let whole = dir.path().join("whole");
+    generate(&tiny(&whole, None), &|_, _, _| {}).unwrap();
+    let shards: Vec<PathBuf> = (0..2)
+        .map(|k| dir.path().join(format!("shard_{k}")))
+        .collect();
+    for (k, out) in shards.iter().enumerate() {
+        let shard = Shard { index: k, count: 2 };
+        // One thread per shard (a cluster node's share) against the unsharded run's pool.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let report = pool
+            .install(|| generate(&tiny(out, Some(shard)), &|_, _, _| {}))
+            .unwrap();
+        assert_eq!(report.simulated.len(), [3, 2][k]);
+    }
+    // Shard 0 holds global scenes 0, 2 and 4 (train 0, train 2, val 1), and the whole job.
+    let m0 = Manifest::read(&shards[0].join(MANIFEST)).unwrap();
+    assert_eq!(m0.shard, Some(Shard { index: 0, count: 2 }));
+    assert_eq!((m0.train, m0.val, m0.seed), (3, 2, 5));
+    let files: Vec<&str> = m0.scenes.iter().map(|e| e.file.as_str()).collect();
+    assert_eq!(
+        files,
+        [
+            "train/scene_0000.safetensors",
+            "train/scene_0002.safetensors",
+            "val/scene_0001.safetensors"
+        ]
+    );
+
+    let merged = dir.path().join("merged");
+    let report = merge(&merged, &shards).unwrap();
+    assert_eq!(report.scenes, 5);
+    let want = Manifest::read(&whole.join(MANIFEST)).unwrap();
+    for e in &want.scenes {
+        let a = std::fs::read(whole.join(&e.file)).unwrap();
+        let b = std::fs::read(merged.join(&e.file)).unwrap();
+        assert!(a == b, "{} differs", e.file);
+    }
+    for split in ["train", "val"] {
+        let count = |d: &Path| std::fs::read_dir(d.join(split)).unwrap().count();
+        assert_eq!(count(&merged), count(&whole));
+    }
+    let got = Manifest::read(&merged.join(MANIFEST)).unwrap();
+    assert_eq!(without_wall_times(got), without_wall_times(want.clone()));
+    // The merged dataset's statistics are those of the records.
+    let rows = dataset_stats(&merged).unwrap();
+    assert_eq!(rows.len(), 5);
+    for (r, e) in rows.iter().zip(&want.scenes) {
+        let (a, b) = (&r.stats, e.stats.as_ref().unwrap());
+        assert_eq!(
+            (a.container, a.obstacles, a.particles, a.fast_particles),
+            (b.container, b.obstacles, b.particles, b.fast_particles)
+        );
+        // serde_json reads floats back to within an ulp.
+        for (x, y) in [
+            (a.v0, b.v0),
+            (a.height, b.height),
+            (a.speed_limit, b.speed_limit),
+            (a.max_speed, b.max_speed),
+        ] {
+            assert!((x - y).abs() <= 1e-12 * x.abs().max(1.0), "{a:?} {b:?}");
+        }
+    }
+
+    // A missing shard: the scenes it should hold are named.
+    let e = merge(&dir.path().join("m1"), &shards[..1])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("do not hold 2 of the job's 5 scenes")
+            && e.contains("train/scene_0001.safetensors (shard 1/2)"),
+        "{e}"
+    );
+    // The same shard twice.
+    let twice = [shards[0].clone(), shards[0].clone()];
+    let e = merge(&dir.path().join("m2"), &twice)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("shard 0/2 is also"), "{e}");
+    // An unsharded dataset is not a shard.
+    let e = merge(&dir.path().join("m3"), &[whole.clone(), shards[1].clone()])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not a shard"), "{e}");
+    // A shard of another job (another seed).
+    let other = dir.path().join("other");
+    std::fs::create_dir(&other).unwrap();
+    let mut m1 = Manifest::read(&shards[1].join(MANIFEST)).unwrap();
+    m1.seed = 6;
+    m1.write(&other.join(MANIFEST)).unwrap();
+    let e = merge(&dir.path().join("m4"), &[shards[0].clone(), other])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("another job") && e.contains("seed 6"), "{e}");
+    // A non-empty output folder.
+    let e = merge(&merged, &shards).unwrap_err().to_string();
+    assert!(e.contains("not empty"), "{e}");
+    // A changed file is named, and nothing is written.
+    let changed = shards[1].join("train/scene_0001.safetensors");
+    let mut bytes = std::fs::read(&changed).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&changed, bytes).unwrap();
+    let out = dir.path().join("m5");
+    let e = merge(&out, &shards).unwrap_err().to_string();
+    assert!(
+        e.contains(&changed.display().to_string()) && e.contains("changed since"),
+        "{e}"
+    );
+    assert!(!out.exists());
+    // A shard resumes: only the changed scene is simulated again.
+    let again = generate(
+        &tiny(&shards[1], Some(Shard { index: 1, count: 2 })),
+        &|_, _, _| {},
+    )
+    .unwrap();
+    assert_eq!(again.simulated, ["train/scene_0001.safetensors"]);
+    // Another shard spec on the same folder is refused.
+    let e = generate(
+        &tiny(&shards[1], Some(Shard { index: 0, count: 2 })),
+        &|_, _, _| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("other options") && e.contains("shard 1/2"),
         "{e}"
     );
 }

@@ -238,6 +238,30 @@ impl Scene {
         }
     }
 
+    /// Drops the obstacles whose OBJ file no longer exists and returns their paths, so that
+    /// a scene kept in a dataset record that outlived its meshes still gives the container
+    /// and its other obstacles (for penetration counts).
+    pub fn drop_missing_obstacle_meshes(&mut self) -> Vec<PathBuf> {
+        let mut missing = Vec::new();
+        let source = self.source.clone();
+        self.obstacles.retain(|o| match &o.shape.mesh {
+            Some(m) => {
+                let path = if m.is_absolute() {
+                    m.clone()
+                } else {
+                    source.parent().unwrap_or(Path::new(".")).join(m)
+                };
+                let exists = path.exists();
+                if !exists {
+                    missing.push(path);
+                }
+                exists
+            }
+            None => true,
+        });
+        missing
+    }
+
     /// Checks values that the TOML types allow but physics does not.
     pub fn validate(&self) -> Result<(), SceneError> {
         if !(self.duration.is_finite() && self.duration > 0.0) {

@@ -189,3 +189,27 @@ fn scene_round_trips_through_toml() {
     let again = Scene::from_toml(&s.to_toml(), Path::new("ok.toml")).unwrap();
     assert_eq!(s, again);
 }
+
+#[test]
+fn missing_obstacle_meshes_are_dropped_and_the_rest_still_builds() {
+    let dir = tempfile::tempdir().unwrap();
+    write(
+        dir.path(),
+        "rock.obj",
+        "v 0 0 0\nv 0.2 0 0\nv 0 0.2 0\nv 0 0 0.2\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
+    );
+    let text = format!(
+        "{MINIMAL}\n[[obstacle]]\nmesh = \"rock.obj\"\nposition = [0.1, 0.1, 0.1]\n\
+         [[obstacle]]\nmesh = \"{}\"\n\
+         [[obstacle]]\nshape = \"sphere\"\nradius = 0.1\nposition = [0.8, 0.2, 0.8]\n",
+        dir.path().join("gone.obj").display()
+    );
+    let mut scene = Scene::from_toml(&text, &dir.path().join("s.toml")).unwrap();
+    assert!(scene.build_boundary().is_err());
+    let missing = scene.drop_missing_obstacle_meshes();
+    assert_eq!(missing, [dir.path().join("gone.obj")]);
+    assert_eq!(scene.obstacles.len(), 2);
+    let b = scene.build_boundary().unwrap();
+    // The sphere still counts: its centre is inside it.
+    assert_eq!(b.count_penetrations(&[glam::Vec3::new(0.8, 0.2, 0.8)]), 1);
+}
