@@ -50,6 +50,8 @@ fn train_eval_predict_end_to_end() {
         "0.12",
         "--seed",
         "5",
+        "--max-particles",
+        "2000",
     ]);
     assert!(ok, "{text}");
     std::fs::write(d.join("train.toml"), TINY_TRAINING).unwrap();
@@ -233,6 +235,8 @@ fn bad_inputs_give_clear_errors() {
         "0.06",
         "--seed",
         "9",
+        "--max-particles",
+        "2000",
     ]);
     assert!(ok, "{text}");
     let val = data.join("val/scene_0000.safetensors");

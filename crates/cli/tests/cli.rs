@@ -304,3 +304,69 @@ fn resume_continues_bit_for_bit() {
     ]);
     assert!(!ok && text.contains("no checkpoint"), "{text}");
 }
+
+#[test]
+fn sharded_dataset_merges_and_reports_fast_particles() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let job = |shard: &str, out: &str| {
+        run(&[
+            "dataset",
+            "--out",
+            &d(out),
+            "--train",
+            "2",
+            "--val",
+            "1",
+            "--seconds",
+            "0.04",
+            "--seed",
+            "4",
+            "--max-particles",
+            "1500",
+            "--shard",
+            shard,
+        ])
+    };
+    for bad in ["3/2", "0/0", "a/b", "1/0"] {
+        let (ok, text) = job(bad, "refused");
+        assert!(!ok && text.contains(&format!("'{bad}'")), "{text}");
+        assert!(
+            text.contains("K must be below N")
+                || text.contains("N must be at least 1")
+                || text.contains("not a non-negative whole number"),
+            "{text}"
+        );
+        assert!(!dir.path().join("refused").exists());
+    }
+    let (ok, text) = job("0/2", "s0");
+    assert!(ok, "{text}");
+    // The statistics table: one row per scene of the shard (global scenes 0 and 2).
+    assert!(
+        text.contains("| train/scene_0000.safetensors |")
+            && text.contains("| val/scene_0000.safetensors |")
+            && !text.contains("train/scene_0001")
+            && text.contains("fast (‰)"),
+        "{text}"
+    );
+    let (ok, text) = job("1/2", "s1");
+    assert!(ok, "{text}");
+    let (ok, text) = run(&["dataset-merge", "--out", &d("merged"), &d("s0"), &d("s1")]);
+    assert!(ok && text.contains("3 scenes"), "{text}");
+    let (ok, text) = run(&["dataset-stats", &d("merged"), "--json", &d("stats.json")]);
+    assert!(ok && text.contains("all 3 scenes"), "{text}");
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d("stats.json")).unwrap()).unwrap();
+    assert_eq!(stats["scenes"].as_array().unwrap().len(), 3);
+    assert!(stats["scenes"][0]["fast_per_mille"].as_f64().is_some());
+    // A changed file is named.
+    let changed = dir.path().join("s1/train/scene_0001.safetensors");
+    let mut bytes = std::fs::read(&changed).unwrap();
+    bytes.push(0);
+    std::fs::write(&changed, bytes).unwrap();
+    let (ok, text) = run(&["dataset-merge", "--out", &d("m2"), &d("s0"), &d("s1")]);
+    assert!(
+        !ok && text.contains("s1/train/scene_0001.safetensors") && text.contains("changed"),
+        "{text}"
+    );
+}
