@@ -298,6 +298,15 @@ pub fn generate(
             format!("--seconds must be positive, got {}", opts.seconds),
         ));
     }
+    if opts.max_particles < 1000 {
+        return Err(DatasetError::invalid(
+            &opts.out,
+            format!(
+                "--max-particles must be at least 1000 (a scene whose bodies do not fit falls back to a ball of about 520), got {}",
+                opts.max_particles
+            ),
+        ));
+    }
     if opts.train + opts.val == 0 {
         return Err(DatasetError::invalid(
             &opts.out,

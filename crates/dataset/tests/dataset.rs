@@ -56,6 +56,13 @@ fn generates_verifies_and_resumes() {
     assert_eq!(third.simulated.len(), 2, "{third:?}");
     let redone = Manifest::read(&out.join(MANIFEST)).unwrap();
     assert_eq!(redone.scenes[0].sha256, first.sha256);
+    // Too small a particle budget is refused.
+    let mut tiny_budget = opts(&dir.path().join("budget"));
+    tiny_budget.max_particles = 10;
+    let e = generate(&tiny_budget, &|_, _, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("--max-particles must be at least 1000"), "{e}");
     // Other options on the same folder are refused.
     let mut other = opts(&out);
     other.seed = 12;
