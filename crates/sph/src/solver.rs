@@ -100,11 +100,15 @@ pub struct SolverSettings {
     pub max_iterations: usize,
     pub max_iterations_v: usize,
     pub divergence_solver: bool,
+    /// dt = cfl_factor · 0.4 · 2r / max|v|. 1 by measurement: against 0.5 it halves the
+    /// steps and lowers the share of jet particles on random scenes (`bench/fast_causes.py`),
+    /// with a density error still below SPlisHSPlasH's at CFL 1 (`bench/solver_settings.py`).
     pub cfl_factor: f32,
     pub max_time_step: f32,
     pub min_time_step: f32,
     pub viscosity_method: ViscosityMethod,
-    /// Relative residual at which the implicit viscosity solve stops.
+    /// The implicit viscosity solve stops when its residual is this fraction of the initial
+    /// one (the viscous velocity change).
     pub viscosity_tolerance: f32,
     pub viscosity_max_iterations: usize,
     /// A particle faster than this (m/s) is taken as a blow-up.
@@ -129,7 +133,7 @@ impl Default for SolverSettings {
             max_iterations: 100,
             max_iterations_v: 100,
             divergence_solver: true,
-            cfl_factor: 0.5,
+            cfl_factor: 1.0,
             max_time_step: 0.005,
             min_time_step: 1e-5,
             viscosity_method: ViscosityMethod::Implicit,
