@@ -36,8 +36,11 @@ pub struct ConvPairs {
     /// flow back to the inputs without write conflicts.
     by_source_offsets: Vec<u32>,
     by_source: Vec<u32>,
-    /// The output point of each pair.
-    targets: Vec<u32>,
+    /// The output point and the taps of each pair in that grouped order: the transposed
+    /// scatter reads them sequentially (through `by_source` the taps are a random walk
+    /// over megabytes, and cache misses dominated the gather).
+    by_source_targets: Vec<u32>,
+    by_source_taps: Vec<Taps>,
 }
 
 impl ConvPairs {
@@ -120,6 +123,8 @@ impl ConvPairs {
             by_source[fill[s as usize] as usize] = p as u32;
             fill[s as usize] += 1;
         }
+        let by_source_targets: Vec<u32> = by_source.iter().map(|&p| targets[p as usize]).collect();
+        let by_source_taps: Vec<Taps> = by_source.iter().map(|&p| pair_taps[p as usize]).collect();
         ConvPairs {
             radius,
             n_out,
@@ -130,7 +135,8 @@ impl ConvPairs {
             taps: pair_taps,
             by_source_offsets,
             by_source,
-            targets,
+            by_source_targets,
+            by_source_taps,
         }
     }
 
@@ -194,6 +200,12 @@ fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     })
 }
 
+/// The SIMD level of the im2col kernel: AVX-512 (x86-64-v4) or AVX2 with FMA (v3) when
+/// the CPU has them, detected at run time (std caches the answer), else scalar code.
+fn simd_level() -> pulp::Arch {
+    pulp::Arch::new()
+}
+
 /// Fixed number of partial filter-gradient accumulators (independent of the thread
 /// count, so the sum order is too).
 const GRADIENT_GROUPS: usize = 8;
@@ -214,7 +226,7 @@ impl ContinuousConv {
 
     /// Fills `rows` (block of output points starting at `start`) with their im2col rows.
     fn im2col(&self, pairs: &ConvPairs, features: &[f32], start: usize, rows: &mut [f32]) {
-        pulp::Arch::new().dispatch(Im2col {
+        simd_level().dispatch(Im2col {
             pairs,
             values: features,
             width: self.cin,
@@ -313,47 +325,26 @@ impl ContinuousConv {
         want_positions: bool,
     ) -> ConvInputGradients {
         let (cin, cout) = (self.cin, self.cout);
-        let row_len = FILTER_CELLS * cin;
-        let n_out = pairs.n_out;
-        assert_eq!(grad_out.len(), n_out * cout);
+        assert_eq!(grad_out.len(), pairs.n_out * cout);
         for row in grad_out.chunks(cout) {
             for (g, &d) in grad_bias.iter_mut().zip(row) {
                 *g += d;
             }
         }
-        // ∂L/∂filter = Σ_blocks im2col_blockᵀ · grad_out_block, in fixed groups of blocks.
-        let block = block_rows(row_len);
-        let blocks = n_out.div_ceil(block);
-        let per_group = blocks.div_ceil(GRADIENT_GROUPS).max(1);
-        let partials: Vec<Vec<f32>> = (0..GRADIENT_GROUPS)
-            .into_par_iter()
-            .filter_map(|g| {
-                let first = g * per_group;
-                let last = ((g + 1) * per_group).min(blocks);
-                if first >= last {
-                    return None;
-                }
-                let mut acc = vec![0.0f32; self.filter_len()];
-                for b in first..last {
-                    let start = b * block;
-                    let rows = block.min(n_out - start);
-                    with_scratch(rows * row_len, |buf| {
-                        self.im2col(pairs, features, start, buf);
-                        let dy = &grad_out[start * cout..(start + rows) * cout];
-                        gemm::at_b(&mut acc, buf, dy, rows, row_len, cout, true);
-                    });
-                }
-                Some(acc)
-            })
-            .collect();
-        for part in partials {
-            for (g, p) in grad_filter.iter_mut().zip(part) {
-                *g += p;
-            }
-        }
         let mut result = ConvInputGradients::default();
-        if want_features {
-            result.features = Some(self.feature_gradient(pairs, filter, grad_out));
+        // The transposed rows are 64·cout wide against the direct rows' 64·cin, and the
+        // feature gradient needs them anyway: then one scatter serves both gradients.
+        if want_features || cout < cin {
+            result.features = self.transposed_backward(
+                pairs,
+                filter,
+                features,
+                grad_out,
+                grad_filter,
+                want_features,
+            );
+        } else {
+            self.filter_gradient_direct(pairs, features, grad_out, grad_filter);
         }
         if want_positions {
             let (d_out, d_in) = self.position_gradient(pairs, filter, features, grad_out);
@@ -363,52 +354,130 @@ impl ContinuousConv {
         result
     }
 
-    /// ∂L/∂features by the transposed convolution: each input point gathers
-    /// Σ_i w_k · grad_out_i into 64·cout values, and one GEMM against the filter with
-    /// its channels swapped gives cin values.
-    fn feature_gradient(&self, pairs: &ConvPairs, filter: &[f32], grad_out: &[f32]) -> Vec<f32> {
+    /// ∂L/∂filter = Σ_blocks im2col_blockᵀ · grad_out_block, in fixed groups of blocks.
+    fn filter_gradient_direct(
+        &self,
+        pairs: &ConvPairs,
+        features: &[f32],
+        grad_out: &[f32],
+        grad_filter: &mut [f32],
+    ) {
+        let cout = self.cout;
+        let row_len = FILTER_CELLS * self.cin;
+        let n_out = pairs.n_out;
+        let block = block_rows(row_len);
+        let blocks = n_out.div_ceil(block);
+        let per_group = blocks.div_ceil(GRADIENT_GROUPS).max(1);
+        let partials: Vec<Vec<f32>> = (0..blocks.div_ceil(per_group))
+            .into_par_iter()
+            .map(|g| {
+                let mut acc = vec![0.0f32; self.filter_len()];
+                for b in g * per_group..((g + 1) * per_group).min(blocks) {
+                    let start = b * block;
+                    let rows = block.min(n_out - start);
+                    with_scratch(rows * row_len, |buf| {
+                        self.im2col(pairs, features, start, buf);
+                        let dy = &grad_out[start * cout..(start + rows) * cout];
+                        gemm::at_b(&mut acc, buf, dy, rows, row_len, cout, true);
+                    });
+                }
+                acc
+            })
+            .collect();
+        for part in partials {
+            for (g, p) in grad_filter.iter_mut().zip(part) {
+                *g += p;
+            }
+        }
+    }
+
+    /// The transposed convolution: each input point j gathers
+    /// T_j[cell, o] = Σ_{i: j ∈ N(i)} w_k · grad_out_i[o] (64·cout values). Then
+    /// ∂L/∂f_j = T_j · filterᵀ (channels swapped), and ∂L/∂K[cell, c, o] = Σ_j f_j[c] T_j[cell, o],
+    /// the same sum as Σ_i im2col_iᵀ · grad_out_i in another order. Accumulates the filter
+    /// gradient; returns ∂L/∂features when `want_features`.
+    fn transposed_backward(
+        &self,
+        pairs: &ConvPairs,
+        filter: &[f32],
+        features: &[f32],
+        grad_out: &[f32],
+        grad_filter: &mut [f32],
+        want_features: bool,
+    ) -> Option<Vec<f32>> {
         let (cin, cout) = (self.cin, self.cout);
+        let n_in = pairs.n_in;
+        let width = FILTER_CELLS * cout;
         // filter_t[(cell, o), c] = filter[(cell, c), o].
-        let mut filter_t = vec![0.0f32; self.filter_len()];
-        for cell in 0..FILTER_CELLS {
-            for c in 0..cin {
-                for o in 0..cout {
-                    filter_t[(cell * cout + o) * cin + c] = filter[(cell * cin + c) * cout + o];
+        let mut filter_t = Vec::new();
+        if want_features {
+            filter_t = vec![0.0f32; self.filter_len()];
+            for cell in 0..FILTER_CELLS {
+                for c in 0..cin {
+                    for o in 0..cout {
+                        filter_t[(cell * cout + o) * cin + c] = filter[(cell * cin + c) * cout + o];
+                    }
                 }
             }
         }
-        let row_len = FILTER_CELLS * cout;
-        let block = block_rows(row_len);
-        let mut grad = vec![0.0f32; pairs.n_in * cin];
-        grad.par_chunks_mut(block * cin)
+        let block = block_rows(width);
+        let blocks = n_in.div_ceil(block);
+        let per_group = blocks.div_ceil(GRADIENT_GROUPS).max(1);
+        let group_rows = per_group * block;
+        let groups = blocks.div_ceil(per_group);
+        let mut grad = vec![0.0f32; if want_features { n_in * cin } else { 0 }];
+        let mut chunks: Vec<Option<&mut [f32]>> =
+            grad.chunks_mut(group_rows * cin).map(Some).collect();
+        chunks.resize_with(groups, || None);
+        // acc[c, (cell, o)]: the filter gradient with its input channel first.
+        let partials: Vec<Vec<f32>> = chunks
+            .into_par_iter()
             .enumerate()
-            .for_each(|(b, grad_block)| {
-                let rows = grad_block.len() / cin;
-                with_scratch(rows * row_len, |buf| {
-                    buf.fill(0.0);
-                    for (r, row) in buf.chunks_mut(row_len).enumerate() {
-                        let j = b * block + r;
-                        let range = pairs.by_source_offsets[j] as usize
-                            ..pairs.by_source_offsets[j + 1] as usize;
-                        for &p in &pairs.by_source[range] {
-                            let p = p as usize;
-                            let i = pairs.targets[p] as usize;
-                            let dy = &grad_out[i * cout..(i + 1) * cout];
-                            let t = &pairs.taps[p];
-                            for k in 0..8 {
-                                let w = t.weights[k];
-                                let cell = t.cells[k] as usize;
-                                let dst = &mut row[cell * cout..(cell + 1) * cout];
-                                for (d, &x) in dst.iter_mut().zip(dy) {
-                                    *d += w * x;
-                                }
-                            }
+            .map(|(g, mut grad_chunk)| {
+                let mut acc = vec![0.0f32; cin * width];
+                for b in g * per_group..((g + 1) * per_group).min(blocks) {
+                    let start = b * block;
+                    let rows = block.min(n_in - start);
+                    with_scratch(rows * width, |buf| {
+                        simd_level().dispatch(Im2col {
+                            pairs,
+                            values: grad_out,
+                            width: cout,
+                            start,
+                            rows: buf,
+                            transposed: true,
+                        });
+                        if let Some(chunk) = grad_chunk.as_deref_mut() {
+                            let local = (start - g * group_rows) * cin;
+                            let dst = &mut chunk[local..local + rows * cin];
+                            gemm::a_b(dst, buf, &filter_t, rows, width, cin, false);
                         }
+                        let f = &features[start * cin..(start + rows) * cin];
+                        gemm::at_b(&mut acc, f, buf, rows, cin, width, true);
+                    });
+                }
+                acc
+            })
+            .collect();
+        let mut partials = partials.into_iter();
+        if let Some(mut total) = partials.next() {
+            for part in partials {
+                for (t, p) in total.iter_mut().zip(part) {
+                    *t += p;
+                }
+            }
+            for c in 0..cin {
+                for cell in 0..FILTER_CELLS {
+                    let src = &total[c * width + cell * cout..c * width + (cell + 1) * cout];
+                    let dst =
+                        &mut grad_filter[(cell * cin + c) * cout..(cell * cin + c + 1) * cout];
+                    for (d, &v) in dst.iter_mut().zip(src) {
+                        *d += v;
                     }
-                    gemm::a_b(grad_block, buf, &filter_t, rows, row_len, cin, false);
-                })
-            });
-        grad
+                }
+            }
+        }
+        want_features.then_some(grad)
     }
 
     /// ∂L/∂x for output and input points. Per pair, ∂L/∂r = Σ_k (f_j · dA_i[cell_k]) ∇w_k(r)
@@ -488,9 +557,10 @@ impl ContinuousConv {
     }
 }
 
-/// The im2col scatter of a block of rows, as a pulp kernel: compiled for the best SIMD
-/// level the CPU has, chosen at run time (the default target is SSE2 only, and this loop
-/// is half of a network step).
+/// The im2col scatter of a block of rows, as a pulp kernel: compiled for each SIMD level
+/// and run at the best one the CPU has (the default target is SSE2 only, and this loop is
+/// a large part of a training step). Every level computes the same fused multiply-adds in
+/// the same order, so they agree bit for bit.
 struct Im2col<'a> {
     pairs: &'a ConvPairs,
     /// Per-point values (`width` each) that the pairs scatter.
@@ -523,13 +593,12 @@ impl pulp::WithSimd for Im2col<'_> {
             if transposed {
                 let range = pairs.by_source_offsets[point] as usize
                     ..pairs.by_source_offsets[point + 1] as usize;
-                for &p in &pairs.by_source[range] {
-                    let i = pairs.targets[p as usize] as usize;
-                    scatter_taps(
-                        row,
-                        &values[i * width..(i + 1) * width],
-                        &pairs.taps[p as usize],
-                    );
+                for (&i, t) in pairs.by_source_targets[range.clone()]
+                    .iter()
+                    .zip(&pairs.by_source_taps[range])
+                {
+                    let i = i as usize;
+                    scatter_taps(row, &values[i * width..(i + 1) * width], t);
                 }
             } else {
                 for p in pairs.offsets[point] as usize..pairs.offsets[point + 1] as usize {
@@ -550,7 +619,7 @@ fn scatter_taps(row: &mut [f32], values: &[f32], taps: &Taps) {
         let cell = taps.cells[k] as usize;
         let dst = &mut row[cell * n..(cell + 1) * n];
         for (d, &x) in dst.iter_mut().zip(values) {
-            // Inside the pulp kernel this is one vfmadd (the CPU has FMA when V3 runs).
+            // One vfmadd at V3 and V4 (both imply FMA); correctly rounded fmaf in scalar code.
             *d = w.mul_add(x, *d);
         }
     }
@@ -601,5 +670,96 @@ impl Dense {
         let mut dx = vec![0.0f32; n * self.cin];
         gemm::a_bt(&mut dx, grad_out, weight, n, self.cout, self.cin, false);
         dx
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// Every SIMD level this CPU runs, the scalar fallback first (as on a CPU without AVX2).
+    fn levels() -> Vec<(&'static str, pulp::Arch)> {
+        let mut v = vec![("scalar", pulp::Arch::Scalar)];
+        if let Some(s) = pulp::x86::V3::try_new() {
+            v.push(("v3", pulp::Arch::V3(s)));
+        }
+        if let Some(s) = pulp::x86::V4::try_new() {
+            v.push(("v4", pulp::Arch::V4(s)));
+        }
+        v
+    }
+
+    #[test]
+    fn im2col_levels_agree_bit_for_bit_and_with_the_explicit_sum() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let pts: Vec<[f32; 3]> = (0..300)
+            .map(|_| std::array::from_fn(|_| rng.random_range(0.0..1.0f32)))
+            .collect();
+        let ins: Vec<[f32; 3]> = (0..250)
+            .map(|_| std::array::from_fn(|_| rng.random_range(0.0..1.0f32)))
+            .collect();
+        let pairs = ConvPairs::search(&pts, &ins, 0.25, false);
+        assert!(pairs.len() > 2000, "{} pairs", pairs.len());
+        // Widths below, at and above a 512-bit vector, with remainders.
+        for width in [3usize, 16, 37] {
+            for transposed in [false, true] {
+                let (rows_n, values_n) = if transposed {
+                    (pairs.n_in, pairs.n_out)
+                } else {
+                    (pairs.n_out, pairs.n_in)
+                };
+                let values: Vec<f32> = (0..values_n * width)
+                    .map(|_| rng.random_range(-1.0..1.0f32))
+                    .collect();
+                let row_len = FILTER_CELLS * width;
+                // The explicit sum, pair by pair, in f64.
+                let mut want = vec![0.0f64; rows_n * row_len];
+                for i in 0..pairs.n_out {
+                    for p in pairs.pair_range(i) {
+                        let j = pairs.sources[p] as usize;
+                        let (row, src) = if transposed { (j, i) } else { (i, j) };
+                        let t = &pairs.taps[p];
+                        for k in 0..8 {
+                            for c in 0..width {
+                                want[row * row_len + t.cells[k] as usize * width + c] +=
+                                    t.weights[k] as f64 * values[src * width + c] as f64;
+                            }
+                        }
+                    }
+                }
+                let mut first: Option<Vec<f32>> = None;
+                for (name, arch) in levels() {
+                    // Two blocks, the second starting mid-way, with stale contents.
+                    let mut got = vec![f32::NAN; rows_n * row_len];
+                    let split = rows_n / 3;
+                    let (a, b) = got.split_at_mut(split * row_len);
+                    for (start, rows) in [(0, a), (split, b)] {
+                        arch.dispatch(Im2col {
+                            pairs: &pairs,
+                            values: &values,
+                            width,
+                            start,
+                            rows,
+                            transposed,
+                        });
+                    }
+                    for (g, w) in got.iter().zip(&want) {
+                        assert!(
+                            (*g as f64 - w).abs() < 1e-5 * (1.0 + w.abs()),
+                            "{name} width {width} transposed {transposed}: {g} vs {w}"
+                        );
+                    }
+                    match &first {
+                        None => first = Some(got),
+                        Some(f) => assert!(
+                            f.iter().zip(&got).all(|(x, y)| x.to_bits() == y.to_bits()),
+                            "{name} differs from scalar (width {width}, transposed {transposed})"
+                        ),
+                    }
+                }
+            }
+        }
     }
 }

@@ -492,6 +492,30 @@ impl CConvNet {
         grad: &mut [f32],
         want_positions: bool,
     ) -> StepInputGradients {
+        self.backward_impl(tape, boundary, grad_x_new, grad, want_positions, true)
+    }
+
+    /// [`Self::backward`] for the parameter gradients only (the first step of a rollout,
+    /// whose inputs are data): skips the transposed convolution of the first fluid layer.
+    pub fn backward_parameters(
+        &self,
+        tape: &StepTape,
+        boundary: &BoundaryParticles,
+        grad_x_new: &[[f32; 3]],
+        grad: &mut [f32],
+    ) {
+        self.backward_impl(tape, boundary, grad_x_new, grad, false, false);
+    }
+
+    fn backward_impl(
+        &self,
+        tape: &StepTape,
+        boundary: &BoundaryParticles,
+        grad_x_new: &[[f32; 3]],
+        grad: &mut [f32],
+        want_positions: bool,
+        want_inputs: bool,
+    ) -> StepInputGradients {
         let a = &self.architecture;
         let n = grad_x_new.len();
         let scale = a.output_scale;
@@ -602,7 +626,7 @@ impl CConvNet {
             &d_fluid,
             gf,
             gb,
-            true,
+            want_inputs,
             want_positions,
         );
         add_pos(&mut pos_grad, &fl);
@@ -614,7 +638,11 @@ impl CConvNet {
             *x += y;
         }
         let cf = a.fluid_channels();
-        let velocities = d_feat.chunks(cf).map(|f| [f[1], f[2], f[3]]).collect();
+        let velocities = if want_inputs {
+            d_feat.chunks(cf).map(|f| [f[1], f[2], f[3]]).collect()
+        } else {
+            Vec::new()
+        };
         StepInputGradients {
             velocities,
             positions: pos_grad,

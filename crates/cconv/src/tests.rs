@@ -233,6 +233,95 @@ fn conv_gradients_match_finite_differences() {
     );
 }
 
+/// The filter gradient through the direct im2col rows and through the transposed rows (the
+/// path taken when input gradients are wanted or cout < cin) against finite differences.
+#[test]
+fn filter_gradients_of_both_paths_match_finite_differences() {
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let radius = 0.35;
+    let outs = random_points(&mut rng, 60, 0.8);
+    let ins = random_points(&mut rng, 70, 0.8);
+    let pairs = ConvPairs::search(&outs, &ins, radius, false);
+    // (cin, cout, want_features): direct, transposed for the features, transposed for cout < cin.
+    for (cin, cout, want_features) in [(3, 4, false), (3, 4, true), (6, 2, false)] {
+        let conv = ContinuousConv::new(cin, cout);
+        let filter = random_vec(&mut rng, conv.filter_len(), 1.0);
+        let bias = random_vec(&mut rng, cout, 1.0);
+        let feats = random_vec(&mut rng, ins.len() * cin, 1.0);
+        let g = random_vec(&mut rng, outs.len() * cout, 1.0);
+        let mut gf = vec![0.5; conv.filter_len()];
+        let mut gb = vec![0.0; cout];
+        let grads = conv.backward(
+            &pairs,
+            &filter,
+            &feats,
+            &g,
+            &mut gf,
+            &mut gb,
+            want_features,
+            false,
+        );
+        assert_eq!(grads.features.is_some(), want_features);
+        let h = 1e-2f32;
+        let mut nonzero = 0;
+        for k in (0..conv.filter_len()).step_by(5) {
+            let (mut fp, mut fm) = (filter.clone(), filter.clone());
+            fp[k] += h;
+            fm[k] -= h;
+            let fd = (loss_of(&conv, &outs, &ins, &fp, &bias, &feats, radius, &g)
+                - loss_of(&conv, &outs, &ins, &fm, &bias, &feats, radius, &g))
+                / (2.0 * h as f64);
+            // The gradient is accumulated onto the 0.5 already there.
+            let got = gf[k] as f64 - 0.5;
+            assert!(
+                (fd - got).abs() < 1e-3 * (1.0 + fd.abs()),
+                "({cin}, {cout}, {want_features}) filter {k}: {fd} vs {got}"
+            );
+            nonzero += (fd.abs() > 1e-3) as usize;
+        }
+        assert!(nonzero > 50, "the test needs signal: {nonzero}");
+    }
+}
+
+/// Many blocks and gradient groups, both backward paths: bit-identical for 1, 2 and 3
+/// threads.
+#[test]
+fn conv_backward_does_not_depend_on_the_thread_count() {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let pts = random_points(&mut rng, 1500, 1.0);
+    let pairs = ConvPairs::search(&pts, &pts, 0.12, true);
+    let conv = ContinuousConv::new(32, 32);
+    let filter = random_vec(&mut rng, conv.filter_len(), 1.0);
+    let feats = random_vec(&mut rng, pts.len() * 32, 1.0);
+    let g = random_vec(&mut rng, pts.len() * 32, 1.0);
+    let run = |threads: usize, want_features: bool| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut gf = vec![0.0; conv.filter_len()];
+            let mut gb = vec![0.0; 32];
+            let grads = conv.backward(
+                &pairs,
+                &filter,
+                &feats,
+                &g,
+                &mut gf,
+                &mut gb,
+                want_features,
+                false,
+            );
+            (gf, gb, grads.features)
+        })
+    };
+    for want_features in [false, true] {
+        let a = run(1, want_features);
+        assert_eq!(a, run(2, want_features));
+        assert_eq!(a, run(3, want_features));
+    }
+}
+
 #[test]
 fn dense_gradients_match_finite_differences() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
@@ -389,6 +478,28 @@ fn network_step_gradients_match_finite_differences() {
         agreed as f64 >= 0.9 * checked as f64,
         "{agreed} of {checked}"
     );
+}
+
+/// The parameter-only backward of a rollout's first step gives backward's parameter gradient.
+#[test]
+fn parameter_backward_matches_the_full_backward() {
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let net = CConvNet::new(Architecture::default(), 3).unwrap();
+    let (x, v, boundary) = toy_scene(&mut rng);
+    let out = net.step(&x, &v, None, &boundary, true);
+    let tape = out.tape.as_ref().unwrap();
+    let g: Vec<[f32; 3]> = (0..x.len())
+        .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0f32)))
+        .collect();
+    let mut full = vec![0.0f32; net.parameter_count()];
+    net.backward(tape, &boundary, &g, &mut full, false);
+    let mut params_only = vec![0.0f32; net.parameter_count()];
+    net.backward_parameters(tape, &boundary, &g, &mut params_only);
+    let scale = full.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    assert!(scale > 0.0);
+    for (a, b) in full.iter().zip(&params_only) {
+        assert!((a - b).abs() <= 1e-5 * scale, "{a} vs {b}");
+    }
 }
 
 #[test]

@@ -216,7 +216,7 @@ pub fn sample_gradient(
             g_x1[i][a] += d_xstar[a] + d_v1 / dt;
         }
     }
-    net.backward(tape1, &boundary, &g_x1, grad, false);
+    net.backward_parameters(tape1, &boundary, &g_x1, grad);
     l1 + l2
 }
 
