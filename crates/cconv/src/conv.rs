@@ -7,7 +7,9 @@
 //! trilinear taps × Cin per neighbour), and one GEMM against the (64·Cin)×Cout filter
 //! gives the output. Unlike Open3D, the rows are built and consumed in cache-sized blocks,
 //! never stored for the whole point set, and the backward pass also gives gradients for
-//! the positions.
+//! the positions. The backward pass builds the transposed rows (each input point gathers
+//! its output points' gradients, 64·Cout values) once per block and takes both the feature
+//! and the filter gradient from them, so a layer's backward costs one scatter, not two.
 //!
 //! Every reduction runs in a fixed order, so results do not depend on the thread count.
 
@@ -210,6 +212,19 @@ fn simd_level() -> pulp::Arch {
 /// count, so the sum order is too).
 const GRADIENT_GROUPS: usize = 8;
 
+/// `dst += parts[0] + parts[1] + …`, each element summed in that order (so the result does
+/// not depend on the thread count), in parallel over chunks of `dst`.
+fn add_in_order(dst: &mut [f32], parts: &[Vec<f32>]) {
+    const CHUNK: usize = 1 << 14;
+    dst.par_chunks_mut(CHUNK).enumerate().for_each(|(k, d)| {
+        for part in parts {
+            for (x, &p) in d.iter_mut().zip(&part[k * CHUNK..]) {
+                *x += p;
+            }
+        }
+    });
+}
+
 impl ContinuousConv {
     pub fn new(cin: usize, cout: usize) -> Self {
         ContinuousConv { cin, cout }
@@ -384,11 +399,7 @@ impl ContinuousConv {
                 acc
             })
             .collect();
-        for part in partials {
-            for (g, p) in grad_filter.iter_mut().zip(part) {
-                *g += p;
-            }
-        }
+        add_in_order(grad_filter, &partials);
     }
 
     /// The transposed convolution: each input point j gathers
@@ -459,23 +470,21 @@ impl ContinuousConv {
                 acc
             })
             .collect();
-        let mut partials = partials.into_iter();
-        if let Some(mut total) = partials.next() {
-            for part in partials {
-                for (t, p) in total.iter_mut().zip(part) {
-                    *t += p;
-                }
-            }
-            for c in 0..cin {
-                for cell in 0..FILTER_CELLS {
-                    let src = &total[c * width + cell * cout..c * width + (cell + 1) * cout];
-                    let dst =
-                        &mut grad_filter[(cell * cin + c) * cout..(cell * cin + c + 1) * cout];
-                    for (d, &v) in dst.iter_mut().zip(src) {
-                        *d += v;
+        if !partials.is_empty() {
+            let mut total = vec![0.0f32; cin * width];
+            add_in_order(&mut total, &partials);
+            // grad_filter[cell, c, o] += total[c, cell, o], one task per filter cell.
+            grad_filter
+                .par_chunks_mut(cin * cout)
+                .enumerate()
+                .for_each(|(cell, dst)| {
+                    for (c, row) in dst.chunks_mut(cout).enumerate() {
+                        let src = &total[c * width + cell * cout..c * width + (cell + 1) * cout];
+                        for (d, &v) in row.iter_mut().zip(src) {
+                            *d += v;
+                        }
                     }
-                }
-            }
+                });
         }
         want_features.then_some(grad)
     }
