@@ -283,8 +283,80 @@ pub fn model_info(
         dataset_hash: dataset_hash.into(),
         iterations: iteration,
         parameters: net.parameter_count(),
-        notes: Default::default(),
+        notes: [(
+            "samples_seen".to_string(),
+            (iteration * config.batch_size).to_string(),
+        )]
+        .into(),
     }
+}
+
+/// The wall time a training run cost, kept beside its checkpoint (`MODEL.ckpt.log.json`)
+/// rather than in it, so that a checkpoint stays a pure function of the configuration,
+/// the dataset and the iteration count (a resumed run writes the same bytes).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainLog {
+    pub runs: Vec<TrainRun>,
+}
+
+/// One invocation of [`train`]: the iterations it did and the wall time they took.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainRun {
+    pub from_iteration: usize,
+    pub to_iteration: usize,
+    pub wall_s: f64,
+    pub threads: usize,
+}
+
+impl TrainLog {
+    /// The log beside `checkpoint`.
+    pub fn path(checkpoint: &Path) -> PathBuf {
+        let mut name = checkpoint.file_name().unwrap_or_default().to_os_string();
+        name.push(".log.json");
+        checkpoint.with_file_name(name)
+    }
+
+    /// Reads the log; a missing file is an empty log.
+    pub fn load(path: &Path) -> Result<TrainLog, String> {
+        match std::fs::read_to_string(path) {
+            Ok(text) => serde_json::from_str(&text)
+                .map_err(|e| format!("{}: not a training log: {e}", path.display())),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(TrainLog::default()),
+            Err(e) => Err(format!("{}: {e}", path.display())),
+        }
+    }
+
+    pub fn save(&self, path: &Path) -> Result<(), String> {
+        let text = serde_json::to_string_pretty(self).map_err(|e| e.to_string())?;
+        rivulet_particles::atomic_write(path, |w| w.write_all(text.as_bytes()))
+            .map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Wall time of all runs, in seconds.
+    pub fn total_wall_s(&self) -> f64 {
+        self.runs.iter().map(|r| r.wall_s).sum()
+    }
+
+    /// Drops runs beyond `iteration` (a fresh start, or a checkpoint older than the log).
+    fn truncate_to(&mut self, iteration: usize) {
+        self.runs.retain(|r| r.to_iteration <= iteration);
+    }
+}
+
+/// The record of a finished model: [`model_info`] plus what the training cost
+/// (`train_wall_s`, summed over resumed runs, and `train_runs`).
+pub fn final_model_info(
+    config: &TrainConfig,
+    dataset_hash: &str,
+    state: &TrainState,
+    log: &TrainLog,
+) -> ModelInfo {
+    let mut info = model_info(config, dataset_hash, state.iteration, &state.net);
+    info.notes
+        .insert("train_wall_s".into(), format!("{:.0}", log.total_wall_s()));
+    info.notes
+        .insert("train_runs".into(), log.runs.len().to_string());
+    info
 }
 
 pub fn save_checkpoint(
@@ -410,6 +482,17 @@ pub fn train(
     let n = state.net.parameter_count();
     let mut grad = vec![0.0f32; n];
     let stop_at = stop_at.min(config.iterations);
+    let log_path = TrainLog::path(checkpoint);
+    let mut log = TrainLog::load(&log_path).map_err(TrainError::Checkpoint)?;
+    log.truncate_to(state.iteration);
+    let started = std::time::Instant::now();
+    let run = log.runs.len();
+    log.runs.push(TrainRun {
+        from_iteration: state.iteration,
+        to_iteration: state.iteration,
+        wall_s: 0.0,
+        threads: rayon::current_num_threads(),
+    });
     while state.iteration < stop_at {
         let it = state.iteration;
         grad.fill(0.0);
@@ -451,6 +534,9 @@ pub fn train(
         if state.iteration.is_multiple_of(config.checkpoint_every) || state.iteration == stop_at {
             save_checkpoint(checkpoint, state, config, dataset_hash)
                 .map_err(TrainError::Checkpoint)?;
+            log.runs[run].to_iteration = state.iteration;
+            log.runs[run].wall_s = started.elapsed().as_secs_f64();
+            log.save(&log_path).map_err(TrainError::Checkpoint)?;
         }
         let validation_due = config.validate_every > 0
             && !validation.is_empty()

@@ -107,6 +107,17 @@ fn resume_continues_bit_for_bit() {
         std::fs::read(&straight).unwrap(),
         std::fs::read(&split).unwrap()
     );
+    // The wall time is logged beside the checkpoint, one entry per run.
+    let log = train::TrainLog::load(&train::TrainLog::path(&split)).unwrap();
+    let spans: Vec<_> = log
+        .runs
+        .iter()
+        .map(|r| (r.from_iteration, r.to_iteration))
+        .collect();
+    assert_eq!(spans, [(0, 2), (2, 4)]);
+    assert!(log.total_wall_s() > 0.0);
+    let one = train::TrainLog::load(&train::TrainLog::path(&straight)).unwrap();
+    assert_eq!(one.runs.len(), 1);
     // A checkpoint refuses another configuration or dataset.
     let other = TrainConfig {
         batch_size: 3,

@@ -149,17 +149,14 @@ pub fn train(args: TrainArgs) -> Result<()> {
         );
         return Ok(());
     }
-    let mut info = train::model_info(&config, &hash, state.iteration, &state.net);
+    let log = train::TrainLog::load(&train::TrainLog::path(&ckpt)).map_err(anyhow::Error::msg)?;
+    let mut info = train::final_model_info(&config, &hash, &state, &log);
     if let Some((a, b)) = last_val {
         info.notes
             .insert("validation_err_n1".into(), format!("{a:.6e}"));
         info.notes
             .insert("validation_err_n2".into(), format!("{b:.6e}"));
     }
-    info.notes.insert(
-        "train_wall_s_last_run".into(),
-        format!("{:.0}", t0.elapsed().as_secs_f64()),
-    );
     model::save(&args.out, &state.net, &info, &[])?;
     eprintln!(
         "wrote {} ({} parameters, {} iterations) in {:.0} s",
