@@ -1,5 +1,5 @@
-//! `rivulet bench cconv`: the operator and network timings of DESIGN.md §4, on the same
-//! problem sizes as the Open3D measurements there (10k points, about 40 neighbours; the
+//! `rivulet bench cconv`: the operator and network timings, on the problem
+//! sizes of our Open3D measurements (`bench/open3d/`) (10k points, about 40 neighbours; the
 //! full network on 10k fluid plus 10k box particles).
 
 use std::time::Instant;

@@ -59,7 +59,8 @@ pub struct Scenes {
     pub records: Vec<SceneRecord>,
     /// Where each record came from.
     pub sources: Vec<PathBuf>,
-    /// sha256 of the manifest (rivulet) or of the sorted file names and sizes (DLF).
+    /// [`content_hash`] of the manifest (rivulet) or sha256 of the sorted file names and
+    /// sizes (DLF).
     pub dataset_hash: String,
     /// What the caller should tell the user about how the split was chosen.
     pub note: Option<String>,
@@ -113,14 +114,13 @@ fn load_rivulet(dir: &Path, split: Split) -> Result<Scenes, DataError> {
         Split::Train => "train",
         Split::Validation => "val",
     };
-    // Read once: the same bytes give the manifest and the dataset's hash.
     let bytes = std::fs::read(&manifest_path).map_err(|source| DataError::Io {
         path: manifest_path.clone(),
         source,
     })?;
     let manifest: Manifest = serde_json::from_slice(&bytes)
         .map_err(|e| invalid(&manifest_path, format!("corrupt manifest: {e}")))?;
-    let dataset_hash = hex(&Sha256::digest(&bytes));
+    let dataset_hash = content_hash(&manifest);
     let mut records = Vec::new();
     let mut sources = Vec::new();
     for entry in manifest.scenes.iter().filter(|e| e.split == want) {
@@ -144,7 +144,21 @@ fn load_rivulet(dir: &Path, split: Split) -> Result<Scenes, DataError> {
     })
 }
 
-/// Frame rate every learned model here runs at (DESIGN.md §2).
+/// The hash that identifies a rivulet dataset: sha256 over its scene files' names and
+/// content hashes (from the manifest), sorted. Unlike the manifest's own bytes it leaves out
+/// the wall times, so a regenerated dataset, or one merged from shards, has the hash of the
+/// original and a checkpoint trained on it resumes.
+pub fn content_hash(manifest: &Manifest) -> String {
+    let mut lines: Vec<String> = manifest
+        .scenes
+        .iter()
+        .map(|e| format!("{}\t{}\n", e.file, e.sha256))
+        .collect();
+    lines.sort();
+    hex(&Sha256::digest(lines.concat().as_bytes()))
+}
+
+/// Frame rate every learned model here runs at (DeepLagrangianFluids' datasets and ours are sampled at 50 fps).
 pub const DATA_FPS: f64 = 50.0;
 
 fn check_record(r: &SceneRecord, path: &Path) -> Result<(), DataError> {

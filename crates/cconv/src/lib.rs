@@ -6,7 +6,7 @@
 //!   trilinear taps) and their exact derivatives;
 //! - [`conv`]: the [`ContinuousConv`] operator and [`Dense`] layers, forward and backward
 //!   (filters, features and positions), parallel with rayon, GEMM through faer;
-//! - [`network`]: the [`CConvNet`] of DESIGN.md §4, one step forward and backward;
+//! - [`network`]: the [`CConvNet`] of DLF's `default_torch.py`, one step forward and backward;
 //! - [`model`]: model files (safetensors with metadata) and the shipped default model;
 //! - [`data`]: training scenes from rivulet datasets and DeepLagrangianFluids'
 //!   `*.msgpack.zst` files, whose numpy arrays [`msgpack_numpy`] decodes;

@@ -1,5 +1,4 @@
-//! The CConv fluid network of DeepLagrangianFluids (`models/default_torch.py`, DESIGN.md
-//! §4): one step maps particle positions and velocities to the next ones.
+//! The CConv fluid network of DeepLagrangianFluids (`models/default_torch.py`): one step maps particle positions and velocities to the next ones.
 //!
 //! ```text
 //! v* = v + dt·g,  x* = x + dt·(v + v*)/2                       (integration)

@@ -1,4 +1,4 @@
-//! Training as DeepLagrangianFluids' `train_network_torch.py` (DESIGN.md §4): a two-step
+//! Training as DeepLagrangianFluids' `train_network_torch.py`: a two-step
 //! rollout per sample, the neighbour-weighted loss, Adam with a step schedule, random
 //! rotations about y, and batches, plus atomic checkpoints and an exact resume.
 //!

@@ -170,7 +170,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
 
 #[derive(clap::Subcommand)]
 pub enum BenchWhat {
-    /// Times the continuous convolution and the CConv network (DESIGN.md §4's sizes).
+    /// Times the continuous convolution and the CConv network (the sizes of `bench/open3d/`).
     Cconv(BenchCconvArgs),
 }
 

@@ -24,7 +24,7 @@ use rivulet_sph::SolverSettings;
 
 use crate::record::DatasetError;
 
-/// The settings every random scene uses: DESIGN.md §3's Liquid3D settings (maxError
+/// The settings every random scene uses: the Liquid3D settings of DLF's `create_physics_scenes.py` (maxError
 /// 0.01 %, maxErrorV 0.1 %, CFL at most 5 ms, implicit viscosity, surface tension 0.2 with
 /// Akinci 2013's model).
 pub fn liquid3d_settings() -> SolverSettings {

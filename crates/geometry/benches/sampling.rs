@@ -1,6 +1,6 @@
 //! Timing of the samplers at the project's sizes (`cargo bench -p rivulet-geometry`): the
 //! dam-break tank's boundary particles, a ~1e6-candidate mesh fill and the fluid block.
-//! Prints the median of several runs of each case (see DESIGN §7: quote medians).
+//! Prints the median of several runs of each case (single runs on shared machines are noisy).
 
 use std::time::Instant;
 

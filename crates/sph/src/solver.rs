@@ -84,8 +84,10 @@ pub enum ViscosityMethod {
     Implicit,
 }
 
-/// Solver settings. The defaults are the Liquid3D settings of DESIGN.md §3 except
-/// `max_error_pct`, which is SPlisHSPlasH's default of 0.05 %.
+/// Solver settings. The defaults follow SPlisHSPlasH's DFSPH (maxError 0.05 %, maxErrorV
+/// 0.1 %, at most 5 ms per step, Weiler 2018 viscosity, no surface tension), with the CFL
+/// factor chosen by measurement; dataset scenes tighten them to the Liquid3D settings
+/// (`rivulet_dataset::random_scene::liquid3d_settings`).
 #[derive(Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SolverSettings {

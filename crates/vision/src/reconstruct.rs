@@ -1,7 +1,7 @@
 //! Masks (and optional depth) → a volumetric particle cloud at spacing 2r (§3.1).
 //!
-//! One view does not fix how deep a silhouette goes. The prior here is silhouette inflation
-//! (DESIGN §6): with D the distance of a fluid pixel to the silhouette's edge and R the
+//! One view does not fix how deep a silhouette goes. The prior here is silhouette inflation:
+//! with D the distance of a fluid pixel to the silhouette's edge and R the
 //! largest D of its connected component, the half-thickness is h = √(D(2R − D)) pixels
 //! (exact for a sphere seen as a disc), in metres h·z/f at depth z.
 //!

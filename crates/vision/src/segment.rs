@@ -1,4 +1,4 @@
-//! Frames → fluid masks, without downloaded weights (DESIGN §6): a background model (the
+//! Frames → fluid masks, without downloaded weights: a background model (the
 //! per-pixel median of the frames, or a clean plate), the colour difference to it, an Otsu
 //! threshold, morphological opening and closing, and the largest connected components.
 
@@ -13,7 +13,7 @@ use imageproc::region_labelling::{connected_components, Connectivity};
 pub struct SegmentOptions {
     /// Radius of the opening (removes specks); 0 = none. The square is (2k+1)².
     pub open_radius: u8,
-    /// Radius of the closing (fills gaps between particles); 3 = the 7×7 closing of DESIGN §6.
+    /// Radius of the closing (fills gaps between particles); 3 = a 7×7 closing.
     pub close_radius: u8,
     /// The colour difference (0–255, RGB distance / √3) never counts as fluid below this,
     /// whatever Otsu says: a frame without fluid must come out empty.

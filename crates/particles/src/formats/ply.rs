@@ -6,7 +6,7 @@
 //! `velocity_x velocity_y velocity_z`), `density` and `viscosity`, of any scalar type.
 //! Other vertex properties (scalar or list) and other elements (faces, ...) are skipped.
 //!
-//! Hand-written: the PLY crate the field used (ply-rs) is unmaintained (see DESIGN §9).
+//! Hand-written: the PLY crate the field used (ply-rs) is unmaintained (no release since 2020).
 
 use std::io::{self, Write};
 use std::path::Path;
