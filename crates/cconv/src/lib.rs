@@ -11,7 +11,8 @@
 //! - [`data`]: training scenes from rivulet datasets and DeepLagrangianFluids'
 //!   `*.msgpack.zst` files, whose numpy arrays [`msgpack_numpy`] decodes;
 //! - [`train`]: the loss, Adam, the schedule, checkpoints and resume;
-//! - [`eval`]: err_n1, err_n2, whole_seq, mse_T, density error and penetrations;
+//! - [`eval`]: the metrics (err_n1, err_n2, whole_seq, mse_T, density error,
+//!   penetrations); the rollout over any predictor is `rivulet-learn`'s;
 //! - [`bench`]: the timings of `rivulet bench cconv`.
 
 pub mod bench;

@@ -6,9 +6,8 @@
 use std::path::{Path, PathBuf};
 
 use rivulet_cconv::data::{load_split, read_dlf_file, write_dlf_file, DlfFrame, Split};
-use rivulet_cconv::eval::{self, Predictor};
 use rivulet_cconv::train::{self, Adam, TrainConfig, TrainState};
-use rivulet_cconv::{Architecture, CConvNet};
+use rivulet_cconv::CConvNet;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dlf")
@@ -182,28 +181,6 @@ fn train_and_valid_folders_are_the_two_splits() {
         .unwrap()
         .to_string();
     assert!(e.contains("without a `valid/` folder"), "{e}");
-}
-
-#[test]
-fn the_inertial_guess_is_exact_on_the_free_fall_fixtures() {
-    // x* = x + dt(v + v*)/2 with v* = v + dt·g is exact for free fall, so any misread byte,
-    // dtype or frame order shows as an error above f32 rounding.
-    let scenes = load_split(&fixtures().join("flat"), Split::Validation).unwrap();
-    let arch = Architecture::default();
-    let r = eval::evaluate(Predictor::Inertial(&arch), &scenes.records, 5, |_| {});
-    assert!(
-        r.err_n1 < 1e-6 && r.err_n2 < 1e-6 && r.whole_seq < 1e-6 && r.mse_t < 1e-11,
-        "{r:?}"
-    );
-    assert_eq!((r.scenes, r.penetrations), (2, 0));
-    // Velocities one frame late are not: the check can fail.
-    let mut shifted = scenes.records[0].clone();
-    let n = shifted.particles;
-    shifted.velocities.drain(..n);
-    let last = shifted.velocities.len() - n;
-    shifted.velocities.extend_from_within(last..);
-    let r = eval::evaluate(Predictor::Inertial(&arch), &[shifted], 5, |_| {});
-    assert!(r.err_n1 > 1e-3, "{r:?}");
 }
 
 #[test]

@@ -5,7 +5,6 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use rivulet_cconv::data::{load_split, read_dlf_file, write_dlf_file, DlfFrame, Split};
-use rivulet_cconv::eval::{self, Predictor};
 use rivulet_cconv::model::{self, ModelInfo, MODEL_FORMAT};
 use rivulet_cconv::train::{self, Adam, TrainConfig, TrainError, TrainState};
 use rivulet_cconv::{Architecture, CConvNet};
@@ -295,17 +294,3 @@ fn reads_the_deeplagrangianfluids_layout() {
         .contains("not zstd"));
 }
 
-#[test]
-fn evaluation_scores_ballistic_motion_exactly_for_the_inertial_guess() {
-    // With no walls in reach, x' = x* is exact for free fall: every error is ~0.
-    let mut rec = falling_block(12, 0.0);
-    rec.boundary_positions.truncate(0);
-    rec.boundary_normals.truncate(0);
-    let arch = Architecture::default();
-    let r = eval::evaluate(Predictor::Inertial(&arch), &[rec], 5, |_| {});
-    assert!(
-        r.err_n1 < 1e-6 && r.err_n2 < 1e-6 && r.whole_seq < 1e-6 && r.mse_t < 1e-10,
-        "{r:?}"
-    );
-    assert_eq!(r.penetrations, 0);
-}

@@ -5,10 +5,13 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use rivulet_cconv::data::{load_split, Split};
-use rivulet_cconv::eval::{self, EvalReport, Predictor};
 use rivulet_cconv::model;
 use rivulet_cconv::train::{self, checkpoint_path, TrainConfig, TrainState};
 use rivulet_cconv::CConvNet;
+use rivulet_learn::eval::{run_eval, EvalJob};
+use rivulet_learn::predict::{PredictOptions, Prediction};
+use rivulet_learn::{constraint_config, Method};
+use rivulet_particles::FrameFormat;
 
 use crate::commands::bar;
 
@@ -249,6 +252,24 @@ pub fn bench(what: BenchWhat) -> Result<()> {
     }
 }
 
+/// `--constrain`'s methods (rivulet-energy's `Method`).
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum ConstrainMethod {
+    /// Algorithm 2's global step, one λ for the whole state.
+    Global,
+    /// The per-constraint PBD Jacobi step (eq. 9).
+    Jacobi,
+}
+
+impl From<ConstrainMethod> for Method {
+    fn from(m: ConstrainMethod) -> Method {
+        match m {
+            ConstrainMethod::Global => Method::Global,
+            ConstrainMethod::Jacobi => Method::Jacobi,
+        }
+    }
+}
+
 #[derive(clap::Args)]
 pub struct EvalArgs {
     /// A model file, or `default` for the shipped model.
@@ -271,118 +292,47 @@ pub struct EvalArgs {
     /// --project-boundary` (not part of DLF's method).
     #[arg(long)]
     pub project_boundary: bool,
-}
-
-#[derive(serde::Serialize)]
-struct EvalJson<'a> {
-    #[serde(flatten)]
-    model: &'a EvalReport,
-    model_file: String,
-    dataset_hash: String,
-    /// The same metrics for x' = x* (integration only, no network).
-    inertial: &'a EvalReport,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    projected: Option<&'a EvalReport>,
+    /// Also evaluate the network followed by the PBD constraint solve (Algorithm 2), once
+    /// per method given (`--constrain global,jacobi`; no value: the configuration's).
+    #[arg(long, value_enum, value_delimiter = ',', num_args = 0..)]
+    pub constrain: Option<Vec<ConstrainMethod>>,
+    /// The constraint solver's configuration (TOML, rivulet-energy's `SolverConfig`
+    /// fields; default: its defaults).
+    #[arg(long, requires = "constrain")]
+    pub constraint_config: Option<PathBuf>,
 }
 
 pub fn eval(args: EvalArgs) -> Result<()> {
-    let m = model::load(&args.model)?;
-    let mut val = load_split(&args.data, Split::Validation)?;
-    if let Some(note) = &val.note {
-        eprintln!("note: {note}");
-    }
-    if let Some(k) = args.scenes {
-        val.records.truncate(k.max(1));
-    }
-    let arch = &m.net.architecture;
-    for (r, src) in val.records.iter().zip(&val.sources) {
-        if (r.particle_radius - arch.particle_radius).abs() > 1e-6 {
-            bail!(
-                "{}: particle radius {} m, but the model was trained for {} m",
-                src.display(),
-                r.particle_radius,
-                arch.particle_radius
-            );
+    let constrain = match &args.constrain {
+        None => Vec::new(),
+        Some(m) if m.is_empty() => {
+            vec![constraint_config(args.constraint_config.as_deref(), None)?.method]
         }
-    }
-    let n = val.records.len() as u64;
-    let runs = if args.project_boundary { 3 } else { 2 };
-    let pb = bar(runs * n, "{bar:30} {pos}/{len} rollouts  ETA {eta}  {msg}");
-    pb.set_message("network");
-    let report = eval::evaluate(
-        Predictor::Network(&m.net),
-        &val.records,
-        args.stride,
-        |_| pb.inc(1),
-    );
-    pb.set_message("inertial baseline");
-    let inertial = eval::evaluate(Predictor::Inertial(arch), &val.records, args.stride, |_| {
-        pb.inc(1)
-    });
-    let projected = args.project_boundary.then(|| {
-        pb.set_message("network + boundary projection");
-        eval::evaluate(
-            Predictor::Projected(&m.net),
-            &val.records,
-            args.stride,
-            |_| pb.inc(1),
-        )
+        Some(m) => m.iter().map(|&m| m.into()).collect(),
+    };
+    let job = EvalJob {
+        model: args.model,
+        data: args.data,
+        stride: args.stride,
+        scenes: args.scenes,
+        project_boundary: args.project_boundary,
+        constrain,
+        constraint_config: args.constraint_config,
+    };
+    let pb = bar(0, "{bar:30} {pos}/{len} rollouts  ETA {eta}  {msg}");
+    let outcome = run_eval(&job, |p| {
+        pb.set_length(p.total as u64);
+        pb.set_position(p.done as u64);
+        pb.set_message(p.name.to_string());
     });
     pb.finish_and_clear();
-    println!(
-        "{} validation scenes of {}, model {} ({} iterations)\n",
-        report.scenes,
-        args.data.display(),
-        args.model,
-        m.info.iterations
-    );
-    let mut columns = vec![("CConv (rivulet)", &report)];
-    if let Some(p) = &projected {
-        columns.push(("CConv + boundary projection", p));
+    let outcome = outcome?;
+    for note in &outcome.notes {
+        eprintln!("note: {note}");
     }
-    columns.push(("inertial, no network", &inertial));
-    let head: Vec<&str> = columns.iter().map(|c| c.0).collect();
-    println!("| metric | {} | DLF published |", head.join(" | "));
-    println!("|---|{}---|", "---|".repeat(columns.len()));
-    let row = |name: &str, f: &dyn Fn(&EvalReport) -> String, published: &str| {
-        let cells: Vec<String> = columns.iter().map(|c| f(c.1)).collect();
-        println!("| {name} | {} | {published} |", cells.join(" | "));
-    };
-    row("err_n1 (m)", &|r| format!("{:.4e}", r.err_n1), "0.859e-3");
-    row("err_n2 (m)", &|r| format!("{:.4e}", r.err_n2), "2.42e-3");
-    row(
-        "whole_seq (m)",
-        &|r| format!("{:.4e}", r.whole_seq),
-        "30.3e-3",
-    );
-    row("mse_T (m², eq. 15)", &|r| format!("{:.4e}", r.mse_t), "–");
-    row(
-        "density error avg (%)",
-        &|r| format!("{:.3}", r.density_error_avg_pct),
-        "–",
-    );
-    row(
-        "density error max (%)",
-        &|r| format!("{:.1}", r.density_error_max_pct),
-        "–",
-    );
-    row(
-        "penetrations (particle-frames)",
-        &|r| r.penetrations.to_string(),
-        "–",
-    );
-    row("ms per step", &|r| format!("{:.1}", r.ms_per_step), "–");
+    print!("{}", outcome.table());
     if let Some(p) = &args.json {
-        let j = EvalJson {
-            model: &report,
-            model_file: args.model.clone(),
-            dataset_hash: val.dataset_hash.clone(),
-            inertial: &inertial,
-            projected: projected.as_ref(),
-        };
-        let text = serde_json::to_string_pretty(&j)?;
-        rivulet_particles::atomic_write(p, |w| w.write_all(text.as_bytes()))
-            .with_context(|| format!("{}: cannot write", p.display()))?;
+        outcome.write_json(p)?;
     }
     Ok(())
 }
@@ -414,185 +364,56 @@ pub struct PredictArgs {
     /// the nearest boundary particle's normal (a safeguard; not part of DLF's method).
     #[arg(long)]
     pub project_boundary: bool,
+    /// After each step, the PBD density and boundary constraint solve (Algorithm 2) on the
+    /// network's update, with this method (no value: the configuration's).
+    #[arg(long, value_enum, num_args = 0..=1)]
+    pub constrain: Option<Option<ConstrainMethod>>,
+    /// The constraint solver's configuration (TOML, rivulet-energy's `SolverConfig`
+    /// fields; default: its defaults).
+    #[arg(long, requires = "constrain")]
+    pub constraint_config: Option<PathBuf>,
     /// Stop when a particle gets faster than this (m/s): the rollout has diverged (as the
     /// reference solver's `max_speed`).
     #[arg(long, default_value_t = 200.0)]
     pub max_speed: f32,
 }
 
-#[derive(serde::Serialize)]
-struct PredictSummary {
-    model: String,
-    scene: String,
-    init: String,
-    particles: usize,
-    boundary_particles: usize,
-    frames: usize,
-    dt: f32,
-    penetrations: usize,
-    project_boundary: bool,
-    ms_per_step: f64,
-    wall_s: f64,
-    status: String,
-}
-
 pub fn predict(args: PredictArgs) -> Result<()> {
-    use rivulet_particles::{FrameFormat, FrameWriter, ParticleSet};
     let format: FrameFormat = args.format.parse().map_err(anyhow::Error::msg)?;
-    let m = model::load(&args.model)?;
     let scene = crate::commands::load_scene(&args.scene)?;
-    let arch = m.net.architecture.clone();
-    if (scene.solver.particle_radius - arch.particle_radius).abs() > 1e-6 {
-        bail!(
-            "{}: particle radius {} m, but the model was trained for {} m",
-            scene.source.display(),
-            scene.solver.particle_radius,
-            arch.particle_radius
-        );
-    }
-    let built_boundary = scene.build_boundary()?;
-    let (x0, v0, nu, init_name) = match &args.init {
-        Some(path) => {
-            let set = rivulet_particles::formats::read_particles(path)?;
-            let v = set.velocities.clone().ok_or_else(|| {
-                anyhow::anyhow!(
-                    "{}: no velocities (the initial state needs vertex properties vx vy vz)",
-                    path.display()
-                )
-            })?;
-            if set.is_empty() {
-                bail!("{}: no particles", path.display());
-            }
-            let nu = set.viscosity.clone().unwrap_or_else(|| {
-                vec![scene.fluids.first().map_or(0.01, |f| f.viscosity); set.len()]
-            });
-            (set.positions, v, nu, path.display().to_string())
-        }
-        None => {
-            let built = scene.build()?;
-            let f = built.fluid;
-            let p: Vec<[f32; 3]> = f.positions.iter().map(|p| (*p).into()).collect();
-            let v: Vec<[f32; 3]> = f.velocities.iter().map(|p| (*p).into()).collect();
-            (
-                p,
-                v,
-                f.viscosity.clone(),
-                format!("{} (its fluid bodies)", scene.source.display()),
-            )
-        }
-    };
-    let penetrating = |x: &[[f32; 3]]| {
-        let pts: Vec<glam::Vec3> = x.iter().map(|p| glam::Vec3::from(*p)).collect();
-        built_boundary.count_penetrations(&pts)
-    };
-    let outside = penetrating(&x0);
-    if outside > 0 {
-        bail!(
-            "{init_name}: {outside} of {} particles lie outside the scene's container or inside an obstacle",
-            x0.len()
-        );
-    }
-    let boundary = rivulet_cconv::BoundaryParticles::new(
-        built_boundary
-            .boundary
-            .positions
-            .iter()
-            .map(|p| (*p).into())
-            .collect(),
-        built_boundary
-            .boundary
-            .normals
-            .iter()
-            .map(|p| (*p).into())
-            .collect(),
-        arch.conv_radius,
-    );
+    let prediction = Prediction::prepare(
+        PredictOptions {
+            model: args.model,
+            init: args.init,
+            frames: args.frames,
+            project_boundary: args.project_boundary,
+            constrain: args.constrain.is_some(),
+            method: args.constrain.flatten().map(Into::into),
+            constraint_config: args.constraint_config,
+            max_speed: args.max_speed,
+        },
+        &scene,
+    )?;
     crate::output::prepare_output_dir(&args.out, args.force, false)?;
-    // Marks the folder as a rivulet run from the start, so that --force can replace an
-    // interrupted prediction.
-    let summary_path = args.out.join("summary.json");
-    std::fs::write(&summary_path, "{\"status\": \"running\"}\n")
-        .with_context(|| format!("{}: cannot write", summary_path.display()))?;
-    let mut writer = FrameWriter::new(&args.out, format, "fluid")?;
-    let set_of = |x: &[[f32; 3]], v: &[[f32; 3]]| ParticleSet {
-        positions: x.to_vec(),
-        velocities: Some(v.to_vec()),
-        density: None,
-        viscosity: Some(nu.clone()),
-    };
-    let dt = arch.dt as f64;
-    writer.write_frame(0, 0.0, &set_of(&x0, &v0))?;
     let pb = bar(
         args.frames as u64,
         "{bar:30} {pos}/{len} frames  ETA {eta}  {msg}",
     );
-    let t0 = Instant::now();
-    let (mut x, mut v) = (x0, v0);
-    let mut penetrations = 0;
-    let mut status = "ok".to_string();
-    let mut step_s = 0.0;
-    for k in 1..=args.frames {
-        let t = Instant::now();
-        let out = m.net.step(&x, &v, Some(&nu), &boundary, false);
-        let (nx, nv) = if args.project_boundary {
-            let mut p = out.positions;
-            rivulet_cconv::eval::project_step(&m.net, &x, &mut p, &boundary)
-        } else {
-            (out.positions, out.velocities)
-        };
-        step_s += t.elapsed().as_secs_f64();
-        if nx.iter().flatten().any(|c| !c.is_finite()) {
-            status = format!("stopped: non-finite positions at frame {k}");
-            break;
-        }
-        let top = nv
-            .iter()
-            .map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt())
-            .fold(0.0f32, f32::max);
-        if top > args.max_speed {
-            status = format!(
-                "stopped: the rollout diverged at frame {k} (a particle reached {top:.0} m/s, above --max-speed {})",
-                args.max_speed
-            );
-            break;
-        }
-        x = nx;
-        v = nv;
-        penetrations += penetrating(&x);
-        writer.write_frame(k, k as f64 * dt, &set_of(&x, &v))?;
-        pb.inc(1);
+    let summary = prediction.run(&args.out, format, |k, penetrations| {
+        pb.set_position(k as u64);
         pb.set_message(format!("{penetrations} penetrations"));
-    }
+    });
     pb.finish_and_clear();
-    let frames = writer.paths().len().saturating_sub(1);
-    let summary = PredictSummary {
-        model: args.model.clone(),
-        scene: scene.name.clone(),
-        init: init_name,
-        particles: x.len(),
-        boundary_particles: boundary.positions.len(),
-        frames,
-        dt: arch.dt,
-        penetrations,
-        project_boundary: args.project_boundary,
-        ms_per_step: 1e3 * step_s / frames.max(1) as f64,
-        wall_s: t0.elapsed().as_secs_f64(),
-        status: status.clone(),
-    };
-    let text = serde_json::to_string_pretty(&summary)?;
-    rivulet_particles::atomic_write(&summary_path, |w| w.write_all(text.as_bytes()))
-        .with_context(|| format!("{}: cannot write", summary_path.display()))?;
+    let summary = summary?;
     eprintln!(
-        "{frames} frames of {} particles in {}: {penetrations} penetrations, {:.1} ms per step",
+        "{} frames of {} particles in {}: {} penetrations, density error avg {:.3} % max {:.1} %, {:.1} ms per step",
+        summary.frames,
         summary.particles,
         args.out.display(),
+        summary.penetrations,
+        summary.density_error_avg_pct,
+        summary.density_error_max_pct,
         summary.ms_per_step
     );
-    if status != "ok" {
-        bail!(
-            "{status}; the frames before it are in {}",
-            args.out.display()
-        );
-    }
     Ok(())
 }

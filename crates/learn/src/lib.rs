@@ -1,0 +1,32 @@
+//! One home for learned predictors: the [`Predictor`] trait (one frame step) and, written
+//! once over it, the rollout, the evaluation and `predict`.
+//!
+//! Predictors: the CConv network (`impl Predictor for CConvNet`), the inertial guess
+//! ([`Inertial`]), the boundary projection ([`Projected`]) and the constraint solve of the
+//! paper's Algorithm 2 after any predictor ([`Constrained`]: Ŷ = x' − x held to the PBD
+//! density and boundary constraints by `rivulet_energy`, then UPDATE, eq. 10).
+//!
+//! - [`rollout()`]: the one rollout loop, with a per-frame callback, the divergence stop and
+//!   the penetration count;
+//! - [`eval`]: err_n1, err_n2, whole_seq, mse_T, density error, penetrations and time per
+//!   step of any predictor, and `rivulet eval` ([`eval::run_eval`]);
+//! - [`predict`]: `rivulet predict` (initial state, rollout, frames, summary).
+
+mod config;
+mod error;
+pub mod eval;
+pub mod predict;
+mod predictor;
+pub mod rollout;
+
+pub use config::constraint_config;
+pub(crate) use error::file_error;
+pub use error::LearnError;
+pub use predictor::{
+    method_name, Boundary, Constrained, Inertial, Predictor, Projected, SolveStats, Step,
+};
+pub use rivulet_energy::{Method, SolverConfig};
+pub use rollout::{rollout, Frame, Rollout, RolloutSummary, Stop};
+
+#[cfg(test)]
+mod tests;

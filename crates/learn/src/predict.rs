@@ -1,0 +1,249 @@
+//! `rivulet predict`: a rollout of the network (and its variants) from initial particles in
+//! a scene, written frame by frame, with a summary.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use glam::Vec3;
+use rivulet_cconv::eval::{DensityProbe, Solids};
+use rivulet_cconv::model::{self, Model};
+use rivulet_energy::{Method, SolverConfig};
+use rivulet_particles::{FrameFormat, FrameWriter, ParticleSet};
+use rivulet_scene::Scene;
+use serde::Serialize;
+
+use crate::rollout::{rollout, Rollout};
+use crate::{
+    constraint_config, file_error, method_name, Boundary, Constrained, LearnError, Predictor,
+    Projected,
+};
+
+/// What `rivulet predict` predicts.
+pub struct PredictOptions {
+    /// A model file, or `default` for the shipped model.
+    pub model: String,
+    /// Initial particles with velocities; default: the scene's own fluid bodies.
+    pub init: Option<PathBuf>,
+    pub frames: usize,
+    /// After each step, push particles out of the solids ([`Projected`]).
+    pub project_boundary: bool,
+    /// After each step, the constraint solve ([`Constrained`]), with this method (none: the
+    /// configuration's).
+    pub constrain: bool,
+    pub method: Option<Method>,
+    pub constraint_config: Option<PathBuf>,
+    /// Stop when a particle gets faster than this (m/s).
+    pub max_speed: f32,
+}
+
+/// A checked prediction, ready to run: nothing has been written yet.
+pub struct Prediction {
+    options: PredictOptions,
+    model: Model,
+    scene_name: String,
+    solids: Solids,
+    boundary: Boundary,
+    constraint: Option<SolverConfig>,
+    x0: Vec<[f32; 3]>,
+    v0: Vec<[f32; 3]>,
+    viscosity: Vec<f32>,
+    init_name: String,
+}
+
+/// `summary.json` of a prediction.
+#[derive(Clone, Debug, Serialize)]
+pub struct PredictSummary {
+    pub model: String,
+    pub scene: String,
+    pub init: String,
+    pub particles: usize,
+    pub boundary_particles: usize,
+    pub frames: usize,
+    pub dt: f32,
+    pub penetrations: usize,
+    pub project_boundary: bool,
+    /// The constraint solve's method, if any.
+    pub constrain: Option<String>,
+    pub solve_iterations_per_step: f64,
+    /// max(ρ/ρ0 − 1, 0) over the predicted particle-frames (as `rivulet eval`), in %.
+    pub density_error_avg_pct: f64,
+    pub density_error_max_pct: f64,
+    pub ms_per_step: f64,
+    pub wall_s: f64,
+    pub status: String,
+}
+
+impl Prediction {
+    /// Loads the model and the initial state and checks them against `scene`.
+    pub fn prepare(options: PredictOptions, scene: &Scene) -> Result<Self, LearnError> {
+        let model = model::load(&options.model)?;
+        let arch = model.net.architecture.clone();
+        if (scene.solver.particle_radius - arch.particle_radius).abs() > 1e-6 {
+            return Err(LearnError::Radius {
+                what: scene.source.display().to_string(),
+                found: scene.solver.particle_radius,
+                expected: arch.particle_radius,
+            });
+        }
+        let built = scene.build_boundary()?;
+        let (x0, v0, viscosity, init_name) = match &options.init {
+            Some(path) => {
+                let set = rivulet_particles::read_particles(path)?;
+                let v = set.velocities.clone().ok_or_else(|| {
+                    file_error(
+                        path,
+                        "no velocities (the initial state needs vertex properties vx vy vz)",
+                    )
+                })?;
+                if set.is_empty() {
+                    return Err(file_error(path, "no particles"));
+                }
+                let nu = set.viscosity.clone().unwrap_or_else(|| {
+                    vec![scene.fluids.first().map_or(0.01, |f| f.viscosity); set.len()]
+                });
+                (set.positions, v, nu, path.display().to_string())
+            }
+            None => {
+                let f = scene.build()?.fluid;
+                (
+                    f.positions.iter().map(|p| (*p).into()).collect(),
+                    f.velocities.iter().map(|p| (*p).into()).collect(),
+                    f.viscosity.clone(),
+                    format!("{} (its fluid bodies)", scene.source.display()),
+                )
+            }
+        };
+        let pts: Vec<Vec3> = x0.iter().map(|p| Vec3::from(*p)).collect();
+        let outside = built.count_penetrations(&pts);
+        if outside > 0 {
+            return Err(LearnError::Outside {
+                what: init_name,
+                outside,
+                total: x0.len(),
+            });
+        }
+        let boundary = Boundary::new(
+            built.boundary.positions.iter().map(|p| (*p).into()).collect(),
+            built.boundary.normals.iter().map(|p| (*p).into()).collect(),
+            &arch,
+        );
+        let constraint = if options.constrain {
+            let c = constraint_config(options.constraint_config.as_deref(), options.method)?;
+            // Refuses a configuration for another particle radius before anything is written.
+            Constrained::new(&model.net, c.clone())?;
+            Some(c)
+        } else {
+            None
+        };
+        Ok(Self {
+            options,
+            model,
+            scene_name: scene.name.clone(),
+            solids: Solids::Scene(Box::new(built)),
+            boundary,
+            constraint,
+            x0,
+            v0,
+            viscosity,
+            init_name,
+        })
+    }
+
+    /// The predictor: the network, then the projection, then the constraint solve, as
+    /// asked.
+    fn predictor(&self) -> Result<Box<dyn Predictor + '_>, LearnError> {
+        let net = &self.model.net;
+        let base: Box<dyn Predictor + '_> = if self.options.project_boundary {
+            Box::new(Projected(net))
+        } else {
+            Box::new(net)
+        };
+        Ok(match &self.constraint {
+            Some(c) => Box::new(Constrained::new(base, c.clone())?),
+            None => base,
+        })
+    }
+
+    /// Runs the rollout into the prepared folder `out`, writing frame 0 and every predicted
+    /// frame and `summary.json`; `progress(frame, penetrations so far)` after each frame.
+    /// A diverged rollout writes its summary and returns [`LearnError::Stopped`].
+    pub fn run(
+        &self,
+        out: &Path,
+        format: FrameFormat,
+        mut progress: impl FnMut(usize, usize),
+    ) -> Result<PredictSummary, LearnError> {
+        // Marks the folder as a rivulet run from the start, so that --force can replace an
+        // interrupted prediction.
+        let summary_path = out.join("summary.json");
+        std::fs::write(&summary_path, "{\"status\": \"running\"}\n")
+            .map_err(|e| file_error(&summary_path, format!("cannot write: {e}")))?;
+        let mut writer = FrameWriter::new(out, format, "fluid")?;
+        let dt = self.model.net.architecture.dt;
+        let predictor = self.predictor()?;
+        let t0 = Instant::now();
+        let mut penetrations = 0;
+        let probe = DensityProbe::new(
+            &self.boundary.particles().positions,
+            self.model.net.architecture.particle_radius,
+        );
+        let (mut dens_sum, mut dens_n, mut dens_max) = (0.0f64, 0usize, 0.0f64);
+        let start = Rollout {
+            positions: &self.x0,
+            velocities: &self.v0,
+            viscosity: &self.viscosity,
+            frames: self.options.frames,
+            max_speed: Some(self.options.max_speed),
+        };
+        let s = rollout(&predictor, &self.boundary, &self.solids, &start, |f| {
+            let set = ParticleSet {
+                positions: f.positions.to_vec(),
+                velocities: Some(f.velocities.to_vec()),
+                density: None,
+                viscosity: Some(self.viscosity.clone()),
+            };
+            writer.write_frame(f.index, f.index as f64 * dt as f64, &set)?;
+            penetrations += f.penetrations;
+            if f.index > 0 {
+                for r in probe.ratios(f.positions) {
+                    let e = (r - 1.0).max(0.0) as f64 * 100.0;
+                    dens_sum += e;
+                    dens_n += 1;
+                    dens_max = dens_max.max(e);
+                }
+                progress(f.index, penetrations);
+            }
+            Ok(())
+        })?;
+        let status = s.stop.as_ref().map_or("ok".to_string(), |s| s.to_string());
+        let summary = PredictSummary {
+            model: self.options.model.clone(),
+            scene: self.scene_name.clone(),
+            init: self.init_name.clone(),
+            particles: s.positions.len(),
+            boundary_particles: self.boundary.particles().positions.len(),
+            frames: s.frames,
+            dt,
+            penetrations: s.penetrations,
+            project_boundary: self.options.project_boundary,
+            constrain: self.constraint.as_ref().map(|c| method_name(c.method).into()),
+            solve_iterations_per_step: s.solve_iterations as f64 / s.frames.max(1) as f64,
+            density_error_avg_pct: dens_sum / dens_n.max(1) as f64,
+            density_error_max_pct: dens_max,
+            ms_per_step: 1e3 * s.step_seconds / s.frames.max(1) as f64,
+            wall_s: t0.elapsed().as_secs_f64(),
+            status: status.clone(),
+        };
+        let text = serde_json::to_string_pretty(&summary)
+            .map_err(|e| file_error(&summary_path, format!("cannot encode: {e}")))?;
+        rivulet_particles::atomic_write(&summary_path, |w| w.write_all(text.as_bytes()))
+            .map_err(|e| file_error(&summary_path, format!("cannot write: {e}")))?;
+        if s.stop.is_some() {
+            return Err(LearnError::Stopped {
+                status,
+                out: out.to_path_buf(),
+            });
+        }
+        Ok(summary)
+    }
+}
