@@ -97,15 +97,19 @@ pub struct StepErrorSums {
     pub count: usize,
 }
 
-impl StepErrorSums {
-    pub fn add(self, o: StepErrorSums) -> StepErrorSums {
+impl std::ops::Add for StepErrorSums {
+    type Output = StepErrorSums;
+
+    fn add(self, o: StepErrorSums) -> StepErrorSums {
         StepErrorSums {
             err_n1: self.err_n1 + o.err_n1,
             err_n2: self.err_n2 + o.err_n2,
             count: self.count + o.count,
         }
     }
+}
 
+impl StepErrorSums {
     /// The means over all start frames.
     pub fn mean(self) -> StepErrors {
         let c = self.count.max(1) as f64;
@@ -152,8 +156,7 @@ pub fn step_errors(net: &CConvNet, records: &[SceneRecord], stride: usize) -> St
             Err(never) => match never {},
         }
     });
-    sums.fold(StepErrorSums::default(), StepErrorSums::add)
-        .mean()
+    sums.fold(StepErrorSums::default(), |a, b| a + b).mean()
 }
 
 /// SPH density of fluid particles over fluid and static boundary particles, as ρ/ρ0.

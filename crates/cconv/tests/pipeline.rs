@@ -293,4 +293,3 @@ fn reads_the_deeplagrangianfluids_layout() {
         .to_string()
         .contains("not zstd"));
 }
-

@@ -86,9 +86,12 @@ fn train_eval_predict_end_to_end() {
         p(&data),
         "--json",
         p(&json),
+        "--constrain",
+        "global,jacobi",
     ]);
     assert!(ok, "{text}");
     assert!(text.contains("| err_n1 (m) |"), "{text}");
+    assert!(text.contains("CConv + constraint (jacobi)"), "{text}");
     let j: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     for key in [
@@ -103,7 +106,11 @@ fn train_eval_predict_end_to_end() {
     ] {
         assert!(j[key].is_number(), "{key} in {j}");
         assert!(j["inertial"][key].is_number(), "inertial {key}");
+        for c in 0..2 {
+            assert!(j["constrained"][c][key].is_number(), "constrained {key}");
+        }
     }
+    assert_eq!(j["constrained"][0]["name"], "CConv + constraint (global)");
 
     let scene = d.join("tank.toml");
     std::fs::write(&scene, SMALL_TANK).unwrap();
@@ -124,6 +131,53 @@ fn train_eval_predict_end_to_end() {
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(s["frames"], 3);
+    assert!(s["constrain"].is_null());
+
+    // The constraint solve after each step, its configuration from a file.
+    let solve = d.join("solve.toml");
+    std::fs::write(&solve, "max_iterations = 5\nmethod = \"global\"\n").unwrap();
+    let out_c = d.join("pred_c");
+    let (ok, text) = run(&[
+        "predict",
+        "--model",
+        p(&model),
+        "--scene",
+        p(&scene),
+        "--frames",
+        "2",
+        "--constrain",
+        "--constraint-config",
+        p(&solve),
+        "--out",
+        p(&out_c),
+    ]);
+    assert!(ok, "{text}");
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_c.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        (s["frames"].as_u64(), s["constrain"].as_str()),
+        (Some(2), Some("global"))
+    );
+    std::fs::write(&solve, "max_iterations = -5\n").unwrap();
+    let (ok, text) = run(&[
+        "predict",
+        "--model",
+        p(&model),
+        "--scene",
+        p(&scene),
+        "--constrain",
+        "jacobi",
+        "--constraint-config",
+        p(&solve),
+        "--out",
+        p(&d.join("pred_bad")),
+    ]);
+    assert!(!ok && text.contains("solve.toml"), "{text}");
+    assert!(
+        !d.join("pred_bad").exists(),
+        "no output for a refused configuration"
+    );
 
     // The predicted frame is a valid initial state for another prediction.
     let out2 = d.join("pred2");

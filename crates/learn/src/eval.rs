@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 
 use rivulet_cconv::data::{load_split, Split};
 use rivulet_cconv::eval::{
-    distance, mean_nearest_distance, record_step_errors, DensityProbe, Solids, StepErrorSums, StepErrors,
+    distance, mean_nearest_distance, record_step_errors, DensityProbe, Solids, StepErrorSums,
+    StepErrors,
 };
 use rivulet_cconv::model;
 use rivulet_dataset::SceneRecord;
@@ -15,7 +16,10 @@ use rivulet_energy::Method;
 use serde::Serialize;
 
 use crate::rollout::{rollout, Rollout, Stop};
-use crate::{constraint_config, file_error, Boundary, Constrained, Inertial, LearnError, Predictor, Projected};
+use crate::{
+    constraint_config, file_error, Boundary, Constrained, Inertial, LearnError, Predictor,
+    Projected,
+};
 
 /// err_n1, err_n2 of a predictor, from every `stride`-th frame of each record.
 pub fn step_errors<P: Predictor + ?Sized>(
@@ -25,7 +29,8 @@ pub fn step_errors<P: Predictor + ?Sized>(
 ) -> Result<StepErrors, LearnError> {
     let mut sums = StepErrorSums::default();
     for r in records {
-        sums = sums.add(record_errors(p, r, &Boundary::of_record(r, p.architecture()), stride)?);
+        let boundary = Boundary::of_record(r, p.architecture());
+        sums = sums + record_errors(p, r, &boundary, stride)?;
     }
     Ok(sums.mean())
 }
@@ -159,7 +164,7 @@ pub fn evaluate<P: Predictor + ?Sized>(
     for (k, rec) in records.iter().enumerate() {
         // One boundary per record, shared by the step errors and the rollout.
         let boundary = Boundary::of_record(rec, p.architecture());
-        sums = sums.add(record_errors(p, rec, &boundary, stride)?);
+        sums = sums + record_errors(p, rec, &boundary, stride)?;
         let m = rollout_metrics(p, rec, &boundary, stride)?;
         r.whole_seq += m.whole_seq / records.len() as f64;
         r.mse_t += m.mse_t / records.len() as f64;
@@ -267,12 +272,24 @@ pub fn run_eval(
     let total = (predictors.len() + 1) * n;
     let mut done = 0;
     let mut columns = Vec::new();
-    for p in predictors.iter().map(|p| p as &dyn Predictor).chain([&inertial as &dyn Predictor]) {
+    for p in predictors
+        .iter()
+        .map(|p| p as &dyn Predictor)
+        .chain([&inertial as &dyn Predictor])
+    {
         let name = p.name();
-        progress(EvalProgress { done, total, name: &name });
+        progress(EvalProgress {
+            done,
+            total,
+            name: &name,
+        });
         let report = evaluate(p, &val.records, job.stride, |_| {
             done += 1;
-            progress(EvalProgress { done, total, name: &name });
+            progress(EvalProgress {
+                done,
+                total,
+                name: &name,
+            });
         })?;
         columns.push(Column { name, report });
     }
@@ -333,7 +350,11 @@ impl EvalOutcome {
         };
         row("err_n1 (m)", &|r| format!("{:.4e}", r.err_n1), "0.859e-3");
         row("err_n2 (m)", &|r| format!("{:.4e}", r.err_n2), "2.42e-3");
-        row("whole_seq (m)", &|r| format!("{:.4e}", r.whole_seq), "30.3e-3");
+        row(
+            "whole_seq (m)",
+            &|r| format!("{:.4e}", r.whole_seq),
+            "30.3e-3",
+        );
         row("mse_T (m², eq. 15)", &|r| format!("{:.4e}", r.mse_t), "–");
         row(
             "density error avg (%)",
@@ -351,7 +372,11 @@ impl EvalOutcome {
             "–",
         );
         row("ms per step", &|r| format!("{:.1}", r.ms_per_step), "–");
-        if self.columns.iter().any(|c| c.report.solve_iterations_per_step > 0.0) {
+        if self
+            .columns
+            .iter()
+            .any(|c| c.report.solve_iterations_per_step > 0.0)
+        {
             row(
                 "solver iterations per step",
                 &|r| format!("{:.1}", r.solve_iterations_per_step),
@@ -384,7 +409,10 @@ impl EvalOutcome {
                 .iter()
                 .find(|c| c.name.ends_with("boundary projection"))
                 .map(|c| &c.report),
-            constrained: rest.iter().filter(|c| c.name.contains("constraint")).collect(),
+            constrained: rest
+                .iter()
+                .filter(|c| c.name.contains("constraint"))
+                .collect(),
         };
         let text = serde_json::to_string_pretty(&j)
             .map_err(|e| file_error(path, format!("cannot encode: {e}")))?;

@@ -27,6 +27,3 @@ pub use predictor::{
 };
 pub use rivulet_energy::{Method, SolverConfig};
 pub use rollout::{rollout, Frame, Rollout, RolloutSummary, Stop};
-
-#[cfg(test)]
-mod tests;

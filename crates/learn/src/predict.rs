@@ -123,7 +123,12 @@ impl Prediction {
             });
         }
         let boundary = Boundary::new(
-            built.boundary.positions.iter().map(|p| (*p).into()).collect(),
+            built
+                .boundary
+                .positions
+                .iter()
+                .map(|p| (*p).into())
+                .collect(),
             built.boundary.normals.iter().map(|p| (*p).into()).collect(),
             &arch,
         );
@@ -226,7 +231,10 @@ impl Prediction {
             dt,
             penetrations: s.penetrations,
             project_boundary: self.options.project_boundary,
-            constrain: self.constraint.as_ref().map(|c| method_name(c.method).into()),
+            constrain: self
+                .constraint
+                .as_ref()
+                .map(|c| method_name(c.method).into()),
             solve_iterations_per_step: s.solve_iterations as f64 / s.frames.max(1) as f64,
             density_error_avg_pct: dens_sum / dens_n.max(1) as f64,
             density_error_max_pct: dens_max,

@@ -20,7 +20,11 @@ pub struct Boundary {
 
 impl Boundary {
     /// Boundary particles with unit normals pointing into the fluid.
-    pub fn new(positions: Vec<[f32; 3]>, normals: Vec<[f32; 3]>, architecture: &Architecture) -> Self {
+    pub fn new(
+        positions: Vec<[f32; 3]>,
+        normals: Vec<[f32; 3]>,
+        architecture: &Architecture,
+    ) -> Self {
         Self {
             particles: BoundaryParticles::new(positions, normals, architecture.conv_radius),
             solvers: Mutex::new(Vec::new()),
@@ -274,6 +278,10 @@ impl<P: Predictor> Predictor for Constrained<P> {
         b: &Boundary,
     ) -> Result<Step, LearnError> {
         let guess = self.inner.step(x, v, nu, b)?;
+        // A diverged guess is passed on as it is, for the rollout's divergence stop.
+        if guess.positions.iter().flatten().any(|c| !c.is_finite()) {
+            return Ok(guess);
+        }
         let solver = b.energy_solver(&self.config)?;
         let xs: Vec<Vec3> = x.iter().map(|p| Vec3::from(*p)).collect();
         let y_hat: Vec<Vec3> = guess

@@ -25,7 +25,11 @@ pub enum Stop {
     /// A predicted position was NaN or infinite (the frame is not taken).
     NonFinite { frame: usize },
     /// A particle got faster than the limit (the frame is not taken).
-    TooFast { frame: usize, speed: f32, limit: f32 },
+    TooFast {
+        frame: usize,
+        speed: f32,
+        limit: f32,
+    },
 }
 
 impl std::fmt::Display for Stop {
