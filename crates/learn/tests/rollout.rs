@@ -121,14 +121,13 @@ fn the_trait_rollout_is_bit_identical_to_the_loop_it_replaced() {
     assert!(bits(&x) != bits(&xp), "the projection must move something");
 }
 
-/// A record sampled from the default model's own rollout in the tank (so the errors are
-/// small but not zero once the viscosity or the start differs).
+/// A record of the tank whose "truth" is the inertial guess, so that the network's errors
+/// are not zero.
 fn record_of(scene: &Scene, net: &CConvNet, frames: usize) -> SceneRecord {
     let s = setup(scene, &net.architecture);
     let (mut x, mut v) = (s.x.clone(), s.v.clone());
     let (mut pos, mut vel) = (x.clone(), v.clone());
     for _ in 1..frames {
-        // The truth: the inertial guess, so that the network's errors are not zero.
         (x, v) = net.architecture.integrate(&x, &v);
         pos.extend_from_slice(&x);
         vel.extend_from_slice(&v);
@@ -150,7 +149,7 @@ fn record_of(scene: &Scene, net: &CConvNet, frames: usize) -> SceneRecord {
 }
 
 #[test]
-fn step_errors_through_the_trait_are_the_training_validation_s() {
+fn step_errors_through_the_trait_equal_the_training_validation_and_dlf_s_definition() {
     let net = model::load("default").unwrap().net;
     let rec = record_of(&tank(0.0), &net, 8);
     let via_trait = step_errors(&net, std::slice::from_ref(&rec), 3).unwrap();
