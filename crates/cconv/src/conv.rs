@@ -690,12 +690,17 @@ mod tests {
 
     /// Every SIMD level this CPU runs, the scalar fallback first (as on a CPU without AVX2).
     fn levels() -> Vec<(&'static str, pulp::Arch)> {
+        #[allow(unused_mut)]
         let mut v = vec![("scalar", pulp::Arch::Scalar)];
-        if let Some(s) = pulp::x86::V3::try_new() {
-            v.push(("v3", pulp::Arch::V3(s)));
-        }
-        if let Some(s) = pulp::x86::V4::try_new() {
-            v.push(("v4", pulp::Arch::V4(s)));
+        // pulp's x86 levels exist only on x86 targets.
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+        {
+            if let Some(s) = pulp::x86::V3::try_new() {
+                v.push(("v3", pulp::Arch::V3(s)));
+            }
+            if let Some(s) = pulp::x86::V4::try_new() {
+                v.push(("v4", pulp::Arch::V4(s)));
+            }
         }
         v
     }

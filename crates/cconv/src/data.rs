@@ -125,7 +125,22 @@ fn load_rivulet(dir: &Path, split: Split) -> Result<Scenes, DataError> {
     let mut sources = Vec::new();
     for entry in manifest.scenes.iter().filter(|e| e.split == want) {
         let path = dir.join(&entry.file);
-        let record = SceneRecord::read(&path).map_err(|e| invalid(&path, e.to_string()))?;
+        let bytes = std::fs::read(&path).map_err(|source| DataError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let record = SceneRecord::from_bytes(&bytes).map_err(|m| invalid(&path, m))?;
+        // A broken file is named by what is wrong inside it; a sound one must still match
+        // the manifest, whose file hashes make the dataset's hash.
+        if hex(&Sha256::digest(&bytes)) != entry.sha256 {
+            return Err(invalid(
+                &path,
+                format!(
+                    "does not match the sha256 that {MANIFEST} records for it (changed or \
+                     damaged since the dataset was made)"
+                ),
+            ));
+        }
         check_record(&record, &path)?;
         records.push(record);
         sources.push(path);

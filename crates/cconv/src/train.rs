@@ -291,7 +291,7 @@ pub fn model_info(
     }
 }
 
-/// The wall time a training run cost, kept beside its checkpoint (`MODEL.ckpt.log.json`)
+/// The wall time a training run cost, kept beside its checkpoint (the checkpoint's name plus `.log.json`)
 /// rather than in it, so that a checkpoint stays a pure function of the configuration,
 /// the dataset and the iteration count (a resumed run writes the same bytes).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

@@ -102,7 +102,7 @@ fn other_dtypes_read_as_the_float32_file() {
 }
 
 #[test]
-fn the_writer_produces_the_bytes_python_wrote() {
+fn the_writer_produces_the_values_python_wrote() {
     let dir = tempfile::tempdir().unwrap();
     for name in ["sim_0001_00.msgpack.zst", "sim_0002_00.msgpack.zst"] {
         let frames = read_dlf_file(&flat(name)).unwrap();

@@ -294,6 +294,15 @@ fn bad_inputs_give_clear_errors() {
     ]);
     assert!(ok, "{text}");
     let val = data.join("val/scene_0000.safetensors");
+    // Two sound records swapped: each no longer matches the manifest's sha256.
+    let train = data.join("train/scene_0000.safetensors");
+    let (a, b) = (std::fs::read(&train).unwrap(), std::fs::read(&val).unwrap());
+    std::fs::write(&train, &b).unwrap();
+    std::fs::write(&val, &a).unwrap();
+    let (ok, text) = run(&["eval", "--data", p(&data)]);
+    assert!(!ok && text.contains("does not match the sha256"), "{text}");
+    std::fs::write(&train, &a).unwrap();
+    std::fs::write(&val, &b).unwrap();
     let bytes = std::fs::read(&val).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();

@@ -183,8 +183,31 @@ pub struct Manifest {
 impl Manifest {
     pub fn read(path: &Path) -> Result<Manifest, DatasetError> {
         let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
-        serde_json::from_str(&text)
-            .map_err(|e| DatasetError::invalid(path, format!("corrupt manifest: {e}")))
+        let manifest: Manifest = serde_json::from_str(&text)
+            .map_err(|e| DatasetError::invalid(path, format!("corrupt manifest: {e}")))?;
+        // The counts drive allocations and divisions (job lists, shard ownership).
+        if manifest
+            .train
+            .checked_add(manifest.val)
+            .is_none_or(|n| n > 10_000_000)
+        {
+            return Err(DatasetError::invalid(
+                path,
+                format!(
+                    "implausible scene counts (train {}, val {})",
+                    manifest.train, manifest.val
+                ),
+            ));
+        }
+        if let Some(s) = &manifest.shard {
+            if s.count == 0 || s.index >= s.count {
+                return Err(DatasetError::invalid(
+                    path,
+                    format!("bad shard {}/{} (need 0 ≤ K < N)", s.index, s.count),
+                ));
+            }
+        }
+        Ok(manifest)
     }
 
     pub fn write(&self, path: &Path) -> Result<(), DatasetError> {

@@ -64,6 +64,8 @@ fn random_scene_0_of_seed_0_runs_past_the_former_blow_up() {
     let stats: serde_json::Value = serde_json::from_str(&record.metadata["solver_stats"]).unwrap();
     // No step needed a retake, and no particle came near the speed limit in any frame
     // (the fastest, 41 m/s, is a jet along the floor–wall edge after the box hits the corner).
+    // `step_retries` is left out of the totals when it is zero, so check the totals are there.
+    assert!(stats["steps"].as_u64().is_some_and(|s| s > 0), "{stats}");
     assert_eq!(
         stats["step_retries"].as_u64().unwrap_or(0),
         0,
