@@ -246,7 +246,12 @@ pub fn run_eval(
         notes.push(note.clone());
     }
     if let Some(k) = job.scenes {
-        val.records.truncate(k.max(1));
+        if k == 0 {
+            return Err(LearnError::Invalid(
+                "--scenes must be at least 1 (leave it out to evaluate every scene)".into(),
+            ));
+        }
+        val.records.truncate(k);
     }
     let arch = &m.net.architecture;
     for (r, src) in val.records.iter().zip(&val.sources) {

@@ -76,6 +76,12 @@ pub struct PredictSummary {
 impl Prediction {
     /// Loads the model and the initial state and checks them against `scene`.
     pub fn prepare(options: PredictOptions, scene: &Scene) -> Result<Self, LearnError> {
+        if !(options.max_speed.is_finite() && options.max_speed > 0.0) {
+            return Err(LearnError::Invalid(format!(
+                "--max-speed must be a positive number of m/s, got {}",
+                options.max_speed
+            )));
+        }
         let model = model::load(&options.model)?;
         let arch = model.net.architecture.clone();
         if (scene.solver.particle_radius - arch.particle_radius).abs() > 1e-6 {

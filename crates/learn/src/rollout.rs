@@ -91,6 +91,14 @@ pub fn rollout<P: Predictor + ?Sized>(
     start: &Rollout,
     mut on_frame: impl FnMut(&Frame) -> Result<(), LearnError>,
 ) -> Result<RolloutSummary, LearnError> {
+    if let Some(limit) = start.max_speed {
+        // NaN would silently switch the divergence stop off; ≤ 0 would stop at frame 1.
+        if !(limit.is_finite() && limit > 0.0) {
+            return Err(LearnError::Invalid(format!(
+                "the speed limit must be a positive number of m/s, got {limit}"
+            )));
+        }
+    }
     let mut s = RolloutSummary {
         positions: start.positions.to_vec(),
         velocities: start.velocities.to_vec(),

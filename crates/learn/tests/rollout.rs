@@ -344,3 +344,27 @@ fn a_bad_constraint_configuration_names_the_file_and_the_field() {
         .to_string();
     assert!(e.contains("particle radius"), "{e}");
 }
+
+#[test]
+fn a_speed_limit_that_is_not_a_positive_number_is_refused() {
+    let arch = Architecture::default();
+    let s = setup(&tank(0.0), &arch);
+    for limit in [f32::NAN, 0.0, -1.0, f32::INFINITY] {
+        let start = Rollout {
+            positions: &s.x,
+            velocities: &s.v,
+            viscosity: &s.nu,
+            frames: 2,
+            max_speed: Some(limit),
+        };
+        let err = rollout(
+            &Inertial(arch.clone()),
+            &s.boundary,
+            &s.solids,
+            &start,
+            |_| Ok(()),
+        )
+        .expect_err("refused");
+        assert!(err.to_string().contains("speed limit"), "{err}");
+    }
+}
