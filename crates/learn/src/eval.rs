@@ -78,7 +78,7 @@ pub fn rollout_metrics<P: Predictor + ?Sized>(
     let probe = DensityProbe::new(&record.boundary_positions, record.particle_radius);
     let solids = Solids::of(record);
     let (mut seq, mut seq_n) = (0.0, 0);
-    let (mut dens_sum, mut dens_n, mut dens_max) = (0.0f64, 0usize, 0.0f64);
+    let mut density = DensityErrors::default();
     let start = Rollout {
         positions: record.frame_positions(0),
         velocities: record.frame_velocities(0),
@@ -88,12 +88,7 @@ pub fn rollout_metrics<P: Predictor + ?Sized>(
     };
     let s = rollout(p, boundary, &solids, &start, |f| {
         if f.index > 0 {
-            for r in probe.ratios(f.positions) {
-                let e = (r - 1.0).max(0.0) as f64 * 100.0;
-                dens_sum += e;
-                dens_n += 1;
-                dens_max = dens_max.max(e);
-            }
+            density.add_frame(&probe, f.positions);
         }
         if f.index % stride.max(1) == 0 {
             seq += mean_nearest_distance(record.frame_positions(f.index), f.positions);
@@ -112,8 +107,8 @@ pub fn rollout_metrics<P: Predictor + ?Sized>(
     Ok(RolloutMetrics {
         whole_seq: seq / seq_n.max(1) as f64,
         mse_t,
-        density_error_avg_pct: dens_sum / dens_n.max(1) as f64,
-        density_error_max_pct: dens_max,
+        density_error_avg_pct: density.avg_pct(),
+        density_error_max_pct: density.max_pct,
         penetrations: s.penetrations,
         frames: record.frames,
         step_seconds: s.step_seconds,
@@ -423,5 +418,29 @@ impl EvalOutcome {
             .map_err(|e| file_error(path, format!("cannot encode: {e}")))?;
         rivulet_particles::atomic_write(path, |w| w.write_all(text.as_bytes()))
             .map_err(|e| file_error(path, format!("cannot write: {e}")))
+    }
+}
+
+/// The compression max(ρ/ρ0 − 1, 0) of predicted frames, in percent: its mean over every
+/// particle of every frame added, and its maximum.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct DensityErrors {
+    sum_pct: f64,
+    count: usize,
+    pub max_pct: f64,
+}
+
+impl DensityErrors {
+    pub fn add_frame(&mut self, probe: &DensityProbe, positions: &[[f32; 3]]) {
+        for r in probe.ratios(positions) {
+            let e = (r - 1.0).max(0.0) as f64 * 100.0;
+            self.sum_pct += e;
+            self.count += 1;
+            self.max_pct = self.max_pct.max(e);
+        }
+    }
+
+    pub fn avg_pct(&self) -> f64 {
+        self.sum_pct / self.count.max(1) as f64
     }
 }

@@ -12,6 +12,7 @@ use rivulet_particles::{FrameFormat, FrameWriter, ParticleSet};
 use rivulet_scene::Scene;
 use serde::Serialize;
 
+use crate::eval::DensityErrors;
 use crate::rollout::{rollout, Rollout};
 use crate::{
     constraint_config, file_error, method_name, Boundary, Constrained, LearnError, Predictor,
@@ -198,7 +199,7 @@ impl Prediction {
             &self.boundary.particles().positions,
             self.model.net.architecture.particle_radius,
         );
-        let (mut dens_sum, mut dens_n, mut dens_max) = (0.0f64, 0usize, 0.0f64);
+        let mut density = DensityErrors::default();
         let start = Rollout {
             positions: &self.x0,
             velocities: &self.v0,
@@ -216,12 +217,7 @@ impl Prediction {
             writer.write_frame(f.index, f.index as f64 * dt as f64, &set)?;
             penetrations += f.penetrations;
             if f.index > 0 {
-                for r in probe.ratios(f.positions) {
-                    let e = (r - 1.0).max(0.0) as f64 * 100.0;
-                    dens_sum += e;
-                    dens_n += 1;
-                    dens_max = dens_max.max(e);
-                }
+                density.add_frame(&probe, f.positions);
                 progress(f.index, penetrations);
             }
             Ok(())
@@ -242,8 +238,8 @@ impl Prediction {
                 .as_ref()
                 .map(|c| method_name(c.method).into()),
             solve_iterations_per_step: s.solve_iterations as f64 / s.frames.max(1) as f64,
-            density_error_avg_pct: dens_sum / dens_n.max(1) as f64,
-            density_error_max_pct: dens_max,
+            density_error_avg_pct: density.avg_pct(),
+            density_error_max_pct: density.max_pct,
             ms_per_step: 1e3 * s.step_seconds / s.frames.max(1) as f64,
             wall_s: t0.elapsed().as_secs_f64(),
             status: status.clone(),
