@@ -166,6 +166,13 @@ mod tests {
         (offsets, indices, xs, beta)
     }
 
+    /// The right-hand side b = (I − dt L) truth, so that `truth` solves the system.
+    fn rhs_with_solution(op: &ViscosityOperator, truth: &[Vec3], dt: f32) -> Vec<Vec3> {
+        let mut lv = vec![Vec3::ZERO; truth.len()];
+        op.apply(truth, &mut lv);
+        truth.iter().zip(&lv).map(|(t, l)| *t - *l * dt).collect()
+    }
+
     #[test]
     fn operator_is_symmetric_negative_semidefinite() {
         let (o, idx, xs, beta) = chain(30);
@@ -209,9 +216,7 @@ mod tests {
             .map(|i| Vec3::new((i as f32 * 0.2).sin(), 1.0, (i as f32 * 0.1).cos()))
             .collect();
         let dt = 0.01;
-        let mut lv = vec![Vec3::ZERO; 50];
-        op.apply(&truth, &mut lv);
-        let rhs: Vec<Vec3> = truth.iter().zip(&lv).map(|(t, l)| *t - *l * dt).collect();
+        let rhs = rhs_with_solution(&op, &truth, dt);
         let mut v = rhs.clone();
         let it = op.solve_implicit(dt, &rhs, &mut v, 1e-6, 500);
         assert!(it < 500);
@@ -235,9 +240,7 @@ mod tests {
             .map(|i| Vec3::new(10.0 + 0.3 * (i as f32 * 0.4).sin(), -5.0, 0.0))
             .collect();
         let dt = 1e-4;
-        let mut lv = vec![Vec3::ZERO; 50];
-        op.apply(&truth, &mut lv);
-        let rhs: Vec<Vec3> = truth.iter().zip(&lv).map(|(t, l)| *t - *l * dt).collect();
+        let rhs = rhs_with_solution(&op, &truth, dt);
         let change: f32 = rhs
             .iter()
             .zip(&truth)
