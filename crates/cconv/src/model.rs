@@ -38,7 +38,7 @@ fn err(path: &Path, message: impl Into<String>) -> ModelError {
 }
 
 /// What a model file records besides its weights.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelInfo {
     pub format: String,
     pub architecture: Architecture,
@@ -54,6 +54,42 @@ pub struct ModelInfo {
     /// Extra facts (e.g. the last validation errors).
     #[serde(default)]
     pub notes: std::collections::BTreeMap<String, String>,
+    /// How the network's prediction becomes the next state: `"cconv"` (absent in older
+    /// files) uses it as is; `"energy"` holds it to the constraints of `solver` first
+    /// (the paper's Algorithm 2, run by `rivulet-learn`).
+    #[serde(default = "cconv_method", skip_serializing_if = "is_cconv")]
+    pub method: String,
+    /// The constraint solver's configuration of an energy model (a JSON object that
+    /// `rivulet-energy`'s `SolverConfig` reads); this crate stores it without reading it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub solver: Option<serde_json::Value>,
+}
+
+/// The method of a plain CConv model.
+pub const CCONV_METHOD: &str = "cconv";
+
+fn cconv_method() -> String {
+    CCONV_METHOD.into()
+}
+
+fn is_cconv(method: &String) -> bool {
+    method == CCONV_METHOD
+}
+
+impl Default for ModelInfo {
+    fn default() -> Self {
+        Self {
+            format: String::new(),
+            architecture: Architecture::default(),
+            training: String::new(),
+            dataset_hash: String::new(),
+            iterations: 0,
+            parameters: 0,
+            notes: Default::default(),
+            method: cconv_method(),
+            solver: None,
+        }
+    }
 }
 
 /// A loaded model: the network and its record.

@@ -15,7 +15,7 @@ use rivulet_dataset::SceneRecord;
 use serde::{Deserialize, Serialize};
 
 use crate::eval;
-use crate::model::{self, ModelInfo, MODEL_FORMAT};
+use crate::model::{self, ModelInfo, CCONV_METHOD, MODEL_FORMAT};
 use crate::network::{Architecture, BoundaryParticles, CConvNet};
 
 /// The training configuration (`--config train.toml`; every key optional).
@@ -288,6 +288,8 @@ pub fn model_info(
             (iteration * config.batch_size).to_string(),
         )]
         .into(),
+        method: CCONV_METHOD.into(),
+        solver: None,
     }
 }
 
