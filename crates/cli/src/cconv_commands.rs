@@ -1,4 +1,4 @@
-//! `rivulet train | eval | predict | bench cconv`: the CConv network's commands.
+//! `rivulet train | eval | predict | compare | bench cconv`: the learned models' commands.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -8,6 +8,7 @@ use rivulet_cconv::data::{load_split, Split};
 use rivulet_cconv::model;
 use rivulet_cconv::train::{self, checkpoint_path, TrainConfig, TrainState};
 use rivulet_cconv::CConvNet;
+use rivulet_learn::compare::{run_compare, CompareJob};
 use rivulet_learn::eval::{run_eval, EvalJob};
 use rivulet_learn::predict::{PredictOptions, Prediction};
 use rivulet_learn::{constraint_config, Method};
@@ -269,7 +270,8 @@ impl From<ConstrainMethod> for Method {
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
-    /// A model file, or `default` for the shipped model.
+    /// A model file, or a shipped model: `default-cconv`, `default-energy`, or `default`
+    /// (the one of the two that wins on the validation set, see the README).
     #[arg(long, default_value = "default")]
     pub model: String,
     /// Dataset folder (its validation scenes are evaluated: rivulet's `val`, DLF's `valid/`,
@@ -291,6 +293,7 @@ pub struct EvalArgs {
     pub project_boundary: bool,
     /// Also evaluate the network followed by the PBD constraint solve (Algorithm 2), once
     /// per method given (`--constrain global,jacobi`; no value: the configuration's).
+    /// Refused for an energy model, which runs its own solve.
     #[arg(long, value_enum, value_delimiter = ',', num_args = 0..)]
     pub constrain: Option<Vec<ConstrainMethod>>,
     /// The constraint solver's configuration (TOML, rivulet-energy's `SolverConfig`
@@ -327,6 +330,14 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     for note in &outcome.notes {
         eprintln!("note: {note}");
     }
+    for c in &outcome.columns {
+        if c.report.unconverged_solves > 0 {
+            eprintln!(
+                "warning: {}: {} of {} constraint solves stopped at N_max above c_threshold; each took its best iterate",
+                c.name, c.report.unconverged_solves, c.report.solves
+            );
+        }
+    }
     print!("{}", outcome.table());
     if let Some(p) = &args.json {
         outcome.write_json(p)?;
@@ -336,7 +347,8 @@ pub fn eval(args: EvalArgs) -> Result<()> {
 
 #[derive(clap::Args)]
 pub struct PredictArgs {
-    /// A model file, or `default` for the shipped model.
+    /// A model file, or a shipped model: `default-cconv`, `default-energy`, or `default`
+    /// (the one of the two that wins on the validation set, see the README).
     #[arg(long, default_value = "default")]
     pub model: String,
     /// The scene (TOML file or built-in name) whose boundaries the fluid moves in.
@@ -362,7 +374,8 @@ pub struct PredictArgs {
     #[arg(long)]
     pub project_boundary: bool,
     /// After each step, the PBD density and boundary constraint solve (Algorithm 2) on the
-    /// network's update, with this method (no value: the configuration's).
+    /// network's update, with this method (no value: the configuration's). Refused for an
+    /// energy model, which runs its own solve.
     #[arg(long, value_enum, num_args = 0..=1)]
     pub constrain: Option<Option<ConstrainMethod>>,
     /// The constraint solver's configuration (TOML, rivulet-energy's `SolverConfig`
@@ -402,6 +415,12 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     });
     pb.finish_and_clear();
     let summary = summary?;
+    if summary.unconverged_solves > 0 {
+        eprintln!(
+            "warning: {} of {} constraint solves stopped at N_max above c_threshold; each took its best iterate",
+            summary.unconverged_solves, summary.frames
+        );
+    }
     eprintln!(
         "{} frames of {} particles in {}: {} penetrations, density error avg {:.3} % max {:.1} %, {:.1} ms per step",
         summary.frames,
@@ -412,5 +431,62 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         summary.density_error_max_pct,
         summary.ms_per_step
     );
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct CompareArgs {
+    /// Models to compare, in order (names as --model, or files); ratios are against the
+    /// first.
+    #[arg(long, required = true, num_args = 1..)]
+    pub models: Vec<String>,
+    /// Dataset folder (its validation scenes, as `eval`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Write the figures as JSON (`{"models": [...]}`, in the order given).
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write one SVG per metric of its error against the frame (mean over the validation
+    /// rollouts, one line per model) into this folder.
+    #[arg(long)]
+    pub svg: Option<PathBuf>,
+    /// Start frames for err_n1/err_n2 and scored frames of whole_seq: every N-th (DLF: 5).
+    #[arg(long, default_value_t = 5)]
+    pub stride: usize,
+    /// Compare only on the first N validation scenes.
+    #[arg(long)]
+    pub scenes: Option<usize>,
+}
+
+pub fn compare(args: CompareArgs) -> Result<()> {
+    let job = CompareJob {
+        models: args.models,
+        data: args.data,
+        stride: args.stride,
+        scenes: args.scenes,
+    };
+    let pb = bar(0, "{bar:30} {pos}/{len} rollouts  ETA {eta}  {msg}");
+    let outcome = run_compare(&job, |p| {
+        pb.set_length(p.total as u64);
+        pb.set_position(p.done as u64);
+        pb.set_message(p.model.to_string());
+    });
+    pb.finish_and_clear();
+    let outcome = outcome?;
+    for note in &outcome.notes {
+        eprintln!("note: {note}");
+    }
+    for w in outcome.warnings() {
+        eprintln!("warning: {w}");
+    }
+    print!("{}", outcome.table());
+    if let Some(p) = &args.json {
+        outcome.write_json(p)?;
+    }
+    if let Some(dir) = &args.svg {
+        for f in outcome.write_svgs(dir)? {
+            eprintln!("wrote {}", f.display());
+        }
+    }
     Ok(())
 }

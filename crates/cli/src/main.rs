@@ -103,6 +103,9 @@ enum Command {
     Eval(cconv_commands::EvalArgs),
     /// Predicts frames with a CConv model from initial particles in a scene.
     Predict(cconv_commands::PredictArgs),
+    /// Table 3 and Figure 3 for several models on a dataset's validation scenes, as ratios
+    /// against the first.
+    Compare(cconv_commands::CompareArgs),
     /// Trains the CConv network on a dataset (checkpoints; --resume continues bit for bit).
     Train(cconv_commands::TrainArgs),
     /// Turns a SPlisHSPlasH output folder (BGEO or VTK frames) into a dataset scene file.
@@ -187,6 +190,7 @@ fn main() {
         Command::Bench { what } => cconv_commands::bench(what),
         Command::Eval(args) => cconv_commands::eval(args),
         Command::Predict(args) => cconv_commands::predict(args),
+        Command::Compare(args) => cconv_commands::compare(args),
         Command::ImportSplishsplash {
             frames,
             boundaries,

@@ -5,20 +5,20 @@
 
 use std::path::{Path, PathBuf};
 
-use rivulet_cconv::data::{load_split, Split};
+use rivulet_cconv::data::{load_split, Scenes, Split};
 use rivulet_cconv::eval::{
     distance, mean_nearest_distance, record_step_errors, DensityProbe, Solids, StepErrorSums,
     StepErrors,
 };
-use rivulet_cconv::model;
+use rivulet_cconv::Architecture;
 use rivulet_dataset::SceneRecord;
 use rivulet_energy::Method;
 use serde::Serialize;
 
 use crate::rollout::{rollout, Rollout, Stop};
 use crate::{
-    constraint_config, file_error, Boundary, Constrained, Inertial, LearnError, Predictor,
-    Projected,
+    constraint_config, file_error, method_name, models, Boundary, Constrained, Inertial,
+    LearnError, Predictor, Projected,
 };
 
 /// err_n1, err_n2 of a predictor, from every `stride`-th frame of each record.
@@ -61,11 +61,32 @@ pub struct RolloutMetrics {
     /// Steps taken, `frames − 1` unless the rollout diverged.
     pub steps: usize,
     pub solve_iterations: u64,
+    /// Steps that ran a constraint solve, and those among them that stopped at N_max above
+    /// c_threshold.
+    pub solves: usize,
     pub unconverged_solves: usize,
     /// Why the rollout stopped early (non-finite positions), if it did: then whole_seq
     /// scores only the frames reached and mse_T the last state reached.
     #[serde(skip)]
     pub stop: Option<Stop>,
+    /// The errors of every frame reached, the initial state first.
+    #[serde(skip)]
+    pub curve: Vec<FramePoint>,
+}
+
+/// The errors of one rollout frame (the per-frame terms of the rollout metrics, for the
+/// error-against-frame curves of the paper's Figure 3).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FramePoint {
+    /// whole_seq's term, the mean distance from each ground-truth particle to the nearest
+    /// predicted one (m); only at every `stride`-th frame, where whole_seq scores.
+    pub nearest: Option<f64>,
+    /// eq. 15 at this frame, ‖X^t − X̂^t‖² averaged over particles (m²); at the same frames.
+    pub mse: Option<f64>,
+    /// The mean compression max(ρ/ρ0 − 1, 0) of this frame, in % (0 for the initial state).
+    pub density_error_pct: f64,
+    /// Particles of this frame inside a solid, in % of the particles.
+    pub penetrations_pct: f64,
 }
 
 /// Rolls out from frame 0 over the whole record.
@@ -79,6 +100,7 @@ pub fn rollout_metrics<P: Predictor + ?Sized>(
     let solids = Solids::of(record);
     let (mut seq, mut seq_n) = (0.0, 0);
     let mut density = DensityErrors::default();
+    let mut curve = Vec::with_capacity(record.frames);
     let start = Rollout {
         positions: record.frame_positions(0),
         velocities: record.frame_velocities(0),
@@ -87,26 +109,31 @@ pub fn rollout_metrics<P: Predictor + ?Sized>(
         max_speed: None,
     };
     let s = rollout(p, boundary, &solids, &start, |f| {
+        let mut point = FramePoint {
+            penetrations_pct: 100.0 * f.penetrations as f64 / f.positions.len().max(1) as f64,
+            ..Default::default()
+        };
         if f.index > 0 {
-            density.add_frame(&probe, f.positions);
+            let mut frame = DensityErrors::default();
+            frame.add_frame(&probe, f.positions);
+            point.density_error_pct = frame.avg_pct();
+            density = density + frame;
         }
         if f.index % stride.max(1) == 0 {
-            seq += mean_nearest_distance(record.frame_positions(f.index), f.positions);
+            let truth = record.frame_positions(f.index);
+            let d = mean_nearest_distance(truth, f.positions);
+            seq += d;
             seq_n += 1;
+            point.nearest = Some(d);
+            point.mse = Some(mean_squared_distance(f.positions, truth));
         }
+        curve.push(point);
         Ok(())
     })?;
     let truth = record.frame_positions(record.frames.saturating_sub(1));
-    let mse_t = s
-        .positions
-        .iter()
-        .zip(truth)
-        .map(|(p, q)| distance(p, q).powi(2))
-        .sum::<f64>()
-        / s.positions.len().max(1) as f64;
     Ok(RolloutMetrics {
         whole_seq: seq / seq_n.max(1) as f64,
-        mse_t,
+        mse_t: mean_squared_distance(&s.positions, truth),
         density_error_avg_pct: density.avg_pct(),
         density_error_max_pct: density.max_pct,
         penetrations: s.penetrations,
@@ -114,9 +141,20 @@ pub fn rollout_metrics<P: Predictor + ?Sized>(
         step_seconds: s.step_seconds,
         steps: s.frames,
         solve_iterations: s.solve_iterations,
+        solves: s.solves,
         unconverged_solves: s.unconverged_solves,
         stop: s.stop,
+        curve,
     })
+}
+
+/// ‖X − X̂‖² averaged over particles (eq. 15).
+fn mean_squared_distance(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| distance(p, q).powi(2))
+        .sum::<f64>()
+        / a.len().max(1) as f64
 }
 
 /// The evaluation report of one predictor (`rivulet eval --json`).
@@ -140,6 +178,111 @@ pub struct EvalReport {
     /// N_max above c_threshold (both 0 without a constraint).
     pub solve_iterations_per_step: f64,
     pub unconverged_solves: usize,
+    /// The rollout steps, and the constraint solves among them (0 without a constraint).
+    pub rollout_steps: usize,
+    pub solves: usize,
+    /// The per-frame errors, each the mean over the rollouts that reached the frame.
+    #[serde(skip)]
+    pub curves: Vec<CurvePoint>,
+}
+
+/// The mean errors of one frame over the rollouts that reached it (see [`FramePoint`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct CurvePoint {
+    pub frame: usize,
+    /// Rollouts that reached this frame.
+    pub rollouts: usize,
+    pub nearest: Option<f64>,
+    pub mse: Option<f64>,
+    pub density_error_pct: f64,
+    pub penetrations_pct: f64,
+}
+
+/// The sums behind an [`EvalReport`], one record at a time (so that `rivulet compare` can
+/// interleave its models scene by scene).
+#[derive(Clone, Debug, Default)]
+pub struct Evaluation {
+    r: EvalReport,
+    seconds: f64,
+    iterations: u64,
+    dens_weighted: f64,
+    sums: StepErrorSums,
+    /// Per frame: the sum of each error, and how many rollouts gave it.
+    curve: Vec<(CurvePoint, usize)>,
+}
+
+impl Evaluation {
+    /// Adds one record's step errors and rollout.
+    pub fn add<P: Predictor + ?Sized>(
+        &mut self,
+        p: &P,
+        rec: &SceneRecord,
+        stride: usize,
+    ) -> Result<(), LearnError> {
+        // One boundary per record, shared by the step errors and the rollout.
+        let boundary = Boundary::of_record(rec, p.architecture());
+        self.sums = self.sums + record_errors(p, rec, &boundary, stride)?;
+        let m = rollout_metrics(p, rec, &boundary, stride)?;
+        let r = &mut self.r;
+        r.scenes += 1;
+        r.whole_seq += m.whole_seq;
+        r.mse_t += m.mse_t;
+        let pf = rec.particles * m.steps;
+        self.dens_weighted += m.density_error_avg_pct * pf as f64;
+        r.particle_frames += pf;
+        r.density_error_max_pct = r.density_error_max_pct.max(m.density_error_max_pct);
+        r.penetrations += m.penetrations;
+        r.diverged_scenes += usize::from(m.stop.is_some());
+        r.unconverged_solves += m.unconverged_solves;
+        r.rollout_steps += m.steps;
+        r.solves += m.solves;
+        self.iterations += m.solve_iterations;
+        self.seconds += m.step_seconds;
+        if self.curve.len() < m.curve.len() {
+            self.curve.resize(m.curve.len(), Default::default());
+        }
+        for (k, (q, (c, n))) in m.curve.iter().zip(self.curve.iter_mut()).enumerate() {
+            c.frame = k;
+            c.rollouts += 1;
+            c.density_error_pct += q.density_error_pct;
+            c.penetrations_pct += q.penetrations_pct;
+            if let (Some(d), Some(e)) = (q.nearest, q.mse) {
+                c.nearest = Some(c.nearest.unwrap_or(0.0) + d);
+                c.mse = Some(c.mse.unwrap_or(0.0) + e);
+                *n += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// The means.
+    pub fn finish(self) -> EvalReport {
+        let mut r = self.r;
+        let scenes = r.scenes.max(1) as f64;
+        r.whole_seq /= scenes;
+        r.mse_t /= scenes;
+        let steps = self.sums.mean();
+        r.err_n1 = steps.err_n1;
+        r.err_n2 = steps.err_n2;
+        r.step_samples = steps.samples;
+        r.density_error_avg_pct = self.dens_weighted / r.particle_frames.max(1) as f64;
+        let n = r.rollout_steps.max(1) as f64;
+        r.ms_per_step = 1000.0 * self.seconds / n;
+        r.solve_iterations_per_step = self.iterations as f64 / n;
+        r.curves = self
+            .curve
+            .into_iter()
+            .map(|(mut c, n)| {
+                let k = c.rollouts.max(1) as f64;
+                c.density_error_pct /= k;
+                c.penetrations_pct /= k;
+                c.nearest = c.nearest.map(|d| d / n.max(1) as f64);
+                c.mse = c.mse.map(|e| e / n.max(1) as f64);
+                c
+            })
+            .collect();
+        r
+    }
 }
 
 /// Evaluates a predictor on `records`; `report(k)` is called after each scene.
@@ -149,40 +292,12 @@ pub fn evaluate<P: Predictor + ?Sized>(
     stride: usize,
     mut report: impl FnMut(usize),
 ) -> Result<EvalReport, LearnError> {
-    let mut r = EvalReport {
-        scenes: records.len(),
-        ..Default::default()
-    };
-    let (mut seconds, mut step_count, mut iterations) = (0.0, 0usize, 0u64);
-    let mut dens_weighted = 0.0;
-    let mut sums = StepErrorSums::default();
+    let mut e = Evaluation::default();
     for (k, rec) in records.iter().enumerate() {
-        // One boundary per record, shared by the step errors and the rollout.
-        let boundary = Boundary::of_record(rec, p.architecture());
-        sums = sums + record_errors(p, rec, &boundary, stride)?;
-        let m = rollout_metrics(p, rec, &boundary, stride)?;
-        r.whole_seq += m.whole_seq / records.len() as f64;
-        r.mse_t += m.mse_t / records.len() as f64;
-        let pf = rec.particles * m.steps;
-        dens_weighted += m.density_error_avg_pct * pf as f64;
-        r.particle_frames += pf;
-        r.density_error_max_pct = r.density_error_max_pct.max(m.density_error_max_pct);
-        r.penetrations += m.penetrations;
-        r.diverged_scenes += usize::from(m.stop.is_some());
-        r.unconverged_solves += m.unconverged_solves;
-        iterations += m.solve_iterations;
-        seconds += m.step_seconds;
-        step_count += m.steps;
+        e.add(p, rec, stride)?;
         report(k);
     }
-    let steps = sums.mean();
-    r.err_n1 = steps.err_n1;
-    r.err_n2 = steps.err_n2;
-    r.step_samples = steps.samples;
-    r.density_error_avg_pct = dens_weighted / r.particle_frames.max(1) as f64;
-    r.ms_per_step = 1000.0 * seconds / step_count.max(1) as f64;
-    r.solve_iterations_per_step = iterations as f64 / step_count.max(1) as f64;
-    Ok(r)
+    Ok(e.finish())
 }
 
 /// What `rivulet eval` evaluates.
@@ -228,27 +343,45 @@ pub struct EvalProgress<'a> {
     pub name: &'a str,
 }
 
-/// Loads the model and the validation scenes and evaluates the network, its variants and
-/// the inertial guess.
-pub fn run_eval(
-    job: &EvalJob,
-    mut progress: impl FnMut(EvalProgress),
-) -> Result<EvalOutcome, LearnError> {
-    let m = model::load(&job.model)?;
-    let mut val = load_split(&job.data, Split::Validation)?;
-    let mut notes = Vec::new();
-    if let Some(note) = &val.note {
-        notes.push(note.clone());
+/// `--constrain` on an energy model would run a second solve after the model's own: refused.
+pub(crate) fn refuse_second_solve(
+    m: &models::LoadedModel,
+    constrain: bool,
+) -> Result<(), LearnError> {
+    match m.solver() {
+        Some(c) if constrain => Err(LearnError::Invalid(format!(
+            "--constrain: {} is an energy model, whose own constraint solve ({}, configured in the file) already follows every network step; use --constrain with a CConv model (e.g. --model {})",
+            m.spec,
+            method_name(c.method),
+            models::DEFAULT_CCONV
+        ))),
+        _ => Ok(()),
     }
-    if let Some(k) = job.scenes {
+}
+
+/// The validation scenes of the dataset in `data` (its first `scenes` only, if given),
+/// checked against the particle radius of `arch`.
+pub fn load_validation(
+    data: &Path,
+    scenes: Option<usize>,
+    arch: &Architecture,
+) -> Result<Scenes, LearnError> {
+    let mut val = load_split(data, Split::Validation)?;
+    if let Some(k) = scenes {
         if k == 0 {
             return Err(LearnError::Invalid(
                 "--scenes must be at least 1 (leave it out to evaluate every scene)".into(),
             ));
         }
         val.records.truncate(k);
+        val.sources.truncate(k);
     }
-    let arch = &m.net.architecture;
+    check_radius(&val, arch)?;
+    Ok(val)
+}
+
+/// Refuses scenes whose particle radius is not the one `arch` was trained for.
+pub fn check_radius(val: &Scenes, arch: &Architecture) -> Result<(), LearnError> {
     for (r, src) in val.records.iter().zip(&val.sources) {
         if (r.particle_radius - arch.particle_radius).abs() > 1e-6 {
             return Err(LearnError::Radius {
@@ -258,14 +391,30 @@ pub fn run_eval(
             });
         }
     }
-    let net = &m.net;
-    let mut predictors: Vec<Box<dyn Predictor + '_>> = vec![Box::new(net)];
+    Ok(())
+}
+
+/// Loads the model and the validation scenes and evaluates the network, its variants and
+/// the inertial guess.
+pub fn run_eval(
+    job: &EvalJob,
+    mut progress: impl FnMut(EvalProgress),
+) -> Result<EvalOutcome, LearnError> {
+    let m = models::load(&job.model)?;
+    refuse_second_solve(&m, !job.constrain.is_empty())?;
+    let val = load_validation(&job.data, job.scenes, m.architecture())?;
+    let mut notes = Vec::new();
+    if let Some(note) = &val.note {
+        notes.push(note.clone());
+    }
+    let arch = m.architecture();
+    let mut predictors: Vec<Box<dyn Predictor + '_>> = vec![Box::new(&m)];
     if job.project_boundary {
-        predictors.push(Box::new(Projected(net)));
+        predictors.push(Box::new(Projected(&m)));
     }
     for &method in &job.constrain {
         let config = constraint_config(job.constraint_config.as_deref(), Some(method))?;
-        predictors.push(Box::new(Constrained::new(net, config)?));
+        predictors.push(Box::new(Constrained::new(m.net(), config)?));
     }
     let inertial = Inertial(arch.clone());
     let n = val.records.len();
@@ -411,7 +560,9 @@ impl EvalOutcome {
                 .map(|c| &c.report),
             constrained: rest
                 .iter()
-                .filter(|c| c.name.contains("constraint"))
+                .filter(|c| {
+                    c.name.contains("constraint") && !c.name.ends_with("boundary projection")
+                })
                 .collect(),
         };
         let text = serde_json::to_string_pretty(&j)
@@ -442,5 +593,17 @@ impl DensityErrors {
 
     pub fn avg_pct(&self) -> f64 {
         self.sum_pct / self.count.max(1) as f64
+    }
+}
+
+impl std::ops::Add for DensityErrors {
+    type Output = DensityErrors;
+
+    fn add(self, o: DensityErrors) -> DensityErrors {
+        DensityErrors {
+            sum_pct: self.sum_pct + o.sum_pct,
+            count: self.count + o.count,
+            max_pct: self.max_pct.max(o.max_pct),
+        }
     }
 }

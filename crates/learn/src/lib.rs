@@ -10,11 +10,17 @@
 //!   the penetration count;
 //! - [`eval`]: err_n1, err_n2, whole_seq, mse_T, density error, penetrations and time per
 //!   step of any predictor, and `rivulet eval` ([`eval::run_eval`]);
-//! - [`predict`]: `rivulet predict` (initial state, rollout, frames, summary).
+//! - [`predict`]: `rivulet predict` (initial state, rollout, frames, summary);
+//! - [`models`]: the shipped models by name (`default`, `default-cconv`, `default-energy`)
+//!   or a model file, as the predictor its metadata declares (an energy model: the network
+//!   and the constraint solve of its own configuration);
+//! - [`compare`]: `rivulet compare`, the paper's Table 3 and Figure 3 for several models.
 
+pub mod compare;
 mod config;
 mod error;
 pub mod eval;
+pub mod models;
 pub mod predict;
 mod predictor;
 pub mod rollout;

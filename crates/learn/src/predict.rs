@@ -6,13 +6,13 @@ use std::time::Instant;
 
 use glam::Vec3;
 use rivulet_cconv::eval::{DensityProbe, Solids};
-use rivulet_cconv::model::{self, Model};
 use rivulet_energy::{Method, SolverConfig};
 use rivulet_particles::{FrameFormat, FrameWriter, ParticleSet};
 use rivulet_scene::Scene;
 use serde::Serialize;
 
-use crate::eval::DensityErrors;
+use crate::eval::{refuse_second_solve, DensityErrors};
+use crate::models::{self, LoadedModel};
 use crate::rollout::{rollout, Rollout};
 use crate::{
     constraint_config, file_error, method_name, Boundary, Constrained, LearnError, Predictor,
@@ -40,7 +40,7 @@ pub struct PredictOptions {
 /// A checked prediction, ready to run: nothing has been written yet.
 pub struct Prediction {
     options: PredictOptions,
-    model: Model,
+    model: LoadedModel,
     scene_name: String,
     solids: Solids,
     boundary: Boundary,
@@ -63,9 +63,11 @@ pub struct PredictSummary {
     pub dt: f32,
     pub penetrations: usize,
     pub project_boundary: bool,
-    /// The constraint solve's method, if any.
+    /// The constraint solve's method, if any (`--constrain`, or an energy model's own).
     pub constrain: Option<String>,
     pub solve_iterations_per_step: f64,
+    /// Steps whose solve stopped at N_max above c_threshold (the best iterate was taken).
+    pub unconverged_solves: usize,
     /// max(ρ/ρ0 − 1, 0) over the predicted particle-frames (as `rivulet eval`), in %.
     pub density_error_avg_pct: f64,
     pub density_error_max_pct: f64,
@@ -83,8 +85,9 @@ impl Prediction {
                 options.max_speed
             )));
         }
-        let model = model::load(&options.model)?;
-        let arch = model.net.architecture.clone();
+        let model = models::load(&options.model)?;
+        refuse_second_solve(&model, options.constrain)?;
+        let arch = model.architecture().clone();
         if (scene.solver.particle_radius - arch.particle_radius).abs() > 1e-6 {
             return Err(LearnError::Radius {
                 what: scene.source.display().to_string(),
@@ -142,7 +145,7 @@ impl Prediction {
         let constraint = if options.constrain {
             let c = constraint_config(options.constraint_config.as_deref(), options.method)?;
             // Refuses a configuration for another particle radius before anything is written.
-            Constrained::new(&model.net, c.clone())?;
+            Constrained::new(model.net(), c.clone())?;
             Some(c)
         } else {
             None
@@ -164,11 +167,11 @@ impl Prediction {
     /// The predictor: the network, then the projection, then the constraint solve, as
     /// asked.
     fn predictor(&self) -> Result<Box<dyn Predictor + '_>, LearnError> {
-        let net = &self.model.net;
+        let m = &self.model;
         let base: Box<dyn Predictor + '_> = if self.options.project_boundary {
-            Box::new(Projected(net))
+            Box::new(Projected(m))
         } else {
-            Box::new(net)
+            Box::new(m)
         };
         Ok(match &self.constraint {
             Some(c) => Box::new(Constrained::new(base, c.clone())?),
@@ -191,13 +194,13 @@ impl Prediction {
         std::fs::write(&summary_path, "{\"status\": \"running\"}\n")
             .map_err(|e| file_error(&summary_path, format!("cannot write: {e}")))?;
         let mut writer = FrameWriter::new(out, format, "fluid")?;
-        let dt = self.model.net.architecture.dt;
+        let dt = self.model.architecture().dt;
         let predictor = self.predictor()?;
         let t0 = Instant::now();
         let mut penetrations = 0;
         let probe = DensityProbe::new(
             &self.boundary.particles().positions,
-            self.model.net.architecture.particle_radius,
+            self.model.architecture().particle_radius,
         );
         let mut density = DensityErrors::default();
         let start = Rollout {
@@ -236,8 +239,10 @@ impl Prediction {
             constrain: self
                 .constraint
                 .as_ref()
+                .or(self.model.solver())
                 .map(|c| method_name(c.method).into()),
             solve_iterations_per_step: s.solve_iterations as f64 / s.frames.max(1) as f64,
+            unconverged_solves: s.unconverged_solves,
             density_error_avg_pct: density.avg_pct(),
             density_error_max_pct: density.max_pct,
             ms_per_step: 1e3 * s.step_seconds / s.frames.max(1) as f64,

@@ -64,6 +64,8 @@ pub struct RolloutSummary {
     /// Constraint solver iterations summed over the steps, and the steps that did not
     /// reach c_threshold.
     pub solve_iterations: u64,
+    /// Steps that ran a constraint solve.
+    pub solves: usize,
     pub unconverged_solves: usize,
     pub stop: Option<Stop>,
     /// The last state taken.
@@ -136,6 +138,7 @@ pub fn rollout<P: Predictor + ?Sized>(
         }
         if let Some(st) = step.solve {
             s.solve_iterations += st.iterations as u64;
+            s.solves += 1;
             s.unconverged_solves += usize::from(!st.converged);
         }
         s.positions = step.positions;
