@@ -1,4 +1,4 @@
-//! `rivulet train | eval | predict` end to end on a tiny dataset, and their bad-input
+//! `rivulet train | eval | predict | compare` end to end on a tiny dataset, and their bad-input
 //! errors.
 
 use std::path::Path;
@@ -397,4 +397,61 @@ fn train_and_eval_on_deeplagrangianfluids_files() {
             "{case}: {text}"
         );
     }
+}
+
+#[test]
+fn compare_writes_the_table_json_and_svgs_and_constrain_on_an_energy_model_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let data = dlf_fixtures().join("flat");
+    let json = d.join("compare.json");
+    let svg = d.join("svg");
+    let (ok, text) = run(&[
+        "compare",
+        "--models",
+        "default-cconv",
+        "default-energy",
+        "--data",
+        p(&data),
+        "--json",
+        p(&json),
+        "--svg",
+        p(&svg),
+    ]);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("| err_n1 (m) |") && text.contains("(×"),
+        "{text}"
+    );
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(j["models"][0]["model"], "default-cconv");
+    assert_eq!(j["models"][1]["model"], "default-energy");
+    assert!(j["models"][1]["penetrations"].is_u64());
+    for f in [
+        "whole_seq.svg",
+        "mse.svg",
+        "density_error.svg",
+        "penetrations.svg",
+    ] {
+        assert!(svg.join(f).is_file(), "{f}");
+    }
+    let (ok, text) = run(&[
+        "eval",
+        "--model",
+        "default-energy",
+        "--data",
+        p(&data),
+        "--constrain",
+        "jacobi",
+    ]);
+    assert!(!ok && text.contains("energy model"), "{text}");
+    let (ok, text) = run(&[
+        "compare",
+        "--models",
+        "nope.safetensors",
+        "--data",
+        p(&data),
+    ]);
+    assert!(!ok && text.contains("nope.safetensors"), "{text}");
 }
