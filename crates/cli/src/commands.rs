@@ -414,9 +414,9 @@ pub struct DatasetArgs {
     val: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Simulated seconds per scene (Liquid3D: 16).
-    #[arg(long, default_value_t = 16.0)]
-    seconds: f64,
+    /// Simulated seconds per scene (Liquid3D: 16; with --scenes: each scene's own duration).
+    #[arg(long)]
+    seconds: Option<f64>,
     /// Random obstacles per scene: 0 to this many.
     #[arg(long, default_value_t = rivulet_dataset::random_scene::MAX_OBSTACLES)]
     max_obstacles: usize,
@@ -431,18 +431,26 @@ pub struct DatasetArgs {
     /// i mod N = K; merge the shards with `rivulet dataset-merge`.
     #[arg(long, value_name = "K/N")]
     shard: Option<rivulet_dataset::Shard>,
+    /// Simulate these scene files instead of random scenes, all as validation scenes (for
+    /// held-out evaluation); --train and --val are then not given.
+    #[arg(long, num_args = 1.., conflicts_with_all = ["train", "val", "seed", "max_obstacles", "max_particles", "obstacles"])]
+    scenes: Vec<PathBuf>,
 }
 
 /// `rivulet dataset`.
 pub fn dataset(a: DatasetArgs) -> Result<()> {
-    let mut opts = DatasetOptions::new(a.out.clone(), a.train, a.val, a.seed, a.seconds);
+    let (train, val, seconds) = if a.scenes.is_empty() {
+        (a.train, a.val, a.seconds.unwrap_or(16.0))
+    } else {
+        (0, a.scenes.len(), a.seconds.unwrap_or(0.0))
+    };
+    let mut opts = DatasetOptions::new(a.out.clone(), train, val, a.seed, seconds);
+    opts.scene_files = a.scenes;
     opts.max_obstacles = a.max_obstacles;
     opts.max_particles = a.max_particles;
     opts.obstacles = a.obstacles;
     opts.shard = a.shard;
-    let total = a
-        .shard
-        .map_or(a.train + a.val, |s| s.scenes_of(a.train + a.val));
+    let total = a.shard.map_or(train + val, |s| s.scenes_of(train + val));
     let pb = bar(
         total as u64,
         "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} scenes ({eta} left) {msg}",

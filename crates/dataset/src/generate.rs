@@ -20,6 +20,8 @@ use rivulet_particles::atomic_write;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use rivulet_scene::Scene;
+
 use crate::random_scene::{load_obstacle_meshes, random_scene, SceneOptions};
 use crate::record::{simulate_record, DatasetError};
 use crate::stats::{scene_stats, SceneStats, StatsRow};
@@ -94,7 +96,8 @@ impl Shard {
     }
 }
 
-/// An OBJ obstacle of the job, by absolute path and content hash.
+/// An input file of the job (an OBJ obstacle, a scene file), by absolute path and content
+/// hash.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct ObstacleFile {
     pub path: PathBuf,
@@ -120,6 +123,10 @@ pub struct DatasetOptions {
     pub obstacles: Option<PathBuf>,
     /// Only this shard's scenes.
     pub shard: Option<Shard>,
+    /// Scene files to simulate instead of random scenes (all into `val/`, in this order;
+    /// `train` must be 0 and `val` their count). `seconds` 0 keeps each scene's own
+    /// duration.
+    pub scene_files: Vec<PathBuf>,
 }
 
 impl DatasetOptions {
@@ -135,6 +142,7 @@ impl DatasetOptions {
             max_particles: crate::random_scene::MAX_PARTICLES,
             obstacles: None,
             shard: None,
+            scene_files: Vec::new(),
         }
     }
 }
@@ -174,6 +182,9 @@ pub struct Manifest {
     pub max_particles: usize,
     #[serde(default)]
     pub obstacle_meshes: Vec<ObstacleFile>,
+    /// The scene files of a `--scenes` job (empty for random scenes).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub scene_files: Vec<ObstacleFile>,
     /// Set in a shard's manifest: `scenes` then lists only this shard's scenes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<Shard>,
@@ -227,6 +238,7 @@ impl Manifest {
             && self.max_obstacles == other.max_obstacles
             && self.max_particles == other.max_particles
             && self.obstacle_meshes == other.obstacle_meshes
+            && self.scene_files == other.scene_files
     }
 
     /// The job's options, for messages.
@@ -242,6 +254,9 @@ impl Manifest {
             self.obstacle_meshes.len(),
             self.scene_generator
         );
+        if !self.scene_files.is_empty() {
+            s += &format!(", {} scene files", self.scene_files.len());
+        }
         if let Some(sh) = self.shard {
             s += &format!(", shard {sh}");
         }
@@ -300,6 +315,53 @@ pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
         .collect()
 }
 
+/// The manifest's `scene_generator` of a `--scenes` job.
+pub const SCENE_FILES_GENERATOR: &str = "scene files";
+
+/// The scenes of a `--scenes` job, loaded, validated and given `--seconds`, with their
+/// hashes (a resumed job must name the same files with the same contents).
+fn load_scene_files(
+    opts: &DatasetOptions,
+) -> Result<(Vec<Scene>, Vec<ObstacleFile>), DatasetError> {
+    if opts.scene_files.is_empty() {
+        return Ok((Vec::new(), Vec::new()));
+    }
+    if opts.train != 0 || opts.val != opts.scene_files.len() {
+        return Err(DatasetError::invalid(
+            &opts.out,
+            format!(
+                "a job of {} scene files writes them all to val/: train must be 0 and val {} (got train {}, val {})",
+                opts.scene_files.len(),
+                opts.scene_files.len(),
+                opts.train,
+                opts.val
+            ),
+        ));
+    }
+    let mut scenes = Vec::new();
+    let mut files = Vec::new();
+    for path in &opts.scene_files {
+        let mut scene = Scene::load(path)?;
+        if opts.seconds > 0.0 {
+            scene.duration = opts.seconds;
+        }
+        scene.validate()?;
+        if scene.fluids.is_empty() {
+            return Err(DatasetError::invalid(
+                path,
+                "the scene has no fluid body to simulate",
+            ));
+        }
+        let absolute = std::fs::canonicalize(path).map_err(|e| DatasetError::io(path, e))?;
+        files.push(ObstacleFile {
+            path: absolute,
+            sha256: sha256_file(path)?,
+        });
+        scenes.push(scene);
+    }
+    Ok((scenes, files))
+}
+
 /// What happened to each scene of a run.
 #[derive(Clone, Debug, Default)]
 pub struct GenerateReport {
@@ -315,7 +377,9 @@ pub fn generate(
     opts: &DatasetOptions,
     progress: &(dyn Fn(usize, usize, &str) + Sync),
 ) -> Result<GenerateReport, DatasetError> {
-    if !(opts.seconds.is_finite() && opts.seconds > 0.0) {
+    let own_durations = !opts.scene_files.is_empty() && opts.seconds == 0.0;
+    let positive = opts.seconds.is_finite() && opts.seconds > 0.0;
+    if !(positive || own_durations) {
         return Err(DatasetError::invalid(
             &opts.out,
             format!("--seconds must be positive, got {}", opts.seconds),
@@ -336,6 +400,8 @@ pub fn generate(
             "nothing to do: --train and --val are both 0",
         ));
     }
+    // Every scene file is read and checked before any simulation starts.
+    let (given_scenes, scene_files) = load_scene_files(opts)?;
     let mut scene_opts = SceneOptions::new(opts.seconds);
     scene_opts.max_obstacles = opts.max_obstacles;
     scene_opts.max_particles = opts.max_particles;
@@ -358,10 +424,15 @@ pub fn generate(
         val: opts.val,
         seconds: opts.seconds,
         fps: 50.0,
-        scene_generator: SCENE_GENERATOR.into(),
+        scene_generator: if given_scenes.is_empty() {
+            SCENE_GENERATOR.into()
+        } else {
+            SCENE_FILES_GENERATOR.into()
+        },
         max_obstacles: opts.max_obstacles,
         max_particles: opts.max_particles,
         obstacle_meshes,
+        scene_files,
         shard: opts.shard,
         scenes: Vec::new(),
     };
@@ -424,7 +495,10 @@ pub fn generate(
     let results: Vec<Result<String, DatasetError>> = todo
         .par_iter()
         .map(|(split, index, file)| {
-            let scene = random_scene(opts.seed, *index, &scene_opts);
+            let scene = match given_scenes.get(*index as usize) {
+                Some(scene) => scene.clone(),
+                None => random_scene(opts.seed, *index, &scene_opts),
+            };
             let t0 = std::time::Instant::now();
             let record = simulate_record(&scene, |_| {})?;
             let path = opts.out.join(file);

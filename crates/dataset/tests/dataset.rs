@@ -320,3 +320,67 @@ fn imports_a_splishsplash_folder() {
         "{e}"
     );
 }
+
+/// A small scene file of its own (not a random scene): a falling block in a box.
+const BLOCK_SCENE: &str = r#"
+name = "given_block"
+duration = 3.0
+fps = 50
+
+[solver]
+particle_radius = 0.05
+
+[container]
+shape = "box"
+min = [0.0, 0.0, 0.0]
+max = [1.0, 1.0, 1.0]
+
+[[fluid]]
+shape = "box"
+size = [0.4, 0.4, 0.4]
+position = [0.5, 0.5, 0.5]
+"#;
+
+#[test]
+fn simulates_given_scene_files_into_val_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("block.toml");
+    std::fs::write(&scene, BLOCK_SCENE).unwrap();
+    let out = dir.path().join("ds");
+    let mut o = DatasetOptions::new(out.clone(), 0, 1, 0, 0.06);
+    o.scene_files = vec![scene.clone()];
+    let report = generate(&o, &|_, _, _| {}).unwrap();
+    assert_eq!(report.simulated, vec!["val/scene_0000.safetensors"]);
+    let manifest = Manifest::read(&out.join(MANIFEST)).unwrap();
+    assert_eq!(manifest.scene_generator, "scene files");
+    assert_eq!(manifest.scene_files.len(), 1);
+    assert_eq!(manifest.scenes[0].name, "given_block");
+    // --seconds 0.06 at 50 fps replaces the file's 3 s.
+    let record = SceneRecord::read(&out.join("val/scene_0000.safetensors")).unwrap();
+    assert_eq!(record.name, "given_block");
+    assert_eq!(record.frames, manifest.scenes[0].frames);
+    assert!(record.frames <= 5, "{} frames", record.frames);
+    assert_eq!(generate(&o, &|_, _, _| {}).unwrap().skipped.len(), 1);
+
+    // The same folder with an edited scene file is another job.
+    std::fs::write(
+        &scene,
+        BLOCK_SCENE.replace("0.4, 0.4, 0.4", "0.3, 0.3, 0.3"),
+    )
+    .unwrap();
+    let e = generate(&o, &|_, _, _| {}).unwrap_err().to_string();
+    assert!(e.contains("other options"), "{e}");
+
+    // Counts that disagree with the file list, and a broken file, fail before simulating.
+    let mut wrong = DatasetOptions::new(dir.path().join("w"), 1, 1, 0, 0.06);
+    wrong.scene_files = vec![scene.clone()];
+    let e = generate(&wrong, &|_, _, _| {}).unwrap_err().to_string();
+    assert!(e.contains("train must be 0"), "{e}");
+    let broken = dir.path().join("broken.toml");
+    std::fs::write(&broken, "name = 3").unwrap();
+    let mut bad = DatasetOptions::new(dir.path().join("b"), 0, 1, 0, 0.06);
+    bad.scene_files = vec![broken];
+    let e = generate(&bad, &|_, _, _| {}).unwrap_err().to_string();
+    assert!(e.contains("broken.toml"), "{e}");
+    assert!(!dir.path().join("b").exists());
+}
