@@ -267,8 +267,12 @@ pub fn read_dlf_file(path: &Path) -> Result<Vec<DlfFrame>, DataError> {
         path: path.to_path_buf(),
         source,
     })?;
-    let bytes = zstd::decode_all(raw.as_slice())
-        .map_err(|e| invalid(path, format!("not zstd data: {e}")))?;
+    decode_dlf(&raw, path)
+}
+
+/// [`read_dlf_file`] on the file's bytes already in memory; `path` only names them in errors.
+pub fn decode_dlf(raw: &[u8], path: &Path) -> Result<Vec<DlfFrame>, DataError> {
+    let bytes = zstd::decode_all(raw).map_err(|e| invalid(path, format!("not zstd data: {e}")))?;
     let value = rmpv::decode::read_value(&mut bytes.as_slice())
         .map_err(|e| invalid(path, format!("not msgpack data: {e}")))?;
     let frames = value

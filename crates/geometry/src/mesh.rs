@@ -39,11 +39,19 @@ impl TriMesh {
     /// Errors (naming `path`) when the file is missing or unreadable, does not parse, has no
     /// faces, has non-finite vertex coordinates, or has face indices out of range.
     pub fn load_obj(path: &Path) -> Result<TriMesh, GeometryError> {
+        let bytes = std::fs::read(path).map_err(|e| GeometryError::Obj {
+            path: path.to_path_buf(),
+            message: format!("cannot read the file: {e}"),
+        })?;
+        Self::parse_obj(&bytes, path)
+    }
+
+    /// [`TriMesh::load_obj`] on bytes already in memory; `path` only names them in errors.
+    pub fn parse_obj(bytes: &[u8], path: &Path) -> Result<TriMesh, GeometryError> {
         let err = |message: String| GeometryError::Obj {
             path: path.to_path_buf(),
             message,
         };
-        let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read the file: {e}")))?;
         // The struct update covers fields that exist only with optional tobj features, which
         // another crate in the build may switch on.
         #[allow(clippy::needless_update)]

@@ -48,8 +48,16 @@ pub fn list_frames(dir: &Path) -> Result<Vec<PathBuf>, VisionError> {
 }
 
 fn open(path: &Path) -> Result<image::DynamicImage, VisionError> {
-    image::ImageReader::open(path)
-        .map_err(|e| VisionError::io(path, e))?
+    decode(
+        &std::fs::read(path).map_err(|e| VisionError::io(path, e))?,
+        path,
+    )
+}
+
+/// Decodes an image by its content (PNG, JPEG), within the image crate's default memory
+/// limits (512 MiB), so a header claiming a huge size is an error, not an allocation.
+fn decode(bytes: &[u8], path: &Path) -> Result<image::DynamicImage, VisionError> {
+    image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| VisionError::io(path, e))?
         .decode()
@@ -59,6 +67,11 @@ fn open(path: &Path) -> Result<image::DynamicImage, VisionError> {
 /// Reads a colour frame.
 pub fn read_rgb(path: &Path) -> Result<RgbImage, VisionError> {
     Ok(open(path)?.to_rgb8())
+}
+
+/// [`read_rgb`] on bytes already in memory; `path` only names them in errors.
+pub fn decode_rgb(bytes: &[u8], path: &Path) -> Result<RgbImage, VisionError> {
+    Ok(decode(bytes, path)?.to_rgb8())
 }
 
 /// Reads a mask: any non-zero pixel is fluid.
@@ -71,7 +84,15 @@ pub fn read_mask(path: &Path) -> Result<GrayImage, VisionError> {
 
 /// Reads a 16-bit depth PNG in millimetres.
 pub fn read_depth(path: &Path) -> Result<DepthMap, VisionError> {
-    let img = open(path)?;
+    decode_depth(
+        &std::fs::read(path).map_err(|e| VisionError::io(path, e))?,
+        path,
+    )
+}
+
+/// [`read_depth`] on bytes already in memory; `path` only names them in errors.
+pub fn decode_depth(bytes: &[u8], path: &Path) -> Result<DepthMap, VisionError> {
+    let img = decode(bytes, path)?;
     if !matches!(img, image::DynamicImage::ImageLuma16(_)) {
         return Err(VisionError::invalid(
             path,

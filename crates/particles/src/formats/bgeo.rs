@@ -272,7 +272,11 @@ fn parse_tail(
 /// Reads a BGEO v5 file, raw or gzipped (detected by content, whatever the extension).
 /// Particles are sorted by the `id` attribute when there is one.
 pub fn read(path: &Path) -> Result<ParticleSet, FormatError> {
-    let data = read_file(path)?;
+    decode(read_file(path)?, path)
+}
+
+/// Reads BGEO bytes (raw or gzipped) already in memory; `path` only names them in errors.
+pub fn decode(data: Vec<u8>, path: &Path) -> Result<ParticleSet, FormatError> {
     let data = decompress(data).map_err(|m| FormatError::invalid(path, m))?;
     let (set, ids) = parse(&data).map_err(|m| FormatError::invalid(path, m))?;
     finish_read(path, set, ids)

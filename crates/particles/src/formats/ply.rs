@@ -439,8 +439,12 @@ fn read_vertices(cur: &mut Cursor<'_>, enc: Encoding, el: &Element) -> Result<Pa
 
 /// Reads a PLY file (ASCII or binary, either byte order).
 pub fn read(path: &Path) -> Result<ParticleSet, FormatError> {
-    let data = read_file(path)?;
-    let set = parse(&data).map_err(|m| FormatError::invalid(path, m))?;
+    decode(&read_file(path)?, path)
+}
+
+/// Reads PLY bytes already in memory; `path` only names them in errors.
+pub fn decode(data: &[u8], path: &Path) -> Result<ParticleSet, FormatError> {
+    let set = parse(data).map_err(|m| FormatError::invalid(path, m))?;
     finish_read(path, set, None)
 }
 

@@ -497,8 +497,12 @@ fn read_attribute(r: &mut Reader<'_>, words: &[&str], n: usize) -> Result<Vec<Ar
 
 /// Reads a legacy VTK particle file; particles are sorted by `id` when present.
 pub fn read(path: &Path) -> Result<ParticleSet, FormatError> {
-    let data = read_file(path)?;
-    let (set, ids) = parse(&data).map_err(|m| FormatError::invalid(path, m))?;
+    decode(&read_file(path)?, path)
+}
+
+/// Reads legacy VTK bytes already in memory; `path` only names them in errors.
+pub fn decode(data: &[u8], path: &Path) -> Result<ParticleSet, FormatError> {
+    let (set, ids) = parse(data).map_err(|m| FormatError::invalid(path, m))?;
     finish_read(path, set, ids)
 }
 

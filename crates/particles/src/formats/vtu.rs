@@ -687,8 +687,12 @@ fn parse(data: &[u8]) -> Result<ParticleSet, String> {
 
 /// Reads a `.vtu` file as written by [`write()`] (or ascii `.vtu` files of one Piece).
 pub fn read(path: &Path) -> Result<ParticleSet, FormatError> {
-    let data = read_file(path)?;
-    let set = parse(&data).map_err(|m| FormatError::invalid(path, m))?;
+    decode(&read_file(path)?, path)
+}
+
+/// Reads `.vtu` bytes already in memory; `path` only names them in errors.
+pub fn decode(data: &[u8], path: &Path) -> Result<ParticleSet, FormatError> {
+    let set = parse(data).map_err(|m| FormatError::invalid(path, m))?;
     finish_read(path, set, None)
 }
 
