@@ -101,6 +101,8 @@ pub struct SimulateOptions {
     pub format: String,
     pub force: bool,
     pub resume: bool,
+    /// The particle limit (default: the scene crate's).
+    pub max_particles: Option<u64>,
 }
 
 /// `rivulet simulate`.
@@ -143,6 +145,7 @@ fn simulate_into(
         ref format,
         force,
         resume,
+        max_particles,
     } = *opts;
     let format: FrameFormat = format
         .parse()
@@ -160,6 +163,9 @@ fn simulate_into(
         }
         scene.fps = f;
     }
+    scene.particle_limit = max_particles;
+    // The overrides go through the same range checks as the file's values.
+    scene.validate()?;
     let built = scene.build()?;
     let checkpoint_path = out.join("checkpoint.json");
     let checkpoint: Option<Checkpoint> = if resume {
@@ -376,6 +382,7 @@ pub fn demo(out: &Path, seconds: f64) -> Result<()> {
         format: "ply".into(),
         force: false,
         resume: false,
+        max_particles: None,
     };
     let summary = simulate_into("dam_break", out, &opts, true)?;
     eprintln!(

@@ -62,6 +62,10 @@ enum Command {
         /// finished one with a larger --seconds).
         #[arg(long, conflicts_with = "force")]
         resume: bool,
+        /// Refuse scenes estimated above this many particles, fluid and boundary together
+        /// (default 20,000,000).
+        #[arg(long)]
+        max_particles: Option<u64>,
     },
     /// Lists the built-in scenes, or prints one (`rivulet scenes dam_break`).
     Scenes { name: Option<String> },
@@ -162,6 +166,7 @@ fn main() {
             format,
             force,
             resume,
+            max_particles,
         } => commands::simulate(
             &scene,
             &out,
@@ -171,6 +176,7 @@ fn main() {
                 format,
                 force,
                 resume,
+                max_particles,
             },
         )
         .map(|_| ()),

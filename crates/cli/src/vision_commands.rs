@@ -832,6 +832,7 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
             format: "ply".into(),
             force: false,
             resume: false,
+            max_particles: None,
         },
     )?;
     let cam_path = dir.join("camera.toml");

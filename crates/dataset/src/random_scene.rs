@@ -452,6 +452,7 @@ pub fn random_scene(seed: u64, index: u64, opts: &SceneOptions) -> Scene {
         boundaries: Vec::new(),
         fluids,
         source: format!("random scene {index} of seed {seed}").into(),
+        particle_limit: None,
     }
 }
 

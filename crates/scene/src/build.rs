@@ -133,7 +133,7 @@ impl Scene {
         TriMesh::load_obj(&self.resolve(path)).map_err(|e| self.geometry(what, e))
     }
 
-    fn shape_mesh(
+    pub(crate) fn shape_mesh(
         &self,
         what: &str,
         shape: &ShapeSpec,
@@ -147,6 +147,7 @@ impl Scene {
 
     /// The scene's solids: boundary particles, the container's bounds and the obstacles.
     pub fn build_boundary(&self) -> Result<SceneBoundary, SceneError> {
+        self.check_particle_budget()?;
         let (meshes, bounds, solids) = self.solid_meshes()?;
         let r = self.solver.particle_radius;
         let mut boundary = Boundary::default();

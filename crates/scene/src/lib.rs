@@ -9,9 +9,11 @@
 //! coordinates, fluid bodies (primitive or closed OBJ, with transform, initial velocity,
 //! density and viscosity), solver settings, a duration and a frame rate.
 
+mod budget;
 mod build;
 mod spec;
 
+pub use budget::{ParticleEstimate, DEFAULT_PARTICLE_LIMIT, MAX_FRAMES};
 pub use build::{
     Boundary, Fluid, NamedMesh, SceneBoundary, SceneParticles, SolidRef, FLUID_BOUNDARY_GAP,
     FLUID_FLUID_GAP,

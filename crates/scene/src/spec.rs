@@ -169,6 +169,11 @@ pub struct Scene {
     /// Where the scene came from; relative mesh paths resolve against its folder.
     #[serde(skip)]
     pub source: PathBuf,
+    /// The most particles (fluid and boundary) building may sample; `None`:
+    /// [`DEFAULT_PARTICLE_LIMIT`](crate::DEFAULT_PARTICLE_LIMIT). Not part of the file: a
+    /// command-line setting (`--max-particles`).
+    #[serde(skip)]
+    pub particle_limit: Option<u64>,
 }
 
 fn default_fps() -> f64 {
@@ -276,6 +281,7 @@ impl Scene {
         self.solver
             .validate()
             .map_err(|m| self.invalid("[solver]", m))?;
+        self.check_ranges()?;
         self.container_bounds_spec()?;
         if self.fluids.is_empty() {
             return Err(self.invalid("[[fluid]]", "the scene has no fluid body"));

@@ -213,3 +213,71 @@ fn missing_obstacle_meshes_are_dropped_and_the_rest_still_builds() {
     // The sphere still counts: its centre is inside it.
     assert_eq!(b.count_penetrations(&[glam::Vec3::new(0.8, 0.2, 0.8)]), 1);
 }
+
+#[test]
+fn the_particle_estimate_matches_the_sampled_count_and_refuses_huge_scenes() {
+    // Against the sampled scene: a box fluid is exact up to the lattice's edges, the
+    // boundary count is the sampler's own formula.
+    let text = MINIMAL.replace(
+        "shape = \"sphere\"\nradius = 0.2",
+        "shape = \"box\"\nsize = [0.4, 0.4, 0.4]",
+    );
+    let scene = Scene::from_toml(&text, Path::new("box.toml")).unwrap();
+    let e = scene.estimate_particles().unwrap();
+    let built = scene.build().unwrap();
+    let fluid = built.fluid.positions.len() as f64;
+    assert!((e.fluid - fluid).abs() / fluid < 0.2, "{e:?} vs {fluid}");
+    let boundary = built.boundary.positions.len() as f64;
+    assert!(
+        (e.boundary - boundary).abs() / boundary < 0.01,
+        "{e:?} vs {boundary}"
+    );
+
+    // A 1 m box holding a 0.4 m ball at r = 0.1 mm (~4·10⁹ particles) is refused before
+    // anything is sampled, with the estimate; a low limit refuses even the small scene.
+    let tiny = MINIMAL.replace("fps = 50", "fps = 50\n[solver]\nparticle_radius = 0.0001");
+    let scene = Scene::from_toml(&tiny, Path::new("tiny.toml")).unwrap();
+    let e = scene.build().err().unwrap().to_string();
+    assert!(e.contains("tiny.toml") && e.contains("e9 particles"), "{e}");
+    assert!(e.contains("--max-particles"), "{e}");
+    let small = Scene::from_toml(MINIMAL, Path::new("m.toml")).unwrap();
+    let mut limited = small.clone();
+    limited.particle_limit = Some(10);
+    assert!(limited.build_boundary().is_err());
+    assert!(small.build().is_ok());
+}
+
+#[test]
+fn absurd_durations_rates_and_sizes_are_refused_with_the_range() {
+    for (from, to, want) in [
+        (
+            "duration = 1.0",
+            "duration = 1e308",
+            "out of range (0 to 1e6 s)",
+        ),
+        ("fps = 50", "fps = 1e9", "10,000 frames per second"),
+        (
+            "duration = 1.0",
+            "duration = 9e5",
+            "frames, above the limit",
+        ),
+        (
+            "radius = 0.2",
+            "radius = 0.2\nvelocity = [1e9, 0, 0]",
+            "velocity is out of range",
+        ),
+        (
+            "radius = 0.2",
+            "radius = 0.2\ndensity = 1e9",
+            "density 1000000000",
+        ),
+        ("max = [1, 1, 1]", "max = [1e9, 1, 1]", "within 1e6 m"),
+    ] {
+        let text = MINIMAL.replace(from, to);
+        assert_ne!(text, MINIMAL, "{to}");
+        let e = err(&text);
+        assert!(e.contains("bad.toml") && e.contains(want), "{to}: {e}");
+    }
+    let e = err(&MINIMAL.replace("fps = 50", "fps = 50\n[solver]\nparticle_radius = 20.0"));
+    assert!(e.contains("1e-5 to 10 m"), "{e}");
+}
