@@ -66,7 +66,7 @@ impl TriMesh {
         // the working directory. tobj is a parser of untrusted text; guard against a panic in
         // it so that a malformed file is an error, not a crash.
         let parsed = std::panic::catch_unwind(|| {
-            let mut reader = BufReader::new(&bytes[..]);
+            let mut reader = BufReader::new(bytes);
             tobj::load_obj_buf(&mut reader, &options, |_| {
                 Err(tobj::LoadError::OpenFileFailed)
             })
