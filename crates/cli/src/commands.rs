@@ -101,6 +101,8 @@ pub struct SimulateOptions {
     pub format: String,
     pub force: bool,
     pub resume: bool,
+    /// The particle limit (default: the scene crate's).
+    pub max_particles: Option<u64>,
 }
 
 /// `rivulet simulate`.
@@ -143,6 +145,7 @@ fn simulate_into(
         ref format,
         force,
         resume,
+        max_particles,
     } = *opts;
     let format: FrameFormat = format
         .parse()
@@ -160,6 +163,9 @@ fn simulate_into(
         }
         scene.fps = f;
     }
+    scene.particle_limit = max_particles;
+    // The overrides go through the same range checks as the file's values.
+    scene.validate()?;
     let built = scene.build()?;
     let checkpoint_path = out.join("checkpoint.json");
     let checkpoint: Option<Checkpoint> = if resume {
@@ -376,6 +382,7 @@ pub fn demo(out: &Path, seconds: f64) -> Result<()> {
         format: "ply".into(),
         force: false,
         resume: false,
+        max_particles: None,
     };
     let summary = simulate_into("dam_break", out, &opts, true)?;
     eprintln!(
@@ -414,9 +421,9 @@ pub struct DatasetArgs {
     val: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Simulated seconds per scene (Liquid3D: 16).
-    #[arg(long, default_value_t = 16.0)]
-    seconds: f64,
+    /// Simulated seconds per scene (Liquid3D: 16; with --scenes: each scene's own duration).
+    #[arg(long)]
+    seconds: Option<f64>,
     /// Random obstacles per scene: 0 to this many.
     #[arg(long, default_value_t = rivulet_dataset::random_scene::MAX_OBSTACLES)]
     max_obstacles: usize,
@@ -431,18 +438,26 @@ pub struct DatasetArgs {
     /// i mod N = K; merge the shards with `rivulet dataset-merge`.
     #[arg(long, value_name = "K/N")]
     shard: Option<rivulet_dataset::Shard>,
+    /// Simulate these scene files instead of random scenes, all as validation scenes (for
+    /// held-out evaluation); --train and --val are then not given.
+    #[arg(long, num_args = 1.., conflicts_with_all = ["train", "val", "seed", "max_obstacles", "max_particles", "obstacles"])]
+    scenes: Vec<PathBuf>,
 }
 
 /// `rivulet dataset`.
 pub fn dataset(a: DatasetArgs) -> Result<()> {
-    let mut opts = DatasetOptions::new(a.out.clone(), a.train, a.val, a.seed, a.seconds);
+    let (train, val, seconds) = if a.scenes.is_empty() {
+        (a.train, a.val, a.seconds.unwrap_or(16.0))
+    } else {
+        (0, a.scenes.len(), a.seconds.unwrap_or(0.0))
+    };
+    let mut opts = DatasetOptions::new(a.out.clone(), train, val, a.seed, seconds);
+    opts.scene_files = a.scenes;
     opts.max_obstacles = a.max_obstacles;
     opts.max_particles = a.max_particles;
     opts.obstacles = a.obstacles;
     opts.shard = a.shard;
-    let total = a
-        .shard
-        .map_or(a.train + a.val, |s| s.scenes_of(a.train + a.val));
+    let total = a.shard.map_or(train + val, |s| s.scenes_of(train + val));
     let pb = bar(
         total as u64,
         "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} scenes ({eta} left) {msg}",
