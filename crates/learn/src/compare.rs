@@ -456,7 +456,7 @@ impl CompareOutcome {
                         });
                 }
                 c.configure_series_labels()
-                    .position(SeriesLabelPosition::UpperLeft)
+                    .position(SeriesLabelPosition::UpperRight)
                     .background_style(WHITE.mix(0.85))
                     .border_style(BLACK)
                     .label_font(("sans-serif", 14))
@@ -466,17 +466,19 @@ impl CompareOutcome {
         if plot.log {
             // Whole decades, so that the axis always carries labelled powers of ten.
             let (lo, hi) = if y_lo.is_finite() && y_hi > 0.0 {
+                // A decade of headroom above the curves for the legend.
                 (
                     10f64.powf(y_lo.log10().floor()),
-                    10f64.powf(y_hi.log10().ceil().max(y_lo.log10().floor() + 1.0)),
+                    10f64.powf((y_hi.log10() + 1.0).ceil()),
                 )
             } else {
                 (1e-6, 1.0)
             };
             draw!(chart.build_cartesian_2d(0..x_max, (lo..hi).log_scale())?);
         } else {
+            // Headroom above the curves for the legend.
             let hi = if y_hi.is_finite() && y_hi > 0.0 {
-                y_hi * 1.1
+                y_hi * 1.35
             } else {
                 1.0
             };

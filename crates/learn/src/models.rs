@@ -140,7 +140,7 @@ pub fn from_model(m: Model, spec: &str, path: &Path) -> Result<LoadedModel, Lear
     let predictor = match solver_config(&info, path)? {
         None => LearnedPredictor::CConv(net),
         Some(config) => LearnedPredictor::Energy(
-            Constrained::new(net, config).map_err(|e| file_error(path, format!("solver: {e}")))?,
+            Constrained::new(net, config).map_err(|e| file_error(path, e.to_string()))?,
         ),
     };
     Ok(LoadedModel {
@@ -170,10 +170,11 @@ pub fn solver_config(info: &ModelInfo, path: &Path) -> Result<Option<SolverConfi
                 )
             })?;
             let config: SolverConfig = serde_json::from_value(value)
-                .map_err(|e| file_error(path, format!("solver: {e}")))?;
+                .map_err(|e| file_error(path, format!("solver config: {e}")))?;
+            // The error names the field, its value and its range.
             config
                 .validate()
-                .map_err(|e| file_error(path, format!("solver: {e}")))?;
+                .map_err(|e| file_error(path, e.to_string()))?;
             Ok(Some(config))
         }
         other => Err(file_error(
@@ -189,7 +190,10 @@ pub fn solver_config(info: &ModelInfo, path: &Path) -> Result<Option<SolverConfi
 /// solver configuration `config`: `base` with `method = "energy"` and `solver` set.
 pub fn energy_model_info(base: &ModelInfo, config: &SolverConfig) -> Result<ModelInfo, LearnError> {
     config.validate()?;
-    let solver = serde_json::to_value(config)
+    // Through the text, so that f32 fields keep their shortest form (0.025, not the f64
+    // widening 0.02500000037252903); either reads back as the same f32.
+    let solver = serde_json::to_string(config)
+        .and_then(|t| serde_json::from_str(&t))
         .map_err(|e| LearnError::Invalid(format!("cannot encode the solver configuration: {e}")))?;
     Ok(ModelInfo {
         method: ENERGY_METHOD.into(),

@@ -119,7 +119,7 @@ fn a_missing_or_bad_solver_configuration_names_the_file_and_the_field() {
         ),
         (energy(serde_json::json!({"epsilon": -1.0})), "epsilon"),
         (energy(serde_json::json!({"method": "newton"})), "newton"),
-        (energy(serde_json::json!([1, 2])), "solver"),
+        (energy(serde_json::json!([1, 2])), "solver config"),
         (
             // A configuration for another particle radius than the network's.
             energy(
