@@ -217,9 +217,15 @@ pub const UNTRAINED_NOTE: &str = "end_to_end";
 /// them: the shipped CConv model's network and metadata, `method = "energy"`, the solver
 /// configuration [`energy_default_solver`], and a note that it is not trained end to end.
 pub fn untrained_energy_default() -> Result<Vec<u8>, LearnError> {
+    untrained_energy_model(&energy_default_solver())
+}
+
+/// An energy model of the shipped CConv network with the solver configuration `config`,
+/// marked as not trained end to end (for ablations of the solver's knobs).
+pub fn untrained_energy_model(config: &SolverConfig) -> Result<Vec<u8>, LearnError> {
     let path = builtin_path(DEFAULT_CCONV);
     let (base, _) = model::decode(model::DEFAULT_MODEL, &path, &[])?;
-    let mut info = energy_model_info(&base.info, &energy_default_solver())?;
+    let mut info = energy_model_info(&base.info, config)?;
     info.notes.insert(
         UNTRAINED_NOTE.into(),
         "NOT trained end to end: the shipped CConv network (models/cconv_default.safetensors) \
