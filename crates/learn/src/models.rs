@@ -203,15 +203,12 @@ pub fn energy_model_info(base: &ModelInfo, config: &SolverConfig) -> Result<Mode
 }
 
 /// The solver configuration of the shipped energy model: `SolverConfig`'s defaults (the
-/// Jacobi step of eq. 9, h = 4r, N_max 50, ε 1e-6, unit weights) with c_threshold 1e-3, the
-/// setting that measured best on `data/default`'s validation scenes (README, "Table 3":
-/// against 1e-4, lower err_n1, err_n2 and whole_seq with 2.5 instead of 4.4 iterations per
-/// step; the global step, N_max 10 and h = 3r lost).
+/// Jacobi step of eq. 9, h = 4r, c_threshold 1e-4, N_max 50, ε 1e-6, unit weights), the
+/// setting that measured best on `data/default`'s validation scenes and `bench/unseen/`
+/// (README, "Table 3": the global step, c_threshold 1e-3, N_max 10 and h = 3r lost; 1e-3
+/// lets particles a few mm deep into the solids stay there).
 pub fn energy_default_solver() -> SolverConfig {
-    SolverConfig {
-        c_threshold: 1e-3,
-        ..SolverConfig::default()
-    }
+    SolverConfig::default()
 }
 
 /// The `notes` key that marks an energy model whose network was not trained with the solve
