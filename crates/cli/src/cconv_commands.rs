@@ -391,7 +391,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         },
         &scene,
     )?;
-    crate::output::prepare_output_dir(&args.out, args.force, false)?;
+    let _lock = crate::output::prepare_output_dir(&args.out, args.force, false)?;
     let pb = bar(
         args.frames as u64,
         "{bar:30} {pos}/{len} frames  ETA {eta}  {msg}",

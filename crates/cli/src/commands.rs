@@ -168,6 +168,8 @@ fn simulate_into(
     scene.validate()?;
     let built = scene.build()?;
     let checkpoint_path = out.join("checkpoint.json");
+    // Held until the run ends: a second job into the same folder is refused.
+    let lock;
     let checkpoint: Option<Checkpoint> = if resume {
         let text = std::fs::read_to_string(&checkpoint_path).with_context(|| {
             format!(
@@ -192,11 +194,16 @@ fn simulate_into(
                 cp.format
             );
         }
+        // Taken once the checkpoint is known good (a mistyped --out gets no folder); a job
+        // still running here is refused. Resuming is deterministic, so a checkpoint that a
+        // job finishing meanwhile replaced gives the same frames.
+        lock = rivulet_particles::OutputLock::acquire(out)?;
         Some(cp)
     } else {
-        prepare_output_dir(out, force, demo)?;
+        lock = prepare_output_dir(out, force, demo)?;
         None
     };
+    let _lock = lock;
     eprintln!(
         "{}: {} fluid and {} boundary particles, {} s at {} fps → {}",
         scene.name,

@@ -3,6 +3,8 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use rivulet_particles::lock::is_lock_file;
+use rivulet_particles::OutputLock;
 
 /// The marker a folder written by `rivulet demo` carries, so a rerun may replace it.
 pub const DEMO_MARKER: &str = ".rivulet-demo";
@@ -10,38 +12,51 @@ pub const DEMO_MARKER: &str = ".rivulet-demo";
 /// Makes `dir` ready for a new run. An existing non-empty folder is an error unless
 /// `force` is set (or it is a demo folder and `demo` is set) and it holds an earlier
 /// rivulet run, in which case its contents are removed.
-pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<()> {
-    if dir.exists() {
-        if !dir.is_dir() {
-            bail!("{}: exists and is not a folder", dir.display());
+///
+/// Returns the folder's [`OutputLock`], taken before anything is cleared: hold it until the
+/// job ends, so that a second job into the same folder is refused, even with `--force`.
+pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<OutputLock> {
+    if dir.exists() && !dir.is_dir() {
+        bail!("{}: exists and is not a folder", dir.display());
+    }
+    // A lock file left by an earlier job does not make the folder non-empty.
+    let entries: Vec<_> = match std::fs::read_dir(dir) {
+        Ok(list) => list
+            .filter_map(|e| e.ok())
+            .filter(|e| !is_lock_file(&e.file_name()))
+            .collect(),
+        Err(_) if !dir.exists() => Vec::new(),
+        Err(e) => return Err(e).with_context(|| format!("{}: cannot list", dir.display())),
+    };
+    if !entries.is_empty() {
+        let is_demo = dir.join(DEMO_MARKER).exists();
+        if !(force || (demo && is_demo)) {
+            bail!(
+                "{}: output folder exists and is not empty; choose another --out or pass --force to replace it",
+                dir.display()
+            );
         }
-        let non_empty = std::fs::read_dir(dir)
-            .with_context(|| format!("{}: cannot list", dir.display()))?
-            .next()
-            .is_some();
-        if non_empty {
-            let is_demo = dir.join(DEMO_MARKER).exists();
-            if !(force || (demo && is_demo)) {
-                bail!(
-                    "{}: output folder exists and is not empty; choose another --out or pass --force to replace it",
-                    dir.display()
-                );
-            }
-            // Even with --force, only a folder that holds an earlier rivulet run is cleared:
-            // a mistyped --out must not wipe unrelated data.
-            let ours =
-                is_demo || dir.join("summary.json").exists() || dir.join("scene.toml").exists();
-            if !ours {
-                bail!(
-                    "{}: not empty and not an earlier rivulet output (no summary.json); refusing to clear it even with --force",
-                    dir.display()
-                );
-            }
-            std::fs::remove_dir_all(dir)
-                .with_context(|| format!("{}: cannot clear", dir.display()))?;
+        // Even with --force, only a folder that holds an earlier rivulet run is cleared:
+        // a mistyped --out must not wipe unrelated data.
+        let ours = is_demo || dir.join("summary.json").exists() || dir.join("scene.toml").exists();
+        if !ours {
+            bail!(
+                "{}: not empty and not an earlier rivulet output (no summary.json); refusing to clear it even with --force",
+                dir.display()
+            );
         }
     }
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    // Taken before anything is cleared, so a running job's folder is never wiped.
+    let lock = OutputLock::acquire(dir)?;
+    for e in entries {
+        let p = e.path();
+        let removed = if p.is_dir() && !p.is_symlink() {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        };
+        removed.with_context(|| format!("{}: cannot clear", p.display()))?;
+    }
     if demo {
         std::fs::write(
             dir.join(DEMO_MARKER),
@@ -49,5 +64,5 @@ pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<()> {
         )
         .with_context(|| format!("{}: cannot write", dir.display()))?;
     }
-    Ok(())
+    Ok(lock)
 }

@@ -154,7 +154,7 @@ pub fn render(args: &RenderArgs) -> Result<()> {
             bail!("{}: exists; pass --force to replace it", v.display());
         }
     }
-    prepare_output_dir(&args.out, args.force, false)?;
+    let _lock = prepare_output_dir(&args.out, args.force, false)?;
     let r = radius_of(scene.as_ref(), args.radius);
     let splat = r * args.splat_scale;
     let bd = backdrop(&camera, scene.as_ref())?;
@@ -512,7 +512,7 @@ struct ReconSummary {
 pub fn reconstruct(args: &ReconstructArgs) -> Result<()> {
     let started = Instant::now();
     let setup = args.setup()?;
-    prepare_output_dir(&args.out, args.force, false)?;
+    let _lock = prepare_output_dir(&args.out, args.force, false)?;
     let frame_dir = match (&args.frames, &args.video) {
         (Some(d), _) => d.clone(),
         (None, Some(v)) => {
@@ -800,7 +800,7 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
             bail!("{}: exists; pass --force to replace it", p.display());
         }
     }
-    prepare_output_dir(&args.work, args.force, false)?;
+    let _lock = prepare_output_dir(&args.work, args.force, false)?;
     if let Some(p) = &args.pictures {
         std::fs::create_dir_all(p).with_context(|| format!("{}: cannot create", p.display()))?;
     }

@@ -370,3 +370,55 @@ fn sharded_dataset_merges_and_reports_fast_particles() {
         "{text}"
     );
 }
+
+#[test]
+fn a_second_job_into_a_running_jobs_folder_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("dam.toml");
+    std::fs::write(
+        &scene,
+        SMALL_DAM.replace("duration = 1.5", "duration = 60.0"),
+    )
+    .unwrap();
+    let sc = scene.to_str().unwrap();
+    let out = dir.path().join("out");
+    let o = out.to_str().unwrap();
+    // A job that runs far longer than this test: it is killed with -9 below.
+    let mut first = common::rivulet()
+        .args(["simulate", sc, "--out", o])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let lock = out.join(".rivulet.lock");
+    let checkpoint = out.join("checkpoint.json");
+    let t0 = std::time::Instant::now();
+    while !(checkpoint.exists() && std::fs::read_to_string(&lock).is_ok_and(|t| !t.is_empty())) {
+        assert!(t0.elapsed().as_secs() < 120, "the first job never started");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let (ok, text) = run(&["simulate", sc, "--out", o]);
+    assert!(!ok && text.contains("not empty"), "{text}");
+    // --force would clear the running job's frames, --resume would write beside them.
+    for extra in ["--force", "--resume"] {
+        let (ok, text) = run(&["simulate", sc, "--out", o, extra]);
+        assert!(
+            !ok && text.contains("another rivulet job"),
+            "{extra}: {text}"
+        );
+        assert!(text.contains(&format!("process {}", first.id())), "{text}");
+    }
+    assert!(
+        checkpoint.exists(),
+        "--force cleared a running job's folder"
+    );
+    assert!(
+        first.try_wait().unwrap().is_none(),
+        "the first job must still run"
+    );
+    // kill -9 releases the lock: the next job may replace the folder.
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let (ok, text) = run(&["simulate", sc, "--out", o, "--force", "--seconds", "0.04"]);
+    assert!(ok, "{text}");
+    assert!(summary(&out)["frames"].as_u64() >= Some(1));
+}

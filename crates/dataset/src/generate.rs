@@ -16,7 +16,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use rayon::prelude::*;
-use rivulet_particles::atomic_write;
+use rivulet_particles::lock::is_lock_file;
+use rivulet_particles::{atomic_write, OutputLock};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -453,8 +454,8 @@ pub fn generate(
         if opts.out.exists()
             && std::fs::read_dir(&opts.out)
                 .map_err(|e| DatasetError::io(&opts.out, e))?
-                .next()
-                .is_some()
+                .filter_map(|e| e.ok())
+                .any(|e| !is_lock_file(&e.file_name()))
         {
             return Err(DatasetError::invalid(
                 &opts.out,
@@ -463,6 +464,9 @@ pub fn generate(
         }
         fresh
     };
+    // A second job into the same folder is refused while this one runs (taken after the
+    // checks above, so a foreign folder gets no lock file).
+    let _lock = OutputLock::acquire(&opts.out)?;
     for split in ["train", "val"] {
         let dir = opts.out.join(split);
         std::fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;

@@ -51,6 +51,8 @@ pub enum DatasetError {
     #[error(transparent)]
     Scene(#[from] SceneError),
     #[error(transparent)]
+    Lock(#[from] rivulet_particles::LockError),
+    #[error(transparent)]
     Format(#[from] FormatError),
     #[error("{scene}: {source}")]
     Solver {

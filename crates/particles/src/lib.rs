@@ -20,9 +20,11 @@
 pub mod atomic;
 pub mod error;
 pub mod formats;
+pub mod lock;
 mod set;
 
 pub use atomic::atomic_write;
 pub use error::FormatError;
 pub use formats::{read_particles, FrameFormat, FrameWriter};
+pub use lock::{LockError, OutputLock};
 pub use set::ParticleSet;
