@@ -304,3 +304,35 @@ fn reads_the_deeplagrangianfluids_layout() {
         .to_string()
         .contains("not zstd"));
 }
+
+/// The checkpoints of short runs (with and without position gradients), pinned: training
+/// over the `StepConstraint` extension point with the identity (plain CConv) must write the
+/// bytes the code before it wrote.
+#[test]
+fn plain_cconv_training_writes_the_pinned_checkpoints() {
+    use sha2::Digest;
+    let data = vec![falling_block(8, 0.0), falling_block(8, 0.1)];
+    let mut hashes = Vec::new();
+    for position_gradients in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let c = TrainConfig {
+            position_gradients,
+            ..tiny_config()
+        };
+        let ckpt = dir.path().join("g.ckpt");
+        one_thread(|| {
+            let mut s = fresh_state(&c);
+            train::train(&mut s, &data, &[], &c, 4, "h", &ckpt, |_| {}).unwrap();
+        });
+        let hash = sha2::Sha256::digest(std::fs::read(&ckpt).unwrap());
+        hashes.push(hash.iter().map(|b| format!("{b:02x}")).collect::<String>());
+    }
+    // Computed with the training loop before the extension point existed (commit 012c337).
+    assert_eq!(
+        hashes,
+        [
+            "728b5a592cf4975e0c067892f915bbc72ed19cf56fd53be0e01312b09258f39b",
+            "eed1e18a2ea7c94fa3d74b3735ee6dbecc2329fc53f5ec7c6857430b0799306d"
+        ]
+    );
+}
