@@ -27,7 +27,7 @@ pub mod network;
 pub mod train;
 
 pub use conv::{ContinuousConv, ConvPairs, Dense};
-pub use network::{Architecture, BoundaryParticles, CConvNet};
+pub use network::{Architecture, BoundaryParticles, CConvNet, NetworkError};
 
 #[cfg(test)]
 mod tests;

@@ -22,6 +22,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::conv::{ContinuousConv, ConvPairs, Dense};
 
+/// Why an architecture was refused.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum NetworkError {
+    #[error("`{field}` must be positive, got {value}")]
+    NotPositive { field: &'static str, value: f32 },
+    #[error("the last width must be 3 (the position correction), got {0}")]
+    LastWidth(usize),
+    #[error("layer widths must be positive")]
+    ZeroWidth,
+}
+
 /// Scale of the viscosity input channel.
 pub const VISCOSITY_FEATURE_SCALE: f32 = 100.0;
 
@@ -94,7 +105,7 @@ impl Architecture {
         }
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), NetworkError> {
         let positive = [
             ("particle_radius", self.particle_radius),
             ("conv_radius", self.conv_radius),
@@ -103,14 +114,17 @@ impl Architecture {
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("`{name}` must be positive, got {v}"));
+                return Err(NetworkError::NotPositive {
+                    field: name,
+                    value: v,
+                });
             }
         }
         if self.widths[2] != 3 {
-            return Err(format!("the last width must be 3, got {}", self.widths[2]));
+            return Err(NetworkError::LastWidth(self.widths[2]));
         }
         if self.layer0_width == 0 || self.widths.contains(&0) {
-            return Err("layer widths must be positive".into());
+            return Err(NetworkError::ZeroWidth);
         }
         Ok(())
     }
@@ -272,7 +286,7 @@ fn xavier(rng: &mut ChaCha8Rng, out: &mut [f32], fan_in: usize, fan_out: usize) 
 impl CConvNet {
     /// A randomly initialised network (as the reference: Xavier-uniform weights, zero
     /// biases).
-    pub fn new(architecture: Architecture, seed: u64) -> Result<Self, String> {
+    pub fn new(architecture: Architecture, seed: u64) -> Result<Self, NetworkError> {
         architecture.validate()?;
         let mut net = Self::zeros(architecture);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::eval;
 use crate::model::{self, ModelInfo, CCONV_METHOD, MODEL_FORMAT};
-use crate::network::{Architecture, BoundaryParticles, CConvNet};
+use crate::network::{Architecture, BoundaryParticles, CConvNet, NetworkError};
 
 /// The training configuration (`--config train.toml`; every key optional).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -83,28 +83,30 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    pub fn load(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let c: TrainConfig =
-            toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-        c.validate()
-            .map_err(|m| format!("{}: {m}", path.display()))?;
+    pub fn load(path: &Path) -> Result<Self, TrainError> {
+        let text = std::fs::read_to_string(path).map_err(|e| file_error(path, e))?;
+        let c: TrainConfig = toml::from_str(&text).map_err(|e| file_error(path, e))?;
+        c.validate().map_err(|e| file_error(path, e))?;
         Ok(c)
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), TrainError> {
         if self.iterations == 0 || self.batch_size == 0 || self.checkpoint_every == 0 {
-            return Err(
+            return Err(TrainError::Config(
                 "`iterations`, `batch_size` and `checkpoint_every` must be positive".into(),
-            );
+            ));
         }
         if !(self.learning_rate > 0.0 && self.adam_eps > 0.0 && self.gamma > 0.0) {
-            return Err("`learning_rate`, `adam_eps` and `gamma` must be positive".into());
+            return Err(TrainError::Config(
+                "`learning_rate`, `adam_eps` and `gamma` must be positive".into(),
+            ));
         }
         if self.lr_milestones.iter().any(|m| !(0.0..=1.0).contains(m)) {
-            return Err("`lr_milestones` are fractions of `iterations` in [0, 1]".into());
+            return Err(TrainError::Config(
+                "`lr_milestones` are fractions of `iterations` in [0, 1]".into(),
+            ));
         }
-        self.architecture.validate()
+        Ok(self.architecture.validate()?)
     }
 
     pub fn to_toml(&self) -> String {
@@ -319,19 +321,19 @@ impl TrainLog {
     }
 
     /// Reads the log; a missing file is an empty log.
-    pub fn load(path: &Path) -> Result<TrainLog, String> {
+    pub fn load(path: &Path) -> Result<TrainLog, TrainError> {
         match std::fs::read_to_string(path) {
             Ok(text) => serde_json::from_str(&text)
-                .map_err(|e| format!("{}: not a training log: {e}", path.display())),
+                .map_err(|e| file_error(path, format!("not a training log: {e}"))),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(TrainLog::default()),
-            Err(e) => Err(format!("{}: {e}", path.display())),
+            Err(e) => Err(file_error(path, e)),
         }
     }
 
-    pub fn save(&self, path: &Path) -> Result<(), String> {
-        let text = serde_json::to_string_pretty(self).map_err(|e| e.to_string())?;
+    pub fn save(&self, path: &Path) -> Result<(), TrainError> {
+        let text = serde_json::to_string_pretty(self).map_err(|e| file_error(path, e))?;
         rivulet_particles::atomic_write(path, |w| w.write_all(text.as_bytes()))
-            .map_err(|e| format!("{}: {e}", path.display()))
+            .map_err(|e| file_error(path, e))
     }
 
     /// Wall time of all runs, in seconds.
@@ -366,40 +368,41 @@ pub fn save_checkpoint(
     state: &TrainState,
     config: &TrainConfig,
     dataset_hash: &str,
-) -> Result<(), String> {
+) -> Result<(), TrainError> {
     let mut info = model_info(config, dataset_hash, state.iteration, &state.net);
     info.notes
         .insert("adam_step".into(), state.adam.step.to_string());
-    model::save(
+    Ok(model::save(
         path,
         &state.net,
         &info,
         &[("adam_m", &state.adam.m), ("adam_v", &state.adam.v)],
-    )
-    .map_err(|e| e.to_string())
+    )?)
 }
 
 pub fn load_checkpoint(
     path: &Path,
     config: &TrainConfig,
     dataset_hash: &str,
-) -> Result<TrainState, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let (m, mut extras) =
-        model::decode(&bytes, path, &["adam_m", "adam_v"]).map_err(|e| e.to_string())?;
+) -> Result<TrainState, TrainError> {
+    let bytes = std::fs::read(path).map_err(|e| file_error(path, e))?;
+    let (m, mut extras) = model::decode(&bytes, path, &["adam_m", "adam_v"])?;
     let stored: TrainConfig = toml::from_str(&m.info.training)
-        .map_err(|e| format!("{}: bad stored configuration: {e}", path.display()))?;
+        .map_err(|e| file_error(path, format!("bad stored configuration: {e}")))?;
     if &stored != config {
-        return Err(format!(
-            "{}: the checkpoint was made with a different training configuration; \
-             rerun with the same --config, or without --resume to start over",
-            path.display()
+        let field = first_difference(&stored, config);
+        return Err(file_error(
+            path,
+            format!(
+                "the checkpoint was made with a different training configuration \
+                 (`{field}` differs); rerun with the same --config, or without --resume to start over"
+            ),
         ));
     }
     if m.info.dataset_hash != dataset_hash {
-        return Err(format!(
-            "{}: the checkpoint was trained on a different dataset",
-            path.display()
+        return Err(file_error(
+            path,
+            "the checkpoint was trained on a different dataset",
         ));
     }
     let step = m
@@ -407,7 +410,7 @@ pub fn load_checkpoint(
         .notes
         .get("adam_step")
         .and_then(|s| s.parse().ok())
-        .ok_or_else(|| format!("{}: no Adam step count", path.display()))?;
+        .ok_or_else(|| file_error(path, "no Adam step count"))?;
     let v = extras.pop().unwrap_or_default();
     let mm = extras.pop().unwrap_or_default();
     Ok(TrainState {
@@ -448,24 +451,43 @@ pub struct Progress<'a> {
     pub state: &'a TrainState,
 }
 
-/// Why training stopped early.
-#[derive(Debug)]
+/// Why training was refused or stopped early.
+#[derive(Debug, thiserror::Error)]
 pub enum TrainError {
+    #[error("training diverged at iteration {}: {what}; the last checkpoint is kept", iteration + 1)]
     NonFinite { iteration: usize, what: String },
-    Checkpoint(String),
+    /// A configuration, checkpoint or log file that cannot be read, written or used.
+    #[error("{}: {message}", path.display())]
+    File { path: PathBuf, message: String },
+    #[error(transparent)]
+    Model(#[from] model::ModelError),
+    /// A training configuration out of range (not from a file).
+    #[error("training configuration: {0}")]
+    Config(String),
+    #[error("architecture: {0}")]
+    Architecture(#[from] NetworkError),
+    /// The step constraint refused its input (see [`StepConstraint`]).
+    #[error("step constraint: {0}")]
+    Constraint(String),
 }
 
-impl std::fmt::Display for TrainError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            TrainError::NonFinite { iteration, what } => write!(
-                f,
-                "training diverged at iteration {}: {what}; the last checkpoint is kept",
-                iteration + 1
-            ),
-            TrainError::Checkpoint(m) => write!(f, "{m}"),
-        }
+fn file_error(path: &Path, message: impl std::fmt::Display) -> TrainError {
+    TrainError::File {
+        path: path.to_path_buf(),
+        message: message.to_string(),
     }
+}
+
+/// The first top-level key in which two configurations differ (as TOML), for the error
+/// of a resume with another configuration.
+pub fn first_difference(a: &TrainConfig, b: &TrainConfig) -> String {
+    let table = |c: &TrainConfig| toml::Table::try_from(c).unwrap_or_default();
+    let (ta, tb) = (table(a), table(b));
+    ta.keys()
+        .chain(tb.keys())
+        .find(|k| ta.get(*k) != tb.get(*k))
+        .cloned()
+        .unwrap_or_else(|| "?".into())
 }
 
 /// Runs iterations `state.iteration..stop_at` (at most `config.iterations`), writing
@@ -485,7 +507,7 @@ pub fn train(
     let mut grad = vec![0.0f32; n];
     let stop_at = stop_at.min(config.iterations);
     let log_path = TrainLog::path(checkpoint);
-    let mut log = TrainLog::load(&log_path).map_err(TrainError::Checkpoint)?;
+    let mut log = TrainLog::load(&log_path)?;
     log.truncate_to(state.iteration);
     let started = std::time::Instant::now();
     let run = log.runs.len();
@@ -534,11 +556,10 @@ pub fn train(
         state.iteration += 1;
         let done = state.iteration == config.iterations;
         if state.iteration.is_multiple_of(config.checkpoint_every) || state.iteration == stop_at {
-            save_checkpoint(checkpoint, state, config, dataset_hash)
-                .map_err(TrainError::Checkpoint)?;
+            save_checkpoint(checkpoint, state, config, dataset_hash)?;
             log.runs[run].to_iteration = state.iteration;
             log.runs[run].wall_s = started.elapsed().as_secs_f64();
-            log.save(&log_path).map_err(TrainError::Checkpoint)?;
+            log.save(&log_path)?;
         }
         let validation_due = config.validate_every > 0
             && !validation.is_empty()

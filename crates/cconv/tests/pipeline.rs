@@ -122,11 +122,16 @@ fn resume_continues_bit_for_bit() {
         batch_size: 3,
         ..tiny_config()
     };
-    assert!(train::load_checkpoint(&split, &other, "h")
+    let e = train::load_checkpoint(&split, &other, "h")
         .unwrap_err()
-        .contains("configuration"));
+        .to_string();
+    assert!(
+        e.contains("configuration") && e.contains("`batch_size` differs") && e.contains("b.ckpt"),
+        "{e}"
+    );
     assert!(train::load_checkpoint(&split, &c, "other")
         .unwrap_err()
+        .to_string()
         .contains("dataset"));
 }
 

@@ -41,7 +41,7 @@ pub struct TrainArgs {
 
 pub fn train(args: TrainArgs) -> Result<()> {
     let config = match &args.config {
-        Some(p) => TrainConfig::load(p).map_err(anyhow::Error::msg)?,
+        Some(p) => TrainConfig::load(p)?,
         None => TrainConfig::default(),
     };
     let ckpt = checkpoint_path(&args.out);
@@ -73,15 +73,14 @@ pub fn train(args: TrainArgs) -> Result<()> {
     );
     let hash = train_set.dataset_hash.clone();
     let mut state = if args.resume {
-        let s = train::load_checkpoint(&ckpt, &config, &hash).map_err(anyhow::Error::msg)?;
+        let s = train::load_checkpoint(&ckpt, &config, &hash)?;
         eprintln!(
             "resuming at iteration {} of {}",
             s.iteration, config.iterations
         );
         s
     } else {
-        let net =
-            CConvNet::new(config.architecture.clone(), config.seed).map_err(anyhow::Error::msg)?;
+        let net = CConvNet::new(config.architecture.clone(), config.seed)?;
         let n = net.parameter_count();
         TrainState {
             net,
@@ -144,7 +143,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         },
     );
     pb.finish_and_clear();
-    result.map_err(|e| anyhow::anyhow!("{e}"))?;
+    result?;
     if state.iteration < config.iterations {
         eprintln!(
             "stopped at iteration {} of {}; continue with --resume",
@@ -152,7 +151,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         );
         return Ok(());
     }
-    let log = train::TrainLog::load(&train::TrainLog::path(&ckpt)).map_err(anyhow::Error::msg)?;
+    let log = train::TrainLog::load(&train::TrainLog::path(&ckpt))?;
     let mut info = train::final_model_info(&config, &hash, &state, &log);
     if let Some((a, b)) = last_val {
         info.notes
