@@ -23,6 +23,9 @@
 //!   w_i = 1/a_i, so the solve is the projection of Ŷ onto the constraints in the
 //!   a-weighted norm rather than a sum that cannot reach zero.
 //! - [`update`]: UPDATE (eq. 10), x' = x + Y, v' = Y/dt.
+//! - [`Solver::linearize`]: the active constraints at a solve's end state as matrix-free
+//!   J·v and Jᵀ·λ, and the solve's vector-Jacobian product by implicit differentiation
+//!   ([`Linearization::vjp`]), for training with the loss taken after the solve.
 //!
 //! All knobs are in [`SolverConfig`] (validated, serde). Positions are f32, as the learned
 //! parts; energies are summed in f64 in index order, so results do not depend on the number
@@ -32,11 +35,13 @@ mod config;
 mod constraint;
 mod error;
 pub mod kernel;
+mod linear;
 mod solve;
 
 pub use config::{JacobiGradient, Method, SolverConfig};
 pub use constraint::{rest_lattice_sum, BoundarySet, DensityConstraint};
 pub use error::EnergyError;
+pub use linear::{CgStats, Linearization};
 pub use solve::{update, EnergyGradients, EnergyTerms, Solution, Solver};
 
 #[cfg(test)]
