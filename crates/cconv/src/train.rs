@@ -161,8 +161,71 @@ fn rotate(m: &Mat3, v: &[[f32; 3]]) -> Vec<[f32; 3]> {
     v.iter().map(|p| (*m * Vec3::from(*p)).into()).collect()
 }
 
+/// Where the network's step of a training sample happens: the scene, its index in the
+/// training set, the sample's rotation about y and the rotated boundary.
+pub struct StepContext<'a> {
+    pub record: &'a SceneRecord,
+    pub scene: usize,
+    /// The sample's rotation (positions here are `rotation · record positions`).
+    pub rotation: Mat3,
+    pub boundary: &'a BoundaryParticles,
+}
+
+/// What holds the network's predicted positions x' to constraints before the loss (end
+/// to end training, the loss taken after the constraint solve, as the paper's §3.3): a
+/// forward map x' ↦ x* (given the state x the step started from) with a tape, and its
+/// vector-Jacobian product ∂L/∂x* ↦ ∂L/∂x'. The next step starts from (x*, (x* − x)/dt),
+/// eq. 10. [`Unconstrained`] is plain CConv; the energy solve lives in `rivulet-learn`.
+pub trait StepConstraint: Sync {
+    type Tape;
+    fn forward(
+        &self,
+        ctx: &StepContext,
+        x: &[[f32; 3]],
+        predicted: Vec<[f32; 3]>,
+    ) -> Result<(Vec<[f32; 3]>, Self::Tape), TrainError>;
+    /// ∂L/∂x' from ∂L/∂x* (the tape of the matching forward).
+    fn backward(&self, tape: &Self::Tape, grad: Vec<[f32; 3]>) -> Vec<[f32; 3]>;
+}
+
+/// The identity: plain CConv training, DLF's.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Unconstrained;
+
+impl StepConstraint for Unconstrained {
+    type Tape = ();
+    fn forward(
+        &self,
+        _: &StepContext,
+        _: &[[f32; 3]],
+        predicted: Vec<[f32; 3]>,
+    ) -> Result<(Vec<[f32; 3]>, ()), TrainError> {
+        Ok((predicted, ()))
+    }
+    fn backward(&self, _: &(), grad: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
+        grad
+    }
+}
+
+/// v = (x_new − x)/dt, as the network computes it (so that the identity constraint keeps
+/// its bits).
+fn velocities(x_new: &[[f32; 3]], x: &[[f32; 3]], dt: f32) -> Vec<[f32; 3]> {
+    let inv_dt = 1.0 / dt;
+    x_new
+        .iter()
+        .zip(x)
+        .map(|(p, q)| {
+            [
+                (p[0] - q[0]) * inv_dt,
+                (p[1] - q[1]) * inv_dt,
+                (p[2] - q[2]) * inv_dt,
+            ]
+        })
+        .collect()
+}
+
 /// Loss and parameter gradient (accumulated into `grad`) of one sample's two-step
-/// rollout, `0.5·L(n+1) + 0.5·L(n+2)`, scaled by `weight`.
+/// rollout, `0.5·L(n+1) + 0.5·L(n+2)`, scaled by `weight` (plain CConv).
 pub fn sample_gradient(
     net: &CConvNet,
     record: &SceneRecord,
@@ -171,6 +234,21 @@ pub fn sample_gradient(
     weight: f32,
     grad: &mut [f32],
 ) -> f64 {
+    sample_gradient_with(&Unconstrained, net, record, sample, config, weight, grad)
+        .expect("the identity constraint cannot fail")
+}
+
+/// [`sample_gradient`] with each network step followed by `constraint`, the loss taken
+/// after it, and the backward through its VJP.
+pub fn sample_gradient_with<C: StepConstraint>(
+    constraint: &C,
+    net: &CConvNet,
+    record: &SceneRecord,
+    sample: Sample,
+    config: &TrainConfig,
+    weight: f32,
+    grad: &mut [f32],
+) -> Result<f64, TrainError> {
     let rot = Mat3::from_rotation_y(sample.angle);
     let k = sample.frame;
     let x0 = rotate(&rot, record.frame_positions(k));
@@ -182,29 +260,27 @@ pub fn sample_gradient(
         rotate(&rot, &record.boundary_normals),
         net.architecture.conv_radius,
     );
+    let ctx = StepContext {
+        record,
+        scene: sample.scene,
+        rotation: rot,
+        boundary: &boundary,
+    };
+    let dt = net.architecture.dt;
     let nu = Some(record.viscosity.as_slice());
     let s1 = net.step(&x0, &v0, nu, &boundary, true);
     let tape1 = s1.tape.as_ref().expect("recorded");
-    let (l1, g1) = position_loss(
-        &s1.positions,
-        &x1,
-        &tape1.neighbor_counts(),
-        config,
-        0.5 * weight,
-    );
-    let s2 = net.step(&s1.positions, &s1.velocities, nu, &boundary, true);
+    let (p1, c_tape1) = constraint.forward(&ctx, &x0, s1.positions)?;
+    let v1 = velocities(&p1, &x0, dt);
+    let (l1, g1) = position_loss(&p1, &x1, &tape1.neighbor_counts(), config, 0.5 * weight);
+    let s2 = net.step(&p1, &v1, nu, &boundary, true);
     let tape2 = s2.tape.as_ref().expect("recorded");
-    let (l2, g2) = position_loss(
-        &s2.positions,
-        &x2,
-        &tape2.neighbor_counts(),
-        config,
-        0.5 * weight,
-    );
+    let (p2, c_tape2) = constraint.forward(&ctx, &p1, s2.positions)?;
+    let (l2, g2) = position_loss(&p2, &x2, &tape2.neighbor_counts(), config, 0.5 * weight);
+    let g2 = constraint.backward(&c_tape2, g2);
     let back2 = net.backward(tape2, &boundary, &g2, grad, config.position_gradients);
-    // Step 2 starts from (x1', v1'): x*₂ = x1' + dt·v1' + dt²g/2, v*₂ = v1' + dt·g,
-    // x2' = x*₂ + Δx; and v1' = (x1' − x0)/dt.
-    let dt = net.architecture.dt;
+    // Step 2 starts from (x1*, v1*): x*₂ = x1* + dt·v1* + dt²g/2, v*₂ = v1* + dt·g,
+    // x2' = x*₂ + Δx; and v1* = (x1* − x0)/dt (eq. 10).
     let mut g_x1 = g1;
     for i in 0..g_x1.len() {
         let mut d_xstar = g2[i];
@@ -218,8 +294,9 @@ pub fn sample_gradient(
             g_x1[i][a] += d_xstar[a] + d_v1 / dt;
         }
     }
+    let g_x1 = constraint.backward(&c_tape1, g_x1);
     net.backward_parameters(tape1, &boundary, &g_x1, grad);
-    l1 + l2
+    Ok(l1 + l2)
 }
 
 /// Adam (Kingma & Ba; torch's update with bias correction).
@@ -501,6 +578,34 @@ pub fn train(
     stop_at: usize,
     dataset_hash: &str,
     checkpoint: &Path,
+    on_iteration: impl FnMut(&Progress),
+) -> Result<(), TrainError> {
+    train_with(
+        &Unconstrained,
+        |state, _| save_checkpoint(checkpoint, state, config, dataset_hash),
+        state,
+        train,
+        validation,
+        config,
+        stop_at,
+        checkpoint,
+        on_iteration,
+    )
+}
+
+/// [`train`] with each network step followed by `constraint` (see [`StepConstraint`]);
+/// `save(state, iteration)` writes the checkpoint (the caller's metadata). Validation
+/// figures are the network's alone.
+#[allow(clippy::too_many_arguments)]
+pub fn train_with<C: StepConstraint>(
+    constraint: &C,
+    mut save: impl FnMut(&TrainState, usize) -> Result<(), TrainError>,
+    state: &mut TrainState,
+    train: &[SceneRecord],
+    validation: &[SceneRecord],
+    config: &TrainConfig,
+    stop_at: usize,
+    checkpoint: &Path,
     mut on_iteration: impl FnMut(&Progress),
 ) -> Result<(), TrainError> {
     let n = state.net.parameter_count();
@@ -523,7 +628,15 @@ pub fn train(
         let weight = config.loss_scale / config.batch_size as f32;
         let mut loss = 0.0;
         for s in draw_samples(train, config, it) {
-            loss += sample_gradient(&state.net, &train[s.scene], s, config, weight, &mut grad);
+            loss += sample_gradient_with(
+                constraint,
+                &state.net,
+                &train[s.scene],
+                s,
+                config,
+                weight,
+                &mut grad,
+            )?;
         }
         if !loss.is_finite() {
             return Err(TrainError::NonFinite {
@@ -556,7 +669,7 @@ pub fn train(
         state.iteration += 1;
         let done = state.iteration == config.iterations;
         if state.iteration.is_multiple_of(config.checkpoint_every) || state.iteration == stop_at {
-            save_checkpoint(checkpoint, state, config, dataset_hash)?;
+            save(state, state.iteration)?;
             log.runs[run].to_iteration = state.iteration;
             log.runs[run].wall_s = started.elapsed().as_secs_f64();
             log.save(&log_path)?;
