@@ -3,13 +3,10 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
-use rivulet_cconv::data::{load_split, Split};
-use rivulet_cconv::model;
-use rivulet_cconv::train::{self, checkpoint_path, TrainConfig, TrainState};
-use rivulet_cconv::CConvNet;
+use anyhow::{Context, Result};
 use rivulet_learn::eval::{run_eval, EvalJob};
 use rivulet_learn::predict::{PredictOptions, Prediction};
+use rivulet_learn::train::{run_training, TrainEvent, TrainJob, TrainMethod};
 use rivulet_learn::{constraint_config, Method};
 use rivulet_particles::FrameFormat;
 
@@ -37,102 +34,75 @@ pub struct TrainArgs {
     /// Stop after this many iterations of this run (the checkpoint stays resumable).
     #[arg(long)]
     pub stop_after: Option<usize>,
+    /// `cconv`: the network alone (DLF); `energy`: end to end, the constraint solve of the
+    /// config's `[solver]` table after each network step and the loss after it.
+    #[arg(long, value_enum, default_value = "cconv")]
+    pub method: TrainMethodArg,
+    /// Start the weights from this model or checkpoint file (fresh Adam; its architecture
+    /// must be the configuration's).
+    #[arg(long, conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum TrainMethodArg {
+    Cconv,
+    Energy,
 }
 
 pub fn train(args: TrainArgs) -> Result<()> {
-    let config = match &args.config {
-        Some(p) => TrainConfig::load(p)?,
-        None => TrainConfig::default(),
+    let job = TrainJob {
+        data: args.data,
+        out: args.out,
+        config: args.config,
+        resume: args.resume,
+        force: args.force,
+        stop_after: args.stop_after,
+        method: match args.method {
+            TrainMethodArg::Cconv => TrainMethod::Cconv,
+            TrainMethodArg::Energy => TrainMethod::Energy,
+        },
+        init: args.init,
     };
-    let ckpt = checkpoint_path(&args.out);
-    if !args.resume && !args.force && (args.out.exists() || ckpt.exists()) {
-        bail!(
-            "{}: a model or checkpoint exists; pass --resume to continue it or --force to start over",
-            args.out.display()
-        );
-    }
     let t0 = Instant::now();
-    let train_set = load_split(&args.data, Split::Train)?;
-    if let Some(note) = &train_set.note {
-        eprintln!("note: {note}");
-    }
-    let val_set = match load_split(&args.data, Split::Validation) {
-        Ok(v) => v.records,
-        Err(e) => {
-            eprintln!("note: no validation scenes ({e}); training without validation");
-            Vec::new()
-        }
-    };
-    let particles: usize = train_set.records.iter().map(|r| r.particles).sum();
-    eprintln!(
-        "loaded {} training scenes ({} particles on average) and {} validation scenes in {:.1} s",
-        train_set.records.len(),
-        particles / train_set.records.len().max(1),
-        val_set.len(),
-        t0.elapsed().as_secs_f64()
-    );
-    let hash = train_set.dataset_hash.clone();
-    let mut state = if args.resume {
-        let s = train::load_checkpoint(&ckpt, &config, &hash)?;
-        eprintln!(
-            "resuming at iteration {} of {}",
-            s.iteration, config.iterations
-        );
-        s
-    } else {
-        let net = CConvNet::new(config.architecture.clone(), config.seed)?;
-        let n = net.parameter_count();
-        TrainState {
-            net,
-            adam: train::Adam::new(n),
-            iteration: 0,
-        }
-    };
-    // Stopping early keeps the schedule of the full run: only the loop bound changes.
-    let stop_at = args
-        .stop_after
-        .map_or(config.iterations, |k| state.iteration + k);
-    let pb = bar(
-        config.iterations as u64,
-        "{bar:30} {pos}/{len} it  {per_sec}  ETA {eta}  {msg}",
-    );
-    pb.set_position(state.iteration as u64);
-    let mut last_val = None;
+    let pb = bar(0, "{bar:30} {pos}/{len} it  {per_sec}  ETA {eta}  {msg}");
     let mut smoothed: Option<f64> = None;
-    let result = train::train(
-        &mut state,
-        &train_set.records,
-        &val_set,
-        &config,
-        stop_at,
-        &hash,
-        &ckpt,
-        |p| {
+    let say = |pb: &indicatif::ProgressBar, line: String| {
+        if pb.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            pb.println(line);
+        }
+    };
+    let outcome = run_training(&job, |e| match e {
+        TrainEvent::Note(n) => say(&pb, format!("note: {n}")),
+        TrainEvent::Started { from, iterations } => {
+            pb.set_length(iterations as u64);
+            pb.set_position(from as u64);
+        }
+        TrainEvent::Iteration(p) => {
             smoothed = Some(smoothed.map_or(p.loss, |s| 0.95 * s + 0.05 * p.loss));
-            let mut line = None;
             if let Some(v) = p.validation {
-                last_val = Some(v);
-                line = Some(format!(
-                    "iteration {}: loss {:.5}, validation err_n1 {:.3e} m, err_n2 {:.3e} m",
-                    p.iteration, p.loss, v.0, v.1
-                ));
+                say(
+                    &pb,
+                    format!(
+                        "iteration {}: loss {:.5}, validation err_n1 {:.3e} m, err_n2 {:.3e} m (network alone)",
+                        p.iteration, p.loss, v.0, v.1
+                    ),
+                );
             } else if pb.is_hidden() && p.iteration % 10 == 0 {
                 // No terminal, no bar: a log line instead.
-                line = Some(format!(
-                    "iteration {}: loss {:.5} (smoothed {:.5}), lr {:.1e}, {:.0} s",
-                    p.iteration,
-                    p.loss,
-                    smoothed.unwrap_or(0.0),
-                    p.learning_rate,
-                    t0.elapsed().as_secs_f64()
-                ));
-            }
-            if let Some(line) = line {
-                if pb.is_hidden() {
-                    eprintln!("{line}");
-                } else {
-                    pb.println(line);
-                }
+                say(
+                    &pb,
+                    format!(
+                        "iteration {}: loss {:.5} (smoothed {:.5}), lr {:.1e}, {:.0} s",
+                        p.iteration,
+                        p.loss,
+                        smoothed.unwrap_or(0.0),
+                        p.learning_rate,
+                        t0.elapsed().as_secs_f64()
+                    ),
+                );
             }
             pb.set_position(p.iteration as u64);
             pb.set_message(format!(
@@ -140,33 +110,32 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 smoothed.unwrap_or(0.0),
                 p.learning_rate
             ));
-        },
-    );
+        }
+    });
     pb.finish_and_clear();
-    result?;
-    if state.iteration < config.iterations {
+    let outcome = outcome?;
+    if let Some(s) = &outcome.solve {
         eprintln!(
-            "stopped at iteration {} of {}; continue with --resume",
-            state.iteration, config.iterations
+            "constraint solves: {} ({:.1} iterations each, {} above c_threshold at N_max), {:.1} CG iterations per VJP",
+            s.solves,
+            s.iterations as f64 / s.solves.max(1) as f64,
+            s.unconverged,
+            s.cg_iterations as f64 / s.solves.max(1) as f64
         );
-        return Ok(());
     }
-    let log = train::TrainLog::load(&train::TrainLog::path(&ckpt))?;
-    let mut info = train::final_model_info(&config, &hash, &state, &log);
-    if let Some((a, b)) = last_val {
-        info.notes
-            .insert("validation_err_n1".into(), format!("{a:.6e}"));
-        info.notes
-            .insert("validation_err_n2".into(), format!("{b:.6e}"));
+    match &outcome.model {
+        None => eprintln!(
+            "stopped at iteration {} of {}; continue with --resume",
+            outcome.iteration, outcome.iterations
+        ),
+        Some(m) => eprintln!(
+            "wrote {} ({} parameters, {} iterations) in {:.0} s",
+            m.display(),
+            outcome.parameters,
+            outcome.iteration,
+            t0.elapsed().as_secs_f64()
+        ),
     }
-    model::save(&args.out, &state.net, &info, &[])?;
-    eprintln!(
-        "wrote {} ({} parameters, {} iterations) in {:.0} s",
-        args.out.display(),
-        state.net.parameter_count(),
-        state.iteration,
-        t0.elapsed().as_secs_f64()
-    );
     Ok(())
 }
 

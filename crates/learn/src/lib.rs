@@ -10,7 +10,9 @@
 //!   the penetration count;
 //! - [`eval`]: err_n1, err_n2, whole_seq, mse_T, density error, penetrations and time per
 //!   step of any predictor, and `rivulet eval` ([`eval::run_eval`]);
-//! - [`predict`]: `rivulet predict` (initial state, rollout, frames, summary).
+//! - [`predict`]: `rivulet predict` (initial state, rollout, frames, summary);
+//! - [`train`]: `rivulet train`, the network alone or end to end with the constraint solve
+//!   after each step ([`train::EnergyConstraint`], its VJP by implicit differentiation).
 
 mod config;
 mod error;
@@ -18,6 +20,7 @@ pub mod eval;
 pub mod predict;
 mod predictor;
 pub mod rollout;
+pub mod train;
 
 pub use config::constraint_config;
 pub(crate) use error::file_error;

@@ -1,0 +1,507 @@
+//! `rivulet train`: the CConv network trained alone (`--method cconv`, DLF's training) or end
+//! to end with the energy solver's constraint solve after each network step
+//! (`--method energy`: the loss taken after the solve, the paper's §3.3 and Algorithm 2).
+//! Both run `rivulet_cconv::train::train_with`, the same loop over the same samples; only
+//! the [`StepConstraint`] differs.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use glam::{Mat3, Vec3};
+use rivulet_cconv::data::{load_split, DataError, Split};
+use rivulet_cconv::model::{self, ModelError, ModelInfo};
+use rivulet_cconv::train::{
+    self, checkpoint_path, Adam, Progress, StepConstraint, StepContext, TrainConfig, TrainError,
+    TrainLog, TrainState, Unconstrained,
+};
+use rivulet_energy::{CgStats, EnergyError, Linearization, Solver, SolverConfig};
+use serde::Serialize;
+
+/// The model metadata's method of an end-to-end trained model.
+pub const ENERGY_METHOD: &str = "energy";
+
+/// `--method`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum TrainMethod {
+    /// The network alone (DLF).
+    Cconv,
+    /// The network followed by the constraint solve, trained end to end.
+    Energy,
+}
+
+/// Why a training run was refused or stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainRunError {
+    #[error(transparent)]
+    Train(#[from] TrainError),
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error("{}: {message}", path.display())]
+    File { path: PathBuf, message: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+fn file_error(path: &Path, message: impl std::fmt::Display) -> TrainRunError {
+    TrainRunError::File {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
+
+/// The constraint solve after each network step of a training sample, with its VJP by
+/// implicit differentiation of the projection at the solve's end state
+/// ([`Linearization::vjp`]: the projector I − Jᵀ(J Jᵀ)⁻¹J onto the tangent space of the
+/// active density and wall constraints, by conjugate gradients on matrix-free J·v, Jᵀ·λ).
+///
+/// Why this and not the alternatives: unrolling reverse mode through the Jacobi iterations
+/// needs the derivative of every λ_i and of the spiky directions (a second hand-written
+/// backward of the whole solve), and the straight-through identity ignores the constraints.
+/// What it neglects is in rivulet-energy's `linear` module: curvature × multiplier, the
+/// oblique (spiky) directions of PBF's Jacobi step, the overshoot of constraints into the
+/// interior, unconverged solves and active-set changes. Its measured error against central
+/// differences of the actual solve (a 245-particle block 10 % compressed, pressed on a
+/// floor): 0.76 relative for the Jacobi solve, 0.41 for the global step, against 0.90 and
+/// 0.46 for the straight-through identity; so it is a better, not an exact, gradient.
+///
+/// Confidences are uniform (a_i = 1). The solve runs in the record's own frame (the
+/// constraints do not depend on the sample's rotation about y), so each scene's solver
+/// (its boundary volumes and cell list) is built once.
+pub struct EnergyConstraint {
+    pub config: SolverConfig,
+    /// Conjugate-gradient limits of the VJP.
+    pub cg_iterations: u32,
+    pub cg_tolerance: f64,
+    solvers: Mutex<HashMap<usize, Arc<Solver>>>,
+    /// Totals over the run, for the log: solves, their iterations, unconverged solves, CG
+    /// iterations.
+    stats: Mutex<SolveTotals>,
+}
+
+/// Sums over a training run's constraint solves.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct SolveTotals {
+    pub solves: u64,
+    pub iterations: u64,
+    pub unconverged: u64,
+    pub cg_iterations: u64,
+}
+
+/// The forward's record for the VJP.
+pub struct EnergyTape {
+    linearization: Linearization,
+    rotation: Mat3,
+}
+
+impl EnergyConstraint {
+    pub fn new(config: SolverConfig) -> Result<Self, EnergyError> {
+        config.validate()?;
+        Ok(Self {
+            config,
+            cg_iterations: 100,
+            cg_tolerance: 1e-4,
+            solvers: Mutex::new(HashMap::new()),
+            stats: Mutex::new(SolveTotals::default()),
+        })
+    }
+
+    pub fn totals(&self) -> SolveTotals {
+        *self.stats.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn solver(&self, ctx: &StepContext) -> Result<Arc<Solver>, EnergyError> {
+        let mut cache = self.solvers.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(s) = cache.get(&ctx.scene) {
+            return Ok(s.clone());
+        }
+        let v3 = |p: &[[f32; 3]]| p.iter().map(|p| Vec3::from(*p)).collect::<Vec<_>>();
+        let s = Arc::new(Solver::new(
+            self.config.clone(),
+            &v3(&ctx.record.boundary_positions),
+            &v3(&ctx.record.boundary_normals),
+        )?);
+        cache.insert(ctx.scene, s.clone());
+        Ok(s)
+    }
+}
+
+fn constraint_error(e: EnergyError) -> TrainError {
+    TrainError::Constraint(e.to_string())
+}
+
+impl StepConstraint for EnergyConstraint {
+    type Tape = EnergyTape;
+
+    fn forward(
+        &self,
+        ctx: &StepContext,
+        x: &[[f32; 3]],
+        predicted: Vec<[f32; 3]>,
+    ) -> Result<(Vec<[f32; 3]>, EnergyTape), TrainError> {
+        let solver = self.solver(ctx).map_err(constraint_error)?;
+        let back = ctx.rotation.transpose();
+        let xs: Vec<Vec3> = x.iter().map(|p| back * Vec3::from(*p)).collect();
+        let start: Vec<Vec3> = predicted.iter().map(|p| back * Vec3::from(*p)).collect();
+        // Ŷ = x' − x, SolveDynamics from Ŷ, x* = x + Y* (eq. 10).
+        let y_hat: Vec<Vec3> = start.iter().zip(&xs).map(|(p, x)| *p - *x).collect();
+        let sol = solver
+            .solve_dynamics(&xs, &y_hat, None)
+            .map_err(constraint_error)?;
+        let end: Vec<Vec3> = xs.iter().zip(&sol.y).map(|(x, y)| *x + *y).collect();
+        let linearization = solver
+            .linearize(&xs, &start, &end)
+            .map_err(constraint_error)?;
+        {
+            let mut t = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+            t.solves += 1;
+            t.iterations += sol.iterations as u64;
+            t.unconverged += u64::from(!sol.converged);
+        }
+        let out = end.iter().map(|p| (ctx.rotation * *p).into()).collect();
+        Ok((
+            out,
+            EnergyTape {
+                linearization,
+                rotation: ctx.rotation,
+            },
+        ))
+    }
+
+    fn backward(&self, tape: &EnergyTape, grad: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
+        let back = tape.rotation.transpose();
+        let g: Vec<Vec3> = grad.iter().map(|g| back * Vec3::from(*g)).collect();
+        let (u, cg): (Vec<Vec3>, CgStats) =
+            tape.linearization
+                .vjp(&g, self.cg_iterations, self.cg_tolerance);
+        self.stats
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .cg_iterations += cg.iterations as u64;
+        u.iter().map(|u| (tape.rotation * *u).into()).collect()
+    }
+}
+
+/// A training configuration file: [`TrainConfig`]'s keys plus, for `--method energy`, a
+/// `[solver]` table with rivulet-energy's [`SolverConfig`] fields (missing ones take their
+/// defaults).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainFile {
+    pub train: TrainConfig,
+    pub solver: Option<SolverConfig>,
+}
+
+impl TrainFile {
+    /// Reads and validates `path`; the error names the file and the field.
+    pub fn load(path: &Path) -> Result<Self, TrainRunError> {
+        let text = std::fs::read_to_string(path).map_err(|e| file_error(path, e))?;
+        Self::parse(&text).map_err(|m| file_error(path, m))
+    }
+
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let mut table: toml::Table = toml::from_str(text).map_err(|e| e.to_string())?;
+        let solver = match table.remove("solver") {
+            None => None,
+            Some(v) => {
+                let c: SolverConfig = v.try_into().map_err(|e| format!("[solver]: {e}"))?;
+                c.validate().map_err(|e| format!("[solver]: {e}"))?;
+                Some(c)
+            }
+        };
+        let train: TrainConfig = table.try_into().map_err(|e| e.to_string())?;
+        train.validate().map_err(|e| e.to_string())?;
+        Ok(Self { train, solver })
+    }
+}
+
+/// What `rivulet train` does.
+pub struct TrainJob {
+    pub data: PathBuf,
+    pub out: PathBuf,
+    pub config: Option<PathBuf>,
+    pub resume: bool,
+    pub force: bool,
+    pub stop_after: Option<usize>,
+    pub method: TrainMethod,
+    /// Start the weights from this model or checkpoint (fresh Adam).
+    pub init: Option<PathBuf>,
+}
+
+/// What a training run tells its caller.
+pub enum TrainEvent<'a> {
+    Note(String),
+    /// Training starts at `from` of `iterations`.
+    Started {
+        from: usize,
+        iterations: usize,
+    },
+    Iteration(&'a Progress<'a>),
+}
+
+/// How a run ended.
+pub struct TrainOutcome {
+    /// The model file written (none when stopped early: resume the checkpoint).
+    pub model: Option<PathBuf>,
+    pub iteration: usize,
+    pub iterations: usize,
+    pub parameters: usize,
+    pub solve: Option<SolveTotals>,
+}
+
+/// The weights of a model or checkpoint file, for `--init`: the architecture must be the
+/// configuration's (the weights' layout); the other training settings may differ (a
+/// fine-tune from another run), and the file's iteration count is recorded in the notes.
+fn init_weights(
+    path: &Path,
+    config: &TrainConfig,
+) -> Result<(rivulet_cconv::CConvNet, ModelInfo), TrainRunError> {
+    let bytes = std::fs::read(path).map_err(|e| file_error(path, e))?;
+    // A checkpoint carries the Adam moments as extra tensors; a model file does not.
+    let (m, _) = model::decode(&bytes, path, &["adam_m", "adam_v"])
+        .or_else(|_| model::decode(&bytes, path, &[]))?;
+    if m.info.architecture != config.architecture {
+        return Err(file_error(
+            path,
+            format!(
+                "--init: the model's architecture differs from the training configuration's \
+                 ({:?} against {:?})",
+                m.info.architecture, config.architecture
+            ),
+        ));
+    }
+    Ok((m.net, m.info))
+}
+
+fn energy_info(
+    info: &mut ModelInfo,
+    method: TrainMethod,
+    solver: &Option<SolverConfig>,
+    init: &Option<String>,
+) {
+    if method == TrainMethod::Energy {
+        info.method = ENERGY_METHOD.into();
+        info.solver = solver.as_ref().and_then(|c| serde_json::to_value(c).ok());
+    }
+    if let Some(note) = init {
+        info.notes.insert("init".into(), note.clone());
+    }
+}
+
+/// Runs `rivulet train`.
+pub fn run_training(
+    job: &TrainJob,
+    mut events: impl FnMut(TrainEvent),
+) -> Result<TrainOutcome, TrainRunError> {
+    let file = match &job.config {
+        Some(p) => TrainFile::load(p)?,
+        None => TrainFile {
+            train: TrainConfig::default(),
+            solver: None,
+        },
+    };
+    let config = file.train;
+    let solver = match job.method {
+        // The same file serves both methods of an ablation: plain CConv ignores [solver].
+        TrainMethod::Cconv => None,
+        TrainMethod::Energy => Some(file.solver.unwrap_or_default()),
+    };
+    if let Some(s) = &solver {
+        if (s.particle_radius - config.architecture.particle_radius).abs() > 1e-6 {
+            return Err(TrainRunError::Invalid(format!(
+                "[solver] particle_radius {} m differs from the architecture's {} m",
+                s.particle_radius, config.architecture.particle_radius
+            )));
+        }
+    }
+    let ckpt = checkpoint_path(&job.out);
+    if !job.resume && !job.force && (job.out.exists() || ckpt.exists()) {
+        return Err(file_error(
+            &job.out,
+            "a model or checkpoint exists; pass --resume to continue it or --force to start over",
+        ));
+    }
+    let t0 = std::time::Instant::now();
+    let train_set = load_split(&job.data, Split::Train)?;
+    if let Some(note) = &train_set.note {
+        events(TrainEvent::Note(note.clone()));
+    }
+    let val_set = match load_split(&job.data, Split::Validation) {
+        Ok(v) => v.records,
+        Err(e) => {
+            events(TrainEvent::Note(format!(
+                "no validation scenes ({e}); training without validation"
+            )));
+            Vec::new()
+        }
+    };
+    let particles: usize = train_set.records.iter().map(|r| r.particles).sum();
+    events(TrainEvent::Note(format!(
+        "loaded {} training scenes ({} particles on average) and {} validation scenes in {:.1} s",
+        train_set.records.len(),
+        particles / train_set.records.len().max(1),
+        val_set.len(),
+        t0.elapsed().as_secs_f64()
+    )));
+    let hash = train_set.dataset_hash.clone();
+    let mut init = None;
+    let mut state = if job.resume {
+        let s = train::load_checkpoint(&ckpt, &config, &hash)?;
+        // The checkpoint's method and solver must be this run's too.
+        let bytes = std::fs::read(&ckpt).map_err(|e| file_error(&ckpt, e))?;
+        let (m, _) = model::decode(&bytes, &ckpt, &["adam_m", "adam_v"])?;
+        let mut expected = ModelInfo::default();
+        energy_info(&mut expected, job.method, &solver, &None);
+        if m.info.method != expected.method || m.info.solver != expected.solver {
+            return Err(file_error(
+                &ckpt,
+                format!(
+                    "the checkpoint was trained with method `{}` and solver {}, this run asks \
+                     for `{}` and {}; rerun with the same --method and --config",
+                    m.info.method,
+                    m.info.solver.map_or("none".into(), |s| s.to_string()),
+                    expected.method,
+                    expected.solver.map_or("none".into(), |s| s.to_string())
+                ),
+            ));
+        }
+        if let Some(i) = m.info.notes.get("init") {
+            init = Some(i.clone());
+        }
+        events(TrainEvent::Note(format!(
+            "resuming at iteration {} of {}",
+            s.iteration, config.iterations
+        )));
+        s
+    } else {
+        let net = match &job.init {
+            Some(p) => {
+                let (net, info) = init_weights(p, &config)?;
+                events(TrainEvent::Note(format!(
+                    "weights from {} ({} iterations, method {}), fresh Adam",
+                    p.display(),
+                    info.iterations,
+                    info.method
+                )));
+                init = Some(format!(
+                    "{} ({} iterations)",
+                    p.file_name().unwrap_or_default().to_string_lossy(),
+                    info.iterations
+                ));
+                net
+            }
+            None => rivulet_cconv::CConvNet::new(config.architecture.clone(), config.seed)
+                .map_err(TrainError::from)?,
+        };
+        let n = net.parameter_count();
+        TrainState {
+            net,
+            adam: Adam::new(n),
+            iteration: 0,
+        }
+    };
+    // A resumed --init run keeps the note as the checkpoint has it.
+    let init_note = init.clone();
+    // Stopping early keeps the schedule of the full run: only the loop bound changes.
+    let stop_at = job
+        .stop_after
+        .map_or(config.iterations, |k| state.iteration + k);
+    events(TrainEvent::Started {
+        from: state.iteration,
+        iterations: config.iterations,
+    });
+    let mut last_val = None;
+    let save = |state: &TrainState, _: usize| -> Result<(), TrainError> {
+        save_checkpoint(
+            &ckpt, state, &config, &hash, job.method, &solver, &init_note,
+        )
+    };
+    let on_iteration = |p: &Progress| {
+        if let Some(v) = p.validation {
+            last_val = Some(v);
+        }
+        events(TrainEvent::Iteration(p));
+    };
+    let energy = match &solver {
+        Some(c) => Some(
+            EnergyConstraint::new(c.clone())
+                .map_err(|e| TrainRunError::Invalid(format!("[solver]: {e}")))?,
+        ),
+        None => None,
+    };
+    match &energy {
+        None => train::train_with(
+            &Unconstrained,
+            save,
+            &mut state,
+            &train_set.records,
+            &val_set,
+            &config,
+            stop_at,
+            &ckpt,
+            on_iteration,
+        )?,
+        Some(e) => train::train_with(
+            e,
+            save,
+            &mut state,
+            &train_set.records,
+            &val_set,
+            &config,
+            stop_at,
+            &ckpt,
+            on_iteration,
+        )?,
+    }
+    let solve = energy.as_ref().map(|e| e.totals());
+    let mut outcome = TrainOutcome {
+        model: None,
+        iteration: state.iteration,
+        iterations: config.iterations,
+        parameters: state.net.parameter_count(),
+        solve,
+    };
+    if state.iteration < config.iterations {
+        return Ok(outcome);
+    }
+    let log = TrainLog::load(&TrainLog::path(&ckpt))?;
+    let mut info = train::final_model_info(&config, &hash, &state, &log);
+    energy_info(&mut info, job.method, &solver, &init_note);
+    if let Some((a, b)) = last_val {
+        info.notes
+            .insert("validation_err_n1".into(), format!("{a:.6e}"));
+        info.notes
+            .insert("validation_err_n2".into(), format!("{b:.6e}"));
+    }
+    model::save(&job.out, &state.net, &info, &[])?;
+    outcome.model = Some(job.out.clone());
+    Ok(outcome)
+}
+
+/// [`train::save_checkpoint`] with the method, the solver configuration and the --init
+/// note in the metadata.
+pub fn save_checkpoint(
+    path: &Path,
+    state: &TrainState,
+    config: &TrainConfig,
+    dataset_hash: &str,
+    method: TrainMethod,
+    solver: &Option<SolverConfig>,
+    init: &Option<String>,
+) -> Result<(), TrainError> {
+    if method == TrainMethod::Cconv && init.is_none() {
+        // Plain CConv from scratch: the bytes of rivulet-cconv's checkpoint.
+        return train::save_checkpoint(path, state, config, dataset_hash);
+    }
+    let mut info = train::model_info(config, dataset_hash, state.iteration, &state.net);
+    info.notes
+        .insert("adam_step".into(), state.adam.step.to_string());
+    energy_info(&mut info, method, solver, init);
+    Ok(model::save(
+        path,
+        &state.net,
+        &info,
+        &[("adam_m", &state.adam.m), ("adam_v", &state.adam.v)],
+    )?)
+}
