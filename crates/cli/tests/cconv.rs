@@ -398,3 +398,106 @@ fn train_and_eval_on_deeplagrangianfluids_files() {
         );
     }
 }
+
+/// `--method energy` from a CConv model (`--init`), its metadata, a bad [solver] table.
+#[test]
+fn end_to_end_training_from_a_cconv_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let data = d.join("data");
+    let (ok, text) = run(&[
+        "dataset",
+        "--out",
+        p(&data),
+        "--train",
+        "1",
+        "--val",
+        "1",
+        "--seconds",
+        "0.12",
+        "--seed",
+        "5",
+        "--max-particles",
+        "2000",
+    ]);
+    assert!(ok, "{text}");
+    let cfg = d.join("train.toml");
+    std::fs::write(
+        &cfg,
+        format!("{TINY_TRAINING}\n[solver]\nmethod = \"jacobi\"\nmax_iterations = 20\n"),
+    )
+    .unwrap();
+    let start = d.join("start.safetensors");
+    let (ok, text) = run(&[
+        "train",
+        "--data",
+        p(&data),
+        "--out",
+        p(&start),
+        "--config",
+        p(&cfg),
+    ]);
+    assert!(ok, "{text}");
+    let energy = d.join("e.safetensors");
+    let args = [
+        "train",
+        "--data",
+        p(&data),
+        "--out",
+        p(&energy),
+        "--config",
+        p(&cfg),
+        "--method",
+        "energy",
+        "--init",
+        p(&start),
+    ];
+    let (ok, text) = run(&args);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("fresh Adam") && text.contains("constraint solves"),
+        "{text}"
+    );
+    let bytes = std::fs::read(&energy).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_str(&header.metadata().as_ref().unwrap()["rivulet"]).unwrap();
+    assert_eq!(meta["method"], "energy");
+    assert_eq!(meta["solver"]["max_iterations"], 20);
+    assert!(meta["notes"]["init"]
+        .as_str()
+        .unwrap()
+        .starts_with("start.safetensors"));
+    // A resume with another method is refused, naming the checkpoint.
+    let (ok, text) = run(&[
+        "train",
+        "--data",
+        p(&data),
+        "--out",
+        p(&energy),
+        "--config",
+        p(&cfg),
+        "--resume",
+    ]);
+    assert!(
+        !ok && text.contains("e.safetensors.ckpt.safetensors") && text.contains("method"),
+        "{text}"
+    );
+    // An out-of-range solver field names the file and the field.
+    std::fs::write(&cfg, format!("{TINY_TRAINING}\n[solver]\nmax_step = -1\n")).unwrap();
+    let (ok, text) = run(&[
+        "train",
+        "--data",
+        p(&data),
+        "--out",
+        p(&d.join("f.safetensors")),
+        "--config",
+        p(&cfg),
+        "--method",
+        "energy",
+    ]);
+    assert!(
+        !ok && text.contains("train.toml") && text.contains("max_step"),
+        "{text}"
+    );
+}
