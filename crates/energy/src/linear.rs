@@ -49,10 +49,9 @@ pub struct CgStats {
     pub relative_residual: f64,
 }
 
-/// Active-set tolerances: a density constraint is active when it was violated at the
-/// start or at the end, or ends within `DENSITY_TOL` of the rest density after having been
-/// violated; a wall constraint when it was violated at the start and ends within
-/// `WALL_TOL` (metres) of its plane, or is still violated.
+/// A density constraint is active when it is still violated at the end, or was violated
+/// at the start and ends within this fraction of ρ0 (a constraint the solve pushed
+/// further, into the interior, counts as inactive); walls: see [`active_walls`].
 const DENSITY_TOL: f32 = 1e-3;
 
 impl Solver {
