@@ -341,3 +341,104 @@ fn plain_cconv_training_writes_the_pinned_checkpoints() {
         ]
     );
 }
+
+/// x* = (x'_x, 0.5·x'_y + 0.1, x'_z): an affine stand-in for a constraint solve whose VJP
+/// is known exactly (or, with `straight_through`, ignored).
+struct Squash {
+    straight_through: bool,
+}
+
+impl train::StepConstraint for Squash {
+    type Tape = ();
+    fn forward(
+        &self,
+        _: &train::StepContext,
+        _: &[[f32; 3]],
+        p: Vec<[f32; 3]>,
+    ) -> Result<(Vec<[f32; 3]>, ()), TrainError> {
+        Ok((
+            p.iter().map(|p| [p[0], 0.5 * p[1] + 0.1, p[2]]).collect(),
+            (),
+        ))
+    }
+    fn backward(&self, _: &(), g: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
+        if self.straight_through {
+            return g;
+        }
+        g.iter().map(|g| [g[0], 0.5 * g[1], g[2]]).collect()
+    }
+}
+
+/// The two-step parameter gradient through a step constraint, against central
+/// differences of the two-step loss: the chain rule must carry the VJP in both steps and
+/// start step 2 from (x1*, (x1* − x0)/dt).
+#[test]
+fn the_two_step_gradient_through_a_constraint_matches_finite_differences() {
+    use rand::{RngExt, SeedableRng};
+    let record = falling_block(6, 0.0);
+    let c = TrainConfig {
+        position_gradients: true,
+        random_rotation: false,
+        ..tiny_config()
+    };
+    let mut net = CConvNet::new(c.architecture.clone(), 5).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    for spec in net.tensors.clone() {
+        if spec.name.ends_with(".bias") {
+            for v in &mut net.params[spec.offset..spec.offset + spec.len] {
+                *v = rng.random_range(-0.1..0.1);
+            }
+        }
+    }
+    let sample = train::Sample {
+        scene: 0,
+        frame: 1,
+        angle: 0.0,
+    };
+    let exact = Squash {
+        straight_through: false,
+    };
+    let gradient = |k: &Squash| {
+        let mut g = vec![0.0f32; net.parameter_count()];
+        train::sample_gradient_with(k, &net, &record, sample, &c, 1.0, &mut g).unwrap();
+        g
+    };
+    let (g_exact, g_st) = (
+        gradient(&exact),
+        gradient(&Squash {
+            straight_through: true,
+        }),
+    );
+    let loss = |n: &CConvNet| {
+        let mut g = vec![0.0f32; n.parameter_count()];
+        train::sample_gradient_with(&exact, n, &record, sample, &c, 1.0, &mut g).unwrap()
+    };
+    let (mut checked, mut agreed, mut st_agreed) = (0, 0, 0);
+    for spec in &net.tensors {
+        for k in [0, spec.len / 3, spec.len - 1] {
+            let idx = spec.offset + k;
+            let h = 4e-3f32;
+            let (mut p, mut m) = (net.clone(), net.clone());
+            p.params[idx] += h;
+            m.params[idx] -= h;
+            let fd = (loss(&p) - loss(&m)) / (2.0 * h as f64);
+            if fd.abs() < 1e-5 {
+                continue;
+            }
+            let close = |g: f32| (fd - g as f64).abs() < 2e-2 * fd.abs() + 1e-5;
+            checked += 1;
+            agreed += usize::from(close(g_exact[idx]));
+            st_agreed += usize::from(close(g_st[idx]));
+        }
+    }
+    assert!(checked >= 20, "{checked}");
+    assert!(
+        agreed as f64 >= 0.9 * checked as f64,
+        "{agreed} of {checked}"
+    );
+    // Leaving the VJP out is visibly wrong.
+    assert!(
+        st_agreed as f64 <= 0.5 * checked as f64,
+        "straight-through: {st_agreed} of {checked}"
+    );
+}
