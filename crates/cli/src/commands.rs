@@ -126,7 +126,7 @@ const CHECKPOINT_EVERY: Duration = Duration::from_secs(20);
 /// The scene's TOML with its duration left out, to compare a scene with a checkpoint's.
 fn scene_without_duration(scene: &Scene) -> String {
     let mut s = scene.clone();
-    s.duration = 1.0;
+    s.duration = Some(1.0);
     s.to_toml()
 }
 
@@ -152,7 +152,7 @@ fn simulate_into(
         if !(s.is_finite() && s > 0.0) {
             bail!("--seconds must be positive, got {s}");
         }
-        scene.duration = s;
+        scene.duration = Some(s);
     }
     if let Some(f) = fps {
         if !(f.is_finite() && f > 0.0) {
@@ -160,6 +160,8 @@ fn simulate_into(
         }
         scene.fps = f;
     }
+    scene.validate_simulation()?;
+    let duration = scene.duration()?;
     let built = scene.build()?;
     let checkpoint_path = out.join("checkpoint.json");
     let checkpoint: Option<Checkpoint> = if resume {
@@ -196,7 +198,7 @@ fn simulate_into(
         scene.name,
         built.fluid.positions.len(),
         built.boundary.positions.len(),
-        scene.duration,
+        duration,
         scene.fps,
         out.display()
     );
@@ -250,16 +252,16 @@ fn simulate_into(
     let scene_toml = scene.to_toml();
     let mut last_checkpoint = Instant::now();
     let pb = bar(
-        (scene.duration * 1000.0).round() as u64,
+        (duration * 1000.0).round() as u64,
         "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} ms simulated ({eta} left) {msg}",
     );
     let wall = Instant::now();
     let mut last_msg = Instant::now();
     let fps = scene.fps;
-    let frame_count = (scene.duration * fps + 1e-9).floor() as usize;
+    let frame_count = (duration * fps + 1e-9).floor() as usize;
     let result = run_frames_from(
         &mut solver,
-        scene.duration,
+        duration,
         fps,
         done,
         stats0,

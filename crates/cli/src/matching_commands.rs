@@ -384,7 +384,7 @@ fn jittered(p: &[[f32; 3]], sigma: f64, rng: &mut ChaCha8Rng) -> Vec<[f32; 3]> {
 type Frames = Vec<(Vec<[f32; 3]>, Vec<[f32; 3]>)>;
 fn simulate_frames(name: &str, seconds: f64, fps: f64) -> Result<(String, f32, Frames)> {
     let mut scene = load_scene(name)?;
-    scene.duration = seconds;
+    scene.duration = Some(seconds);
     scene.fps = fps;
     let built = scene.build()?;
     let mut solver = rivulet_sph::Dfsph::new(

@@ -9,15 +9,19 @@ use anyhow::{bail, Context, Result};
 use glam::Vec3;
 use image::{GrayImage, RgbImage};
 use rayon::prelude::*;
-use rivulet_particles::{read_particles, FrameFormat, FrameWriter, ParticleSet};
+use rivulet_particles::read_particles;
 use rivulet_scene::Scene;
 use rivulet_vision::images::{self, DepthMap};
 use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::pipeline::{refine_to_count, Refine};
-use rivulet_vision::reconstruct::{aggregate_background, candidates, ReconstructOptions};
+use rivulet_vision::reconstruct::{candidates, ReconstructOptions};
 use rivulet_vision::render::{Backdrop, Solid};
-use rivulet_vision::segment::{median_background, segment, SegmentOptions};
+use rivulet_vision::segment::{segment, SegmentOptions};
+use rivulet_vision::sequence::{
+    ffmpeg_available, read_frames, reconstruct_sequence, EmptyFrames, Event, FrameSource,
+    SequenceParams,
+};
 use rivulet_vision::{metrics, Camera};
 use serde::Serialize;
 
@@ -39,14 +43,6 @@ fn radius_of(scene: Option<&Scene>, radius: Option<f32>) -> f32 {
     radius
         .or(scene.map(|s| s.solver.particle_radius))
         .unwrap_or(0.025)
-}
-
-fn ffmpeg_available() -> bool {
-    Command::new("ffmpeg")
-        .arg("-version")
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false)
 }
 
 // ───────────────────────────── render ─────────────────────────────
@@ -336,19 +332,10 @@ pub struct ReconstructArgs {
     pub force: bool,
 }
 
-/// Everything a reconstruction needs besides the frames.
-pub struct ReconSetup {
-    pub camera: Camera,
-    pub scene: Option<Scene>,
-    pub recon: ReconstructOptions,
-    pub segment: SegmentOptions,
-    pub refine: Refine,
-    pub count: Option<usize>,
-    pub skip_empty: bool,
-}
-
 impl ReconstructArgs {
-    fn setup(&self) -> Result<ReconSetup> {
+    /// The library's parameters; the scene's fluid count (when it has fluid bodies) is the
+    /// default particle count.
+    pub fn params(&self) -> Result<SequenceParams> {
         let camera = load_camera(&self.camera)?;
         let scene = self.scene.as_deref().map(load_scene).transpose()?;
         let r = radius_of(scene.as_ref(), self.radius);
@@ -358,7 +345,7 @@ impl ReconstructArgs {
         let view = camera.view();
         let count = match (self.count, &scene) {
             (Some(n), _) => Some(n),
-            (None, Some(s)) => Some(s.build()?.fluid.positions.len()),
+            (None, Some(s)) if !s.fluids.is_empty() => Some(s.build()?.fluid.positions.len()),
             _ => None,
         };
         let bounds = scene
@@ -371,8 +358,17 @@ impl ReconstructArgs {
         }
         mls.sqr_gauss_param = self.mls_sqr_gauss;
         mls.surface_only = self.mls_surface_only;
-        Ok(ReconSetup {
+        let frames = match (&self.frames, &self.video) {
+            (Some(d), _) => FrameSource::Dir(d.clone()),
+            (None, Some(v)) => FrameSource::Video(v.clone()),
+            (None, None) => bail!("give --frames DIR or --video FILE"),
+        };
+        Ok(SequenceParams {
+            frames,
             scene,
+            depth: self.depth.clone(),
+            masks: self.masks.clone(),
+            background: self.background.clone(),
             recon: ReconstructOptions {
                 radius: r,
                 mid_depth: self
@@ -396,304 +392,58 @@ impl ReconstructArgs {
             },
             camera,
             count,
-            skip_empty: self.skip_empty,
+            empty: if self.skip_empty {
+                EmptyFrames::Skip
+            } else {
+                EmptyFrames::Fail
+            },
+            min_frames: 1,
         })
     }
 }
 
-/// Decodes a video into PNG frames in `dir` with the system ffmpeg.
-fn decode_video(video: &Path, dir: &Path) -> Result<()> {
-    if !video.is_file() {
-        bail!("{}: video file not found", video.display());
-    }
-    if !ffmpeg_available() {
-        bail!(
-            "{}: reading a video needs ffmpeg on the PATH (e.g. `apt-get install ffmpeg`); or extract the frames yourself and pass --frames DIR",
-            video.display()
-        );
-    }
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    let status = Command::new("ffmpeg")
-        .args(["-loglevel", "error", "-y", "-i"])
-        .arg(video)
-        .arg(dir.join("frame_%05d.png"))
-        .status()
-        .context("cannot run ffmpeg")?;
-    if !status.success() {
-        bail!("{}: ffmpeg could not decode it ({status})", video.display());
-    }
-    Ok(())
-}
-
-/// Reads colour frames and checks that they share the camera's size.
-pub fn read_frames(paths: &[PathBuf], camera: &Camera) -> Result<Vec<RgbImage>> {
-    let frames: Vec<RgbImage> = paths
-        .par_iter()
-        .map(|p| images::read_rgb(p).map_err(anyhow::Error::from))
-        .collect::<Result<_>>()?;
-    let (w, h) = frames[0].dimensions();
-    if (w, h) != (camera.width, camera.height) {
-        bail!(
-            "{}: the frame is {w}×{h} but the camera says {}×{}",
-            paths[0].display(),
-            camera.width,
-            camera.height
-        );
-    }
-    for (p, f) in paths.iter().zip(&frames) {
-        if f.dimensions() != (w, h) {
-            bail!(
-                "{}: frames differ in size ({}×{} here, {w}×{h} in {})",
-                p.display(),
-                f.width(),
-                f.height(),
-                paths[0].display()
-            );
-        }
-    }
-    Ok(frames)
-}
-
-/// Per-frame files of a side folder (depth or masks), checked against the colour frames.
-fn side_files(dir: &Path, what: &str, n: usize) -> Result<Vec<PathBuf>> {
-    let v = images::list_frames(dir)?;
-    if v.len() != n {
-        bail!(
-            "{}: {} {what} files for {n} colour frames; they must match one to one",
-            dir.display(),
-            v.len()
-        );
-    }
-    Ok(v)
-}
-
-fn check_size(path: &Path, what: &str, (w, h): (u32, u32), (fw, fh): (u32, u32)) -> Result<()> {
-    if (w, h) != (fw, fh) {
-        bail!(
-            "{}: the {what} is {w}×{h} but the colour frames are {fw}×{fh}",
-            path.display()
-        );
-    }
-    Ok(())
-}
-
-#[derive(Serialize, Default, Clone)]
-pub struct FrameTiming {
-    pub frame: usize,
-    pub segment_ms: f64,
-    pub carve_ms: f64,
-    pub refine_ms: f64,
-    pub total_ms: f64,
-    pub inflation: Option<f32>,
-    pub skipped: bool,
-}
-
-#[derive(Serialize)]
-struct ReconSummary {
-    frames: usize,
-    frames_written: usize,
-    skipped: Vec<usize>,
-    particles_per_frame: usize,
-    radius: f32,
-    mid_depth: f32,
-    depth_given: bool,
-    masks_given: bool,
-    background: String,
-    boundary: String,
-    boundary_particles: usize,
-    mls: Option<String>,
-    outlier: Option<String>,
-    wall_s: f64,
-    ms_per_frame: f64,
-    timings: Vec<FrameTiming>,
-}
-
 /// `rivulet reconstruct`.
 pub fn reconstruct(args: &ReconstructArgs) -> Result<()> {
-    let started = Instant::now();
-    let setup = args.setup()?;
+    let params = args.params()?;
     prepare_output_dir(&args.out, args.force, false)?;
-    let frame_dir = match (&args.frames, &args.video) {
-        (Some(d), _) => d.clone(),
-        (None, Some(v)) => {
-            let d = args.out.join("input_frames");
-            decode_video(v, &d)?;
-            d
-        }
-        (None, None) => bail!("give --frames DIR or --video FILE"),
-    };
-    let paths = images::list_frames(&frame_dir)?;
-    let frames = read_frames(&paths, &setup.camera)?;
-    let size = frames[0].dimensions();
-    let depth: Option<Vec<DepthMap>> = match &args.depth {
-        None => None,
-        Some(d) => Some(
-            side_files(d, "depth", frames.len())?
-                .iter()
-                .map(|p| {
-                    let m = images::read_depth(p)?;
-                    check_size(p, "depth frame", (m.width, m.height), size)?;
-                    Ok(m)
-                })
-                .collect::<Result<_>>()?,
-        ),
-    };
-    let given_masks: Option<Vec<GrayImage>> = match &args.masks {
-        None => None,
-        Some(d) => Some(
-            side_files(d, "mask", frames.len())?
-                .iter()
-                .map(|p| {
-                    let m = images::read_mask(p)?;
-                    check_size(p, "mask", m.dimensions(), size)?;
-                    Ok(m)
-                })
-                .collect::<Result<_>>()?,
-        ),
-    };
-    let (background, background_note) = match &args.background {
-        Some(p) => {
-            let b = images::read_rgb(p)?;
-            check_size(p, "clean plate", b.dimensions(), size)?;
-            (Some(b), format!("clean plate {}", p.display()))
-        }
-        None if given_masks.is_some() => (None, "none (masks given)".into()),
-        None => (
-            Some(median_background(&frames)),
-            format!("median of {} frames", frames.len()),
-        ),
-    };
-    let masks_dir = args.out.join("masks");
-    std::fs::create_dir_all(&masks_dir)
-        .with_context(|| format!("{}: cannot create", masks_dir.display()))?;
-    let view = setup.camera.view();
-    let mut writer = FrameWriter::new(&args.out, FrameFormat::Ply, "fluid")?;
-    let mut count = setup.count;
-    let mut timings = Vec::new();
-    let mut skipped = Vec::new();
-    let mut masks: Vec<GrayImage> = Vec::with_capacity(frames.len());
-    let mut survival = 1.0;
-    let pb = bar(
-        frames.len() as u64,
-        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames reconstructed ({eta} left)",
-    );
-    for (k, frame) in frames.iter().enumerate() {
-        let t0 = Instant::now();
-        let mask = match (&given_masks, &background) {
-            (Some(m), _) => m[k].clone(),
-            (None, Some(bg)) => segment(frame, bg, &setup.segment).mask,
-            (None, None) => unreachable!("a background exists when masks are not given"),
-        };
-        let segment_ms = t0.elapsed().as_secs_f64() * 1e3;
-        images::write_gray(&masks_dir.join(format!("mask_{k:05}.png")), &mask)?;
-        let mut timing = FrameTiming {
-            frame: k,
-            segment_ms,
-            ..Default::default()
-        };
-        if mask.pixels().all(|p| p.0[0] == 0) {
-            if setup.skip_empty {
-                eprintln!("note: {}: no fluid found; skipped", paths[k].display());
-                timing.skipped = true;
-                skipped.push(k);
-                timings.push(timing);
-                masks.push(mask);
-                pb.inc(1);
-                continue;
+    let mut pb: Option<indicatif::ProgressBar> = None;
+    let summary = reconstruct_sequence(&params, &args.out, |e| match e {
+        Event::Start { frames } => pb = Some(bar(
+            frames as u64,
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames reconstructed ({eta} left)",
+        )),
+        Event::Frame { .. } => {
+            if let Some(p) = &pb {
+                p.inc(1)
             }
-            bail!(
-                "{}: no fluid found in this frame (pass --skip-empty to skip such frames, or check --background / --min-difference)",
-                paths[k].display()
-            );
         }
-        let t1 = Instant::now();
-        let c = candidates(&view, &mask, depth.as_ref().map(|d| &d[k]), &setup.recon);
-        timing.carve_ms = t1.elapsed().as_secs_f64() * 1e3;
-        let n = *count.get_or_insert_with(|| c.natural_count());
-        let t2 = Instant::now();
-        let pts = refine_to_count(&c, n, &setup.refine, &mut survival).with_context(|| {
-            format!(
-                "{}: only {} sites fit the silhouette within inflation {}; {} particles are needed (raise --max-inflation, or check --count / --mid-depth)",
-                paths[k].display(),
-                c.sites.len(),
-                setup.recon.max_inflation,
-                n
-            )
-        })?;
-        timing.refine_ms = t2.elapsed().as_secs_f64() * 1e3;
-        timing.inflation = c.inflation_for(n);
-        let set = ParticleSet::from_positions(pts.iter().map(|p| p.to_array()).collect());
-        writer.write_frame(k, k as f64, &set)?;
-        timing.total_ms = t0.elapsed().as_secs_f64() * 1e3;
-        timings.push(timing);
-        masks.push(mask);
-        pb.inc(1);
+        Event::Warning(w) => match &pb {
+            Some(p) => p.suspend(|| eprintln!("warning: {w}")),
+            None => eprintln!("warning: {w}"),
+        },
+    });
+    if let Some(p) = pb {
+        p.finish_and_clear();
     }
-    pb.finish_and_clear();
-    let (boundary, note) = static_boundary(&setup, &view, &masks, depth.as_deref())?;
-    if !boundary.is_empty() {
-        rivulet_particles::formats::ply::write(
-            &args.out.join("boundary.ply"),
-            &ParticleSet::from_positions(boundary.iter().map(|p| p.to_array()).collect()),
-        )?;
-    }
-    let wall = started.elapsed().as_secs_f64();
-    let written = frames.len() - skipped.len();
-    let summary = ReconSummary {
-        frames: frames.len(),
-        frames_written: written,
-        skipped,
-        particles_per_frame: count.unwrap_or(0),
-        radius: setup.recon.radius,
-        mid_depth: setup.recon.mid_depth,
-        depth_given: depth.is_some(),
-        masks_given: given_masks.is_some(),
-        background: background_note,
-        boundary: note,
-        boundary_particles: boundary.len(),
-        mls: setup.refine.mls.as_ref().map(|m| format!("{m:?}")),
-        outlier: setup.refine.outlier.as_ref().map(|o| format!("{o:?}")),
-        wall_s: wall,
-        ms_per_frame: timings.iter().map(|t| t.total_ms).sum::<f64>() / frames.len() as f64,
-        timings,
-    };
-    write_json(&args.out.join("summary.json"), &summary)?;
+    let summary = summary?;
     eprintln!(
-        "{written} frames of {} particles → {} ({:.1} ms per frame; boundary: {})",
+        "{} frames of {} particles → {} ({:.1} ms per frame; boundary: {}){}",
+        summary.frames_written,
         summary.particles_per_frame,
         args.out.display(),
         summary.ms_per_frame,
-        summary.boundary
+        summary.boundary,
+        if summary.flagged.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "; {} frame(s) flagged in summary.json: {:?}",
+                summary.flagged.len(),
+                summary.flagged.iter().map(|f| f.frame).collect::<Vec<_>>()
+            )
+        }
     );
     Ok(())
-}
-
-/// The static boundary: the scene's meshes sampled, or background points aggregated over
-/// the frames when depth is given, or none.
-fn static_boundary(
-    setup: &ReconSetup,
-    view: &rivulet_vision::camera::View,
-    masks: &[GrayImage],
-    depth: Option<&[DepthMap]>,
-) -> Result<(Vec<Vec3>, String)> {
-    if let Some(s) = &setup.scene {
-        return Ok((
-            s.build_boundary()?.boundary.positions,
-            "sampled from the scene's meshes".into(),
-        ));
-    }
-    if let Some(d) = depth {
-        let pairs: Vec<(&GrayImage, &DepthMap)> = masks.iter().zip(d).collect();
-        let pts = aggregate_background(view, &pairs, 2, 2.0 * setup.recon.radius);
-        return Ok((
-            pts,
-            "aggregated background points of the depth frames".into(),
-        ));
-    }
-    Ok((
-        Vec::new(),
-        "none (give --scene, or --depth to aggregate background points)".into(),
-    ))
 }
 
 // ─────────────────────────── eval-recon ───────────────────────────

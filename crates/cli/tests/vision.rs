@@ -321,3 +321,61 @@ fn eval_recon_reports_every_row() {
         assert!(r["mask_iou"].as_f64().unwrap() > 0.9, "{r}");
     }
 }
+
+/// A solids-only scene (no `duration`, no `[[fluid]]`) is valid for `reconstruct`, and a
+/// stated particle count that the silhouettes cannot give does not end the run: every
+/// frame is reconstructed as well as it can be and flagged.
+#[test]
+fn unreachable_count_is_flagged_not_fatal_with_a_solids_only_scene() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_sim, frames, cam) = rendered(tmp.path());
+    let scene = tmp.path().join("solids.toml");
+    std::fs::write(
+        &scene,
+        "[container]\nshape = \"box\"\nmin = [0, 0, 0]\nmax = [2, 2, 2]\n",
+    )
+    .unwrap();
+    let rgb = tmp.path().join("rgb");
+    std::fs::create_dir(&rgb).unwrap();
+    for k in 0..3 {
+        let name = format!("frame_{k:05}.png");
+        std::fs::copy(frames.join(&name), rgb.join(&name)).unwrap();
+    }
+    let out = tmp.path().join("recon");
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&rgb),
+        "--camera",
+        s(&cam),
+        "--scene",
+        s(&scene),
+        "--background",
+        s(&frames.join("background/background.png")),
+        "--masks",
+        s(&frames.join("masks")),
+        "--count",
+        "20000",
+        "--max-inflation",
+        "1.0",
+        "--out",
+        s(&out),
+    ]);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("warning") && text.contains("flagged"),
+        "{text}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames_written"], 3);
+    assert_eq!(summary["flagged"].as_array().unwrap().len(), 3, "{summary}");
+    for k in 0..3 {
+        let rec = read_ply(&out.join(format!("fluid_{k:05}.ply")));
+        assert_eq!(rec.len(), 20000);
+        // Still inside the container.
+        assert!(rec
+            .iter()
+            .all(|p| p.cmpge(Vec3::ZERO).all() && p.cmple(Vec3::splat(2.0)).all()));
+    }
+}

@@ -438,7 +438,7 @@ pub fn random_scene(seed: u64, index: u64, opts: &SceneOptions) -> Scene {
     let obstacles = random_obstacles(&mut rng, opts, size, margin, &placed);
     Scene {
         name: format!("random_{index:04}"),
-        duration: opts.seconds,
+        duration: Some(opts.seconds),
         fps: 50.0,
         seed: seed.wrapping_add(index),
         solver: settings,

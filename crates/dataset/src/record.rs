@@ -285,6 +285,8 @@ pub fn simulate_record(
     scene: &Scene,
     progress: impl FnMut(f64),
 ) -> Result<SceneRecord, DatasetError> {
+    scene.validate_simulation()?;
+    let duration = scene.duration()?;
     let built = scene.build()?;
     let mut solver = Dfsph::new(
         scene.solver.clone(),
@@ -301,7 +303,7 @@ pub fn simulate_record(
     let to_arr = |v: Vec<Vec3>| v.into_iter().map(<[f32; 3]>::from);
     let stats = run_frames(
         &mut solver,
-        scene.duration,
+        duration,
         scene.fps,
         |_, s: &Dfsph, _: &rivulet_sph::RunStats| {
             positions.extend(to_arr(s.positions()));

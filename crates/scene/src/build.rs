@@ -226,8 +226,15 @@ impl Scene {
         Ok((meshes, bounds, solids))
     }
 
-    /// Samples the whole scene.
+    /// Samples the whole scene; an error when it has no fluid body (use
+    /// [`Scene::build_boundary`] for the solids alone).
     pub fn build(&self) -> Result<SceneParticles, SceneError> {
+        if self.fluids.is_empty() {
+            return Err(self.invalid(
+                "[[fluid]]",
+                "the scene has no fluid body (it describes only the solids; give the fluid as particles, e.g. --init STATE.ply)",
+            ));
+        }
         let r = self.solver.particle_radius;
         let spacing = 2.0 * r;
         let SceneBoundary {

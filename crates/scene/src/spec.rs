@@ -149,8 +149,11 @@ fn water_viscosity() -> f32 {
 pub struct Scene {
     #[serde(default)]
     pub name: String,
-    /// Simulated seconds.
-    pub duration: f64,
+    /// Simulated seconds. Only a simulation needs it: a scene that describes only the
+    /// solids (for `run`, `predict`, `reconstruct`, where the fluid comes from a video or a
+    /// particle file) may leave it out.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration: Option<f64>,
     /// Frames written per simulated second.
     #[serde(default = "default_fps")]
     pub fps: f64,
@@ -262,13 +265,37 @@ impl Scene {
         missing
     }
 
-    /// Checks values that the TOML types allow but physics does not.
-    pub fn validate(&self) -> Result<(), SceneError> {
-        if !(self.duration.is_finite() && self.duration > 0.0) {
-            return Err(self.invalid(
+    /// The simulated seconds, for a simulation: an error when the scene gives none.
+    pub fn duration(&self) -> Result<f64, SceneError> {
+        self.duration.ok_or_else(|| {
+            self.invalid(
                 "duration",
-                format!("must be positive, got {}", self.duration),
+                "missing: a simulation needs `duration = SECONDS` (or --seconds)",
+            )
+        })
+    }
+
+    /// Checks what a simulation needs beyond [`Scene::validate`]: a duration and at least
+    /// one fluid body. Scenes for `run`, `predict` and `reconstruct` may describe only the
+    /// solids.
+    pub fn validate_simulation(&self) -> Result<(), SceneError> {
+        self.duration()?;
+        if self.fluids.is_empty() {
+            return Err(self.invalid(
+                "[[fluid]]",
+                "the scene has no fluid body (a simulation needs one; scenes for run, predict and reconstruct may describe only the solids)",
             ));
+        }
+        Ok(())
+    }
+
+    /// Checks values that the TOML types allow but physics does not. A scene without
+    /// fluid bodies or duration is valid: see [`Scene::validate_simulation`].
+    pub fn validate(&self) -> Result<(), SceneError> {
+        if let Some(d) = self.duration {
+            if !(d.is_finite() && d > 0.0) {
+                return Err(self.invalid("duration", format!("must be positive, got {d}")));
+            }
         }
         if !(self.fps.is_finite() && self.fps > 0.0) {
             return Err(self.invalid("fps", format!("must be positive, got {}", self.fps)));
@@ -277,9 +304,6 @@ impl Scene {
             .validate()
             .map_err(|m| self.invalid("[solver]", m))?;
         self.container_bounds_spec()?;
-        if self.fluids.is_empty() {
-            return Err(self.invalid("[[fluid]]", "the scene has no fluid body"));
-        }
         for (i, f) in self.fluids.iter().enumerate() {
             let what = format!("fluid[{i}]");
             self.check_transform(&what, &f.transform)?;

@@ -213,3 +213,58 @@ fn missing_obstacle_meshes_are_dropped_and_the_rest_still_builds() {
     // The sphere still counts: its centre is inside it.
     assert_eq!(b.count_penetrations(&[glam::Vec3::new(0.8, 0.2, 0.8)]), 1);
 }
+
+/// A scene that describes only the solids (no `duration`, no `[[fluid]]`), as `run`,
+/// `predict` and `reconstruct` take: the fluid comes from a video or a particle file.
+const SOLIDS_ONLY: &str = r#"
+[container]
+shape = "box"
+min = [0, 0, 0]
+max = [1, 1, 1]
+[[obstacle]]
+shape = "sphere"
+radius = 0.2
+position = [0.5, 0.2, 0.5]
+"#;
+
+#[test]
+fn solids_only_scene_is_valid_and_gives_its_boundary() {
+    let s = Scene::from_toml(SOLIDS_ONLY, Path::new("solids.toml")).unwrap();
+    assert_eq!(s.duration, None);
+    assert!(s.fluids.is_empty());
+    let b = s.build_boundary().unwrap();
+    assert!(!b.boundary.positions.is_empty());
+    // The obstacle's inside counts as a penetration, the container's inside does not.
+    let inside = [
+        glam::Vec3::new(0.5, 0.2, 0.5),
+        glam::Vec3::new(0.2, 0.8, 0.2),
+    ];
+    assert_eq!(b.count_penetrations(&inside), 1);
+    // It round-trips through TOML without inventing a duration.
+    let again = Scene::from_toml(&s.to_toml(), Path::new("solids.toml")).unwrap();
+    assert_eq!(again.duration, None);
+}
+
+#[test]
+fn solids_only_scene_cannot_be_simulated() {
+    let s = Scene::from_toml(SOLIDS_ONLY, Path::new("solids.toml")).unwrap();
+    let e = s.validate_simulation().unwrap_err().to_string();
+    assert!(e.contains("solids.toml") && e.contains("duration"), "{e}");
+    let with_duration = Scene::from_toml(
+        &format!("duration = 1.0\n{SOLIDS_ONLY}"),
+        Path::new("solids.toml"),
+    )
+    .unwrap();
+    let e = with_duration.validate_simulation().unwrap_err().to_string();
+    assert!(e.contains("no fluid body"), "{e}");
+    let e = with_duration.build().err().unwrap().to_string();
+    assert!(e.contains("no fluid body"), "{e}");
+    let ok = Scene::from_toml(MINIMAL, Path::new("ok.toml")).unwrap();
+    ok.validate_simulation().unwrap();
+}
+
+#[test]
+fn a_given_duration_must_still_be_positive() {
+    let e = err(&MINIMAL.replace("duration = 1.0", "duration = -1.0"));
+    assert!(e.contains("duration") && e.contains("positive"), "{e}");
+}

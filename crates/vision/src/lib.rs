@@ -13,6 +13,10 @@
 //! * [`mls`]: moving-least-squares refinement with PCL's `MovingLeastSquares` semantics.
 //! * [`outlier`]: statistical outlier removal with PCL's `StatisticalOutlierRemoval` semantics.
 //! * [`pipeline`]: one frame through carving, MLS and outlier removal at a fixed count.
+//! * [`sequence`]: a whole frame sequence (a folder or a video) through segmentation,
+//!   reconstruction and refinement into particle files, with frames that cannot be
+//!   reconstructed as asked reconstructed as well as they can be and flagged
+//!   ([`sequence::SequenceParams`], [`sequence::reconstruct_sequence`]).
 //! * [`metrics`]: Chamfer distance (the paper's eq. 13) and mask IoU.
 //! * [`images`]: reading and writing frames, depth and masks, with errors naming the file.
 //!
@@ -27,6 +31,7 @@ pub mod pipeline;
 pub mod reconstruct;
 pub mod render;
 pub mod segment;
+pub mod sequence;
 
 pub use camera::Camera;
 /// File errors are rivulet-particles' [`FormatError`](rivulet_particles::FormatError): every
