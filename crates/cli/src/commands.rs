@@ -130,7 +130,7 @@ fn scene_without_duration(scene: &Scene) -> String {
     s.to_toml()
 }
 
-fn simulate_into(
+pub fn simulate_into(
     scene_name: &str,
     out: &Path,
     opts: &SimulateOptions,
@@ -368,24 +368,6 @@ fn make_summary<E: std::fmt::Display>(
         format: format.to_string(),
         phase_times_s: solver.phase_times(),
     }
-}
-
-/// `rivulet demo`: the built-in dam break.
-pub fn demo(out: &Path, seconds: f64) -> Result<()> {
-    let opts = SimulateOptions {
-        seconds: Some(seconds),
-        fps: None,
-        format: "ply".into(),
-        force: false,
-        resume: false,
-    };
-    let summary = simulate_into("dam_break", out, &opts, true)?;
-    eprintln!(
-        "demo: {} frames of the dam break in {} (open fluid_*.ply in ParaView or Blender; summary.json has the figures)",
-        summary.frames,
-        out.display()
-    );
-    Ok(())
 }
 
 /// `rivulet scenes`.

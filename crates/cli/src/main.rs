@@ -5,6 +5,7 @@ mod cconv_commands;
 mod commands;
 mod matching_commands;
 mod output;
+mod pipeline_commands;
 mod vision_commands;
 
 use std::path::PathBuf;
@@ -32,14 +33,25 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Runs the built-in default: the dam break simulated by the reference solver.
+    /// The whole pipeline on the paper's §4.4 scene: the reference solver simulates a cube
+    /// of liquid falling into a container with obstacles, `render` films its first second,
+    /// `run` reconstructs, fine-tunes and predicts the next seconds, compared with the truth.
     Demo {
         #[arg(long, default_value = "out/demo")]
         out: PathBuf,
-        /// Simulated seconds.
-        #[arg(long, default_value_t = 2.0)]
-        seconds: f64,
+        /// Observed seconds (the video).
+        #[arg(long, default_value_t = 1.0)]
+        observed: f64,
+        /// Predicted seconds after the video.
+        #[arg(long, default_value_t = 3.0)]
+        predicted: f64,
+        /// Fine-tuning iterations.
+        #[arg(long, default_value_t = 30)]
+        finetune_iterations: usize,
     },
+    /// The paper's Algorithm 1: a video and the scene's solids → reconstructed particles,
+    /// velocities, fine-tuning, a prediction, report.html and summary.json.
+    Run(Box<pipeline_commands::RunArgs>),
     /// Simulates a scene with the reference DFSPH solver and writes its frames.
     Simulate {
         /// A scene TOML file, or the name of a built-in scene (see `rivulet scenes`).
@@ -153,7 +165,20 @@ fn main() {
         }
     }
     let result = match cli.command {
-        Command::Demo { out, seconds } => commands::demo(&out, seconds),
+        Command::Demo {
+            out,
+            observed,
+            predicted,
+            finetune_iterations,
+        } => pipeline_commands::demo(
+            &out,
+            &pipeline_commands::DemoOptions {
+                observed_s: observed,
+                predicted_s: predicted,
+                finetune_iterations,
+            },
+        ),
+        Command::Run(args) => pipeline_commands::run(&args).map(|_| ()),
         Command::Simulate {
             scene,
             out,

@@ -1,0 +1,372 @@
+//! `rivulet run` (the paper's Algorithm 1, over `rivulet-pipeline`) and `rivulet demo`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Result};
+use indicatif::ProgressBar;
+use rivulet_particles::FrameFormat;
+use rivulet_pipeline::{
+    run_pipeline, FinetuneParams, Parameters, PredictParams, Progress, ReportParams, RunSummary,
+    VelocityParams,
+};
+use rivulet_vision::sequence::EmptyFrames;
+
+use crate::commands::{bar, load_scene, simulate_into, SimulateOptions};
+use crate::output::prepare_output_dir;
+use crate::vision_commands::{render, ReconstructArgs, RenderArgs};
+
+#[derive(clap::Args, Clone)]
+pub struct RunArgs {
+    /// A folder of colour frames (PNG/JPEG, sorted by name), at the model's 50 fps.
+    #[arg(long, conflicts_with = "video", required_unless_present = "video")]
+    pub frames: Option<PathBuf>,
+    /// A video file, decoded with the system ffmpeg.
+    #[arg(long)]
+    pub video: Option<PathBuf>,
+    /// A camera TOML file, or `front` for the built-in frontal camera.
+    #[arg(long)]
+    pub camera: String,
+    /// The scene's solids (TOML file or built-in name); fluid bodies and `duration` are
+    /// not needed: the fluid comes from the video.
+    #[arg(long)]
+    pub scene: String,
+    /// Frames to predict after the last observed one.
+    #[arg(long)]
+    pub predict: usize,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// A model file, or `default` for the shipped model.
+    #[arg(long, default_value = "default")]
+    pub model: String,
+    /// Continue an interrupted run in --out from its last finished stage.
+    #[arg(long, conflicts_with = "force")]
+    pub resume: bool,
+    /// Replace an earlier rivulet run in --out.
+    #[arg(long)]
+    pub force: bool,
+    /// A simulation folder with the true frames (frame k of the video is its frame k):
+    /// error against frame in the report.
+    #[arg(long)]
+    pub truth: Option<PathBuf>,
+    /// Particles per frame (default: frame 0's at the disc-exact inflation).
+    #[arg(long)]
+    pub count: Option<usize>,
+    /// A clean plate (the scene without fluid); default: the median of the frames.
+    #[arg(long)]
+    pub background: Option<PathBuf>,
+    /// Fluid masks, one per frame, instead of segmenting.
+    #[arg(long)]
+    pub masks: Option<PathBuf>,
+    /// 16-bit depth PNGs (mm), one per frame.
+    #[arg(long)]
+    pub depth: Option<PathBuf>,
+    /// Planar depth of the fluid's mid-plane without depth frames (default: the look-at
+    /// point's).
+    #[arg(long)]
+    pub mid_depth: Option<f32>,
+    /// The largest silhouette inflation tried before a frame is flagged.
+    #[arg(long, default_value_t = 3.0)]
+    pub max_inflation: f32,
+    /// Skip MLS refinement.
+    #[arg(long)]
+    pub no_mls: bool,
+    /// Skip statistical outlier removal.
+    #[arg(long)]
+    pub no_outlier: bool,
+    /// Velocity smoothing radius in metres (0: none).
+    #[arg(long, default_value_t = 0.15)]
+    pub smooth: f32,
+    /// Give every particle the mean velocity (free fall).
+    #[arg(long)]
+    pub mean_velocity: bool,
+    /// Half-width in frames of the per-particle quadratic fit over the matched
+    /// trajectories that gives each frame's velocity (0: the next-frame difference, eq. 2).
+    #[arg(long, default_value_t = 3)]
+    pub velocity_window: usize,
+    /// Fine-tuning iterations on the observed sequence (0: none).
+    #[arg(long, default_value_t = 30)]
+    pub finetune_iterations: usize,
+    /// Fine-tuning learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    pub finetune_lr: f32,
+    /// Prediction frames as ply, vtu (with a .pvd series) or bgeo.
+    #[arg(long, default_value = "ply")]
+    pub format: String,
+    /// After each step, push particles that crossed a solid back out.
+    #[arg(long)]
+    pub project_boundary: bool,
+    /// After each step, the PBD density and boundary constraint solve (Algorithm 2).
+    #[arg(long)]
+    pub constrain: bool,
+    /// The fluid's kinematic viscosity (m²/s), the model's viscosity input.
+    #[arg(long, default_value_t = 0.01)]
+    pub viscosity: f32,
+    /// Stop the prediction when a particle gets faster than this (m/s).
+    #[arg(long, default_value_t = 200.0)]
+    pub max_speed: f32,
+    /// Preview images per row of the report.
+    #[arg(long, default_value_t = 5)]
+    pub previews: usize,
+}
+
+impl RunArgs {
+    fn parameters(&self) -> Result<Parameters> {
+        let scene = load_scene(&self.scene)?;
+        let recon = ReconstructArgs {
+            frames: self.frames.clone(),
+            video: self.video.clone(),
+            camera: self.camera.clone(),
+            scene: Some(self.scene.clone()),
+            depth: self.depth.clone(),
+            masks: self.masks.clone(),
+            background: self.background.clone(),
+            out: self.out.join("reconstruction"),
+            radius: None,
+            count: self.count,
+            mid_depth: self.mid_depth,
+            max_inflation: self.max_inflation,
+            no_mls: self.no_mls,
+            mls_radius: None,
+            mls_sqr_gauss: None,
+            mls_surface_only: None,
+            no_outlier: self.no_outlier,
+            outlier_k: 16,
+            outlier_std: 1.0,
+            close_radius: 3,
+            open_radius: 1,
+            min_difference: 20,
+            skip_empty: false,
+            force: false,
+        };
+        let mut reconstruct = recon.params()?;
+        // The particle count comes from frame 0 unless given (not from the scene's fluid
+        // bodies: the fluid is the video's); empty frames repeat the previous one.
+        reconstruct.count = self.count;
+        reconstruct.empty = EmptyFrames::Repeat;
+        reconstruct.min_frames = 2;
+        let format: FrameFormat = self.format.parse().map_err(anyhow::Error::msg)?;
+        Ok(Parameters {
+            out: self.out.clone(),
+            scene,
+            reconstruct,
+            velocity: VelocityParams {
+                dt: 0.02,
+                smooth: (self.smooth > 0.0).then_some(self.smooth),
+                mean: self.mean_velocity,
+                window: self.velocity_window,
+            },
+            finetune: FinetuneParams {
+                iterations: self.finetune_iterations,
+                learning_rate: self.finetune_lr,
+                ..Default::default()
+            },
+            predict: PredictParams {
+                model: self.model.clone(),
+                frames: self.predict,
+                format,
+                project_boundary: self.project_boundary,
+                constrain: self.constrain,
+                max_speed: self.max_speed,
+                viscosity: self.viscosity,
+            },
+            report: ReportParams {
+                truth: self.truth.clone(),
+                previews: self.previews,
+            },
+            resume: self.resume,
+        })
+    }
+}
+
+/// Draws the pipeline's progress: one line per stage, a bar within it.
+fn progress_printer() -> impl FnMut(Progress) {
+    let mut pb: Option<ProgressBar> = None;
+    let mut stage = String::new();
+    move |e| match e {
+        Progress::Stage(s) => {
+            if let Some(p) = pb.take() {
+                p.finish_and_clear();
+            }
+            stage = s.to_string();
+            eprintln!("stage: {s}");
+        }
+        Progress::Resumed(s) => eprintln!("stage: {s} (done by the earlier run; kept)"),
+        Progress::Step {
+            done,
+            total,
+            message,
+        } => {
+            let p = pb.get_or_insert_with(|| {
+                bar(
+                    total as u64,
+                    &format!("  {stage:>14} [{{elapsed_precise}}] {{bar:30}} {{pos}}/{{len}} ({{eta}} left) {{msg}}"),
+                )
+            });
+            p.set_position(done as u64);
+            p.set_message(message);
+        }
+        Progress::Warning(w) => match &pb {
+            Some(p) => p.suspend(|| eprintln!("warning: {w}")),
+            None => eprintln!("warning: {w}"),
+        },
+    }
+}
+
+fn print_summary(s: &RunSummary) {
+    let t = &s.stage_times_s;
+    eprintln!(
+        "{} observed frames of {} particles → {} predicted frames in {} ({:.0} s: reconstruction {:.1}, velocity {:.1}, fine-tuning {:.1}, prediction {:.1}, report {:.1})",
+        s.frames_observed,
+        s.particles,
+        s.prediction.frames,
+        s.out.display(),
+        s.wall_s,
+        t.reconstruct_s,
+        t.velocity_s,
+        t.finetune_s,
+        t.predict_s,
+        t.report_s
+    );
+    eprintln!(
+        "fine-tuning err_n1 {:.3e} → {:.3e} m; prediction: {} penetrations, density error avg {:.3} %{}",
+        s.finetune.err_n1_before,
+        s.finetune.err_n1_after,
+        s.prediction.penetrations,
+        s.prediction.density_error_avg_pct,
+        s.truth
+            .as_ref()
+            .map(|t| format!("; Chamfer distance to the truth {:.3e} m² (mean over predicted frames)", t.chamfer_mean))
+            .unwrap_or_default()
+    );
+    if !s.flagged_frames.is_empty() {
+        eprintln!(
+            "warning: {} frame(s) could not be reconstructed as asked (flagged in summary.json and the report): {:?}",
+            s.flagged_frames.len(),
+            s.flagged_frames.iter().map(|f| f.frame).collect::<Vec<_>>()
+        );
+    }
+}
+
+/// `rivulet run`.
+pub fn run(args: &RunArgs) -> Result<RunSummary> {
+    let params = args.parameters()?;
+    if !args.resume {
+        prepare_output_dir(&args.out, args.force, false)?;
+    } else if !args.out.join("parameters.txt").is_file() {
+        bail!(
+            "{}: no earlier run to resume (no parameters.txt)",
+            args.out.display()
+        );
+    }
+    let mut progress = progress_printer();
+    let summary = run_pipeline(&params, &mut progress)?;
+    print_summary(&summary);
+    eprintln!("report: {}", args.out.join("report.html").display());
+    Ok(summary)
+}
+
+/// The demo's camera (`cameras/cube_obstacles.toml`).
+pub const DEMO_CAMERA: &str = include_str!("../../../cameras/cube_obstacles.toml");
+
+/// The demo's sizes.
+pub struct DemoOptions {
+    /// Observed seconds (the video).
+    pub observed_s: f64,
+    /// Predicted seconds after it.
+    pub predicted_s: f64,
+    pub finetune_iterations: usize,
+}
+
+/// `rivulet demo`: the whole pipeline on the paper's §4.4 scene.
+pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
+    let started = Instant::now();
+    prepare_output_dir(out, false, true)?;
+    let truth = out.join("truth");
+    let fps = 50.0;
+    eprintln!(
+        "demo 1/4: the reference solver simulates cube_obstacles (the paper's §4.4 scene) for {} s",
+        opts.observed_s
+    );
+    let sim = |seconds: f64, resume: bool| {
+        simulate_into(
+            "cube_obstacles",
+            &truth,
+            &SimulateOptions {
+                seconds: Some(seconds),
+                fps: Some(fps),
+                format: "ply".into(),
+                force: false,
+                resume,
+            },
+            false,
+        )
+    };
+    sim(opts.observed_s, false)?;
+    eprintln!(
+        "demo 2/4: rendering the video of its first {} s",
+        opts.observed_s
+    );
+    let cam = out.join("camera.toml");
+    std::fs::write(&cam, DEMO_CAMERA)?;
+    let video = out.join("video");
+    render(&RenderArgs {
+        simdir: truth.clone(),
+        camera: cam.to_string_lossy().into_owned(),
+        scene: None,
+        out: video.clone(),
+        depth: false,
+        masks: false,
+        video: None,
+        fps,
+        radius: None,
+        splat_scale: 1.5,
+        force: false,
+    })?;
+    eprintln!(
+        "demo 3/4: the solver goes on to {} s for the ground truth",
+        opts.observed_s + opts.predicted_s
+    );
+    sim(opts.observed_s + opts.predicted_s, true)?;
+    eprintln!("demo 4/4: rivulet run: reconstruct, match, fine-tune, predict, compare, report");
+    let frames = (opts.predicted_s * fps).round() as usize;
+    let args = RunArgs {
+        frames: Some(video.clone()),
+        video: None,
+        camera: cam.to_string_lossy().into_owned(),
+        scene: "cube_obstacles".into(),
+        predict: frames,
+        out: out.join("run"),
+        model: "default".into(),
+        resume: false,
+        force: false,
+        truth: Some(truth.clone()),
+        count: None,
+        background: Some(video.join("background/background.png")),
+        masks: None,
+        depth: None,
+        mid_depth: None,
+        max_inflation: 3.0,
+        no_mls: false,
+        no_outlier: false,
+        smooth: 0.15,
+        mean_velocity: false,
+        velocity_window: 3,
+        finetune_iterations: opts.finetune_iterations,
+        finetune_lr: 1e-4,
+        format: "ply".into(),
+        project_boundary: false,
+        constrain: false,
+        viscosity: 0.01,
+        max_speed: 200.0,
+        previews: 5,
+    };
+    run(&args)?;
+    eprintln!(
+        "demo: done in {:.0} s. Open {} (the report); the frames are in {}",
+        started.elapsed().as_secs_f64(),
+        out.join("run/report.html").display(),
+        out.display()
+    );
+    Ok(())
+}

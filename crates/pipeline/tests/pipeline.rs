@@ -1,0 +1,404 @@
+//! The pipeline end to end on a tiny scene (a 0.3 m block of water falling in a 1 m box,
+//! six frames), its resume, and the bad inputs that must fail before any long work.
+
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+use rivulet_particles::{FrameFormat, ParticleSet};
+use rivulet_pipeline::{
+    run_pipeline, FinetuneParams, Parameters, PipelineError, PredictParams, Progress, ReportParams,
+    VelocityParams,
+};
+use rivulet_scene::Scene;
+use rivulet_vision::mls::MlsOptions;
+use rivulet_vision::outlier::OutlierOptions;
+use rivulet_vision::pipeline::Refine;
+use rivulet_vision::reconstruct::ReconstructOptions;
+use rivulet_vision::render::{Backdrop, Solid};
+use rivulet_vision::segment::SegmentOptions;
+use rivulet_vision::sequence::{EmptyFrames, FrameSource, SequenceParams};
+use rivulet_vision::Camera;
+
+const SCENE: &str = r#"
+duration = 0.1
+fps = 50
+[container]
+shape = "box"
+min = [0, 0, 0]
+max = [1, 1, 1]
+[[fluid]]
+shape = "box"
+size = [0.3, 0.3, 0.3]
+position = [0.5, 0.6, 0.5]
+"#;
+
+/// The same solids without the fluid and duration: what `run` takes.
+const SOLIDS: &str = r#"
+[container]
+shape = "box"
+min = [0, 0, 0]
+max = [1, 1, 1]
+"#;
+
+const CAMERA: &str = "position = [0.5, 0.7, 3.0]\nlook_at = [0.5, 0.5, 0.5]\nup = [0.0, 1.0, 0.0]\nfov_y_deg = 30.0\nwidth = 240\nheight = 180\n";
+
+struct Fixture {
+    _tmp: tempfile::TempDir,
+    root: PathBuf,
+    frames: PathBuf,
+    truth: PathBuf,
+    plate: PathBuf,
+}
+
+/// Simulates the block for `n` frames, writes the truth as PLY and films it.
+fn fixture(n: usize) -> Fixture {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().to_path_buf();
+    let mut scene = Scene::from_toml(SCENE, &root.join("scene.toml")).unwrap();
+    scene.duration = Some((n - 1) as f64 / 50.0);
+    let record = rivulet_dataset::simulate_record(&scene, |_| {}).unwrap();
+    assert_eq!(record.frames, n);
+    let truth = root.join("truth");
+    std::fs::create_dir(&truth).unwrap();
+    let camera = Camera::from_toml(CAMERA, Path::new("camera.toml")).unwrap();
+    let (meshes, bounds) = scene.meshes().unwrap();
+    let solids: Vec<Solid> = meshes
+        .iter()
+        .map(|(w, m)| Solid {
+            mesh: m,
+            container: w == "[container]",
+        })
+        .collect();
+    let bd = Backdrop::new(camera.view(), &solids, bounds.0.y);
+    let frames = root.join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    for k in 0..n {
+        let x = record.frame_positions(k).to_vec();
+        rivulet_particles::formats::ply::write(
+            &truth.join(format!("fluid_{k:05}.ply")),
+            &ParticleSet {
+                positions: x.clone(),
+                velocities: Some(record.frame_velocities(k).to_vec()),
+                density: None,
+                viscosity: None,
+            },
+        )
+        .unwrap();
+        let f = bd.render(&x, 1.5 * 0.025);
+        f.rgb
+            .save(frames.join(format!("frame_{k:05}.png")))
+            .unwrap();
+    }
+    let plate = root.join("plate.png");
+    bd.render(&[], 0.0375).rgb.save(&plate).unwrap();
+    Fixture {
+        _tmp: tmp,
+        root,
+        frames,
+        truth,
+        plate,
+    }
+}
+
+fn parameters(fx: &Fixture, solids: &str, out: &str) -> Parameters {
+    let scene = Scene::from_toml(solids, &fx.root.join("solids.toml")).unwrap();
+    let camera = Camera::from_toml(CAMERA, Path::new("camera.toml")).unwrap();
+    let view = camera.view();
+    let r = 0.025;
+    Parameters {
+        out: fx.root.join(out),
+        reconstruct: SequenceParams {
+            frames: FrameSource::Dir(fx.frames.clone()),
+            scene: Some(scene.clone()),
+            depth: None,
+            masks: None,
+            background: Some(fx.plate.clone()),
+            recon: ReconstructOptions {
+                radius: r,
+                mid_depth: view.depth_of(Vec3::from(camera.look_at)),
+                max_inflation: 3.0,
+                bounds: Some(scene.build_boundary().unwrap().bounds),
+            },
+            segment: SegmentOptions::default(),
+            refine: Refine {
+                mls: Some(MlsOptions::for_radius(r)),
+                outlier: Some(OutlierOptions {
+                    mean_k: 16,
+                    std_mul: 1.0,
+                }),
+            },
+            camera,
+            count: None,
+            empty: EmptyFrames::Repeat,
+            min_frames: 2,
+        },
+        scene,
+        velocity: VelocityParams::default(),
+        finetune: FinetuneParams {
+            iterations: 2,
+            ..Default::default()
+        },
+        predict: PredictParams {
+            model: "default".into(),
+            frames: 3,
+            format: FrameFormat::Ply,
+            project_boundary: false,
+            constrain: false,
+            max_speed: 200.0,
+            viscosity: 0.01,
+        },
+        report: ReportParams {
+            truth: Some(fx.truth.clone()),
+            previews: 2,
+        },
+        resume: false,
+    }
+}
+
+fn events(
+    p: &Parameters,
+) -> (
+    Result<rivulet_pipeline::RunSummary, PipelineError>,
+    Vec<String>,
+) {
+    let mut log = Vec::new();
+    let r = run_pipeline(p, &mut |e| match e {
+        Progress::Stage(s) => log.push(format!("stage {s}")),
+        Progress::Resumed(s) => log.push(format!("resumed {s}")),
+        Progress::Warning(w) => log.push(format!("warning {w}")),
+        Progress::Step { .. } => {}
+    });
+    (r, log)
+}
+
+#[test]
+fn tiny_scene_runs_end_to_end_and_resumes() {
+    let fx = fixture(6);
+    let p = parameters(&fx, SOLIDS, "run");
+    let (r, log) = events(&p);
+    let s = r.unwrap();
+    let out = &p.out;
+    // The documented layout.
+    for f in [
+        "reconstruction/fluid_00005.ply",
+        "reconstruction/masks/mask_00000.png",
+        "velocity/fluid_00005.ply",
+        "finetune/model.safetensors",
+        "prediction/fluid_00000.ply",
+        "prediction/fluid_00003.ply",
+        "report.html",
+        "summary.json",
+        "parameters.txt",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing; log {log:?}");
+    }
+    assert_eq!((s.frames_observed, s.prediction.frames), (6, 3));
+    assert_eq!(s.finetune.iterations, 2);
+    assert_eq!(s.finetune.loss.len(), 2);
+    // Frame 0 of the prediction is the last observed frame, with its velocities.
+    let last = rivulet_particles::read_particles(&out.join("velocity/fluid_00005.ply")).unwrap();
+    let p0 = rivulet_particles::read_particles(&out.join("prediction/fluid_00000.ply")).unwrap();
+    assert_eq!(p0.len() + s.prediction.dropped_in_solids, last.len());
+    if s.prediction.dropped_in_solids == 0 {
+        assert_eq!(p0.positions, last.positions);
+        assert_eq!(p0.velocities, last.velocities);
+    }
+    // The block falls: the mean observed velocity points down, at about g·t after 0.1 s.
+    let v = last.velocities.unwrap();
+    let vy = v.iter().map(|v| v[1]).sum::<f32>() / v.len() as f32;
+    assert!((-2.0..-0.4).contains(&vy), "mean vy {vy}");
+    // One particle order: consecutive velocity frames match particle by particle within
+    // a few spacings (the fluid moves ≈ 2 cm per frame).
+    let a = rivulet_particles::read_particles(&out.join("velocity/fluid_00003.ply")).unwrap();
+    let b = rivulet_particles::read_particles(&out.join("velocity/fluid_00004.ply")).unwrap();
+    let worst = a
+        .positions
+        .iter()
+        .zip(&b.positions)
+        .map(|(x, y)| (Vec3::from(*x) - Vec3::from(*y)).length())
+        .fold(0.0, f32::max);
+    assert!(worst < 0.2, "worst match {worst} m");
+    // The truth is compared frame by frame.
+    let t = s.truth.as_ref().unwrap();
+    assert_eq!(
+        t.chamfer_per_frame.len(),
+        1,
+        "the truth has frames 0..5 only"
+    );
+    assert_eq!(t.reconstruction_chamfer.len(), 6);
+    assert!(
+        t.reconstruction_chamfer.iter().all(|c| *c < 0.01),
+        "{:?}",
+        t.reconstruction_chamfer
+    );
+    // The report is self-contained: images inline, SVG plots inline, no external links.
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("data:image/png;base64,"));
+    assert!(html.matches("<svg").count() >= 3);
+    assert!(!html.contains("src=\"http") && !html.contains("src=\"/"));
+    // Resume: every stage is kept, and the outputs stay.
+    let model_before = std::fs::read(out.join("finetune/model.safetensors")).unwrap();
+    let mut again = p.clone();
+    again.resume = true;
+    let (r, log) = events(&again);
+    r.unwrap();
+    for st in ["reconstruction", "velocity", "finetune", "prediction"] {
+        assert!(log.contains(&format!("resumed {st}")), "{log:?}");
+    }
+    assert_eq!(
+        std::fs::read(out.join("finetune/model.safetensors")).unwrap(),
+        model_before
+    );
+    // A stopped run resumes from its last finished stage: remove the prediction's marker.
+    std::fs::remove_file(out.join("prediction/done.json")).unwrap();
+    let (r, log) = events(&again);
+    r.unwrap();
+    assert!(log.contains(&"resumed finetune".to_string()), "{log:?}");
+    assert!(log.contains(&"stage prediction".to_string()), "{log:?}");
+    // Other parameters on resume are refused.
+    let mut other = again.clone();
+    other.predict.frames = 4;
+    let (r, _) = events(&other);
+    let e = r.unwrap_err().to_string();
+    assert!(
+        e.contains("parameters.txt") && e.contains("other parameters"),
+        "{e}"
+    );
+}
+
+#[test]
+fn bad_inputs_fail_before_any_long_work() {
+    let fx = fixture(3);
+    // 1. A container that does not hold the reconstructed fluid.
+    let far = SOLIDS.replace(
+        "min = [0, 0, 0]\nmax = [1, 1, 1]",
+        "min = [3, 0, 0]\nmax = [4, 1, 1]",
+    );
+    let p = parameters(&fx, &far, "far");
+    let (r, _) = events(&p);
+    let e = r.unwrap_err().to_string();
+    assert!(
+        e.contains("solids.toml") && e.contains("does not contain the fluid"),
+        "{e}"
+    );
+    assert!(!p.out.join("reconstruction/fluid_00000.ply").exists());
+
+    // 2. A video shorter than two frames.
+    let one = fx.root.join("one");
+    std::fs::create_dir(&one).unwrap();
+    std::fs::copy(
+        fx.frames.join("frame_00000.png"),
+        one.join("frame_00000.png"),
+    )
+    .unwrap();
+    let mut p = parameters(&fx, SOLIDS, "one");
+    p.reconstruct.frames = FrameSource::Dir(one.clone());
+    let (r, _) = events(&p);
+    let e = r.unwrap_err().to_string();
+    assert!(
+        e.contains("one") && e.contains("1 frame(s); at least 2"),
+        "{e}"
+    );
+
+    // 3. A model file of another architecture: its metadata describes other layer widths
+    // than its tensors have.
+    let m = rivulet_cconv::model::load("default").unwrap();
+    let mut info = m.info.clone();
+    info.architecture.widths = [32, 32, 3];
+    let bad_model = fx.root.join("other.safetensors");
+    std::fs::write(
+        &bad_model,
+        rivulet_cconv::model::encode(&m.net, &info, &[]).unwrap(),
+    )
+    .unwrap();
+    let mut p = parameters(&fx, SOLIDS, "model");
+    p.predict.model = bad_model.display().to_string();
+    let (r, log) = events(&p);
+    let e = r.unwrap_err().to_string();
+    assert!(
+        e.contains("other.safetensors") && e.contains("wrong architecture"),
+        "{e}"
+    );
+    assert!(log.is_empty(), "no stage may start: {log:?}");
+
+    // 4. A model for another particle radius.
+    let mut p = parameters(
+        &fx,
+        &format!("{SOLIDS}[solver]\nparticle_radius = 0.05\n"),
+        "radius",
+    );
+    p.reconstruct.scene = Some(p.scene.clone());
+    let (r, log) = events(&p);
+    let e = r.unwrap_err().to_string();
+    assert!(e.contains("particle radius"), "{e}");
+    assert!(log.is_empty(), "{log:?}");
+}
+
+/// `predict` takes a scene that describes only the solids when the fluid comes from a
+/// particle file.
+#[test]
+fn predict_accepts_a_solids_only_scene() {
+    use rivulet_learn::predict::{PredictOptions, Prediction};
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = Scene::from_toml(SOLIDS, &tmp.path().join("solids.toml")).unwrap();
+    let init = tmp.path().join("init.ply");
+    let mut x = Vec::new();
+    for i in 0..5 {
+        for j in 0..5 {
+            for k in 0..5 {
+                x.push([
+                    0.4 + 0.05 * i as f32,
+                    0.3 + 0.05 * j as f32,
+                    0.4 + 0.05 * k as f32,
+                ]);
+            }
+        }
+    }
+    let n = x.len();
+    rivulet_particles::formats::ply::write(
+        &init,
+        &ParticleSet {
+            positions: x,
+            velocities: Some(vec![[0.0; 3]; n]),
+            density: None,
+            viscosity: None,
+        },
+    )
+    .unwrap();
+    let pred = Prediction::prepare(
+        PredictOptions {
+            model: "default".into(),
+            init: Some(init),
+            frames: 2,
+            project_boundary: false,
+            constrain: false,
+            method: None,
+            constraint_config: None,
+            max_speed: 200.0,
+        },
+        &scene,
+    )
+    .unwrap();
+    let out = tmp.path().join("out");
+    std::fs::create_dir(&out).unwrap();
+    let s = pred.run(&out, FrameFormat::Ply, |_, _| {}).unwrap();
+    assert_eq!((s.frames, s.particles), (2, n));
+    // Without --init there is no fluid to predict: a clear error.
+    let e = Prediction::prepare(
+        PredictOptions {
+            model: "default".into(),
+            init: None,
+            frames: 2,
+            project_boundary: false,
+            constrain: false,
+            method: None,
+            constraint_config: None,
+            max_speed: 200.0,
+        },
+        &scene,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("no fluid body"), "{e}");
+}
