@@ -46,7 +46,7 @@ enum Command {
         #[arg(long, default_value_t = 3.0)]
         predicted: f64,
         /// Fine-tuning iterations.
-        #[arg(long, default_value_t = 30)]
+        #[arg(long, default_value_t = 20)]
         finetune_iterations: usize,
     },
     /// The paper's Algorithm 1: a video and the scene's solids → reconstructed particles,

@@ -96,9 +96,10 @@ pub struct RunArgs {
     /// After each step, push particles that crossed a solid back out.
     #[arg(long)]
     pub project_boundary: bool,
-    /// After each step, the PBD density and boundary constraint solve (Algorithm 2).
+    /// Leave out the PBD density and boundary constraint solve (Algorithm 2) that follows
+    /// each network step by default (it keeps reconstructed fluid out of the solids).
     #[arg(long)]
-    pub constrain: bool,
+    pub no_constrain: bool,
     /// The fluid's kinematic viscosity (m²/s), the model's viscosity input.
     #[arg(long, default_value_t = 0.01)]
     pub viscosity: f32,
@@ -166,7 +167,7 @@ impl RunArgs {
                 frames: self.predict,
                 format,
                 project_boundary: self.project_boundary,
-                constrain: self.constrain,
+                constrain: !self.no_constrain,
                 max_speed: self.max_speed,
                 viscosity: self.viscosity,
             },
@@ -356,7 +357,7 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
         finetune_lr: 1e-4,
         format: "ply".into(),
         project_boundary: false,
-        constrain: false,
+        no_constrain: false,
         viscosity: 0.01,
         max_speed: 200.0,
         previews: 5,

@@ -74,6 +74,9 @@ pub enum PipelineError {
     Invalid(String),
 }
 
+/// Per frame, one `[x, y, z]` per particle.
+type Frames = Vec<Vec<[f32; 3]>>;
+
 fn file_error(path: &Path, message: impl Into<String>) -> PipelineError {
     PipelineError::File {
         path: path.to_path_buf(),
@@ -513,7 +516,7 @@ fn velocity_stage(
     frames: &[Vec<[f32; 3]>],
     dir: &Path,
     progress: &mut dyn FnMut(Progress),
-) -> Result<(VelocityDone, Vec<Vec<[f32; 3]>>, Vec<Vec<[f32; 3]>>), PipelineError> {
+) -> Result<(VelocityDone, Frames, Frames), PipelineError> {
     let t0 = Instant::now();
     let k = frames.len();
     let mut ordered: Vec<Vec<[f32; 3]>> = vec![frames[0].clone()];
@@ -880,9 +883,7 @@ fn read_frames(paths: &[PathBuf]) -> Result<Vec<Vec<[f32; 3]>>, PipelineError> {
         .collect()
 }
 
-fn read_states(
-    paths: &[PathBuf],
-) -> Result<(Vec<Vec<[f32; 3]>>, Vec<Vec<[f32; 3]>>), PipelineError> {
+fn read_states(paths: &[PathBuf]) -> Result<(Frames, Frames), PipelineError> {
     let mut xs = Vec::new();
     let mut vs = Vec::new();
     for p in paths {

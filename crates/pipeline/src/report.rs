@@ -175,13 +175,11 @@ pub fn previews(
     Ok(rows)
 }
 
+/// One line of a plot: its name, colour and points.
+type Series<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
+
 /// An SVG line plot of `series` (name, colour, points) against frame.
-fn plot(
-    title: &str,
-    x_label: &str,
-    y_label: &str,
-    series: &[(&str, RGBColor, Vec<(f64, f64)>)],
-) -> String {
+fn plot(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> String {
     let mut svg = String::new();
     let pts: Vec<(f64, f64)> = series
         .iter()
@@ -217,7 +215,8 @@ fn plot(
                 .configure_mesh()
                 .x_desc(x_label)
                 .y_desc(y_label)
-                .y_label_formatter(&|v| format!("{v:.3e}"))
+                .x_label_formatter(&|v| format!("{v:.0}"))
+                .y_label_formatter(&|v| tick(*v))
                 .draw();
             for (name, colour, data) in series {
                 let c = *colour;
@@ -232,6 +231,7 @@ fn plot(
             if series.len() > 1 {
                 let _ = chart
                     .configure_series_labels()
+                    .position(SeriesLabelPosition::UpperRight)
                     .background_style(WHITE.mix(0.8))
                     .border_style(BLACK)
                     .draw();
@@ -240,6 +240,30 @@ fn plot(
         let _ = root.present();
     }
     svg
+}
+
+/// A y tick label with three significant digits: plain in 0.01–10⁴, else scientific.
+fn tick(v: f64) -> String {
+    let a = v.abs();
+    if a == 0.0 {
+        "0".into()
+    } else if (0.01..1e4).contains(&a) {
+        let decimals = (2 - a.log10().floor() as i32).max(0) as usize;
+        format!("{v:.decimals$}")
+    } else {
+        format!("{v:.2e}")
+    }
+}
+
+/// The running mean over `w` points (the fine-tuning loss of single samples is noisy).
+fn running_mean(v: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
+    (0..v.len())
+        .map(|i| {
+            let lo = i.saturating_sub(w - 1);
+            let n = (i - lo + 1) as f64;
+            (v[i].0, v[lo..=i].iter().map(|p| p.1).sum::<f64>() / n)
+        })
+        .collect()
 }
 
 fn esc(s: &str) -> String {
@@ -338,7 +362,9 @@ pub fn write_html(path: &Path, s: &RunSummary, previews: &Previews) -> Result<()
     }
     h.push_str("</table>\n");
 
-    if !s.flagged_frames.is_empty() {
+    if s.flagged_frames.is_empty() {
+        h.push_str("<p>Flagged frames: none (every frame was reconstructed as asked).</p>\n");
+    } else {
         h.push_str(&format!(
             "<h2 class=\"warn\">Flagged frames ({})</h2>\n<p>Reconstructed as well as they could be, not as asked.</p>\n<table><tr><th>frame</th><th>reason</th></tr>\n",
             s.flagged_frames.len()
@@ -385,11 +411,15 @@ pub fn write_html(path: &Path, s: &RunSummary, previews: &Previews) -> Result<()
             esc(s.finetune.note.as_deref().unwrap_or("no iterations"))
         ));
     } else {
+        let mean = running_mean(&loss, 5);
         h.push_str(&plot(
-            "Fine-tuning loss",
+            "Fine-tuning loss (one sample per iteration)",
             "iteration",
             "loss",
-            &[("loss", BLUE, loss)],
+            &[
+                ("loss", RGBColor(150, 170, 230), loss),
+                ("running mean of 5", BLUE, mean),
+            ],
         ));
     }
     h.push_str(&plot(
@@ -454,4 +484,28 @@ pub fn write_html(path: &Path, s: &RunSummary, previews: &Previews) -> Result<()
     h.push_str("</table>\n</body></html>\n");
     rivulet_particles::atomic_write(path, |w| w.write_all(h.as_bytes()))
         .map_err(|e| file_error(path, format!("cannot write: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ticks_and_running_mean() {
+        assert_eq!(tick(0.0), "0");
+        assert_eq!(tick(0.1234), "0.123");
+        assert_eq!(tick(12.345), "12.3");
+        assert_eq!(tick(2000.0), "2000");
+        assert_eq!(tick(0.00123), "1.23e-3");
+        let v: Vec<(f64, f64)> = (0..6).map(|i| (i as f64, i as f64)).collect();
+        let m = running_mean(&v, 3);
+        // Brute force: the mean of the last ≤ 3 values.
+        for (i, (_, y)) in m.iter().enumerate() {
+            let lo = i.saturating_sub(2);
+            let want = (lo..=i).map(|j| j as f64).sum::<f64>() / (i - lo + 1) as f64;
+            assert!((y - want).abs() < 1e-12);
+        }
+        assert_eq!(pick(10, 3), vec![0, 4, 9]);
+        assert_eq!(pick(2, 5), vec![0, 1]);
+    }
 }

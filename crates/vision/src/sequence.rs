@@ -339,8 +339,7 @@ pub const OUTSIDE_CONTAINER_LIMIT: f64 = 0.2;
 /// One frame reconstructed at `n` particles, as asked or with a fallback (then `Some(why)`).
 fn reconstruct_frame(
     view: &View,
-    mask: &GrayImage,
-    depth: Option<&DepthMap>,
+    (mask, depth): (&GrayImage, Option<&DepthMap>),
     params: &SequenceParams,
     n: usize,
     survival: &mut f64,
@@ -640,8 +639,7 @@ pub fn reconstruct_sequence(
             };
             let (p, why) = reconstruct_frame(
                 &view,
-                &masks[k],
-                d,
+                (&masks[k], d),
                 params,
                 n,
                 &mut survival,
