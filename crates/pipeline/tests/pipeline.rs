@@ -255,6 +255,17 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
     r.unwrap();
     assert!(log.contains(&"resumed finetune".to_string()), "{log:?}");
     assert!(log.contains(&"stage prediction".to_string()), "{log:?}");
+    // VTU frames with a ParaView series, no fine-tuning.
+    let mut vtu = parameters(&fx, SOLIDS, "vtu");
+    vtu.predict.format = FrameFormat::Vtu;
+    vtu.finetune.iterations = 0;
+    vtu.predict.frames = 2;
+    let (r, log) = events(&vtu);
+    let s = r.unwrap();
+    assert!(vtu.out.join("prediction/fluid.pvd").is_file(), "{log:?}");
+    assert!(vtu.out.join("prediction/fluid_00002.vtu").is_file());
+    assert_eq!(s.prediction.frames, 2);
+    assert_eq!(s.finetune.model, "default");
     // Other parameters on resume are refused.
     let mut other = again.clone();
     other.predict.frames = 4;
