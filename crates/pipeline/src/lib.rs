@@ -530,23 +530,38 @@ fn velocity_stage(
         dt: p.velocity.dt,
         ..Default::default()
     };
-    for i in 0..k - 1 {
-        let from = &ordered[i];
-        let field = infer_velocities(from, &frames[i + 1], &opts)?;
-        let next: Vec<[f32; 3]> = field.targets.iter().map(|&j| frames[i + 1][j]).collect();
+    // The pairs are independent: solve them in parallel, in chunks (for the progress), on
+    // the reconstruction's own order, then chain the assignments into one order.
+    use rayon::prelude::*;
+    let mut fields = Vec::with_capacity(k - 1);
+    let chunk = 2 * rayon::current_num_threads().max(1);
+    let mut start = 0;
+    while start < k - 1 {
+        let end = (start + chunk).min(k - 1);
+        let part: Vec<_> = (start..end)
+            .into_par_iter()
+            .map(|i| infer_velocities(&frames[i], &frames[i + 1], &opts))
+            .collect::<Result<_, _>>()?;
+        fields.extend(part);
+        progress(Progress::Step {
+            done: end,
+            total: k - 1,
+            message: "frame pairs matched".into(),
+        });
+        start = end;
+    }
+    // order[j]: the index in the reconstruction's frame i of particle j.
+    let mut order: Vec<usize> = (0..frames[0].len()).collect();
+    for (i, field) in fields.iter().enumerate() {
         if let Some(a) = &field.assignment {
-            mean_distance.push(a.mean_distance(from, &frames[i + 1]));
+            mean_distance.push(a.mean_distance(&frames[i], &frames[i + 1]));
             if a.cost > 0.0 {
                 worst_gap = worst_gap.max(a.gap_bound / a.cost);
             }
         }
-        vel.push(field.velocities);
-        ordered.push(next);
-        progress(Progress::Step {
-            done: i + 1,
-            total: k - 1,
-            message: "frame pairs matched".into(),
-        });
+        vel.push(order.iter().map(|&o| field.velocities[o]).collect());
+        order = order.iter().map(|&o| field.targets[o]).collect();
+        ordered.push(order.iter().map(|&o| frames[i + 1][o]).collect());
     }
     // The last frame: the backward difference.
     let inv = 1.0 / p.velocity.dt as f32;
