@@ -266,6 +266,25 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
     assert!(vtu.out.join("prediction/fluid_00002.vtu").is_file());
     assert_eq!(s.prediction.frames, 2);
     assert_eq!(s.finetune.model, "default");
+    // A stated count the silhouettes cannot give: every frame is flagged, the run goes on.
+    let mut many = parameters(&fx, SOLIDS, "many");
+    many.reconstruct.count = Some(1500);
+    many.reconstruct.recon.max_inflation = 1.0;
+    many.finetune.iterations = 0;
+    many.predict.frames = 1;
+    let (r, log) = events(&many);
+    let s = r.unwrap();
+    assert_eq!(s.flagged_frames.len(), 6, "{log:?}");
+    assert_eq!(s.particles, 1500);
+    assert!(
+        log.iter().filter(|l| l.starts_with("warning")).count() >= 6,
+        "{log:?}"
+    );
+    let json = std::fs::read_to_string(many.out.join("summary.json")).unwrap();
+    assert!(
+        json.contains("flagged_frames") && json.contains("lattice sites"),
+        "{json}"
+    );
     // Other parameters on resume are refused.
     let mut other = again.clone();
     other.predict.frames = 4;
