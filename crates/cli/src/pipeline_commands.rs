@@ -356,7 +356,9 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
         finetune_iterations: opts.finetune_iterations,
         finetune_lr: 1e-4,
         format: "ply".into(),
-        project_boundary: false,
+        // The safeguard after the constraint solve: the constraint alone let 2 of 400,000
+        // particle-frames into a solid here (bench/pipeline/results.md), with it none.
+        project_boundary: true,
         no_constrain: false,
         viscosity: 0.01,
         max_speed: 200.0,
