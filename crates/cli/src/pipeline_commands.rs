@@ -87,6 +87,10 @@ pub struct RunArgs {
     /// Fine-tuning iterations on the observed sequence (0: none).
     #[arg(long, default_value_t = 30)]
     pub finetune_iterations: usize,
+    /// Fit the model's viscosity input to the observed sequence (summary.json:
+    /// viscosity_estimate, viscosity_interval); the estimate replaces --viscosity.
+    #[arg(long)]
+    pub fit_viscosity: bool,
     /// Fine-tuning learning rate.
     #[arg(long, default_value_t = 1e-4)]
     pub finetune_lr: f32,
@@ -160,6 +164,7 @@ impl RunArgs {
             finetune: FinetuneParams {
                 iterations: self.finetune_iterations,
                 learning_rate: self.finetune_lr,
+                fit_viscosity: self.fit_viscosity,
                 ..Default::default()
             },
             predict: PredictParams {
@@ -355,6 +360,7 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
         velocity_window: 3,
         finetune_iterations: opts.finetune_iterations,
         finetune_lr: 1e-4,
+        fit_viscosity: false,
         format: "ply".into(),
         // The safeguard after the constraint solve: the constraint alone let 2 of 400,000
         // particle-frames into a solid here (bench/pipeline/results.md), with it none.

@@ -122,6 +122,9 @@ pub struct FinetuneParams {
     pub batch_size: usize,
     pub learning_rate: f32,
     pub seed: u64,
+    /// Fit the model's viscosity input to the observed sequence first (see
+    /// [`fit_viscosity`]); the estimate then replaces `PredictParams::viscosity`.
+    pub fit_viscosity: bool,
 }
 
 impl Default for FinetuneParams {
@@ -133,6 +136,7 @@ impl Default for FinetuneParams {
             batch_size: 1,
             learning_rate: 1e-4,
             seed: 0,
+            fit_viscosity: false,
         }
     }
 }
@@ -232,7 +236,70 @@ pub struct FinetuneDone {
     /// The training loss per iteration.
     pub loss: Vec<f64>,
     pub note: Option<String>,
+    /// The viscosity fit, when asked.
+    pub viscosity: Option<ViscosityFit>,
     pub seconds: f64,
+}
+
+/// The viscosity input that best explains the observed sequence.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ViscosityFit {
+    /// Kinematic viscosity, m²/s.
+    pub viscosity_estimate: f64,
+    /// [low, high]: the neighbouring grid values of the best one, widened to every grid
+    /// value whose error is within 1 % of the best (a resolution interval of the fit, not
+    /// a statistical one).
+    pub viscosity_interval: [f64; 2],
+    /// (viscosity, err_n2 in metres) per grid value.
+    pub curve: Vec<(f64, f64)>,
+}
+
+/// The grid of [`fit_viscosity`]: half-decades from water-like to lava-like, m²/s.
+pub const VISCOSITY_GRID: [f64; 9] = [0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0];
+
+/// Fits the network's viscosity input to the observed sequence: the grid value that
+/// minimises err_n2 (the mean position error after two network steps from observed
+/// states, as DLF's metric) over the sequence.
+pub fn fit_viscosity(
+    net: &rivulet_cconv::network::CConvNet,
+    record: &SceneRecord,
+    progress: &mut dyn FnMut(Progress),
+) -> ViscosityFit {
+    let stride = (record.frames / 5).max(1);
+    let mut curve = Vec::new();
+    for (i, nu) in VISCOSITY_GRID.iter().enumerate() {
+        let mut r = record.clone();
+        r.viscosity.iter_mut().for_each(|v| *v = *nu as f32);
+        let e = rivulet_cconv::eval::step_errors(net, std::slice::from_ref(&r), stride);
+        curve.push((*nu, e.err_n2));
+        progress(Progress::Step {
+            done: i + 1,
+            total: VISCOSITY_GRID.len(),
+            message: format!("viscosity {nu} m²/s: err_n2 {:.4} m", e.err_n2),
+        });
+    }
+    let best = (0..curve.len())
+        .min_by(|&a, &b| curve[a].1.total_cmp(&curve[b].1))
+        .unwrap_or(0);
+    let tol = curve[best].1 * 1.01;
+    let near: Vec<usize> = (0..curve.len()).filter(|&i| curve[i].1 <= tol).collect();
+    let lo = near
+        .iter()
+        .min()
+        .copied()
+        .unwrap_or(best)
+        .min(best.saturating_sub(1));
+    let hi = near
+        .iter()
+        .max()
+        .copied()
+        .unwrap_or(best)
+        .max((best + 1).min(curve.len() - 1));
+    ViscosityFit {
+        viscosity_estimate: curve[best].0,
+        viscosity_interval: [curve[lo].0, curve[hi].0],
+        curve,
+    }
 }
 
 /// The prediction stage's record.
@@ -284,6 +351,9 @@ pub struct RunSummary {
     pub finetune: FinetuneDone,
     pub prediction: PredictDone,
     pub truth: Option<TruthErrors>,
+    /// The fitted kinematic viscosity (m²/s) and its interval, with `fit_viscosity`.
+    pub viscosity_estimate: Option<f64>,
+    pub viscosity_interval: Option<[f64; 2]>,
     pub parameters: Vec<(String, String)>,
 }
 
@@ -654,6 +724,19 @@ fn finetune_stage(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<FinetuneDone, PipelineError> {
     let t0 = Instant::now();
+    let mut fitted = None;
+    let owned;
+    let mut record = record;
+    if p.finetune.fit_viscosity {
+        let fit = fit_viscosity(&model.net, record, progress);
+        let mut r = record.clone();
+        r.viscosity
+            .iter_mut()
+            .for_each(|v| *v = fit.viscosity_estimate as f32);
+        owned = r;
+        fitted = Some(fit);
+        record = &owned;
+    }
     let records = std::slice::from_ref(record);
     let stride = (record.frames / 10).max(1);
     let before = rivulet_cconv::eval::step_errors(&model.net, records, stride);
@@ -667,6 +750,7 @@ fn finetune_stage(
         err_n2_after: before.err_n2,
         loss: Vec::new(),
         note: None,
+        viscosity: fitted,
         seconds: 0.0,
     };
     if f.iterations == 0 {
@@ -1081,7 +1165,11 @@ pub fn run_pipeline(
             progress(Progress::Stage("prediction"));
             let dir = fresh_stage(&p.out, "prediction")?;
             let last = xs.len() - 1;
-            let d = predict_stage(p, &fdone.model, &xs[last], &vs[last], &dir, progress)?;
+            let mut pp = p.clone();
+            if let Some(v) = &fdone.viscosity {
+                pp.predict.viscosity = v.viscosity_estimate as f32;
+            }
+            let d = predict_stage(&pp, &fdone.model, &xs[last], &vs[last], &dir, progress)?;
             write_json(&done_path(&p.out, "prediction"), &d)?;
             d
         }
@@ -1107,6 +1195,7 @@ pub fn run_pipeline(
         predict_s: pdone.seconds,
         report_s: t.elapsed().as_secs_f64(),
     };
+    let viscosity = fdone.viscosity.clone();
     let summary = RunSummary {
         status: pdone.status.clone(),
         out: p.out.clone(),
@@ -1119,6 +1208,8 @@ pub fn run_pipeline(
         finetune: fdone,
         prediction: pdone,
         truth,
+        viscosity_estimate: viscosity.as_ref().map(|v| v.viscosity_estimate),
+        viscosity_interval: viscosity.as_ref().map(|v| v.viscosity_interval),
         parameters: parameter_lines(p),
     };
     report::write_html(&p.out.join("report.html"), &summary, &previews)?;

@@ -335,6 +335,12 @@ pub fn write_html(path: &Path, s: &RunSummary, previews: &Previews) -> Result<()
         ),
     );
     row("fine-tuning iterations", s.finetune.iterations.to_string());
+    if let (Some(e), Some([lo, hi])) = (s.viscosity_estimate, s.viscosity_interval) {
+        row(
+            "viscosity estimate [interval] (m²/s)",
+            format!("{e} [{lo}, {hi}]"),
+        );
+    }
     row(
         "penetrations over the predicted frames",
         s.prediction.penetrations.to_string(),
@@ -420,6 +426,15 @@ pub fn write_html(path: &Path, s: &RunSummary, previews: &Previews) -> Result<()
                 ("loss", RGBColor(150, 170, 230), loss),
                 ("running mean of 5", BLUE, mean),
             ],
+        ));
+    }
+    if let Some(v) = &s.finetune.viscosity {
+        let pts: Vec<(f64, f64)> = v.curve.iter().map(|(nu, e)| (nu.log10(), *e)).collect();
+        h.push_str(&plot(
+            "Viscosity fit: err_n2 against the viscosity input",
+            "log10 viscosity (m²/s)",
+            "err_n2 (m)",
+            &[("err_n2", BLUE, pts)],
         ));
     }
     h.push_str(&plot(

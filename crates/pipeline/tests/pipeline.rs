@@ -259,9 +259,31 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
     let mut vtu = parameters(&fx, SOLIDS, "vtu");
     vtu.predict.format = FrameFormat::Vtu;
     vtu.finetune.iterations = 0;
+    vtu.finetune.fit_viscosity = true;
     vtu.predict.frames = 2;
     let (r, log) = events(&vtu);
     let s = r.unwrap();
+    // The viscosity fit: the grid value of least err_n2, inside its interval, in
+    // summary.json, and the prediction's viscosity input.
+    let fit = s.finetune.viscosity.as_ref().unwrap();
+    let best = fit.curve.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+    assert_eq!(s.viscosity_estimate, Some(best.0));
+    let [lo, hi] = s.viscosity_interval.unwrap();
+    assert!(
+        lo < best.0 && best.0 <= hi || lo <= best.0 && best.0 < hi,
+        "{lo} {} {hi}",
+        best.0
+    );
+    assert_eq!(fit.curve.len(), rivulet_pipeline::VISCOSITY_GRID.len());
+    let json = std::fs::read_to_string(vtu.out.join("summary.json")).unwrap();
+    assert!(json.contains("\"viscosity_estimate\"") && json.contains("\"viscosity_interval\""));
+    let first =
+        rivulet_particles::read_particles(&vtu.out.join("finetune/initial_state.ply")).unwrap();
+    assert!(first
+        .viscosity
+        .unwrap()
+        .iter()
+        .all(|v| (*v as f64 - best.0).abs() < 1e-6));
     assert!(vtu.out.join("prediction/fluid.pvd").is_file(), "{log:?}");
     assert!(vtu.out.join("prediction/fluid_00002.vtu").is_file());
     assert_eq!(s.prediction.frames, 2);
