@@ -128,11 +128,11 @@ const CHECKPOINT_EVERY: Duration = Duration::from_secs(20);
 /// The scene's TOML with its duration left out, to compare a scene with a checkpoint's.
 fn scene_without_duration(scene: &Scene) -> String {
     let mut s = scene.clone();
-    s.duration = 1.0;
+    s.duration = Some(1.0);
     s.to_toml()
 }
 
-fn simulate_into(
+pub fn simulate_into(
     scene_name: &str,
     out: &Path,
     opts: &SimulateOptions,
@@ -155,7 +155,7 @@ fn simulate_into(
         if !(s.is_finite() && s > 0.0) {
             bail!("--seconds must be positive, got {s}");
         }
-        scene.duration = s;
+        scene.duration = Some(s);
     }
     if let Some(f) = fps {
         if !(f.is_finite() && f > 0.0) {
@@ -166,6 +166,8 @@ fn simulate_into(
     scene.particle_limit = max_particles;
     // The overrides go through the same range checks as the file's values.
     scene.validate()?;
+    scene.validate_simulation()?;
+    let duration = scene.duration()?;
     let built = scene.build()?;
     let checkpoint_path = out.join("checkpoint.json");
     // Held until the run ends: a second job into the same folder is refused.
@@ -209,7 +211,7 @@ fn simulate_into(
         scene.name,
         built.fluid.positions.len(),
         built.boundary.positions.len(),
-        scene.duration,
+        duration,
         scene.fps,
         out.display()
     );
@@ -263,16 +265,16 @@ fn simulate_into(
     let scene_toml = scene.to_toml();
     let mut last_checkpoint = Instant::now();
     let pb = bar(
-        (scene.duration * 1000.0).round() as u64,
+        (duration * 1000.0).round() as u64,
         "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} ms simulated ({eta} left) {msg}",
     );
     let wall = Instant::now();
     let mut last_msg = Instant::now();
     let fps = scene.fps;
-    let frame_count = (scene.duration * fps + 1e-9).floor() as usize;
+    let frame_count = (duration * fps + 1e-9).floor() as usize;
     let result = run_frames_from(
         &mut solver,
-        scene.duration,
+        duration,
         fps,
         done,
         stats0,
@@ -379,25 +381,6 @@ fn make_summary<E: std::fmt::Display>(
         format: format.to_string(),
         phase_times_s: solver.phase_times(),
     }
-}
-
-/// `rivulet demo`: the built-in dam break.
-pub fn demo(out: &Path, seconds: f64) -> Result<()> {
-    let opts = SimulateOptions {
-        seconds: Some(seconds),
-        fps: None,
-        format: "ply".into(),
-        force: false,
-        resume: false,
-        max_particles: None,
-    };
-    let summary = simulate_into("dam_break", out, &opts, true)?;
-    eprintln!(
-        "demo: {} frames of the dam break in {} (open fluid_*.ply in ParaView or Blender; summary.json has the figures)",
-        summary.frames,
-        out.display()
-    );
-    Ok(())
 }
 
 /// `rivulet scenes`.

@@ -344,15 +344,10 @@ fn load_scene_files(
     for path in &opts.scene_files {
         let mut scene = Scene::load(path)?;
         if opts.seconds > 0.0 {
-            scene.duration = opts.seconds;
+            scene.duration = Some(opts.seconds);
         }
         scene.validate()?;
-        if scene.fluids.is_empty() {
-            return Err(DatasetError::invalid(
-                path,
-                "the scene has no fluid body to simulate",
-            ));
-        }
+        scene.validate_simulation()?;
         let absolute = std::fs::canonicalize(path).map_err(|e| DatasetError::io(path, e))?;
         files.push(ObstacleFile {
             path: absolute,
