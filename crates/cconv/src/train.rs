@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::eval;
 use crate::model::{self, ModelInfo, CCONV_METHOD, MODEL_FORMAT};
-use crate::network::{Architecture, BoundaryParticles, CConvNet};
+use crate::network::{Architecture, BoundaryParticles, CConvNet, NetworkError};
 
 /// The training configuration (`--config train.toml`; every key optional).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -83,28 +83,30 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    pub fn load(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let c: TrainConfig =
-            toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-        c.validate()
-            .map_err(|m| format!("{}: {m}", path.display()))?;
+    pub fn load(path: &Path) -> Result<Self, TrainError> {
+        let text = std::fs::read_to_string(path).map_err(|e| file_error(path, e))?;
+        let c: TrainConfig = toml::from_str(&text).map_err(|e| file_error(path, e))?;
+        c.validate().map_err(|e| file_error(path, e))?;
         Ok(c)
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), TrainError> {
         if self.iterations == 0 || self.batch_size == 0 || self.checkpoint_every == 0 {
-            return Err(
+            return Err(TrainError::Config(
                 "`iterations`, `batch_size` and `checkpoint_every` must be positive".into(),
-            );
+            ));
         }
         if !(self.learning_rate > 0.0 && self.adam_eps > 0.0 && self.gamma > 0.0) {
-            return Err("`learning_rate`, `adam_eps` and `gamma` must be positive".into());
+            return Err(TrainError::Config(
+                "`learning_rate`, `adam_eps` and `gamma` must be positive".into(),
+            ));
         }
         if self.lr_milestones.iter().any(|m| !(0.0..=1.0).contains(m)) {
-            return Err("`lr_milestones` are fractions of `iterations` in [0, 1]".into());
+            return Err(TrainError::Config(
+                "`lr_milestones` are fractions of `iterations` in [0, 1]".into(),
+            ));
         }
-        self.architecture.validate()
+        Ok(self.architecture.validate()?)
     }
 
     pub fn to_toml(&self) -> String {
@@ -159,8 +161,71 @@ fn rotate(m: &Mat3, v: &[[f32; 3]]) -> Vec<[f32; 3]> {
     v.iter().map(|p| (*m * Vec3::from(*p)).into()).collect()
 }
 
+/// Where the network's step of a training sample happens: the scene, its index in the
+/// training set, the sample's rotation about y and the rotated boundary.
+pub struct StepContext<'a> {
+    pub record: &'a SceneRecord,
+    pub scene: usize,
+    /// The sample's rotation (positions here are `rotation · record positions`).
+    pub rotation: Mat3,
+    pub boundary: &'a BoundaryParticles,
+}
+
+/// What holds the network's predicted positions x' to constraints before the loss (end
+/// to end training, the loss taken after the constraint solve, as the paper's §3.3): a
+/// forward map x' ↦ x* (given the state x the step started from) with a tape, and its
+/// vector-Jacobian product ∂L/∂x* ↦ ∂L/∂x'. The next step starts from (x*, (x* − x)/dt),
+/// eq. 10. [`Unconstrained`] is plain CConv; the energy solve lives in `rivulet-learn`.
+pub trait StepConstraint: Sync {
+    type Tape;
+    fn forward(
+        &self,
+        ctx: &StepContext,
+        x: &[[f32; 3]],
+        predicted: Vec<[f32; 3]>,
+    ) -> Result<(Vec<[f32; 3]>, Self::Tape), TrainError>;
+    /// ∂L/∂x' from ∂L/∂x* (the tape of the matching forward).
+    fn backward(&self, tape: &Self::Tape, grad: Vec<[f32; 3]>) -> Vec<[f32; 3]>;
+}
+
+/// The identity: plain CConv training, DLF's.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Unconstrained;
+
+impl StepConstraint for Unconstrained {
+    type Tape = ();
+    fn forward(
+        &self,
+        _: &StepContext,
+        _: &[[f32; 3]],
+        predicted: Vec<[f32; 3]>,
+    ) -> Result<(Vec<[f32; 3]>, ()), TrainError> {
+        Ok((predicted, ()))
+    }
+    fn backward(&self, _: &(), grad: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
+        grad
+    }
+}
+
+/// v = (x_new − x)/dt, as the network computes it (so that the identity constraint keeps
+/// its bits).
+fn velocities(x_new: &[[f32; 3]], x: &[[f32; 3]], dt: f32) -> Vec<[f32; 3]> {
+    let inv_dt = 1.0 / dt;
+    x_new
+        .iter()
+        .zip(x)
+        .map(|(p, q)| {
+            [
+                (p[0] - q[0]) * inv_dt,
+                (p[1] - q[1]) * inv_dt,
+                (p[2] - q[2]) * inv_dt,
+            ]
+        })
+        .collect()
+}
+
 /// Loss and parameter gradient (accumulated into `grad`) of one sample's two-step
-/// rollout, `0.5·L(n+1) + 0.5·L(n+2)`, scaled by `weight`.
+/// rollout, `0.5·L(n+1) + 0.5·L(n+2)`, scaled by `weight` (plain CConv).
 pub fn sample_gradient(
     net: &CConvNet,
     record: &SceneRecord,
@@ -169,6 +234,21 @@ pub fn sample_gradient(
     weight: f32,
     grad: &mut [f32],
 ) -> f64 {
+    sample_gradient_with(&Unconstrained, net, record, sample, config, weight, grad)
+        .expect("the identity constraint cannot fail")
+}
+
+/// [`sample_gradient`] with each network step followed by `constraint`, the loss taken
+/// after it, and the backward through its VJP.
+pub fn sample_gradient_with<C: StepConstraint>(
+    constraint: &C,
+    net: &CConvNet,
+    record: &SceneRecord,
+    sample: Sample,
+    config: &TrainConfig,
+    weight: f32,
+    grad: &mut [f32],
+) -> Result<f64, TrainError> {
     let rot = Mat3::from_rotation_y(sample.angle);
     let k = sample.frame;
     let x0 = rotate(&rot, record.frame_positions(k));
@@ -180,29 +260,27 @@ pub fn sample_gradient(
         rotate(&rot, &record.boundary_normals),
         net.architecture.conv_radius,
     );
+    let ctx = StepContext {
+        record,
+        scene: sample.scene,
+        rotation: rot,
+        boundary: &boundary,
+    };
+    let dt = net.architecture.dt;
     let nu = Some(record.viscosity.as_slice());
     let s1 = net.step(&x0, &v0, nu, &boundary, true);
     let tape1 = s1.tape.as_ref().expect("recorded");
-    let (l1, g1) = position_loss(
-        &s1.positions,
-        &x1,
-        &tape1.neighbor_counts(),
-        config,
-        0.5 * weight,
-    );
-    let s2 = net.step(&s1.positions, &s1.velocities, nu, &boundary, true);
+    let (p1, c_tape1) = constraint.forward(&ctx, &x0, s1.positions)?;
+    let v1 = velocities(&p1, &x0, dt);
+    let (l1, g1) = position_loss(&p1, &x1, &tape1.neighbor_counts(), config, 0.5 * weight);
+    let s2 = net.step(&p1, &v1, nu, &boundary, true);
     let tape2 = s2.tape.as_ref().expect("recorded");
-    let (l2, g2) = position_loss(
-        &s2.positions,
-        &x2,
-        &tape2.neighbor_counts(),
-        config,
-        0.5 * weight,
-    );
+    let (p2, c_tape2) = constraint.forward(&ctx, &p1, s2.positions)?;
+    let (l2, g2) = position_loss(&p2, &x2, &tape2.neighbor_counts(), config, 0.5 * weight);
+    let g2 = constraint.backward(&c_tape2, g2);
     let back2 = net.backward(tape2, &boundary, &g2, grad, config.position_gradients);
-    // Step 2 starts from (x1', v1'): x*₂ = x1' + dt·v1' + dt²g/2, v*₂ = v1' + dt·g,
-    // x2' = x*₂ + Δx; and v1' = (x1' − x0)/dt.
-    let dt = net.architecture.dt;
+    // Step 2 starts from (x1*, v1*): x*₂ = x1* + dt·v1* + dt²g/2, v*₂ = v1* + dt·g,
+    // x2' = x*₂ + Δx; and v1* = (x1* − x0)/dt (eq. 10).
     let mut g_x1 = g1;
     for i in 0..g_x1.len() {
         let mut d_xstar = g2[i];
@@ -216,8 +294,9 @@ pub fn sample_gradient(
             g_x1[i][a] += d_xstar[a] + d_v1 / dt;
         }
     }
+    let g_x1 = constraint.backward(&c_tape1, g_x1);
     net.backward_parameters(tape1, &boundary, &g_x1, grad);
-    l1 + l2
+    Ok(l1 + l2)
 }
 
 /// Adam (Kingma & Ba; torch's update with bias correction).
@@ -319,19 +398,19 @@ impl TrainLog {
     }
 
     /// Reads the log; a missing file is an empty log.
-    pub fn load(path: &Path) -> Result<TrainLog, String> {
+    pub fn load(path: &Path) -> Result<TrainLog, TrainError> {
         match std::fs::read_to_string(path) {
             Ok(text) => serde_json::from_str(&text)
-                .map_err(|e| format!("{}: not a training log: {e}", path.display())),
+                .map_err(|e| file_error(path, format!("not a training log: {e}"))),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(TrainLog::default()),
-            Err(e) => Err(format!("{}: {e}", path.display())),
+            Err(e) => Err(file_error(path, e)),
         }
     }
 
-    pub fn save(&self, path: &Path) -> Result<(), String> {
-        let text = serde_json::to_string_pretty(self).map_err(|e| e.to_string())?;
+    pub fn save(&self, path: &Path) -> Result<(), TrainError> {
+        let text = serde_json::to_string_pretty(self).map_err(|e| file_error(path, e))?;
         rivulet_particles::atomic_write(path, |w| w.write_all(text.as_bytes()))
-            .map_err(|e| format!("{}: {e}", path.display()))
+            .map_err(|e| file_error(path, e))
     }
 
     /// Wall time of all runs, in seconds.
@@ -366,40 +445,41 @@ pub fn save_checkpoint(
     state: &TrainState,
     config: &TrainConfig,
     dataset_hash: &str,
-) -> Result<(), String> {
+) -> Result<(), TrainError> {
     let mut info = model_info(config, dataset_hash, state.iteration, &state.net);
     info.notes
         .insert("adam_step".into(), state.adam.step.to_string());
-    model::save(
+    Ok(model::save(
         path,
         &state.net,
         &info,
         &[("adam_m", &state.adam.m), ("adam_v", &state.adam.v)],
-    )
-    .map_err(|e| e.to_string())
+    )?)
 }
 
 pub fn load_checkpoint(
     path: &Path,
     config: &TrainConfig,
     dataset_hash: &str,
-) -> Result<TrainState, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let (m, mut extras) =
-        model::decode(&bytes, path, &["adam_m", "adam_v"]).map_err(|e| e.to_string())?;
+) -> Result<TrainState, TrainError> {
+    let bytes = std::fs::read(path).map_err(|e| file_error(path, e))?;
+    let (m, mut extras) = model::decode(&bytes, path, &["adam_m", "adam_v"])?;
     let stored: TrainConfig = toml::from_str(&m.info.training)
-        .map_err(|e| format!("{}: bad stored configuration: {e}", path.display()))?;
+        .map_err(|e| file_error(path, format!("bad stored configuration: {e}")))?;
     if &stored != config {
-        return Err(format!(
-            "{}: the checkpoint was made with a different training configuration; \
-             rerun with the same --config, or without --resume to start over",
-            path.display()
+        let field = first_difference(&stored, config);
+        return Err(file_error(
+            path,
+            format!(
+                "the checkpoint was made with a different training configuration \
+                 (`{field}` differs); rerun with the same --config, or without --resume to start over"
+            ),
         ));
     }
     if m.info.dataset_hash != dataset_hash {
-        return Err(format!(
-            "{}: the checkpoint was trained on a different dataset",
-            path.display()
+        return Err(file_error(
+            path,
+            "the checkpoint was trained on a different dataset",
         ));
     }
     let step = m
@@ -407,7 +487,7 @@ pub fn load_checkpoint(
         .notes
         .get("adam_step")
         .and_then(|s| s.parse().ok())
-        .ok_or_else(|| format!("{}: no Adam step count", path.display()))?;
+        .ok_or_else(|| file_error(path, "no Adam step count"))?;
     let v = extras.pop().unwrap_or_default();
     let mm = extras.pop().unwrap_or_default();
     Ok(TrainState {
@@ -448,24 +528,43 @@ pub struct Progress<'a> {
     pub state: &'a TrainState,
 }
 
-/// Why training stopped early.
-#[derive(Debug)]
+/// Why training was refused or stopped early.
+#[derive(Debug, thiserror::Error)]
 pub enum TrainError {
+    #[error("training diverged at iteration {}: {what}; the last checkpoint is kept", iteration + 1)]
     NonFinite { iteration: usize, what: String },
-    Checkpoint(String),
+    /// A configuration, checkpoint or log file that cannot be read, written or used.
+    #[error("{}: {message}", path.display())]
+    File { path: PathBuf, message: String },
+    #[error(transparent)]
+    Model(#[from] model::ModelError),
+    /// A training configuration out of range (not from a file).
+    #[error("training configuration: {0}")]
+    Config(String),
+    #[error("architecture: {0}")]
+    Architecture(#[from] NetworkError),
+    /// The step constraint refused its input (see [`StepConstraint`]).
+    #[error("step constraint: {0}")]
+    Constraint(String),
 }
 
-impl std::fmt::Display for TrainError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            TrainError::NonFinite { iteration, what } => write!(
-                f,
-                "training diverged at iteration {}: {what}; the last checkpoint is kept",
-                iteration + 1
-            ),
-            TrainError::Checkpoint(m) => write!(f, "{m}"),
-        }
+fn file_error(path: &Path, message: impl std::fmt::Display) -> TrainError {
+    TrainError::File {
+        path: path.to_path_buf(),
+        message: message.to_string(),
     }
+}
+
+/// The first top-level key in which two configurations differ (as TOML), for the error
+/// of a resume with another configuration.
+pub fn first_difference(a: &TrainConfig, b: &TrainConfig) -> String {
+    let table = |c: &TrainConfig| toml::Table::try_from(c).unwrap_or_default();
+    let (ta, tb) = (table(a), table(b));
+    ta.keys()
+        .chain(tb.keys())
+        .find(|k| ta.get(*k) != tb.get(*k))
+        .cloned()
+        .unwrap_or_else(|| "?".into())
 }
 
 /// Runs iterations `state.iteration..stop_at` (at most `config.iterations`), writing
@@ -479,13 +578,41 @@ pub fn train(
     stop_at: usize,
     dataset_hash: &str,
     checkpoint: &Path,
+    on_iteration: impl FnMut(&Progress),
+) -> Result<(), TrainError> {
+    train_with(
+        &Unconstrained,
+        |state, _| save_checkpoint(checkpoint, state, config, dataset_hash),
+        state,
+        train,
+        validation,
+        config,
+        stop_at,
+        checkpoint,
+        on_iteration,
+    )
+}
+
+/// [`train`] with each network step followed by `constraint` (see [`StepConstraint`]);
+/// `save(state, iteration)` writes the checkpoint (the caller's metadata). Validation
+/// figures are the network's alone.
+#[allow(clippy::too_many_arguments)]
+pub fn train_with<C: StepConstraint>(
+    constraint: &C,
+    mut save: impl FnMut(&TrainState, usize) -> Result<(), TrainError>,
+    state: &mut TrainState,
+    train: &[SceneRecord],
+    validation: &[SceneRecord],
+    config: &TrainConfig,
+    stop_at: usize,
+    checkpoint: &Path,
     mut on_iteration: impl FnMut(&Progress),
 ) -> Result<(), TrainError> {
     let n = state.net.parameter_count();
     let mut grad = vec![0.0f32; n];
     let stop_at = stop_at.min(config.iterations);
     let log_path = TrainLog::path(checkpoint);
-    let mut log = TrainLog::load(&log_path).map_err(TrainError::Checkpoint)?;
+    let mut log = TrainLog::load(&log_path)?;
     log.truncate_to(state.iteration);
     let started = std::time::Instant::now();
     let run = log.runs.len();
@@ -501,7 +628,15 @@ pub fn train(
         let weight = config.loss_scale / config.batch_size as f32;
         let mut loss = 0.0;
         for s in draw_samples(train, config, it) {
-            loss += sample_gradient(&state.net, &train[s.scene], s, config, weight, &mut grad);
+            loss += sample_gradient_with(
+                constraint,
+                &state.net,
+                &train[s.scene],
+                s,
+                config,
+                weight,
+                &mut grad,
+            )?;
         }
         if !loss.is_finite() {
             return Err(TrainError::NonFinite {
@@ -534,11 +669,10 @@ pub fn train(
         state.iteration += 1;
         let done = state.iteration == config.iterations;
         if state.iteration.is_multiple_of(config.checkpoint_every) || state.iteration == stop_at {
-            save_checkpoint(checkpoint, state, config, dataset_hash)
-                .map_err(TrainError::Checkpoint)?;
+            save(state, state.iteration)?;
             log.runs[run].to_iteration = state.iteration;
             log.runs[run].wall_s = started.elapsed().as_secs_f64();
-            log.save(&log_path).map_err(TrainError::Checkpoint)?;
+            log.save(&log_path)?;
         }
         let validation_due = config.validate_every > 0
             && !validation.is_empty()

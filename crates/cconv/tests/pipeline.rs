@@ -122,11 +122,16 @@ fn resume_continues_bit_for_bit() {
         batch_size: 3,
         ..tiny_config()
     };
-    assert!(train::load_checkpoint(&split, &other, "h")
+    let e = train::load_checkpoint(&split, &other, "h")
         .unwrap_err()
-        .contains("configuration"));
+        .to_string();
+    assert!(
+        e.contains("configuration") && e.contains("`batch_size` differs") && e.contains("b.ckpt"),
+        "{e}"
+    );
     assert!(train::load_checkpoint(&split, &c, "other")
         .unwrap_err()
+        .to_string()
         .contains("dataset"));
 }
 
@@ -303,4 +308,137 @@ fn reads_the_deeplagrangianfluids_layout() {
         .unwrap_err()
         .to_string()
         .contains("not zstd"));
+}
+
+/// The checkpoints of short runs (with and without position gradients), pinned: training
+/// over the `StepConstraint` extension point with the identity (plain CConv) must write the
+/// bytes the code before it wrote.
+#[test]
+fn plain_cconv_training_writes_the_pinned_checkpoints() {
+    use sha2::Digest;
+    let data = vec![falling_block(8, 0.0), falling_block(8, 0.1)];
+    let mut hashes = Vec::new();
+    for position_gradients in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let c = TrainConfig {
+            position_gradients,
+            ..tiny_config()
+        };
+        let ckpt = dir.path().join("g.ckpt");
+        one_thread(|| {
+            let mut s = fresh_state(&c);
+            train::train(&mut s, &data, &[], &c, 4, "h", &ckpt, |_| {}).unwrap();
+        });
+        let hash = sha2::Sha256::digest(std::fs::read(&ckpt).unwrap());
+        hashes.push(hash.iter().map(|b| format!("{b:02x}")).collect::<String>());
+    }
+    // Computed with the training loop before the extension point existed (commit 012c337).
+    assert_eq!(
+        hashes,
+        [
+            "728b5a592cf4975e0c067892f915bbc72ed19cf56fd53be0e01312b09258f39b",
+            "eed1e18a2ea7c94fa3d74b3735ee6dbecc2329fc53f5ec7c6857430b0799306d"
+        ]
+    );
+}
+
+/// x* = (x'_x, 0.5·x'_y + 0.1, x'_z): an affine stand-in for a constraint solve whose VJP
+/// is known exactly (or, with `straight_through`, ignored).
+struct Squash {
+    straight_through: bool,
+}
+
+impl train::StepConstraint for Squash {
+    type Tape = ();
+    fn forward(
+        &self,
+        _: &train::StepContext,
+        _: &[[f32; 3]],
+        p: Vec<[f32; 3]>,
+    ) -> Result<(Vec<[f32; 3]>, ()), TrainError> {
+        Ok((
+            p.iter().map(|p| [p[0], 0.5 * p[1] + 0.1, p[2]]).collect(),
+            (),
+        ))
+    }
+    fn backward(&self, _: &(), g: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
+        if self.straight_through {
+            return g;
+        }
+        g.iter().map(|g| [g[0], 0.5 * g[1], g[2]]).collect()
+    }
+}
+
+/// The two-step parameter gradient through a step constraint, against central
+/// differences of the two-step loss: the chain rule must carry the VJP in both steps and
+/// start step 2 from (x1*, (x1* − x0)/dt).
+#[test]
+fn the_two_step_gradient_through_a_constraint_matches_finite_differences() {
+    use rand::{RngExt, SeedableRng};
+    let record = falling_block(6, 0.0);
+    let c = TrainConfig {
+        position_gradients: true,
+        random_rotation: false,
+        ..tiny_config()
+    };
+    let mut net = CConvNet::new(c.architecture.clone(), 5).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    for spec in net.tensors.clone() {
+        if spec.name.ends_with(".bias") {
+            for v in &mut net.params[spec.offset..spec.offset + spec.len] {
+                *v = rng.random_range(-0.1..0.1);
+            }
+        }
+    }
+    let sample = train::Sample {
+        scene: 0,
+        frame: 1,
+        angle: 0.0,
+    };
+    let exact = Squash {
+        straight_through: false,
+    };
+    let gradient = |k: &Squash| {
+        let mut g = vec![0.0f32; net.parameter_count()];
+        train::sample_gradient_with(k, &net, &record, sample, &c, 1.0, &mut g).unwrap();
+        g
+    };
+    let (g_exact, g_st) = (
+        gradient(&exact),
+        gradient(&Squash {
+            straight_through: true,
+        }),
+    );
+    let loss = |n: &CConvNet| {
+        let mut g = vec![0.0f32; n.parameter_count()];
+        train::sample_gradient_with(&exact, n, &record, sample, &c, 1.0, &mut g).unwrap()
+    };
+    let (mut checked, mut agreed, mut st_agreed) = (0, 0, 0);
+    for spec in &net.tensors {
+        for k in [0, spec.len / 3, spec.len - 1] {
+            let idx = spec.offset + k;
+            let h = 4e-3f32;
+            let (mut p, mut m) = (net.clone(), net.clone());
+            p.params[idx] += h;
+            m.params[idx] -= h;
+            let fd = (loss(&p) - loss(&m)) / (2.0 * h as f64);
+            if fd.abs() < 1e-5 {
+                continue;
+            }
+            let close = |g: f32| (fd - g as f64).abs() < 2e-2 * fd.abs() + 1e-5;
+            checked += 1;
+            agreed += usize::from(close(g_exact[idx]));
+            st_agreed += usize::from(close(g_st[idx]));
+        }
+    }
+    assert!(checked >= 20, "{checked}");
+    assert!(
+        agreed as f64 >= 0.9 * checked as f64,
+        "{agreed} of {checked}"
+    );
+    // Leaving the VJP out is visibly wrong.
+    assert!(
+        st_agreed as f64 <= 0.5 * checked as f64,
+        "straight-through: {st_agreed} of {checked}"
+    );
 }

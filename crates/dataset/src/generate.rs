@@ -16,7 +16,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use rayon::prelude::*;
-use rivulet_particles::atomic_write;
+use rivulet_particles::lock::is_lock_file;
+use rivulet_particles::{atomic_write, OutputLock};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -343,15 +344,10 @@ fn load_scene_files(
     for path in &opts.scene_files {
         let mut scene = Scene::load(path)?;
         if opts.seconds > 0.0 {
-            scene.duration = opts.seconds;
+            scene.duration = Some(opts.seconds);
         }
         scene.validate()?;
-        if scene.fluids.is_empty() {
-            return Err(DatasetError::invalid(
-                path,
-                "the scene has no fluid body to simulate",
-            ));
-        }
+        scene.validate_simulation()?;
         let absolute = std::fs::canonicalize(path).map_err(|e| DatasetError::io(path, e))?;
         files.push(ObstacleFile {
             path: absolute,
@@ -453,8 +449,8 @@ pub fn generate(
         if opts.out.exists()
             && std::fs::read_dir(&opts.out)
                 .map_err(|e| DatasetError::io(&opts.out, e))?
-                .next()
-                .is_some()
+                .filter_map(|e| e.ok())
+                .any(|e| !is_lock_file(&e.file_name()))
         {
             return Err(DatasetError::invalid(
                 &opts.out,
@@ -463,6 +459,9 @@ pub fn generate(
         }
         fresh
     };
+    // A second job into the same folder is refused while this one runs (taken after the
+    // checks above, so a foreign folder gets no lock file).
+    let _lock = OutputLock::acquire(&opts.out)?;
     for split in ["train", "val"] {
         let dir = opts.out.join(split);
         std::fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;

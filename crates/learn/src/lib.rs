@@ -14,7 +14,9 @@
 //! - [`models`]: the shipped models by name (`default`, `default-cconv`, `default-energy`)
 //!   or a model file, as the predictor its metadata declares (an energy model: the network
 //!   and the constraint solve of its own configuration);
-//! - [`compare`]: `rivulet compare`, the paper's Table 3 and Figure 3 for several models.
+//! - [`compare`]: `rivulet compare`, the paper's Table 3 and Figure 3 for several models;
+//! - [`train`]: `rivulet train`, the network alone or end to end with the constraint solve
+//!   after each step ([`train::EnergyConstraint`], its VJP by implicit differentiation).
 
 pub mod compare;
 mod config;
@@ -24,6 +26,7 @@ pub mod models;
 pub mod predict;
 mod predictor;
 pub mod rollout;
+pub mod train;
 
 pub use config::constraint_config;
 pub(crate) use error::file_error;

@@ -86,22 +86,23 @@ impl Scene {
 
     /// Refuses numbers that parse but no simulation of this kind can mean, with the range.
     pub(crate) fn check_ranges(&self) -> Result<(), SceneError> {
-        if self.duration > 1e6 {
+        let duration = self.duration.unwrap_or(0.0);
+        if duration > 1e6 {
             return Err(self.invalid(
                 "duration",
-                format!("{:e} s is out of range (0 to 1e6 s)", self.duration),
+                format!("{duration:e} s is out of range (0 to 1e6 s)"),
             ));
         }
         if self.fps > 1e4 {
             return Err(self.invalid(
                 "fps",
                 format!(
-                    "{} is out of range (0 to 10,000 frames per second)",
+                    "{:e} is out of range (0 to 10,000 frames per second)",
                     self.fps
                 ),
             ));
         }
-        let frames = self.duration * self.fps;
+        let frames = duration * self.fps;
         if frames > MAX_FRAMES {
             return Err(self.invalid(
                 "duration",
