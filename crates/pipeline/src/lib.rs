@@ -40,9 +40,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use glam::Vec3;
-use rivulet_cconv::model::{self, Model};
+use rivulet_cconv::model;
 use rivulet_cconv::train::{Adam, TrainConfig, TrainState};
 use rivulet_dataset::SceneRecord;
+use rivulet_learn::models::LoadedModel;
 use rivulet_matching::velocity::{infer_velocities, Method, VelocityOptions};
 use rivulet_particles::{FrameFormat, ParticleSet};
 use rivulet_scene::Scene;
@@ -151,7 +152,8 @@ pub struct PredictParams {
     pub format: FrameFormat,
     /// Push particles that crossed a solid back out after each step.
     pub project_boundary: bool,
-    /// The PBD density and boundary constraint solve after each step (Algorithm 2).
+    /// The PBD density and boundary constraint solve after each step (Algorithm 2) of a
+    /// plain CConv model; an energy model always runs its own.
     pub constrain: bool,
     pub max_speed: f32,
     /// The viscosity input (kinematic, m²/s) of the predicted fluid.
@@ -403,10 +405,10 @@ fn fresh_stage(out: &Path, stage: &str) -> Result<PathBuf, PipelineError> {
     Ok(dir)
 }
 
-/// Loads the model the prediction starts from. The one place that loads models, so that
-/// the model API can change here alone.
-pub fn load_model(spec: &str) -> Result<Model, PipelineError> {
-    Ok(model::load(spec)?)
+/// Loads the model the prediction starts from (`default`, `default-cconv`,
+/// `default-energy` or a file), as `rivulet predict` does.
+pub fn load_model(spec: &str) -> Result<LoadedModel, PipelineError> {
+    Ok(rivulet_learn::models::load(spec)?)
 }
 
 /// The run's parameters as name/value lines (the report's table; a resumed run must match).
@@ -455,9 +457,9 @@ fn parameters_text(p: &Parameters) -> String {
 /// The checks that need no long work: the model loads and suits the scene, the options
 /// are sane, a resumed run has the same parameters. Frame-level checks (two frames at
 /// least, a container that holds frame 0) run at the start of the reconstruction.
-pub fn check(p: &Parameters) -> Result<Model, PipelineError> {
+pub fn check(p: &Parameters) -> Result<LoadedModel, PipelineError> {
     let m = load_model(&p.predict.model)?;
-    let arch = &m.net.architecture;
+    let arch = &m.net().architecture;
     if (p.scene.solver.particle_radius - arch.particle_radius).abs() > 1e-6
         || (p.reconstruct.recon.radius - arch.particle_radius).abs() > 1e-6
     {
@@ -718,7 +720,7 @@ fn observed_record(
 /// Stage 3: Algorithm 1's step 12, a bounded fine-tuning on the observed sequence.
 fn finetune_stage(
     p: &Parameters,
-    model: &Model,
+    model: &LoadedModel,
     record: &SceneRecord,
     dir: &Path,
     progress: &mut dyn FnMut(Progress),
@@ -728,7 +730,7 @@ fn finetune_stage(
     let owned;
     let mut record = record;
     if p.finetune.fit_viscosity {
-        let fit = fit_viscosity(&model.net, record, progress);
+        let fit = fit_viscosity(model.net(), record, progress);
         let mut r = record.clone();
         r.viscosity
             .iter_mut()
@@ -739,7 +741,7 @@ fn finetune_stage(
     }
     let records = std::slice::from_ref(record);
     let stride = (record.frames / 10).max(1);
-    let before = rivulet_cconv::eval::step_errors(&model.net, records, stride);
+    let before = rivulet_cconv::eval::step_errors(model.net(), records, stride);
     let f = &p.finetune;
     let mut done = FinetuneDone {
         iterations: 0,
@@ -777,12 +779,12 @@ fn finetune_stage(
         seed: f.seed,
         checkpoint_every: f.iterations,
         validate_every: 0,
-        architecture: model.net.architecture.clone(),
+        architecture: model.net().architecture.clone(),
         ..TrainConfig::default()
     };
     let mut state = TrainState {
-        net: model.net.clone(),
-        adam: Adam::new(model.net.parameter_count()),
+        net: model.net().clone(),
+        adam: Adam::new(model.net().parameter_count()),
         iteration: 0,
     };
     let model_path = dir.join("model.safetensors");
@@ -811,6 +813,9 @@ fn finetune_stage(
         rivulet_cconv::train::model_info(&config, "observed-sequence", state.iteration, &state.net);
     info.notes
         .insert("fine_tuned_from".into(), p.predict.model.clone());
+    // An energy model stays one: the fine-tuned network keeps its constraint solve.
+    info.method = model.info.method.clone();
+    info.solver = model.info.solver.clone();
     model::save(&model_path, &state.net, &info, &[])?;
     // The checkpoint and its log only serve a resumed training; the model is the result.
     let _ = std::fs::remove_file(&checkpoint);
@@ -875,13 +880,16 @@ fn predict_stage(
     };
     let init_path = p.out.join("finetune").join("initial_state.ply");
     rivulet_particles::formats::ply::write(&init_path, &init)?;
+    // An energy model runs its own constraint solve after every step; the run's `constrain`
+    // adds the solve after a plain CConv model.
+    let model = load_model(model_spec)?;
     let prediction = Prediction::prepare(
         PredictOptions {
             model: model_spec.to_string(),
             init: Some(init_path),
             frames: p.predict.frames,
             project_boundary: p.predict.project_boundary,
-            constrain: p.predict.constrain,
+            constrain: p.predict.constrain && model.solver().is_none(),
             method: None,
             constraint_config: None,
             max_speed: p.predict.max_speed,
@@ -910,7 +918,7 @@ fn predict_stage(
     };
     // Per-frame measures from the written frames.
     let frames = particle_frames(dir)?;
-    let gravity = load_model(model_spec)?.net.architecture.gravity;
+    let gravity = model.net().architecture.gravity;
     let probe = rivulet_cconv::eval::DensityProbe::new(
         &solids
             .boundary
