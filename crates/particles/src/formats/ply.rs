@@ -311,6 +311,11 @@ fn parse(data: &[u8]) -> Result<ParticleSet, String> {
     let mut set = ParticleSet::default();
     for el in &header.elements {
         if el.name != "vertex" {
+            if el.props.is_empty() {
+                // Rows without properties hold no bytes: nothing to skip, however many the
+                // header claims (looping over 4·10¹⁰ empty rows was a fuzzer-found hang).
+                continue;
+            }
             // Skip quickly when rows have a fixed size.
             match (enc, el.fixed_row_size()) {
                 (Encoding::Ascii, _) | (_, None) => {
