@@ -290,9 +290,18 @@ pub struct DemoOptions {
 /// `rivulet demo`: the whole pipeline on the paper's §4.4 scene.
 pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
     let started = Instant::now();
+    let fps = 50.0;
+    // Checked before minutes of simulation and rendering.
+    for (flag, s) in [
+        ("--observed", opts.observed_s),
+        ("--predicted", opts.predicted_s),
+    ] {
+        if !(s.is_finite() && s * fps >= 2.0 && s <= 60.0) {
+            bail!("{flag} must be between {} and 60 s, got {s}", 2.0 / fps);
+        }
+    }
     let _lock = prepare_output_dir(out, false, true)?;
     let truth = out.join("truth");
-    let fps = 50.0;
     eprintln!(
         "demo 1/4: the reference solver simulates cube_obstacles (the paper's §4.4 scene) for {} s",
         opts.observed_s

@@ -472,7 +472,8 @@ mod tests {
                 lin.active_walls(),
                 cg.iterations
             );
-            // Measured: Global 0.41 against 0.46, Jacobi 0.75 against 0.87. The solve is not
+            // Measured: Global 0.41 against 0.46, Jacobi 0.75–0.76 against 0.87–0.90 (two runs
+            // of the same case with different thread counts). The solve is not
             // a projection: PBF's Jacobi step overshoots most constraints into the interior
             // (only ~40 of the ~200 violated densities end on their constraint), and its
             // spiky directions make the true projector oblique (see the module doc).

@@ -120,10 +120,8 @@ mod tests {
             .arg(&path)
             .args(["-c", "sleep 5"])
             .spawn();
-        let Ok(child) = child.as_mut() else {
-            eprintln!("skipped: no flock(1) on this machine");
-            return;
-        };
+        // flock(1) is util-linux's, on every Debian machine this runs on.
+        let child = child.as_mut().expect("flock(1) from util-linux");
         let mut refused = false;
         for _ in 0..50 {
             match OutputLock::acquire(dir.path()) {

@@ -261,12 +261,17 @@ pub const VISCOSITY_GRID: [f64; 9] = [0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3
 
 /// Fits the network's viscosity input to the observed sequence: the grid value that
 /// minimises err_n2 (the mean position error after two network steps from observed
-/// states, as DLF's metric) over the sequence.
+/// states, as DLF's metric) over the sequence. `None` when the sequence cannot tell
+/// (fewer than 3 frames, so no two-step sample, or no grid value with a finite error):
+/// the caller keeps the given viscosity.
 pub fn fit_viscosity(
     net: &rivulet_cconv::network::CConvNet,
     record: &SceneRecord,
     progress: &mut dyn FnMut(Progress),
-) -> ViscosityFit {
+) -> Option<ViscosityFit> {
+    if record.frames < 3 {
+        return None;
+    }
     let stride = (record.frames / 5).max(1);
     let mut curve = Vec::new();
     for (i, nu) in VISCOSITY_GRID.iter().enumerate() {
@@ -280,9 +285,10 @@ pub fn fit_viscosity(
             message: format!("viscosity {nu} m²/s: err_n2 {:.4} m", e.err_n2),
         });
     }
+    // A grid value where the network blew up (NaN, ∞) is never the best.
     let best = (0..curve.len())
-        .min_by(|&a, &b| curve[a].1.total_cmp(&curve[b].1))
-        .unwrap_or(0);
+        .filter(|&i| curve[i].1.is_finite())
+        .min_by(|&a, &b| curve[a].1.total_cmp(&curve[b].1))?;
     let tol = curve[best].1 * 1.01;
     let near: Vec<usize> = (0..curve.len()).filter(|&i| curve[i].1 <= tol).collect();
     let lo = near
@@ -297,11 +303,11 @@ pub fn fit_viscosity(
         .copied()
         .unwrap_or(best)
         .max((best + 1).min(curve.len() - 1));
-    ViscosityFit {
+    Some(ViscosityFit {
         viscosity_estimate: curve[best].0,
         viscosity_interval: [curve[lo].0, curve[hi].0],
         curve,
-    }
+    })
 }
 
 /// The prediction stage's record.
@@ -512,13 +518,13 @@ pub fn check(p: &Parameters) -> Result<LoadedModel, PipelineError> {
     let params_path = p.out.join("parameters.txt");
     let text = parameters_text(p);
     if p.resume {
-        if let Ok(old) = std::fs::read_to_string(&params_path) {
-            if old != text {
-                return Err(file_error(
-                    &params_path,
-                    "the earlier run had other parameters; rerun with the same ones to resume, or without --resume (and with --force) to start over",
-                ));
-            }
+        let old = std::fs::read_to_string(&params_path)
+            .map_err(|e| file_error(&params_path, format!("no earlier run to resume ({e})")))?;
+        if old != text {
+            return Err(file_error(
+                &params_path,
+                "the earlier run had other parameters; rerun with the same ones to resume, or without --resume (and with --force) to start over",
+            ));
         }
     }
     Ok(m)
@@ -548,7 +554,12 @@ pub fn particle_frames(dir: &Path) -> Result<Vec<PathBuf>, PipelineError> {
 /// The weights w_j of frames `lo..lo + w.len()` such that Σ_j w_j x_j is the derivative at
 /// frame `f` of the least-squares quadratic through them (a line for two frames): the
 /// window of 2·`half` + 1 frames centred on `f`, shifted to fit in `0..k`.
+///
+/// Needs k ≥ 2 frames; a `half` of 0 is taken as 1 (the shortest window that has a
+/// derivative).
 pub fn derivative_weights(f: usize, k: usize, half: usize, dt: f64) -> (usize, Vec<f64>) {
+    let k = k.max(2);
+    let half = half.max(1);
     // The window keeps 2·half + 1 frames where the sequence has them, shifted inwards at
     // its ends (the last frame, the prediction's start, gets a one-sided fit).
     let width = 2 * half;
@@ -581,8 +592,10 @@ pub fn derivative_weights(f: usize, k: usize, half: usize, dt: f64) -> (usize, V
 }
 
 /// Stage 2: one particle order for the whole sequence (particle i of frame k+1 is the
-/// optimal match of particle i of frame k), and velocities: the forward difference
-/// (x_{k+1} − x_k)/Δt of eq. 2, the backward one for the last frame.
+/// optimal match of particle i of frame k), and velocities: with a window of 0, the
+/// forward difference (x_{k+1} − x_k)/Δt of eq. 2 (the backward one for the last frame);
+/// otherwise the derivative of the least-squares quadratic over the window
+/// ([`derivative_weights`]).
 fn velocity_stage(
     p: &Parameters,
     frames: &[Vec<[f32; 3]>],
@@ -729,8 +742,19 @@ fn finetune_stage(
     let mut fitted = None;
     let owned;
     let mut record = record;
-    if p.finetune.fit_viscosity {
+    let fit = if p.finetune.fit_viscosity {
         let fit = fit_viscosity(model.net(), record, progress);
+        if fit.is_none() {
+            progress(Progress::Warning(&format!(
+                "viscosity fit skipped: {} observed frames give no finite two-step error; the prediction keeps viscosity {} m²/s",
+                record.frames, p.predict.viscosity
+            )));
+        }
+        fit
+    } else {
+        None
+    };
+    if let Some(fit) = fit {
         let mut r = record.clone();
         r.viscosity
             .iter_mut()
@@ -790,23 +814,47 @@ fn finetune_stage(
     let model_path = dir.join("model.safetensors");
     let checkpoint = rivulet_cconv::train::checkpoint_path(&model_path);
     let mut loss = Vec::new();
-    rivulet_cconv::train::train(
-        &mut state,
-        records,
-        &[],
-        &config,
-        f.iterations,
-        "observed-sequence",
-        &checkpoint,
-        |pr| {
-            loss.push(pr.loss);
-            progress(Progress::Step {
-                done: pr.iteration,
-                total: f.iterations,
-                message: format!("loss {:.4}", pr.loss),
-            });
-        },
-    )
+    let on_iteration = |pr: &rivulet_cconv::train::Progress| {
+        loss.push(pr.loss);
+        progress(Progress::Step {
+            done: pr.iteration,
+            total: f.iterations,
+            message: format!("loss {:.4}", pr.loss),
+        });
+    };
+    let save = |state: &TrainState, _: usize| {
+        rivulet_cconv::train::save_checkpoint(&checkpoint, state, &config, "observed-sequence")
+    };
+    // An energy model is fine-tuned as it was trained, end to end through its own
+    // constraint solve (as `rivulet train --method energy`); a CConv model without one.
+    match model.solver() {
+        Some(solver) => {
+            let constraint = rivulet_learn::train::EnergyConstraint::new(solver.clone())
+                .map_err(|e| PipelineError::Train(e.to_string()))?;
+            rivulet_cconv::train::train_with(
+                &constraint,
+                save,
+                &mut state,
+                records,
+                &[],
+                &config,
+                f.iterations,
+                &checkpoint,
+                on_iteration,
+            )
+        }
+        None => rivulet_cconv::train::train_with(
+            &rivulet_cconv::train::Unconstrained,
+            save,
+            &mut state,
+            records,
+            &[],
+            &config,
+            f.iterations,
+            &checkpoint,
+            on_iteration,
+        ),
+    }
     .map_err(|e| PipelineError::Train(e.to_string()))?;
     let after = rivulet_cconv::eval::step_errors(&state.net, records, stride);
     let mut info =
@@ -1067,7 +1115,8 @@ pub fn run_pipeline(
     std::fs::create_dir_all(&p.out)
         .map_err(|e| file_error(&p.out, format!("cannot create: {e}")))?;
     let params_path = p.out.join("parameters.txt");
-    std::fs::write(&params_path, parameters_text(p))
+    let text = parameters_text(p);
+    rivulet_particles::atomic_write(&params_path, |w| w.write_all(text.as_bytes()))
         .map_err(|e| file_error(&params_path, format!("cannot write: {e}")))?;
     let summary_path = p.out.join("summary.json");
     if !summary_path.exists() {

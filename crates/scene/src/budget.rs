@@ -67,7 +67,7 @@ impl Scene {
     pub fn check_particle_budget(&self) -> Result<ParticleEstimate, SceneError> {
         let e = self.estimate_particles()?;
         let limit = self.effective_particle_limit();
-        // A NaN estimate (from a degenerate mesh) is refused too.
+        // Written so that a NaN estimate would be refused too.
         let within = e.total() <= limit as f64;
         if !within {
             return Err(self.invalid(
