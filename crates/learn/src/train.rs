@@ -315,6 +315,13 @@ pub fn run_training(
             )));
         }
     }
+    // One training per model file: a second `train` (or a `--resume`) of the same model
+    // is refused while this one runs.
+    if let Some(dir) = job.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| file_error(dir, format!("cannot create: {e}")))?;
+    }
+    let _lock = rivulet_particles::OutputLock::for_file(&job.out)
+        .map_err(|e| TrainRunError::Invalid(e.to_string()))?;
     let ckpt = checkpoint_path(&job.out);
     if !job.resume && !job.force && (job.out.exists() || ckpt.exists()) {
         return Err(file_error(

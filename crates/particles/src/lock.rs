@@ -16,7 +16,7 @@ pub const LOCK_FILE: &str = ".rivulet.lock";
 /// Why a folder could not be locked.
 #[derive(Debug, thiserror::Error)]
 pub enum LockError {
-    #[error("{}: another rivulet job{} is writing into this folder; wait for it to finish or choose another output folder", dir.display(), pid.map(|p| format!(" (process {p})")).unwrap_or_default())]
+    #[error("{}: another rivulet job{} is writing it; wait for it to finish or choose another output", dir.display(), pid.map(|p| format!(" (process {p})")).unwrap_or_default())]
     Busy { dir: PathBuf, pid: Option<u32> },
     #[error("{}: {source}", path.display())]
     Io {
@@ -35,12 +35,29 @@ pub struct OutputLock {
 impl OutputLock {
     /// Creates `dir` if needed and takes its lock, or says which process holds it.
     pub fn acquire(dir: &Path) -> Result<OutputLock, LockError> {
+        std::fs::create_dir_all(dir).map_err(|source| LockError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+        Self::acquire_file(&dir.join(LOCK_FILE), dir)
+    }
+
+    /// The lock of one output file (e.g. a model and its checkpoint): `OUT.lock` beside it,
+    /// whose folder must exist.
+    pub fn for_file(out: &Path) -> Result<OutputLock, LockError> {
+        let mut name = out.file_name().unwrap_or_default().to_os_string();
+        name.push(".lock");
+        Self::acquire_file(&out.with_file_name(name), out)
+    }
+
+    /// Takes the lock file at `path`; `owner` names the output in the Busy message.
+    fn acquire_file(path: &Path, owner: &Path) -> Result<OutputLock, LockError> {
+        let dir = owner;
         let io = |path: &Path| {
             let path = path.to_path_buf();
             move |source| LockError::Io { path, source }
         };
-        std::fs::create_dir_all(dir).map_err(io(dir))?;
-        let path = dir.join(LOCK_FILE);
+        let path = path.to_path_buf();
         let mut file = OpenOptions::new()
             .read(true)
             .write(true)
@@ -97,6 +114,23 @@ mod tests {
         drop(first);
         let again = OutputLock::acquire(&out).unwrap();
         assert_eq!(again.dir(), out);
+    }
+
+    #[test]
+    fn a_file_lock_sits_beside_the_file_and_refuses_a_second_job() {
+        let dir = tempfile::tempdir().unwrap();
+        let model = dir.path().join("m.safetensors");
+        let first = OutputLock::for_file(&model).unwrap();
+        assert!(dir.path().join("m.safetensors.lock").exists());
+        let e = OutputLock::for_file(&model).unwrap_err().to_string();
+        assert!(
+            e.contains("m.safetensors") && e.contains("another rivulet job"),
+            "{e}"
+        );
+        // Another file in the same folder is another output.
+        let _other = OutputLock::for_file(&dir.path().join("n.safetensors")).unwrap();
+        drop(first);
+        OutputLock::for_file(&model).unwrap();
     }
 
     #[test]
