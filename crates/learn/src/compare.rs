@@ -416,7 +416,23 @@ impl CompareOutcome {
             values().fold(f64::INFINITY, f64::min),
             values().fold(f64::NEG_INFINITY, f64::max),
         );
-        let svg = SVGBackend::new(path, (900, 540)).into_drawing_area();
+        // Drawn into memory, then written atomically: a failed or interrupted run never
+        // leaves a half-written SVG under its name.
+        let mut text = String::new();
+        self.draw(plot, &series, x_max, (y_lo, y_hi), &mut text)?;
+        rivulet_particles::atomic_write(path, |w| w.write_all(text.as_bytes()))?;
+        Ok(())
+    }
+
+    fn draw(
+        &self,
+        plot: &Plot,
+        series: &[Vec<(i64, f64)>],
+        x_max: i64,
+        (y_lo, y_hi): (f64, f64),
+        text: &mut String,
+    ) -> Result<(), Box<dyn std::error::Error>> {
+        let svg = SVGBackend::with_string(text, (900, 540)).into_drawing_area();
         svg.fill(&WHITE)?;
         let caption = format!(
             "{} — mean over {} validation rollouts",
@@ -447,7 +463,7 @@ impl CompareOutcome {
                     .light_line_style(RGBColor(238, 238, 238))
                     .axis_desc_style(("sans-serif", 15))
                     .draw()?;
-                for (k, (row, pts)) in self.rows.iter().zip(&series).enumerate() {
+                for (k, (row, pts)) in self.rows.iter().zip(series).enumerate() {
                     let color = colors[k % colors.len()];
                     c.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))?
                         .label(format!("{} ({})", row.model, row.predictor))
