@@ -348,6 +348,18 @@ pub struct TrainState {
     pub iteration: usize,
 }
 
+impl TrainState {
+    /// Training that starts from `net`: fresh Adam moments, no iteration done.
+    pub fn start(net: CConvNet) -> TrainState {
+        let n = net.parameter_count();
+        TrainState {
+            net,
+            adam: Adam::new(n),
+            iteration: 0,
+        }
+    }
+}
+
 /// The record of a model trained with `config` on the dataset `dataset_hash`.
 pub fn model_info(
     config: &TrainConfig,

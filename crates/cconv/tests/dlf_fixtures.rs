@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use rivulet_cconv::data::{load_split, read_dlf_file, write_dlf_file, DlfFrame, Split};
-use rivulet_cconv::train::{self, Adam, TrainConfig, TrainState};
+use rivulet_cconv::train::{self, TrainConfig, TrainState};
 use rivulet_cconv::CConvNet;
 
 fn fixtures() -> PathBuf {
@@ -196,11 +196,7 @@ fn two_training_iterations_on_the_fixtures() {
         ..Default::default()
     };
     let net = CConvNet::new(config.architecture.clone(), config.seed).unwrap();
-    let mut state = TrainState {
-        adam: Adam::new(net.parameter_count()),
-        net,
-        iteration: 0,
-    };
+    let mut state = TrainState::start(net);
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("m.ckpt.safetensors");
     let (mut losses, mut validation) = (Vec::new(), None);

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use rivulet_cconv::data::{load_split, read_dlf_file, write_dlf_file, DlfFrame, Split};
 use rivulet_cconv::model::{self, ModelInfo, MODEL_FORMAT};
-use rivulet_cconv::train::{self, Adam, TrainConfig, TrainError, TrainState};
+use rivulet_cconv::train::{self, TrainConfig, TrainError, TrainState};
 use rivulet_cconv::{Architecture, CConvNet};
 use rivulet_dataset::SceneRecord;
 
@@ -69,13 +69,7 @@ fn tiny_config() -> TrainConfig {
 }
 
 fn fresh_state(c: &TrainConfig) -> TrainState {
-    let net = CConvNet::new(c.architecture.clone(), c.seed).unwrap();
-    let n = net.parameter_count();
-    TrainState {
-        net,
-        adam: Adam::new(n),
-        iteration: 0,
-    }
+    TrainState::start(CConvNet::new(c.architecture.clone(), c.seed).unwrap())
 }
 
 fn one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {

@@ -33,27 +33,32 @@ fn p(path: &Path) -> &str {
     path.to_str().unwrap()
 }
 
-#[test]
-fn train_eval_predict_end_to_end() {
-    let dir = tempfile::tempdir().unwrap();
-    let d = dir.path();
-    let data = d.join("data");
+/// One training and one validation scene of at most 2,000 particles, `seconds` long.
+fn tiny_dataset(data: &Path, seconds: &str, seed: &str) {
     let (ok, text) = run(&[
         "dataset",
         "--out",
-        p(&data),
+        p(data),
         "--train",
         "1",
         "--val",
         "1",
         "--seconds",
-        "0.12",
+        seconds,
         "--seed",
-        "5",
+        seed,
         "--max-particles",
         "2000",
     ]);
     assert!(ok, "{text}");
+}
+
+#[test]
+fn train_eval_predict_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let data = d.join("data");
+    tiny_dataset(&data, "0.12", "5");
     std::fs::write(d.join("train.toml"), TINY_TRAINING).unwrap();
     let model = d.join("m.safetensors");
     let (ok, text) = run(&[
@@ -277,22 +282,7 @@ fn bad_inputs_give_clear_errors() {
 
     // A dataset whose record lacks a field.
     let data = d.join("data");
-    let (ok, text) = run(&[
-        "dataset",
-        "--out",
-        p(&data),
-        "--train",
-        "1",
-        "--val",
-        "1",
-        "--seconds",
-        "0.06",
-        "--seed",
-        "9",
-        "--max-particles",
-        "2000",
-    ]);
-    assert!(ok, "{text}");
+    tiny_dataset(&data, "0.06", "9");
     let val = data.join("val/scene_0000.safetensors");
     // Two sound records swapped: each no longer matches the manifest's sha256.
     let train = data.join("train/scene_0000.safetensors");
@@ -462,22 +452,7 @@ fn end_to_end_training_from_a_cconv_model() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let data = d.join("data");
-    let (ok, text) = run(&[
-        "dataset",
-        "--out",
-        p(&data),
-        "--train",
-        "1",
-        "--val",
-        "1",
-        "--seconds",
-        "0.12",
-        "--seed",
-        "5",
-        "--max-particles",
-        "2000",
-    ]);
-    assert!(ok, "{text}");
+    tiny_dataset(&data, "0.12", "5");
     let cfg = d.join("train.toml");
     std::fs::write(
         &cfg,

@@ -12,7 +12,7 @@ use glam::{Mat3, Vec3};
 use rivulet_cconv::data::{load_split, DataError, Split};
 use rivulet_cconv::model::{self, ModelError, ModelInfo};
 use rivulet_cconv::train::{
-    self, checkpoint_path, Adam, Progress, StepConstraint, StepContext, TrainConfig, TrainError,
+    self, checkpoint_path, Progress, StepConstraint, StepContext, TrainConfig, TrainError,
     TrainLog, TrainState, Unconstrained,
 };
 use rivulet_energy::{CgStats, EnergyError, Linearization, Solver, SolverConfig};
@@ -401,12 +401,7 @@ pub fn run_training(
             None => rivulet_cconv::CConvNet::new(config.architecture.clone(), config.seed)
                 .map_err(TrainError::from)?,
         };
-        let n = net.parameter_count();
-        TrainState {
-            net,
-            adam: Adam::new(n),
-            iteration: 0,
-        }
+        TrainState::start(net)
     };
     // A resumed --init run keeps the note as the checkpoint has it.
     let init_note = init.clone();

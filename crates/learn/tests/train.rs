@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 
 use rivulet_cconv::model;
-use rivulet_cconv::train::{self, Adam, TrainConfig, TrainState};
+use rivulet_cconv::train::{self, TrainConfig, TrainState};
 use rivulet_cconv::CConvNet;
 use rivulet_dataset::SceneRecord;
 use rivulet_learn::train::{save_checkpoint, EnergyConstraint, TrainFile, TrainMethod};
@@ -68,13 +68,7 @@ fn tiny_config() -> TrainConfig {
 }
 
 fn fresh_state(c: &TrainConfig) -> TrainState {
-    let net = CConvNet::new(c.architecture.clone(), c.seed).unwrap();
-    let n = net.parameter_count();
-    TrainState {
-        net,
-        adam: Adam::new(n),
-        iteration: 0,
-    }
+    TrainState::start(CConvNet::new(c.architecture.clone(), c.seed).unwrap())
 }
 
 fn one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {

@@ -41,7 +41,7 @@ use std::time::Instant;
 
 use glam::Vec3;
 use rivulet_cconv::model;
-use rivulet_cconv::train::{Adam, TrainConfig, TrainState};
+use rivulet_cconv::train::{TrainConfig, TrainState};
 use rivulet_dataset::SceneRecord;
 use rivulet_learn::models::LoadedModel;
 use rivulet_matching::velocity::{infer_velocities, Method, VelocityOptions};
@@ -806,11 +806,7 @@ fn finetune_stage(
         architecture: model.net().architecture.clone(),
         ..TrainConfig::default()
     };
-    let mut state = TrainState {
-        net: model.net().clone(),
-        adam: Adam::new(model.net().parameter_count()),
-        iteration: 0,
-    };
+    let mut state = TrainState::start(model.net().clone());
     let model_path = dir.join("model.safetensors");
     let checkpoint = rivulet_cconv::train::checkpoint_path(&model_path);
     let mut loss = Vec::new();
