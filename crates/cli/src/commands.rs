@@ -103,6 +103,8 @@ pub struct SimulateOptions {
     pub resume: bool,
     /// The particle limit (default: the scene crate's).
     pub max_particles: Option<u64>,
+    /// Wall seconds between checkpoints (one is always written after the last frame).
+    pub checkpoint_every_s: f64,
 }
 
 /// `rivulet simulate`.
@@ -122,8 +124,15 @@ struct Checkpoint {
     state: rivulet_sph::SolverState,
 }
 
-/// A checkpoint is written after a frame once this much wall time has passed since the last.
-const CHECKPOINT_EVERY: Duration = Duration::from_secs(20);
+/// A checkpoint is written after a frame once this much wall time (seconds) has passed
+/// since the last: `simulate --checkpoint-every`'s default.
+pub const CHECKPOINT_EVERY_S: f64 = 20.0;
+
+/// Whether a rivulet job started writing into `out`: its lock file is there. The file
+/// outlives the job (`kill -9` included), and nothing else creates it.
+fn started_here(out: &Path) -> bool {
+    out.join(rivulet_particles::lock::LOCK_FILE).is_file()
+}
 
 /// The scene's TOML with its duration left out, to compare a scene with a checkpoint's.
 fn scene_without_duration(scene: &Scene) -> String {
@@ -146,7 +155,12 @@ pub fn simulate_into(
         force,
         resume,
         max_particles,
+        checkpoint_every_s,
     } = *opts;
+    if !(checkpoint_every_s.is_finite() && checkpoint_every_s >= 0.0) {
+        bail!("--checkpoint-every must be a number of seconds ≥ 0, got {checkpoint_every_s}");
+    }
+    let checkpoint_every = Duration::from_secs_f64(checkpoint_every_s);
     let format: FrameFormat = format
         .parse()
         .map_err(|e| anyhow::anyhow!("--format: {e}"))?;
@@ -172,7 +186,26 @@ pub fn simulate_into(
     let checkpoint_path = out.join("checkpoint.json");
     // Held until the run ends: a second job into the same folder is refused.
     let lock;
-    let checkpoint: Option<Checkpoint> = if resume {
+    let checkpoint: Option<Checkpoint> = if resume && !checkpoint_path.exists() && started_here(out)
+    {
+        // Killed before its first checkpoint: nothing to keep, so the run starts over in
+        // the same folder (its frames are rewritten, identically).
+        if let Ok(text) = std::fs::read_to_string(out.join("scene.toml")) {
+            let saved = Scene::from_toml(&text, &out.join("scene.toml"))?;
+            if scene_without_duration(&saved) != scene_without_duration(&scene) {
+                bail!(
+                    "{}: the earlier run simulated a different scene (only --seconds may change on --resume)",
+                    out.join("scene.toml").display()
+                );
+            }
+        }
+        lock = rivulet_particles::OutputLock::acquire(out)?;
+        eprintln!(
+            "{}: no checkpoint yet (the earlier run stopped before its first); starting from frame 0",
+            out.display()
+        );
+        None
+    } else if resume {
         let text = std::fs::read_to_string(&checkpoint_path).with_context(|| {
             format!(
                 "{}: no checkpoint to resume from",
@@ -232,8 +265,9 @@ pub fn simulate_into(
             .collect(),
     );
     rivulet_particles::formats::ply::write(&out.join("boundary.ply"), &boundary)?;
-    std::fs::write(out.join("scene.toml"), scene.to_toml())
-        .with_context(|| format!("{}: cannot write scene.toml", out.display()))?;
+    let scene_path = out.join("scene.toml");
+    rivulet_particles::atomic_write(&scene_path, |w| w.write_all(scene.to_toml().as_bytes()))
+        .with_context(|| format!("{}: cannot write", scene_path.display()))?;
 
     let (mut solver, done, stats0) = match checkpoint {
         Some(cp) => {
@@ -280,7 +314,7 @@ pub fn simulate_into(
         stats0,
         |k, s: &Dfsph, stats: &RunStats| -> Result<()> {
             writer.write_frame(k, k as f64 / fps, &to_set(s))?;
-            if last_checkpoint.elapsed() >= CHECKPOINT_EVERY || k == frame_count {
+            if last_checkpoint.elapsed() >= checkpoint_every || k == frame_count {
                 last_checkpoint = Instant::now();
                 let cp = Checkpoint {
                     scene_toml: scene_toml.clone(),

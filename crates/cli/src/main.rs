@@ -78,6 +78,10 @@ enum Command {
         /// (default 20,000,000).
         #[arg(long)]
         max_particles: Option<u64>,
+        /// Write checkpoint.json after the first frame that ends this many seconds of wall
+        /// time after the last one (and always after the last frame).
+        #[arg(long, default_value_t = 20.0)]
+        checkpoint_every: f64,
     },
     /// Lists the built-in scenes, or prints one (`rivulet scenes dam_break`).
     Scenes { name: Option<String> },
@@ -195,6 +199,7 @@ fn main() {
             force,
             resume,
             max_particles,
+            checkpoint_every,
         } => commands::simulate(
             &scene,
             &out,
@@ -205,6 +210,7 @@ fn main() {
                 force,
                 resume,
                 max_particles,
+                checkpoint_every_s: checkpoint_every,
             },
         )
         .map(|_| ()),

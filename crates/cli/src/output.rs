@@ -66,3 +66,16 @@ pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<OutputL
     }
     Ok(lock)
 }
+
+/// The lock of an output folder that an earlier job of this command started (`--resume`):
+/// the folder must hold a rivulet lock file, which every job leaves behind, `kill -9`
+/// included. A mistyped `--out` is refused rather than started afresh.
+pub fn resume_output_dir(dir: &Path) -> Result<OutputLock> {
+    if !dir.join(rivulet_particles::lock::LOCK_FILE).is_file() {
+        bail!(
+            "{}: nothing to resume (no earlier rivulet job wrote into this folder)",
+            dir.display()
+        );
+    }
+    Ok(OutputLock::acquire(dir)?)
+}

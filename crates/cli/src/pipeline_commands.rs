@@ -13,7 +13,7 @@ use rivulet_pipeline::{
 use rivulet_vision::sequence::EmptyFrames;
 
 use crate::commands::{bar, load_scene, simulate_into, SimulateOptions};
-use crate::output::prepare_output_dir;
+use crate::output::{prepare_output_dir, resume_output_dir};
 use crate::vision_commands::{render, ReconstructArgs, RenderArgs};
 
 #[derive(clap::Args, Clone)]
@@ -143,6 +143,7 @@ impl RunArgs {
             min_difference: 20,
             skip_empty: false,
             force: false,
+            resume: self.resume,
         };
         let mut reconstruct = recon.params()?;
         // The particle count comes from frame 0 unless given (not from the scene's fluid
@@ -258,15 +259,10 @@ fn print_summary(s: &RunSummary) {
 pub fn run(args: &RunArgs) -> Result<RunSummary> {
     let params = args.parameters()?;
     // Held until the run ends: a second job into the same folder is refused.
-    let _lock = if !args.resume {
-        prepare_output_dir(&args.out, args.force, false)?
-    } else if !args.out.join("parameters.txt").is_file() {
-        bail!(
-            "{}: no earlier run to resume (no parameters.txt)",
-            args.out.display()
-        );
+    let _lock = if args.resume {
+        resume_output_dir(&args.out)?
     } else {
-        rivulet_particles::OutputLock::acquire(&args.out)?
+        prepare_output_dir(&args.out, args.force, false)?
     };
     let mut progress = progress_printer();
     let summary = run_pipeline(&params, &mut progress)?;
@@ -317,6 +313,7 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
                 force: false,
                 resume,
                 max_particles: None,
+                checkpoint_every_s: crate::commands::CHECKPOINT_EVERY_S,
             },
             false,
         )

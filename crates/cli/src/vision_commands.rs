@@ -26,7 +26,7 @@ use rivulet_vision::{metrics, Camera};
 use serde::Serialize;
 
 use crate::commands::{bar, load_scene, simulate, SimulateOptions};
-use crate::output::prepare_output_dir;
+use crate::output::{prepare_output_dir, resume_output_dir};
 
 /// The built-in frontal camera (`cameras/front.toml`), used when `--camera front`.
 pub const FRONT_CAMERA: &str = include_str!("../../../cameras/front.toml");
@@ -328,8 +328,13 @@ pub struct ReconstructArgs {
     /// Skip frames where no fluid is found (default: stop with an error).
     #[arg(long)]
     pub skip_empty: bool,
+    /// Replace the contents of an existing output folder.
     #[arg(long)]
     pub force: bool,
+    /// Continue an interrupted reconstruction in --out after its last finished frame (the
+    /// same inputs and options are needed).
+    #[arg(long, conflicts_with = "force")]
+    pub resume: bool,
 }
 
 impl ReconstructArgs {
@@ -398,6 +403,7 @@ impl ReconstructArgs {
                 EmptyFrames::Fail
             },
             min_frames: 1,
+            resume: self.resume,
         })
     }
 }
@@ -405,7 +411,11 @@ impl ReconstructArgs {
 /// `rivulet reconstruct`.
 pub fn reconstruct(args: &ReconstructArgs) -> Result<()> {
     let params = args.params()?;
-    let _lock = prepare_output_dir(&args.out, args.force, false)?;
+    let _lock = if args.resume {
+        resume_output_dir(&args.out)?
+    } else {
+        prepare_output_dir(&args.out, args.force, false)?
+    };
     let mut pb: Option<indicatif::ProgressBar> = None;
     let summary = reconstruct_sequence(&params, &args.out, |e| match e {
         Event::Start { frames } => pb = Some(bar(
@@ -583,6 +593,7 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
             force: false,
             resume: false,
             max_particles: None,
+            checkpoint_every_s: crate::commands::CHECKPOINT_EVERY_S,
         },
     )?;
     let cam_path = dir.join("camera.toml");

@@ -462,6 +462,11 @@ pub fn generate(
     // A second job into the same folder is refused while this one runs (taken after the
     // checks above, so a foreign folder gets no lock file).
     let _lock = OutputLock::acquire(&opts.out)?;
+    // The manifest comes first: a job killed before its first scene is resumed by the same
+    // command, not refused as a folder without a manifest.
+    if !manifest_path.exists() {
+        manifest.write(&manifest_path)?;
+    }
     for split in ["train", "val"] {
         let dir = opts.out.join(split);
         std::fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;

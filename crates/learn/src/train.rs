@@ -320,10 +320,22 @@ pub fn run_training(
     if let Some(dir) = job.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| file_error(dir, format!("cannot create: {e}")))?;
     }
+    let started_before = rivulet_particles::OutputLock::file_lock_path(&job.out).is_file();
     let _lock = rivulet_particles::OutputLock::for_file(&job.out)
         .map_err(|e| TrainRunError::Invalid(e.to_string()))?;
     let ckpt = checkpoint_path(&job.out);
-    if !job.resume && !job.force && (job.out.exists() || ckpt.exists()) {
+    // A run killed before its first checkpoint left only its lock file: --resume starts it
+    // over, as the uninterrupted run would have started.
+    let resume = if job.resume && started_before && !ckpt.exists() && !job.out.exists() {
+        events(TrainEvent::Note(format!(
+            "{}: no checkpoint yet (the earlier run stopped before its first); starting from iteration 0",
+            ckpt.display()
+        )));
+        false
+    } else {
+        job.resume
+    };
+    if !resume && !job.force && (job.out.exists() || ckpt.exists()) {
         return Err(file_error(
             &job.out,
             "a model or checkpoint exists; pass --resume to continue it or --force to start over",
@@ -353,7 +365,7 @@ pub fn run_training(
     )));
     let hash = train_set.dataset_hash.clone();
     let mut init = None;
-    let mut state = if job.resume {
+    let mut state = if resume {
         let s = train::load_checkpoint(&ckpt, &config, &hash)?;
         // The checkpoint's method and solver must be this run's too.
         let bytes = std::fs::read(&ckpt).map_err(|e| file_error(&ckpt, e))?;
@@ -466,6 +478,14 @@ pub fn run_training(
     };
     if state.iteration < config.iterations {
         return Ok(outcome);
+    }
+    // The last iteration is always validated; a run resumed from the last checkpoint did
+    // no iteration (killed between the checkpoint and the model), so it validates here.
+    if last_val.is_none() && config.validate_every > 0 && !val_set.is_empty() {
+        let subset = &val_set[..config.validation_scenes.clamp(1, val_set.len())];
+        let e =
+            rivulet_cconv::eval::step_errors(&state.net, subset, config.validation_frame_stride);
+        last_val = Some((e.err_n1, e.err_n2));
     }
     let log = TrainLog::load(&TrainLog::path(&ckpt))?;
     let mut info = train::final_model_info(&config, &hash, &state, &log);

@@ -45,9 +45,15 @@ impl OutputLock {
     /// The lock of one output file (e.g. a model and its checkpoint): `OUT.lock` beside it,
     /// whose folder must exist.
     pub fn for_file(out: &Path) -> Result<OutputLock, LockError> {
+        Self::acquire_file(&Self::file_lock_path(out), out)
+    }
+
+    /// `OUT.lock`, the lock file of [`OutputLock::for_file`]. Like a folder's lock file it
+    /// outlives its job, so its presence tells that a job once started on `out`.
+    pub fn file_lock_path(out: &Path) -> PathBuf {
         let mut name = out.file_name().unwrap_or_default().to_os_string();
         name.push(".lock");
-        Self::acquire_file(&out.with_file_name(name), out)
+        out.with_file_name(name)
     }
 
     /// Takes the lock file at `path`; `owner` names the output in the Busy message.

@@ -518,13 +518,17 @@ pub fn check(p: &Parameters) -> Result<LoadedModel, PipelineError> {
     let params_path = p.out.join("parameters.txt");
     let text = parameters_text(p);
     if p.resume {
-        let old = std::fs::read_to_string(&params_path)
-            .map_err(|e| file_error(&params_path, format!("no earlier run to resume ({e})")))?;
-        if old != text {
-            return Err(file_error(
-                &params_path,
-                "the earlier run had other parameters; rerun with the same ones to resume, or without --resume (and with --force) to start over",
-            ));
+        match std::fs::read_to_string(&params_path) {
+            Ok(old) if old != text => {
+                return Err(file_error(
+                    &params_path,
+                    "the earlier run had other parameters; rerun with the same ones to resume, or without --resume (and with --force) to start over",
+                ))
+            }
+            Ok(_) => {}
+            // A run stopped before it wrote its parameters finished nothing: it starts over.
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(file_error(&params_path, format!("cannot read: {e}"))),
         }
     }
     Ok(m)
@@ -1117,8 +1121,10 @@ pub fn run_pipeline(
     let summary_path = p.out.join("summary.json");
     if !summary_path.exists() {
         // Marks the folder as a rivulet run from the start (for --force and --resume).
-        std::fs::write(&summary_path, "{\"status\": \"running\"}\n")
-            .map_err(|e| file_error(&summary_path, format!("cannot write: {e}")))?;
+        rivulet_particles::atomic_write(&summary_path, |w| {
+            w.write_all(b"{\"status\": \"running\"}\n")
+        })
+        .map_err(|e| file_error(&summary_path, format!("cannot write: {e}")))?;
     }
     // Once a stage is redone, every later stage is too.
     let mut redo = false;
@@ -1133,9 +1139,16 @@ pub fn run_pipeline(
         None => {
             redo = true;
             progress(Progress::Stage("reconstruction"));
-            let dir = fresh_stage(&p.out, "reconstruction")?;
+            // A resumed run continues the reconstruction after its last finished frame.
+            let mut params = p.reconstruct.clone();
+            params.resume = p.resume;
+            let dir = if p.resume {
+                recon_dir.clone()
+            } else {
+                fresh_stage(&p.out, "reconstruction")?
+            };
             let mut total = 0;
-            let s = reconstruct_sequence(&p.reconstruct, &dir, |e| match e {
+            let s = reconstruct_sequence(&params, &dir, |e| match e {
                 rivulet_vision::sequence::Event::Start { frames } => total = frames,
                 rivulet_vision::sequence::Event::Frame { frame } => progress(Progress::Step {
                     done: frame + 1,

@@ -131,6 +131,7 @@ fn parameters(fx: &Fixture, solids: &str, out: &str) -> Parameters {
             count: None,
             empty: EmptyFrames::Repeat,
             min_frames: 2,
+            resume: false,
         },
         scene,
         velocity: VelocityParams::default(),

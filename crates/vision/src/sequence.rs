@@ -6,6 +6,11 @@
 //! fluid), then writes `fluid_NNNNN.ply`, `masks/mask_NNNNN.png`, `boundary.ply` and
 //! `summary.json` into the output folder.
 //!
+//! **Resuming.** After every frame, `progress.json` records where the run stands (the
+//! parameters, the count, the running survival estimate, the flags), atomically. With
+//! [`SequenceParams::resume`] a run killed at any moment continues after its last finished
+//! frame and writes the same files an uninterrupted run writes.
+//!
 //! **No sequence dies halfway.** A frame that cannot give the requested particle count
 //! within `max_inflation` is reconstructed as well as it can be (see [`FrameFlag`]): first
 //! with up to four times the inflation, then unrefined with every site it has, grown by
@@ -91,7 +96,38 @@ pub struct SequenceParams {
     pub empty: EmptyFrames,
     /// The fewest frames accepted (velocities need two).
     pub min_frames: usize,
+    /// Continue after the last frame that `progress.json` in the output folder records
+    /// (the parameters must be the same); without one, start from frame 0.
+    pub resume: bool,
 }
+
+impl SequenceParams {
+    /// The parameters as `progress.json` records them: everything but `resume`.
+    fn fingerprint(&self) -> String {
+        let mut p = self.clone();
+        p.resume = false;
+        format!("{p:?}")
+    }
+}
+
+/// `progress.json`: where a reconstruction stands, rewritten atomically after every frame.
+#[derive(Serialize, Deserialize)]
+struct SequenceProgress {
+    /// [`SequenceParams::fingerprint`] of the run.
+    parameters: String,
+    particles_per_frame: usize,
+    /// Frames `0..next` are done.
+    next: usize,
+    /// The running survival estimate of the refinement, as `f64::to_bits` (JSON floats do
+    /// not round-trip every bit).
+    survival_bits: u64,
+    skipped: Vec<usize>,
+    flagged: Vec<FrameFlag>,
+    timings: Vec<FrameTiming>,
+}
+
+/// The name of the progress file in the output folder.
+pub const PROGRESS_FILE: &str = "progress.json";
 
 /// Why a frame was not reconstructed as asked.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -587,13 +623,50 @@ pub fn reconstruct_sequence(
     on_event(Event::Start {
         frames: frames.len(),
     });
-    let mut timings = Vec::new();
-    let mut skipped = Vec::new();
-    let mut flagged = Vec::new();
-    let mut survival = 1.0;
+    let fingerprint = params.fingerprint();
+    let progress_path = out.join(PROGRESS_FILE);
+    let mut progress = SequenceProgress {
+        parameters: fingerprint.clone(),
+        particles_per_frame: n,
+        next: 0,
+        survival_bits: 1.0f64.to_bits(),
+        skipped: Vec::new(),
+        flagged: Vec::new(),
+        timings: Vec::new(),
+    };
     let mut previous: Option<Vec<Vec3>> = None;
+    if params.resume && progress_path.is_file() {
+        let text = std::fs::read_to_string(&progress_path)
+            .map_err(|e| input(&progress_path, format!("cannot read: {e}")))?;
+        let p: SequenceProgress = serde_json::from_str(&text)
+            .map_err(|e| input(&progress_path, format!("corrupt: {e}")))?;
+        if p.parameters != fingerprint || p.particles_per_frame != n || p.next > frames.len() {
+            return Err(input(
+                &progress_path,
+                "the earlier run had other parameters or frames; rerun it with the same ones to resume, or start over with --force",
+            ));
+        }
+        // The last written frame, for a following empty frame that repeats it.
+        if let Some(j) = (0..p.next).rev().find(|j| !p.skipped.contains(j)) {
+            let path = out.join(format!("fluid_{j:05}.ply"));
+            let set = rivulet_particles::formats::ply::read(&path)?;
+            previous = Some(set.positions.iter().map(|&a| Vec3::from(a)).collect());
+        }
+        for k in 0..p.next {
+            if !p.skipped.contains(&k) {
+                writer.adopt(k, k as f64)?;
+            }
+            on_event(Event::Frame { frame: k });
+        }
+        progress = p;
+    }
+    let start = progress.next;
+    let mut survival = f64::from_bits(progress.survival_bits);
+    let mut timings = std::mem::take(&mut progress.timings);
+    let mut skipped = std::mem::take(&mut progress.skipped);
+    let mut flagged = std::mem::take(&mut progress.flagged);
     let mut first = Some(c0);
-    for k in 0..frames.len() {
+    for k in start..frames.len() {
         let t0 = Instant::now();
         let mut timing = FrameTiming {
             frame: k,
@@ -619,6 +692,12 @@ pub fn reconstruct_sequence(
                     timing.skipped = true;
                     skipped.push(k);
                     timings.push(timing);
+                    save_progress(
+                        &progress_path,
+                        &mut progress,
+                        (k + 1, survival),
+                        (&skipped, &flagged, &timings),
+                    )?;
                     on_event(Event::Frame { frame: k });
                     continue;
                 }
@@ -674,6 +753,12 @@ pub fn reconstruct_sequence(
         previous = Some(pts);
         timing.total_ms = t0.elapsed().as_secs_f64() * 1e3 + segment_ms;
         timings.push(timing);
+        save_progress(
+            &progress_path,
+            &mut progress,
+            (k + 1, survival),
+            (&skipped, &flagged, &timings),
+        )?;
         on_event(Event::Frame { frame: k });
     }
     let (boundary, note) = static_boundary(params, &view, &masks, depth.as_deref())?;
@@ -706,6 +791,22 @@ pub fn reconstruct_sequence(
     };
     write_json(&out.join("summary.json"), &summary)?;
     Ok(summary)
+}
+
+/// Records that frames `..next` are done (with the running survival estimate and the
+/// per-frame lists so far), atomically.
+fn save_progress(
+    path: &Path,
+    progress: &mut SequenceProgress,
+    (next, survival): (usize, f64),
+    (skipped, flagged, timings): (&[usize], &[FrameFlag], &[FrameTiming]),
+) -> Result<(), SequenceError> {
+    progress.next = next;
+    progress.survival_bits = survival.to_bits();
+    progress.skipped = skipped.to_vec();
+    progress.flagged = flagged.to_vec();
+    progress.timings = timings.to_vec();
+    write_json(path, progress)
 }
 
 /// Writes `value` as pretty JSON, atomically.
