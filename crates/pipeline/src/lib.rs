@@ -29,7 +29,8 @@
 //! DIR/report.html, DIR/summary.json
 //! ```
 //! Each stage writes `DIR/<stage>/done.json` atomically after its outputs; `resume` skips
-//! the stages that have one and redoes the first that does not.
+//! the stages that have one and redoes the first that does not, except the reconstruction,
+//! which continues after its last finished frame (`reconstruction/progress.json`).
 //!
 //! Bad inputs fail before any long work: a scene whose container does not hold the
 //! reconstructed fluid, fewer than two frames, a model file of another architecture.
