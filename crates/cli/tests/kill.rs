@@ -30,26 +30,37 @@ impl Moments {
     }
 }
 
-/// Every file under `dir` (relative path → bytes), lock files left out.
-fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<PathBuf, Vec<u8>>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
+/// Every file under `dir` (relative paths), lock files left out. A running job renames
+/// files meanwhile, so entries that vanish while listing are skipped.
+fn list(dir: &Path) -> Vec<PathBuf> {
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<PathBuf>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in entries.flatten() {
+            let p = e.path();
             if p.is_dir() {
                 walk(root, &p, out);
             } else if !p.to_string_lossy().ends_with(".lock") {
-                out.insert(
-                    p.strip_prefix(root).unwrap().to_path_buf(),
-                    std::fs::read(&p).unwrap(),
-                );
+                out.push(p.strip_prefix(root).unwrap().to_path_buf());
             }
         }
     }
-    let mut out = BTreeMap::new();
-    if dir.exists() {
-        walk(dir, dir, &mut out);
-    }
+    let mut out = Vec::new();
+    walk(dir, dir, &mut out);
+    out.sort();
     out
+}
+
+/// Every file under `dir` with its bytes, lock files left out (no job may be running).
+fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    list(dir)
+        .into_iter()
+        .map(|rel| {
+            let bytes = std::fs::read(dir.join(&rel)).unwrap();
+            (rel, bytes)
+        })
+        .collect()
 }
 
 /// Whether a file name is a temporary file of an atomic write (`.NAME.PID.tmp`): those are
@@ -226,15 +237,20 @@ fn assert_same_outputs(a: &Path, b: &Path, job: &str) {
     }
 }
 
+/// The arguments of a job writing into the given folder.
+type Command = dyn Fn(&Path) -> Vec<String>;
+
 /// Runs `fresh(out)` once uninterrupted into `dir/whole`, then into `dir/killed` killed
-/// `kills` times at random moments and continued with `resume(out)` each time (the first
-/// kill may come before the job wrote anything), then to the end. Returns how many kills
-/// hit a running job.
+/// `kills` times and continued with `resume(out)` each time, then to the end. `progress`
+/// counts the units of work a folder holds (frames, scenes, iterations); each kill comes at
+/// a random unit in the first half of what the job has left when it starts (the
+/// uninterrupted run's total gives the end), plus a random few milliseconds, so that it lands inside the work (mid-write,
+/// sometimes) however loaded the machine is. Returns how many kills hit a running job.
 fn kill_and_resume(
     dir: &Path,
     job: &str,
-    fresh: &dyn Fn(&Path) -> Vec<String>,
-    resume: &dyn Fn(&Path) -> Vec<String>,
+    (fresh, resume): (&Command, &Command),
+    progress: &dyn Fn(&Path) -> usize,
     kills: usize,
     seed: u64,
 ) -> usize {
@@ -245,22 +261,38 @@ fn kill_and_resume(
     let (ok, text) = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(ok, "{job}, uninterrupted: {text}");
     let full = t0.elapsed().as_secs_f64();
+    let total = progress(&whole);
+    assert!(
+        total >= 4,
+        "{job}: {total} units of work are too few to kill inside"
+    );
     let mut moments = Moments(seed);
     let mut hits = 0;
     let mut args = fresh(&killed);
     for i in 0..kills {
+        let now = progress(&killed);
+        if now + 1 >= total {
+            break;
+        }
+        // In the first half of what is left, so that the later kills find work too.
+        let left = (total - now - 1) as f64;
+        let target = now + 1 + moments.uniform(0.0, 0.5 * left + 1.0).floor() as usize;
+        let delay = Duration::from_secs_f64(moments.uniform(0.0, 0.03));
         let mut child = rivulet()
             .args(&args)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
             .unwrap();
-        // Early enough that a resumed job, with less left to do, is mostly still running.
-        let at = Duration::from_secs_f64(full * moments.uniform(0.1, 0.45));
         let started = Instant::now();
-        while started.elapsed() < at && child.try_wait().unwrap().is_none() {
-            std::thread::sleep(Duration::from_millis(5));
+        while progress(&killed) < target && child.try_wait().unwrap().is_none() {
+            assert!(
+                started.elapsed().as_secs_f64() < 20.0 * full + 60.0,
+                "{job}: no progress"
+            );
+            std::thread::sleep(Duration::from_millis(2));
         }
+        std::thread::sleep(delay);
         if child.try_wait().unwrap().is_none() {
             hits += 1;
         }
@@ -279,8 +311,21 @@ fn kill_and_resume(
     assert!(ok, "{job}, the last resume: {text}");
     assert_complete(&killed, job);
     assert_same_outputs(&whole, &killed, job);
-    eprintln!("{job}: {full:.1} s uninterrupted; {hits} of {kills} kills hit the running job");
+    eprintln!(
+        "{job}: {full:.1} s and {total} units uninterrupted; {hits} of {kills} kills hit the running job"
+    );
     hits
+}
+
+/// Files under `dir` (recursively) whose name starts with `prefix` and ends with `suffix`.
+fn count_files(dir: &Path, prefix: &str, suffix: &str) -> usize {
+    list(dir)
+        .iter()
+        .filter(|p| {
+            let n = p.file_name().unwrap().to_string_lossy();
+            n.starts_with(prefix) && n.ends_with(suffix)
+        })
+        .count()
 }
 
 fn strings(v: &[&str]) -> Vec<String> {
@@ -320,8 +365,9 @@ fn simulate_survives_kill_9() {
         v.push("--resume".into());
         v
     };
-    let hits = kill_and_resume(tmp.path(), "simulate", &base, &resume, 4, 1);
-    assert!(hits >= 2, "only {hits} kills hit the running job");
+    let frames = |d: &Path| count_files(d, "fluid_", ".ply");
+    let hits = kill_and_resume(tmp.path(), "simulate", (&base, &resume), &frames, 4, 1);
+    assert!(hits >= 3, "only {hits} kills hit the running job");
 }
 
 #[test]
@@ -345,8 +391,9 @@ fn dataset_survives_kill_9() {
             "1500",
         ])
     };
-    let hits = kill_and_resume(tmp.path(), "dataset", &cmd, &cmd, 4, 2);
-    assert!(hits >= 2, "only {hits} kills hit the running job");
+    let scenes = |d: &Path| count_files(d, "scene_", ".safetensors");
+    let hits = kill_and_resume(tmp.path(), "dataset", (&cmd, &cmd), &scenes, 4, 2);
+    assert!(hits >= 3, "only {hits} kills hit the running job");
 }
 
 #[test]
@@ -392,8 +439,22 @@ fn train_survives_kill_9() {
         v.push("--resume".into());
         v
     };
-    let hits = kill_and_resume(tmp.path(), "train", &fresh, &resume, 4, 3);
-    assert!(hits >= 2, "only {hits} kills hit the running job");
+    // The iterations that the training log beside the checkpoint records.
+    let iterations = |d: &Path| {
+        std::fs::read(d.join("m.safetensors.ckpt.safetensors.log.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+            .and_then(|v| {
+                v["runs"]
+                    .as_array()?
+                    .iter()
+                    .filter_map(|r| r["to_iteration"].as_u64())
+                    .max()
+            })
+            .unwrap_or(0) as usize
+    };
+    let hits = kill_and_resume(tmp.path(), "train", (&fresh, &resume), &iterations, 4, 3);
+    assert!(hits >= 3, "only {hits} kills hit the running job");
 }
 
 /// 0.6 s of the falling block at 50 fps (31 frames), rendered at 320 × 240 with a clean
@@ -454,9 +515,10 @@ fn reconstruct_and_run_survive_kill_9() {
         v
     };
     let dir = tmp.path().join("reconstruct");
-    let hits = kill_and_resume(&dir, "reconstruct", &recon, &recon_resume, 4, 4);
+    let frames = |d: &Path| count_files(d, "fluid_", ".ply");
+    let hits = kill_and_resume(&dir, "reconstruct", (&recon, &recon_resume), &frames, 4, 4);
     assert!(
-        hits >= 2,
+        hits >= 3,
         "reconstruct: only {hits} kills hit the running job"
     );
 
@@ -485,6 +547,9 @@ fn reconstruct_and_run_survive_kill_9() {
         v
     };
     let dir = tmp.path().join("run");
-    let hits = kill_and_resume(&dir, "run", &pipeline, &pipeline_resume, 4, 5);
-    assert!(hits >= 2, "run: only {hits} kills hit the running job");
+    // Reconstructed, matched and predicted frames, and the fine-tuned model.
+    let units =
+        |d: &Path| count_files(d, "fluid_", ".ply") + count_files(d, "model", ".safetensors");
+    let hits = kill_and_resume(&dir, "run", (&pipeline, &pipeline_resume), &units, 4, 5);
+    assert!(hits >= 3, "run: only {hits} kills hit the running job");
 }

@@ -379,3 +379,59 @@ fn unreachable_count_is_flagged_not_fatal_with_a_solids_only_scene() {
             .all(|p| p.cmpge(Vec3::ZERO).all() && p.cmple(Vec3::splat(2.0)).all()));
     }
 }
+
+/// A frame whose silhouette gives not one lattice site, even inflated (here one stray
+/// pixel in the image corner, outside the container), does not stop the reconstruction:
+/// it repeats the previous frame's particles and is flagged.
+#[test]
+fn a_frame_without_any_site_repeats_the_previous_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_sim, frames, cam) = rendered(tmp.path());
+    let masks = tmp.path().join("masks");
+    std::fs::create_dir(&masks).unwrap();
+    for k in 0..3 {
+        let name = format!("mask_{k:05}.png");
+        std::fs::copy(frames.join("masks").join(&name), masks.join(&name)).unwrap();
+    }
+    let mut stray = image::GrayImage::new(320, 240);
+    stray.put_pixel(0, 0, image::Luma([255]));
+    stray.save(masks.join("mask_00001.png")).unwrap();
+    let rgb = tmp.path().join("rgb");
+    std::fs::create_dir(&rgb).unwrap();
+    for k in 0..3 {
+        let name = format!("frame_{k:05}.png");
+        std::fs::copy(frames.join(&name), rgb.join(&name)).unwrap();
+    }
+    let out = tmp.path().join("recon");
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&rgb),
+        "--camera",
+        s(&cam),
+        "--scene",
+        "falling_block",
+        "--masks",
+        s(&masks),
+        "--out",
+        s(&out),
+    ]);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("repeated the previous frame's particles"),
+        "{text}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let flagged: Vec<u64> = summary["flagged"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["frame"].as_u64().unwrap())
+        .collect();
+    assert_eq!(flagged, vec![1], "{summary}");
+    assert_eq!(
+        read_ply(&out.join("fluid_00001.ply")),
+        read_ply(&out.join("fluid_00000.ply"))
+    );
+}

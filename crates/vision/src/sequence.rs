@@ -716,7 +716,7 @@ pub fn reconstruct_sequence(
                     c
                 }
             };
-            let (p, why) = reconstruct_frame(
+            let (mut p, mut why) = reconstruct_frame(
                 &view,
                 (&masks[k], d),
                 params,
@@ -725,6 +725,18 @@ pub fn reconstruct_sequence(
                 c,
                 &mut timing,
             );
+            if p.is_empty() {
+                // Not one lattice site fits the silhouette, even inflated (a few pixels of
+                // spray, or a silhouette outside the container): the run goes on with the
+                // previous frame's particles rather than stopping mid-video.
+                if let Some(prev) = &previous {
+                    p = prev.clone();
+                    why = Some(format!(
+                        "no lattice site fits the silhouette even at inflation {}; repeated the previous frame's particles",
+                        params.recon.max_inflation * 4.0
+                    ));
+                }
+            }
             if let Some(why) = why {
                 on_event(Event::Warning(&format!(
                     "{}: {why}; flagged",
