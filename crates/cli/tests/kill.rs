@@ -238,7 +238,7 @@ fn assert_same_outputs(a: &Path, b: &Path, job: &str) {
 }
 
 /// The arguments of a job writing into the given folder.
-type Command = dyn Fn(&Path) -> Vec<String>;
+type Command<'a> = dyn Fn(&Path) -> Vec<String> + 'a;
 
 /// Runs `fresh(out)` once uninterrupted into `dir/whole`, then into `dir/killed` killed
 /// `kills` times and continued with `resume(out)` each time, then to the end. `progress`
@@ -249,7 +249,7 @@ type Command = dyn Fn(&Path) -> Vec<String>;
 fn kill_and_resume(
     dir: &Path,
     job: &str,
-    (fresh, resume): (&Command, &Command),
+    (fresh, resume): (&Command<'_>, &Command<'_>),
     progress: &dyn Fn(&Path) -> usize,
     kills: usize,
     seed: u64,
