@@ -97,6 +97,17 @@ pub struct RunArgs {
     /// Prediction frames as ply, vtu (with a .pvd series) or bgeo.
     #[arg(long, default_value = "ply")]
     pub format: String,
+    /// Also write a surface mesh of every predicted frame (`prediction/surface_NNNNN.obj`,
+    /// splashsurf's marching cubes).
+    #[arg(long)]
+    pub surface: bool,
+    /// Surface meshes: the marching-cubes cell edge, in particle radii.
+    #[arg(long, default_value_t = 0.75, requires = "surface")]
+    pub surface_cube_size: f32,
+    /// Surface meshes: the kernel's support radius, in particle radii (splashsurf's 2 ×
+    /// smoothing length).
+    #[arg(long, default_value_t = 4.0, requires = "surface")]
+    pub surface_support: f32,
     /// After each step, push particles that crossed a solid back out.
     #[arg(long)]
     pub project_boundary: bool,
@@ -176,6 +187,11 @@ impl RunArgs {
                 constrain: !self.no_constrain,
                 max_speed: self.max_speed,
                 viscosity: self.viscosity,
+                surface: self.surface.then_some(rivulet_geometry::SurfaceOptions {
+                    support_radius: self.surface_support,
+                    cube_size: self.surface_cube_size,
+                    ..Default::default()
+                }),
             },
             report: ReportParams {
                 truth: self.truth.clone(),
@@ -372,6 +388,10 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
         finetune_lr: 1e-4,
         fit_viscosity: false,
         format: "ply".into(),
+        // Meshes for Blender, Houdini or ParaView beside the predicted particles.
+        surface: true,
+        surface_cube_size: 0.75,
+        surface_support: 4.0,
         // The safeguard after the constraint solve: the constraint alone let 2 of 400,000
         // particle-frames into a solid here (bench/pipeline/results.md), with it none.
         project_boundary: true,

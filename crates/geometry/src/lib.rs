@@ -8,10 +8,13 @@
 //!   (spacing 2r).
 //! * [`sample_surface`]: blue-noise boundary particles with normals (Akinci et al. 2012,
 //!   counted as 1.9·area/(π r²) as in DeepLagrangianFluids).
+//! * [`surface_mesh`]: the other way, particles to a surface mesh for rendering
+//!   (splashsurf's marching cubes), written as OBJ by [`TriMesh::to_obj`].
 //!
 //! Units are metres, y is up, and all randomness comes from an explicit seed.
 
 mod error;
+mod isosurface;
 mod mesh;
 mod primitive;
 mod surface;
@@ -19,6 +22,7 @@ mod util;
 mod volume;
 
 pub use error::GeometryError;
+pub use isosurface::{surface_mesh, SurfaceOptions};
 pub use mesh::TriMesh;
 pub use primitive::Primitive;
 pub use surface::{sample_surface, surface_sample_count, SurfaceSamples};

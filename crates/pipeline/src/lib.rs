@@ -159,6 +159,9 @@ pub struct PredictParams {
     pub max_speed: f32,
     /// The viscosity input (kinematic, m²/s) of the predicted fluid.
     pub viscosity: f32,
+    /// Also write a surface mesh of every predicted frame, `surface_NNNNN.obj`
+    /// (splashsurf's marching cubes; see [`rivulet_geometry::surface_mesh`]).
+    pub surface: Option<rivulet_geometry::SurfaceOptions>,
 }
 
 /// Stage 5: the report.
@@ -330,6 +333,9 @@ pub struct PredictDone {
     pub energy_per_frame: Vec<f64>,
     pub ms_per_step: f64,
     pub status: String,
+    /// Surface meshes written (`surface_NNNNN.obj`, one per frame), when asked.
+    #[serde(default)]
+    pub surface_meshes: usize,
     pub seconds: f64,
 }
 
@@ -450,6 +456,7 @@ pub fn parameter_lines(p: &Parameters) -> Vec<(String, String)> {
         ("constrain".into(), p.predict.constrain.to_string()),
         ("max_speed".into(), p.predict.max_speed.to_string()),
         ("viscosity".into(), p.predict.viscosity.to_string()),
+        ("surface".into(), format!("{:?}", p.predict.surface)),
         ("truth".into(), format!("{:?}", p.report.truth)),
     ]
 }
@@ -1015,6 +1022,10 @@ fn predict_stage(
             )
         },
     );
+    let surface_meshes = match &p.predict.surface {
+        Some(opts) => write_surfaces(&frames, p.scene.solver.particle_radius, opts, progress)?,
+        None => 0,
+    };
     Ok(PredictDone {
         frames: frames.len().saturating_sub(1),
         particles: n,
@@ -1027,8 +1038,42 @@ fn predict_stage(
         energy_per_frame: en,
         ms_per_step: ms,
         status,
+        surface_meshes,
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// A surface mesh `surface_NNNNN.obj` beside every frame `fluid_NNNNN.*`, meshed in parallel
+/// (one frame per thread), each written atomically. Returns how many were written.
+fn write_surfaces(
+    frames: &[PathBuf],
+    r: f32,
+    opts: &rivulet_geometry::SurfaceOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<usize, PipelineError> {
+    use rayon::prelude::*;
+    let chunk = rayon::current_num_threads().max(1) * 2;
+    for (c, group) in frames.chunks(chunk).enumerate() {
+        group
+            .par_iter()
+            .try_for_each(|f| -> Result<(), PipelineError> {
+                let set = rivulet_particles::read_particles(f)?;
+                let mesh = rivulet_geometry::surface_mesh(&set.positions, r, opts)
+                    .map_err(|e| file_error(f, e.to_string()))?;
+                let name = f.file_name().unwrap_or_default().to_string_lossy();
+                let stem = name.split('.').next().unwrap_or_default();
+                let out = f.with_file_name(format!("{}.obj", stem.replacen("fluid", "surface", 1)));
+                let text = mesh.to_obj();
+                rivulet_particles::atomic_write(&out, |w| w.write_all(text.as_bytes()))
+                    .map_err(|e| file_error(&out, format!("cannot write: {e}")))
+            })?;
+        progress(Progress::Step {
+            done: (c * chunk + group.len()).min(frames.len()),
+            total: frames.len(),
+            message: "surface meshes".into(),
+        });
+    }
+    Ok(frames.len())
 }
 
 fn read_frames(paths: &[PathBuf]) -> Result<Vec<Vec<[f32; 3]>>, PipelineError> {

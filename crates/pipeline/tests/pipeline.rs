@@ -147,6 +147,7 @@ fn parameters(fx: &Fixture, solids: &str, out: &str) -> Parameters {
             constrain: false,
             max_speed: 200.0,
             viscosity: 0.01,
+            surface: Some(rivulet_geometry::SurfaceOptions::default()),
         },
         report: ReportParams {
             truth: Some(fx.truth.clone()),
@@ -187,6 +188,8 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
         "finetune/model.safetensors",
         "prediction/fluid_00000.ply",
         "prediction/fluid_00003.ply",
+        "prediction/surface_00000.obj",
+        "prediction/surface_00003.obj",
         "report.html",
         "summary.json",
         "parameters.txt",
@@ -194,6 +197,20 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
         assert!(out.join(f).is_file(), "{f} missing; log {log:?}");
     }
     assert_eq!((s.frames_observed, s.prediction.frames), (6, 3));
+    // A closed surface mesh of every predicted frame, around its particles.
+    assert_eq!(s.prediction.surface_meshes, 4);
+    let obj = out.join("prediction/surface_00003.obj");
+    let mesh = rivulet_geometry::TriMesh::load_obj(&obj).unwrap();
+    mesh.check_closed("the predicted surface").unwrap();
+    let (lo, hi) = mesh.aabb();
+    let frame = rivulet_particles::read_particles(&out.join("prediction/fluid_00003.ply")).unwrap();
+    for q in &frame.positions {
+        let q = Vec3::from(*q);
+        assert!(
+            q.cmpge(lo).all() && q.cmple(hi).all(),
+            "{q} outside the mesh's box"
+        );
+    }
     assert_eq!(s.finetune.iterations, 2);
     assert_eq!(s.finetune.loss.len(), 2);
     // Frame 0 of the prediction is the last observed frame, with its velocities.
