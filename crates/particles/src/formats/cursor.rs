@@ -38,10 +38,23 @@ impl<'a> Cursor<'a> {
 
     /// Fails unless `count * size` more bytes remain (with overflow checked).
     pub(crate) fn ensure(&self, count: usize, size: usize, what: &str) -> Result<(), String> {
+        self.ensure_for(count, size, || what.to_owned())
+    }
+
+    /// [`Cursor::ensure`] with the description built only on failure: readers that check
+    /// every value name it by row, and formatting that name up front cost more than the
+    /// read itself (58 % of the instructions of a binary PLY read).
+    pub(crate) fn ensure_for(
+        &self,
+        count: usize,
+        size: usize,
+        what: impl FnOnce() -> String,
+    ) -> Result<(), String> {
         match count.checked_mul(size) {
             Some(n) if n <= self.remaining() => Ok(()),
             _ => Err(format!(
-                "truncated: {what} needs {count} × {size} bytes at offset {} but only {} remain",
+                "truncated: {} needs {count} × {size} bytes at offset {} but only {} remain",
+                what(),
                 self.pos,
                 self.remaining()
             )),
@@ -49,9 +62,20 @@ impl<'a> Cursor<'a> {
     }
 
     pub(crate) fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], String> {
+        self.take_for(n, || what.to_owned())
+    }
+
+    /// [`Cursor::take`] with the description built only on failure (see
+    /// [`Cursor::ensure_for`]).
+    pub(crate) fn take_for(
+        &mut self,
+        n: usize,
+        what: impl FnOnce() -> String,
+    ) -> Result<&'a [u8], String> {
         if n > self.remaining() {
             return Err(format!(
-                "truncated: {what} needs {n} bytes at offset {} but only {} remain",
+                "truncated: {} needs {n} bytes at offset {} but only {} remain",
+                what(),
                 self.pos,
                 self.remaining()
             ));

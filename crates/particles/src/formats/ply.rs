@@ -189,25 +189,29 @@ fn parse_header(cur: &mut Cursor<'_>) -> Result<Header, String> {
     Ok(Header { encoding, elements })
 }
 
+/// Names the value being read in an error message; called only on failure (one name per
+/// value, formatted up front, cost more than reading a binary file).
+type What<'a> = &'a dyn Fn() -> String;
+
 /// Reads one scalar value.
-fn read_value(cur: &mut Cursor<'_>, enc: Encoding, ty: Scalar, what: &str) -> Result<f64, String> {
+fn read_value(cur: &mut Cursor<'_>, enc: Encoding, ty: Scalar, what: What) -> Result<f64, String> {
     if enc == Encoding::Ascii {
         let tok = cur
             .token()
-            .ok_or_else(|| format!("truncated: missing value for {what}"))?;
+            .ok_or_else(|| format!("truncated: missing value for {}", what()))?;
         let s = std::str::from_utf8(tok)
-            .map_err(|_| format!("bad number '{}' for {what}", show(tok)))?;
+            .map_err(|_| format!("bad number '{}' for {}", show(tok), what()))?;
         let v: f64 = if ty.is_integer() {
             s.parse::<i64>()
                 .map(|i| i as f64)
-                .map_err(|_| format!("bad integer '{}' for {what}", show(tok)))?
+                .map_err(|_| format!("bad integer '{}' for {}", show(tok), what()))?
         } else {
             s.parse::<f64>()
-                .map_err(|_| format!("bad number '{}' for {what}", show(tok)))?
+                .map_err(|_| format!("bad number '{}' for {}", show(tok), what()))?
         };
         return Ok(v);
     }
-    let bytes = cur.take(ty.size(), what)?;
+    let bytes = cur.take_for(ty.size(), what)?;
     let le = enc == Encoding::LittleEndian;
     macro_rules! num {
         ($t:ty) => {{
@@ -237,11 +241,11 @@ fn read_count(
     cur: &mut Cursor<'_>,
     enc: Encoding,
     ty: Scalar,
-    what: &str,
+    what: What,
 ) -> Result<usize, String> {
     let v = read_value(cur, enc, ty, what)?;
     if v < 0.0 || v.fract() != 0.0 || v > u32::MAX as f64 {
-        return Err(format!("bad list length {v} for {what}"));
+        return Err(format!("bad list length {v} for {}", what()));
     }
     Ok(v as usize)
 }
@@ -253,20 +257,20 @@ fn skip_row(cur: &mut Cursor<'_>, enc: Encoding, el: &Element, row: usize) -> Re
         match p.kind {
             Kind::Scalar(ty) => {
                 if enc == Encoding::Ascii {
-                    read_value(cur, enc, ty, &what())?;
+                    read_value(cur, enc, ty, &what)?;
                 } else {
-                    cur.skip(ty.size(), &what())?;
+                    cur.take_for(ty.size(), what)?;
                 }
             }
             Kind::List { count, item } => {
-                let n = read_count(cur, enc, count, &what())?;
+                let n = read_count(cur, enc, count, &what)?;
                 if enc == Encoding::Ascii {
                     for _ in 0..n {
-                        read_value(cur, enc, item, &what())?;
+                        read_value(cur, enc, item, &what)?;
                     }
                 } else {
-                    cur.ensure(n, item.size(), &what())?;
-                    cur.skip(n * item.size(), &what())?;
+                    cur.ensure_for(n, item.size(), what)?;
+                    cur.take_for(n * item.size(), what)?;
                 }
             }
         }
@@ -398,26 +402,29 @@ fn read_vertices(cur: &mut Cursor<'_>, enc: Encoding, el: &Element) -> Result<Pa
         for (p, slot) in el.props.iter().zip(&slots) {
             match (&p.kind, slot) {
                 (Kind::Scalar(ty), Some(s)) => {
-                    row[*s as usize] =
-                        read_value(cur, enc, *ty, &format!("property {} of vertex {i}", p.name))?;
+                    row[*s as usize] = read_value(cur, enc, *ty, &|| {
+                        format!("property {} of vertex {i}", p.name)
+                    })?;
                 }
                 (Kind::Scalar(ty), None) => {
                     if enc == Encoding::Ascii {
-                        read_value(cur, enc, *ty, &format!("property {} of vertex {i}", p.name))?;
+                        read_value(cur, enc, *ty, &|| {
+                            format!("property {} of vertex {i}", p.name)
+                        })?;
                     } else {
-                        cur.skip(ty.size(), &format!("property {} of vertex {i}", p.name))?;
+                        cur.take_for(ty.size(), || format!("property {} of vertex {i}", p.name))?;
                     }
                 }
                 (Kind::List { count, item }, _) => {
-                    let what = format!("list property {} of vertex {i}", p.name);
+                    let what = || format!("list property {} of vertex {i}", p.name);
                     let len = read_count(cur, enc, *count, &what)?;
                     if enc == Encoding::Ascii {
                         for _ in 0..len {
                             read_value(cur, enc, *item, &what)?;
                         }
                     } else {
-                        cur.ensure(len, item.size(), &what)?;
-                        cur.skip(len * item.size(), &what)?;
+                        cur.ensure_for(len, item.size(), what)?;
+                        cur.take_for(len * item.size(), what)?;
                     }
                 }
             }
