@@ -272,7 +272,7 @@ pub fn read_dlf_file(path: &Path) -> Result<Vec<DlfFrame>, DataError> {
 
 /// [`read_dlf_file`] on the file's bytes already in memory; `path` only names them in errors.
 pub fn decode_dlf(raw: &[u8], path: &Path) -> Result<Vec<DlfFrame>, DataError> {
-    let bytes = zstd::decode_all(raw).map_err(|e| invalid(path, format!("not zstd data: {e}")))?;
+    let bytes = unzstd(raw, path)?;
     let value = rmpv::decode::read_value(&mut bytes.as_slice())
         .map_err(|e| invalid(path, format!("not msgpack data: {e}")))?;
     let frames = value
@@ -285,6 +285,40 @@ pub fn decode_dlf(raw: &[u8], path: &Path) -> Result<Vec<DlfFrame>, DataError> {
         .collect::<Result<Vec<_>, _>>()?;
     if out.is_empty() {
         return Err(invalid(path, "no frames"));
+    }
+    Ok(out)
+}
+
+/// Decompressed DLF data may be at most this many times its compressed size (or
+/// [`DLF_MIN_LIMIT`], whichever is larger). DLF files are float32 arrays, which zstd shrinks
+/// by a small factor; without a bound, 64 KB of RLE blocks decompress to 2 GiB (a zstd bomb,
+/// found by constructing one against the `dlf` fuzz target).
+const DLF_MAX_RATIO: u64 = 1000;
+/// The decompressed size always allowed, however small the file.
+const DLF_MIN_LIMIT: u64 = 64 << 20;
+
+/// All zstd frames of `raw`, refused once they decompress past the limit above.
+fn unzstd(raw: &[u8], path: &Path) -> Result<Vec<u8>, DataError> {
+    use std::io::Read;
+    let limit = (raw.len() as u64)
+        .saturating_mul(DLF_MAX_RATIO)
+        .max(DLF_MIN_LIMIT);
+    let not_zstd = |e: std::io::Error| invalid(path, format!("not zstd data: {e}"));
+    let mut out = Vec::new();
+    zstd::stream::read::Decoder::with_buffer(raw)
+        .map_err(not_zstd)?
+        .take(limit + 1)
+        .read_to_end(&mut out)
+        .map_err(not_zstd)?;
+    if out.len() as u64 > limit {
+        return Err(invalid(
+            path,
+            format!(
+                "zstd data of {} bytes decompresses to more than {limit} bytes \
+                 (over {DLF_MAX_RATIO} times its size): not a DLF file",
+                raw.len()
+            ),
+        ));
     }
     Ok(out)
 }
