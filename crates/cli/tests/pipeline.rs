@@ -66,3 +66,73 @@ fn run_refuses_a_single_frame_before_any_work() {
     assert!(!ok && text.contains("1 frame(s); at least 2"), "{text}");
     assert!(!text.contains("stage: velocity"), "{text}");
 }
+
+/// `rivulet run --video`: an MP4 rendered at the model's 50 fps goes through the whole
+/// pipeline (with ffmpeg; without it, the run stops at once naming the video).
+#[test]
+fn run_takes_a_video_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = |q: &std::path::Path| q.to_str().unwrap().to_string();
+    let sim = tmp.path().join("sim");
+    let (ok, text) = run(&[
+        "simulate",
+        "falling_block",
+        "--out",
+        &p(&sim),
+        "--seconds",
+        "0.12",
+        "--fps",
+        "50",
+    ]);
+    assert!(ok, "{text}");
+    let cam = tmp.path().join("cam.toml");
+    std::fs::write(
+        &cam,
+        "position = [1.0, 1.5, 5.0]\nlook_at = [1.0, 0.8, 1.0]\nup = [0.0, 1.0, 0.0]\nfov_y_deg = 40.0\nwidth = 320\nheight = 240\n",
+    )
+    .unwrap();
+    let frames = tmp.path().join("frames");
+    let mp4 = tmp.path().join("clip.mp4");
+    let (ok, text) = run(&[
+        "render",
+        &p(&sim),
+        "--camera",
+        &p(&cam),
+        "--out",
+        &p(&frames),
+        "--video",
+        &p(&mp4),
+        "--fps",
+        "50",
+    ]);
+    assert!(ok, "{text}");
+    let out = tmp.path().join("run");
+    let (ok, text) = run(&[
+        "run",
+        "--video",
+        &p(&mp4),
+        "--camera",
+        &p(&cam),
+        "--scene",
+        "falling_block",
+        "--background",
+        &p(&frames.join("background/background.png")),
+        "--predict",
+        "3",
+        "--finetune-iterations",
+        "0",
+        "--out",
+        &p(&out),
+    ]);
+    if mp4.is_file() {
+        assert!(ok, "{text}");
+        // The video's 7 frames (0 to 0.12 s at 50 fps), then 3 predicted ones.
+        assert!(
+            out.join("reconstruction/fluid_00006.ply").is_file(),
+            "{text}"
+        );
+        assert!(out.join("prediction/fluid_00003.ply").is_file(), "{text}");
+    } else {
+        assert!(!ok && text.contains("clip.mp4"), "{text}");
+    }
+}
