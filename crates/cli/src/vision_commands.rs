@@ -2,7 +2,6 @@
 //! (the paper's §3.1 and Table 1), over the `rivulet-vision` crate.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -191,7 +190,7 @@ pub fn render(args: &RenderArgs) -> Result<()> {
     let mut video = None;
     if let Some(v) = &args.video {
         if ffmpeg_available() {
-            encode_video(&args.out, args.fps, v)?;
+            rivulet_vision::sequence::encode_video(&args.out, args.fps, v)?;
             video = Some(v.display().to_string());
         } else {
             eprintln!(
@@ -217,32 +216,6 @@ pub fn render(args: &RenderArgs) -> Result<()> {
         args.out.display(),
         summary.ms_per_frame
     );
-    Ok(())
-}
-
-fn encode_video(frames: &Path, fps: f64, out: &Path) -> Result<()> {
-    let status = Command::new("ffmpeg")
-        .args([
-            "-loglevel",
-            "error",
-            "-y",
-            "-framerate",
-            &fps.to_string(),
-            "-i",
-        ])
-        .arg(frames.join("frame_%05d.png"))
-        .args([
-            "-pix_fmt",
-            "yuv420p",
-            "-vf",
-            "pad=ceil(iw/2)*2:ceil(ih/2)*2",
-        ])
-        .arg(out)
-        .status()
-        .context("cannot run ffmpeg")?;
-    if !status.success() {
-        bail!("{}: ffmpeg failed ({status})", out.display());
-    }
     Ok(())
 }
 

@@ -63,10 +63,10 @@ fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
         .collect()
 }
 
-/// Whether a file name is a temporary file of an atomic write (`.NAME.PID.tmp`): those are
-/// not under a final name.
+/// Whether a file name is a temporary file of an atomic write (`.NAME.PID.tmp`, or
+/// `.STEM.PID.tmp.EXT` for a video): those are not under a final name.
 fn is_temporary(name: &str) -> bool {
-    name.starts_with('.') && name.ends_with(".tmp")
+    name.starts_with('.') && name.contains(".tmp")
 }
 
 /// After a kill: every file under its final name is whole (it parses as its format says).

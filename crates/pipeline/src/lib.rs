@@ -1189,6 +1189,8 @@ pub fn run_pipeline(
             let mut params = p.reconstruct.clone();
             params.resume = p.resume;
             let dir = if p.resume {
+                std::fs::create_dir_all(&recon_dir)
+                    .map_err(|e| file_error(&recon_dir, format!("cannot create: {e}")))?;
                 recon_dir.clone()
             } else {
                 fresh_stage(&p.out, "reconstruction")?

@@ -65,8 +65,7 @@ pub fn previews(
     let k = p.report.previews;
     let save = |img: &image::RgbImage, name: &str| -> Result<PathBuf, PipelineError> {
         let path = dir.join(name);
-        thumbnail(img)
-            .save(&path)
+        rivulet_vision::images::write_rgb(&path, &thumbnail(img))
             .map_err(|e| file_error(&path, format!("cannot write: {e}")))?;
         Ok(path)
     };
@@ -149,27 +148,14 @@ pub fn previews(
                 let set = rivulet_particles::read_particles(f)?;
                 let img = backdrop.render(&set.positions, splat).rgb;
                 let path = frames_dir.join(format!("frame_{i:05}.png"));
-                img.save(&path)
+                rivulet_vision::images::write_rgb(&path, &img)
                     .map_err(|e| file_error(&path, format!("cannot write: {e}")))
             })?;
         let mp4 = dir.join("prediction.mp4");
-        let fps = (1.0 / p.velocity.dt).round().to_string();
-        let status = std::process::Command::new("ffmpeg")
-            .args(["-loglevel", "error", "-y", "-framerate", &fps, "-i"])
-            .arg(frames_dir.join("frame_%05d.png"))
-            .args([
-                "-pix_fmt",
-                "yuv420p",
-                "-vf",
-                "pad=ceil(iw/2)*2:ceil(ih/2)*2",
-            ])
-            .arg(&mp4)
-            .status();
-        if !matches!(status, Ok(s) if s.success()) {
-            progress(Progress::Warning(&format!(
-                "{}: ffmpeg could not encode the prediction video",
-                mp4.display()
-            )));
+        if let Err(e) =
+            rivulet_vision::sequence::encode_video(&frames_dir, (1.0 / p.velocity.dt).round(), &mp4)
+        {
+            progress(Progress::Warning(&e.to_string()));
         }
     }
     Ok(rows)

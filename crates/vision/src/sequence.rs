@@ -216,6 +216,62 @@ pub fn decode_video(video: &Path, dir: &Path) -> Result<(), SequenceError> {
     Ok(())
 }
 
+/// Encodes `dir/frame_NNNNN.png` into a video at `fps` with the system ffmpeg (H.264 in
+/// the container `out`'s extension names), atomically: ffmpeg writes a temporary file
+/// beside `out`, renamed over it once complete.
+pub fn encode_video(dir: &Path, fps: f64, out: &Path) -> Result<(), SequenceError> {
+    if !ffmpeg_available() {
+        return Err(input(
+            out,
+            "writing a video needs ffmpeg on the PATH (e.g. `apt-get install ffmpeg`)",
+        ));
+    }
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let stem = out.file_stem().unwrap_or_default().to_string_lossy();
+    let ext = out.extension().unwrap_or_default().to_string_lossy();
+    // The extension stays last: ffmpeg picks the container by it.
+    let tmp = parent.join(format!(".{stem}.{}.tmp.{ext}", std::process::id()));
+    let status = Command::new("ffmpeg")
+        .args([
+            "-loglevel",
+            "error",
+            "-y",
+            "-framerate",
+            &fps.to_string(),
+            "-i",
+        ])
+        .arg(dir.join("frame_%05d.png"))
+        .args([
+            "-pix_fmt",
+            "yuv420p",
+            "-vf",
+            "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+        ])
+        .arg(&tmp)
+        .status()
+        .map_err(|e| input(out, format!("cannot run ffmpeg: {e}")));
+    let done = match status {
+        Ok(s) if s.success() => {
+            std::fs::rename(&tmp, out).map_err(|e| input(out, format!("cannot write: {e}")))
+        }
+        Ok(s) => Err(input(
+            out,
+            format!(
+                "ffmpeg could not encode the frames of {} ({s})",
+                dir.display()
+            ),
+        )),
+        Err(e) => Err(e),
+    };
+    if done.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    done
+}
+
 /// Reads colour frames and checks that they share the camera's size.
 pub fn read_frames(paths: &[PathBuf], camera: &Camera) -> Result<Vec<RgbImage>, SequenceError> {
     let frames: Vec<RgbImage> = paths
