@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use indicatif::ProgressBar;
 use rivulet_particles::FrameFormat;
 use rivulet_pipeline::{
@@ -340,7 +340,8 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
         opts.observed_s
     );
     let cam = out.join("camera.toml");
-    std::fs::write(&cam, DEMO_CAMERA)?;
+    rivulet_particles::atomic_write(&cam, |w| w.write_all(DEMO_CAMERA.as_bytes()))
+        .with_context(|| format!("{}: cannot write", cam.display()))?;
     let video = out.join("video");
     render(&RenderArgs {
         simdir: truth.clone(),

@@ -570,7 +570,7 @@ fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<
         },
     )?;
     let cam_path = dir.join("camera.toml");
-    std::fs::write(&cam_path, camera.to_toml())
+    rivulet_particles::atomic_write(&cam_path, |w| w.write_all(camera.to_toml().as_bytes()))
         .with_context(|| format!("{}: cannot write", cam_path.display()))?;
     let frames_dir = dir.join("frames");
     render(&RenderArgs {

@@ -191,8 +191,10 @@ impl Prediction {
         // Marks the folder as a rivulet run from the start, so that --force can replace an
         // interrupted prediction.
         let summary_path = out.join("summary.json");
-        std::fs::write(&summary_path, "{\"status\": \"running\"}\n")
-            .map_err(|e| file_error(&summary_path, format!("cannot write: {e}")))?;
+        rivulet_particles::atomic_write(&summary_path, |w| {
+            w.write_all(b"{\"status\": \"running\"}\n")
+        })
+        .map_err(|e| file_error(&summary_path, format!("cannot write: {e}")))?;
         let mut writer = FrameWriter::new(out, format, "fluid")?;
         let dt = self.model.architecture().dt;
         let predictor = self.predictor()?;
