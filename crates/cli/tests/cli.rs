@@ -3,24 +3,7 @@
 use std::path::Path;
 
 mod common;
-use common::run;
-
-/// A coarse dam break (r = 0.03: about 1,500 particles) in a 2 × 1.5 × 0.75 m tank.
-const SMALL_DAM: &str = r#"
-name = "small_dam"
-duration = 1.5
-fps = 20
-[solver]
-particle_radius = 0.03
-[container]
-shape = "box"
-min = [0, 0, 0]
-max = [2.0, 1.5, 0.75]
-[[fluid]]
-shape = "box"
-size = [0.7, 0.9, 0.55]
-position = [0.45, 0.55, 0.375]
-"#;
+use common::{run, SMALL_DAM};
 
 fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()

@@ -9,7 +9,7 @@ use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{rivulet, run};
+use common::{rivulet, run, small_camera, SMALL_DAM};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -332,28 +332,18 @@ fn strings(v: &[&str]) -> Vec<String> {
     v.iter().map(|s| s.to_string()).collect()
 }
 
-/// A coarse dam break (r = 0.03, about 1,500 particles), 1.2 s at 25 fps.
-const SMALL_DAM: &str = r#"
-name = "small_dam"
-duration = 1.2
-fps = 25
-[solver]
-particle_radius = 0.03
-[container]
-shape = "box"
-min = [0, 0, 0]
-max = [2.0, 1.5, 0.75]
-[[fluid]]
-shape = "box"
-size = [0.7, 0.9, 0.55]
-position = [0.45, 0.55, 0.375]
-"#;
-
 #[test]
 fn simulate_survives_kill_9() {
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("dam.toml");
-    std::fs::write(&scene, SMALL_DAM).unwrap();
+    // 1.2 s at 25 fps: 31 frames.
+    std::fs::write(
+        &scene,
+        SMALL_DAM
+            .replace("duration = 1.5", "duration = 1.2")
+            .replace("fps = 20", "fps = 25"),
+    )
+    .unwrap();
     let sc = scene.to_str().unwrap().to_string();
     let base = |out: &Path| {
         let mut v = strings(&["simulate", &sc, "--out", s(out)]);
@@ -472,12 +462,7 @@ fn rendered_video(dir: &Path) -> (PathBuf, PathBuf) {
         "50",
     ]);
     assert!(ok, "{text}");
-    let cam = dir.join("camera.toml");
-    std::fs::write(
-        &cam,
-        "position = [1.0, 1.5, 5.0]\nlook_at = [1.0, 0.8, 1.0]\nup = [0.0, 1.0, 0.0]\nfov_y_deg = 40.0\nwidth = 320\nheight = 240\n",
-    )
-    .unwrap();
+    let cam = small_camera(dir);
     let frames = dir.join("frames");
     let (ok, text) = run(&["render", s(&sim), "--camera", s(&cam), "--out", s(&frames)]);
     assert!(ok, "{text}");

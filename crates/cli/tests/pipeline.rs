@@ -85,12 +85,7 @@ fn run_takes_a_video_file() {
         "50",
     ]);
     assert!(ok, "{text}");
-    let cam = tmp.path().join("cam.toml");
-    std::fs::write(
-        &cam,
-        "position = [1.0, 1.5, 5.0]\nlook_at = [1.0, 0.8, 1.0]\nup = [0.0, 1.0, 0.0]\nfov_y_deg = 40.0\nwidth = 320\nheight = 240\n",
-    )
-    .unwrap();
+    let cam = common::small_camera(tmp.path());
     let frames = tmp.path().join("frames");
     let mp4 = tmp.path().join("clip.mp4");
     let (ok, text) = run(&[

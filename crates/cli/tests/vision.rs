@@ -6,21 +6,10 @@ use std::process::Command;
 use glam::Vec3;
 
 mod common;
-use common::run;
+use common::{copy_frames, run, small_camera};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-/// The built-in front camera at 320 × 240.
-fn small_camera(dir: &Path) -> PathBuf {
-    let p = dir.join("camera.toml");
-    std::fs::write(
-        &p,
-        "position = [1.0, 1.5, 5.0]\nlook_at = [1.0, 0.8, 1.0]\nup = [0.0, 1.0, 0.0]\nfov_y_deg = 40.0\nwidth = 320\nheight = 240\n",
-    )
-    .unwrap();
-    p
 }
 
 /// Simulates 0.1 s of the falling block at 20 fps (3 frames) and renders it with depth and
@@ -336,11 +325,7 @@ fn unreachable_count_is_flagged_not_fatal_with_a_solids_only_scene() {
     )
     .unwrap();
     let rgb = tmp.path().join("rgb");
-    std::fs::create_dir(&rgb).unwrap();
-    for k in 0..3 {
-        let name = format!("frame_{k:05}.png");
-        std::fs::copy(frames.join(&name), rgb.join(&name)).unwrap();
-    }
+    copy_frames(&frames, &rgb, 3);
     let out = tmp.path().join("recon");
     let (ok, text) = run(&[
         "reconstruct",
@@ -397,11 +382,7 @@ fn a_frame_without_any_site_repeats_the_previous_one() {
     stray.put_pixel(0, 0, image::Luma([255]));
     stray.save(masks.join("mask_00001.png")).unwrap();
     let rgb = tmp.path().join("rgb");
-    std::fs::create_dir(&rgb).unwrap();
-    for k in 0..3 {
-        let name = format!("frame_{k:05}.png");
-        std::fs::copy(frames.join(&name), rgb.join(&name)).unwrap();
-    }
+    copy_frames(&frames, &rgb, 3);
     let out = tmp.path().join("recon");
     let (ok, text) = run(&[
         "reconstruct",

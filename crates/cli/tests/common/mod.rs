@@ -18,3 +18,41 @@ pub fn run(args: &[&str]) -> (bool, String) {
         String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
     (out.status.success(), text)
 }
+
+/// A coarse dam break (r = 0.03: about 1,500 particles) in a 2 × 1.5 × 0.75 m tank,
+/// 1.5 s at 20 fps.
+pub const SMALL_DAM: &str = r#"
+name = "small_dam"
+duration = 1.5
+fps = 20
+[solver]
+particle_radius = 0.03
+[container]
+shape = "box"
+min = [0, 0, 0]
+max = [2.0, 1.5, 0.75]
+[[fluid]]
+shape = "box"
+size = [0.7, 0.9, 0.55]
+position = [0.45, 0.55, 0.375]
+"#;
+
+/// Writes `dir/camera.toml`: the built-in front camera at 320 × 240.
+pub fn small_camera(dir: &std::path::Path) -> std::path::PathBuf {
+    let p = dir.join("camera.toml");
+    std::fs::write(
+        &p,
+        "position = [1.0, 1.5, 5.0]\nlook_at = [1.0, 0.8, 1.0]\nup = [0.0, 1.0, 0.0]\nfov_y_deg = 40.0\nwidth = 320\nheight = 240\n",
+    )
+    .unwrap();
+    p
+}
+
+/// Copies the colour frames `frame_00000.png`.. of `from` (the first `n`) into a new `to`.
+pub fn copy_frames(from: &std::path::Path, to: &std::path::Path, n: usize) {
+    std::fs::create_dir(to).unwrap();
+    for k in 0..n {
+        let name = format!("frame_{k:05}.png");
+        std::fs::copy(from.join(&name), to.join(&name)).unwrap();
+    }
+}
