@@ -1,5 +1,5 @@
-//! rivulet-geometry turns shapes into particles: meshes, primitives, surface and volume
-//! sampling.
+//! rivulet-geometry turns shapes into particles (meshes, primitives, surface and volume
+//! sampling), and particles back into surface meshes.
 //!
 //! * [`TriMesh`]: indexed triangle meshes, OBJ loading, closedness check, containment.
 //! * [`Primitive`]: analytic solids (box, sphere, hemisphere, torus, spherical wedge,
