@@ -128,12 +128,6 @@ struct Checkpoint {
 /// since the last: `simulate --checkpoint-every`'s default.
 pub const CHECKPOINT_EVERY_S: f64 = 20.0;
 
-/// Whether a rivulet job started writing into `out`: its lock file is there. The file
-/// outlives the job (`kill -9` included), and nothing else creates it.
-fn started_here(out: &Path) -> bool {
-    out.join(rivulet_particles::lock::LOCK_FILE).is_file()
-}
-
 /// The scene's TOML with its duration left out, to compare a scene with a checkpoint's.
 fn scene_without_duration(scene: &Scene) -> String {
     let mut s = scene.clone();
@@ -186,18 +180,26 @@ pub fn simulate_into(
     let checkpoint_path = out.join("checkpoint.json");
     // Held until the run ends: a second job into the same folder is refused.
     let lock;
-    let checkpoint: Option<Checkpoint> = if resume && !checkpoint_path.exists() && started_here(out)
+    // An earlier run's scene (its TOML, in `path`) must be this one, but for its duration.
+    let same_scene = |toml: &str, path: &Path| -> Result<()> {
+        let saved = Scene::from_toml(toml, path)?;
+        if scene_without_duration(&saved) != scene_without_duration(&scene) {
+            bail!(
+                "{}: the earlier run simulated a different scene (only --seconds may change on --resume)",
+                path.display()
+            );
+        }
+        Ok(())
+    };
+    let checkpoint: Option<Checkpoint> = if resume
+        && !checkpoint_path.exists()
+        && crate::output::started_here(out)
     {
         // Killed before its first checkpoint: nothing to keep, so the run starts over in
         // the same folder (its frames are rewritten, identically).
-        if let Ok(text) = std::fs::read_to_string(out.join("scene.toml")) {
-            let saved = Scene::from_toml(&text, &out.join("scene.toml"))?;
-            if scene_without_duration(&saved) != scene_without_duration(&scene) {
-                bail!(
-                    "{}: the earlier run simulated a different scene (only --seconds may change on --resume)",
-                    out.join("scene.toml").display()
-                );
-            }
+        let scene_path = out.join("scene.toml");
+        if let Ok(text) = std::fs::read_to_string(&scene_path) {
+            same_scene(&text, &scene_path)?;
         }
         lock = rivulet_particles::OutputLock::acquire(out)?;
         eprintln!(
@@ -214,13 +216,7 @@ pub fn simulate_into(
         })?;
         let cp: Checkpoint = serde_json::from_str(&text)
             .with_context(|| format!("{}: corrupt checkpoint", checkpoint_path.display()))?;
-        let saved = Scene::from_toml(&cp.scene_toml, &checkpoint_path)?;
-        if scene_without_duration(&saved) != scene_without_duration(&scene) {
-            bail!(
-                "{}: the checkpoint was made from a different scene (only --seconds may change on --resume)",
-                checkpoint_path.display()
-            );
-        }
+        same_scene(&cp.scene_toml, &checkpoint_path)?;
         if cp.format != format.to_string() {
             bail!(
                 "{}: the run wrote {} frames; pass --format {}",

@@ -71,11 +71,17 @@ pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<OutputL
 /// the folder must hold a rivulet lock file, which every job leaves behind, `kill -9`
 /// included. A mistyped `--out` is refused rather than started afresh.
 pub fn resume_output_dir(dir: &Path) -> Result<OutputLock> {
-    if !dir.join(rivulet_particles::lock::LOCK_FILE).is_file() {
+    if !started_here(dir) {
         bail!(
             "{}: nothing to resume (no earlier rivulet job wrote into this folder)",
             dir.display()
         );
     }
     Ok(OutputLock::acquire(dir)?)
+}
+
+/// Whether a rivulet job started writing into `dir`: its lock file is there. The file
+/// outlives the job (`kill -9` included), and nothing else creates it.
+pub fn started_here(dir: &Path) -> bool {
+    dir.join(rivulet_particles::lock::LOCK_FILE).is_file()
 }

@@ -8,26 +8,13 @@ use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
+use rand::{RngExt, SeedableRng};
+
 mod common;
-use common::{rivulet, run, small_camera, SMALL_DAM};
+use common::{rendered, rivulet, run, SMALL_DAM};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-/// A tiny deterministic generator (splitmix64): the kill moments of a run are reproducible.
-struct Moments(u64);
-
-impl Moments {
-    /// Uniform in [lo, hi).
-    fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^= z >> 31;
-        lo + (hi - lo) * (z >> 11) as f64 / (1u64 << 53) as f64
-    }
 }
 
 /// Every file under `dir` (relative paths), lock files left out. A running job renames
@@ -243,7 +230,7 @@ type Command<'a> = dyn Fn(&Path) -> Vec<String> + 'a;
 /// Runs `fresh(out)` once uninterrupted into `dir/whole`, then into `dir/killed` killed
 /// `kills` times and continued with `resume(out)` each time, then to the end. `progress`
 /// counts the units of work a folder holds (frames, scenes, iterations); each kill comes at
-/// a random unit in the first half of what the job has left when it starts (the
+/// a random unit in the first third of what the job has left when it starts (the
 /// uninterrupted run's total gives the end), plus a random few milliseconds, so that it lands inside the work (mid-write,
 /// sometimes) however loaded the machine is. Returns how many kills hit a running job.
 fn kill_and_resume(
@@ -266,7 +253,8 @@ fn kill_and_resume(
         total >= 4,
         "{job}: {total} units of work are too few to kill inside"
     );
-    let mut moments = Moments(seed);
+    // Seeded: the kill moments of a run are reproducible.
+    let mut moments = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut hits = 0;
     let mut args = fresh(&killed);
     for i in 0..kills {
@@ -274,10 +262,10 @@ fn kill_and_resume(
         if now + 1 >= total {
             break;
         }
-        // In the first half of what is left, so that the later kills find work too.
+        // In the first third of what is left, so that the later kills find work too.
         let left = (total - now - 1) as f64;
-        let target = now + 1 + moments.uniform(0.0, 0.5 * left + 1.0).floor() as usize;
-        let delay = Duration::from_secs_f64(moments.uniform(0.0, 0.03));
+        let target = now + 1 + moments.random_range(0.0..left / 3.0 + 1.0).floor() as usize;
+        let delay = Duration::from_secs_f64(moments.random_range(0.0..0.03));
         let mut child = rivulet()
             .args(&args)
             .stdout(Stdio::null())
@@ -370,11 +358,11 @@ fn dataset_survives_kill_9() {
             "--out",
             s(out),
             "--train",
-            "7",
+            "11",
             "--val",
             "1",
             "--seconds",
-            "0.3",
+            "0.2",
             "--seed",
             "4",
             "--max-particles",
@@ -447,32 +435,11 @@ fn train_survives_kill_9() {
     assert!(hits >= 3, "only {hits} kills hit the running job");
 }
 
-/// 0.6 s of the falling block at 50 fps (31 frames), rendered at 320 × 240 with a clean
-/// plate: (frames, camera).
-fn rendered_video(dir: &Path) -> (PathBuf, PathBuf) {
-    let sim = dir.join("sim");
-    let (ok, text) = run(&[
-        "simulate",
-        "falling_block",
-        "--out",
-        s(&sim),
-        "--seconds",
-        "0.6",
-        "--fps",
-        "50",
-    ]);
-    assert!(ok, "{text}");
-    let cam = small_camera(dir);
-    let frames = dir.join("frames");
-    let (ok, text) = run(&["render", s(&sim), "--camera", s(&cam), "--out", s(&frames)]);
-    assert!(ok, "{text}");
-    (frames, cam)
-}
-
 #[test]
 fn reconstruct_and_run_survive_kill_9() {
     let tmp = tempfile::tempdir().unwrap();
-    let (frames, cam) = rendered_video(tmp.path());
+    // 0.6 s at 50 fps: 31 frames.
+    let (_, frames, cam) = rendered(tmp.path(), "0.6", "50", &[]);
     let plate = frames.join("background/background.png");
     let (f, c, b) = (
         s(&frames).to_string(),

@@ -73,34 +73,13 @@ fn run_refuses_a_single_frame_before_any_work() {
 fn run_takes_a_video_file() {
     let tmp = tempfile::tempdir().unwrap();
     let p = |q: &std::path::Path| q.to_str().unwrap().to_string();
-    let sim = tmp.path().join("sim");
-    let (ok, text) = run(&[
-        "simulate",
-        "falling_block",
-        "--out",
-        &p(&sim),
-        "--seconds",
-        "0.12",
-        "--fps",
-        "50",
-    ]);
-    assert!(ok, "{text}");
-    let cam = common::small_camera(tmp.path());
-    let frames = tmp.path().join("frames");
     let mp4 = tmp.path().join("clip.mp4");
-    let (ok, text) = run(&[
-        "render",
-        &p(&sim),
-        "--camera",
-        &p(&cam),
-        "--out",
-        &p(&frames),
-        "--video",
-        &p(&mp4),
-        "--fps",
+    let (_, frames, cam) = common::rendered(
+        tmp.path(),
+        "0.12",
         "50",
-    ]);
-    assert!(ok, "{text}");
+        &["--video", &p(&mp4), "--fps", "50"],
+    );
     let out = tmp.path().join("run");
     let (ok, text) = run(&[
         "run",

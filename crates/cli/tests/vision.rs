@@ -12,35 +12,9 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// Simulates 0.1 s of the falling block at 20 fps (3 frames) and renders it with depth and
-/// masks. Returns (simulation folder, render folder, camera file).
+/// 0.1 s of the falling block at 20 fps (3 frames), rendered with depth and masks.
 fn rendered(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
-    let sim = dir.join("sim");
-    let (ok, text) = run(&[
-        "simulate",
-        "falling_block",
-        "--out",
-        s(&sim),
-        "--seconds",
-        "0.1",
-        "--fps",
-        "20",
-    ]);
-    assert!(ok, "{text}");
-    let cam = small_camera(dir);
-    let frames = dir.join("frames");
-    let (ok, text) = run(&[
-        "render",
-        s(&sim),
-        "--camera",
-        s(&cam),
-        "--out",
-        s(&frames),
-        "--depth",
-        "--masks",
-    ]);
-    assert!(ok, "{text}");
-    (sim, frames, cam)
+    common::rendered(dir, "0.1", "20", &["--depth", "--masks"])
 }
 
 fn read_ply(p: &Path) -> Vec<Vec3> {

@@ -56,3 +56,35 @@ pub fn copy_frames(from: &std::path::Path, to: &std::path::Path, n: usize) {
         std::fs::copy(from.join(&name), to.join(&name)).unwrap();
     }
 }
+
+/// Simulates the built-in falling block for `seconds` at `fps` and renders it with the
+/// 320 × 240 front camera (plus `render_args`, e.g. `--depth`). Returns (simulation
+/// folder, render folder, camera file); the render folder holds `background/background.png`.
+pub fn rendered(
+    dir: &std::path::Path,
+    seconds: &str,
+    fps: &str,
+    render_args: &[&str],
+) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
+    let p = |q: &std::path::Path| q.to_str().unwrap().to_string();
+    let sim = dir.join("sim");
+    let (ok, text) = run(&[
+        "simulate",
+        "falling_block",
+        "--out",
+        &p(&sim),
+        "--seconds",
+        seconds,
+        "--fps",
+        fps,
+    ]);
+    assert!(ok, "{text}");
+    let cam = small_camera(dir);
+    let frames = dir.join("frames");
+    let (sim_s, cam_s, frames_s) = (p(&sim), p(&cam), p(&frames));
+    let mut args = vec!["render", &sim_s, "--camera", &cam_s, "--out", &frames_s];
+    args.extend_from_slice(render_args);
+    let (ok, text) = run(&args);
+    assert!(ok, "{text}");
+    (sim, frames, cam)
+}
