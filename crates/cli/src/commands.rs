@@ -3,14 +3,14 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
-use glam::Vec3;
+use anyhow::{bail, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use rivulet_dataset::{generate, DatasetOptions, ImportOptions};
-use rivulet_particles::{FrameFormat, FrameWriter, ParticleSet};
+use rivulet_dataset::{
+    generate, simulate_frames, Checkpoint, DatasetOptions, FramesJob, ImportOptions,
+    SimulationSummary,
+};
+use rivulet_particles::FrameFormat;
 use rivulet_scene::Scene;
-use rivulet_sph::{run_frames_from, Dfsph, RunError, RunStats};
-use serde::Serialize;
 
 use crate::builtin;
 use crate::output::prepare_output_dir;
@@ -48,52 +48,6 @@ pub fn bar(len: u64, template: &str) -> ProgressBar {
     pb
 }
 
-/// `summary.json` of a simulation.
-#[derive(Serialize)]
-pub struct Summary {
-    pub scene: String,
-    pub status: String,
-    pub fluid_particles: usize,
-    pub boundary_particles: usize,
-    pub steps: u64,
-    pub frames: usize,
-    pub simulated_s: f64,
-    /// Wall time of the solver steps, frame output excluded.
-    pub wall_s: f64,
-    /// Wall time of the whole command, scene sampling and output included.
-    pub total_wall_s: f64,
-    pub ms_per_step: f64,
-    pub us_per_particle_step: f64,
-    /// wall_s / simulated_s / fluid_particles, in µs: the figure to compare solvers by.
-    pub wall_per_sim_s_per_particle_us: f64,
-    /// Mean over steps and particles of max(ρ/ρ0 − 1, 0), in percent.
-    pub density_error_avg_pct: f64,
-    /// Max over steps and particles of max(ρ/ρ0 − 1, 0), in percent.
-    pub density_error_max_pct: f64,
-    /// Fluid particles outside the container's bounds at the end.
-    pub escaped_particles: usize,
-    pub threads: usize,
-    pub pressure_iterations_avg: f64,
-    pub divergence_iterations_avg: f64,
-    pub viscosity_iterations_avg: f64,
-    pub mean_neighbors: f64,
-    pub dropped_in_obstacles: usize,
-    pub dropped_too_close: usize,
-    pub format: String,
-    /// Solver wall time per phase, seconds.
-    pub phase_times_s: rivulet_sph::PhaseTimes,
-}
-
-fn to_set(solver: &Dfsph) -> ParticleSet {
-    let arr = |v: Vec<Vec3>| v.into_iter().map(<[f32; 3]>::from).collect();
-    ParticleSet {
-        positions: arr(solver.positions()),
-        velocities: Some(arr(solver.velocities())),
-        density: Some(solver.densities()),
-        viscosity: None,
-    }
-}
-
 /// The options of `rivulet simulate`.
 pub struct SimulateOptions {
     pub seconds: Option<f64>,
@@ -108,20 +62,8 @@ pub struct SimulateOptions {
 }
 
 /// `rivulet simulate`.
-pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<Summary> {
+pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<SimulationSummary> {
     simulate_into(scene_name, out, opts, false)
-}
-
-/// `checkpoint.json` of a simulation: written atomically while it runs, read by `--resume`.
-#[derive(Serialize, serde::Deserialize)]
-struct Checkpoint {
-    /// The scene (with its duration), as `scene.toml` holds it.
-    scene_toml: String,
-    format: String,
-    /// The last frame written; the state is at t = frame / fps.
-    frame: usize,
-    stats: RunStats,
-    state: rivulet_sph::SolverState,
 }
 
 /// A checkpoint is written after a frame once this much wall time (seconds) has passed
@@ -140,7 +82,7 @@ pub fn simulate_into(
     out: &Path,
     opts: &SimulateOptions,
     demo: bool,
-) -> Result<Summary> {
+) -> Result<SimulationSummary> {
     let started = Instant::now();
     let SimulateOptions {
         seconds,
@@ -208,14 +150,7 @@ pub fn simulate_into(
         );
         None
     } else if resume {
-        let text = std::fs::read_to_string(&checkpoint_path).with_context(|| {
-            format!(
-                "{}: no checkpoint to resume from",
-                checkpoint_path.display()
-            )
-        })?;
-        let cp: Checkpoint = serde_json::from_str(&text)
-            .with_context(|| format!("{}: corrupt checkpoint", checkpoint_path.display()))?;
+        let cp = Checkpoint::load(&checkpoint_path)?;
         same_scene(&cp.scene_toml, &checkpoint_path)?;
         if cp.format != format.to_string() {
             bail!(
@@ -252,110 +187,32 @@ pub fn simulate_into(
             rivulet_scene::FLUID_BOUNDARY_GAP
         );
     }
-    let boundary = ParticleSet::from_positions(
-        built
-            .boundary
-            .positions
-            .iter()
-            .map(|p| (*p).into())
-            .collect(),
-    );
-    rivulet_particles::formats::ply::write(&out.join("boundary.ply"), &boundary)?;
-    let scene_path = out.join("scene.toml");
-    rivulet_particles::atomic_write(&scene_path, |w| w.write_all(scene.to_toml().as_bytes()))
-        .with_context(|| format!("{}: cannot write", scene_path.display()))?;
-
-    let (mut solver, done, stats0) = match checkpoint {
-        Some(cp) => {
-            let solver = Dfsph::restore(scene.solver.clone(), cp.state, &built.boundary.positions)
-                .with_context(|| format!("{}", checkpoint_path.display()))?;
-            eprintln!(
-                "resuming after frame {} (t = {:.3} s)",
-                cp.frame,
-                solver.time()
-            );
-            (solver, Some(cp.frame), cp.stats)
-        }
-        None => {
-            let solver = Dfsph::new(
-                scene.solver.clone(),
-                built.fluid_init(),
-                &built.boundary.positions,
-            )
-            .with_context(|| format!("{}", scene.source.display()))?;
-            (solver, None, RunStats::default())
-        }
-    };
-    let mut writer = FrameWriter::new(out, format, "fluid")?;
-    if let Some(done) = done {
-        for k in 0..=done {
-            writer.adopt(k, k as f64 / scene.fps)?;
-        }
-    }
-    let scene_toml = scene.to_toml();
-    let mut last_checkpoint = Instant::now();
     let pb = bar(
         (duration * 1000.0).round() as u64,
         "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} ms simulated ({eta} left) {msg}",
     );
-    let wall = Instant::now();
     let mut last_msg = Instant::now();
-    let fps = scene.fps;
-    let frame_count = (duration * fps + 1e-9).floor() as usize;
-    let result = run_frames_from(
-        &mut solver,
-        duration,
-        fps,
-        done,
-        stats0,
-        |k, s: &Dfsph, stats: &RunStats| -> Result<()> {
-            writer.write_frame(k, k as f64 / fps, &to_set(s))?;
-            if last_checkpoint.elapsed() >= checkpoint_every || k == frame_count {
-                last_checkpoint = Instant::now();
-                let cp = Checkpoint {
-                    scene_toml: scene_toml.clone(),
-                    format: format.to_string(),
-                    frame: k,
-                    stats: stats.clone(),
-                    state: s.state(),
-                };
-                let json = serde_json::to_vec(&cp)?;
-                rivulet_particles::atomic_write(&checkpoint_path, |w| w.write_all(&json))
-                    .with_context(|| format!("{}: cannot write", checkpoint_path.display()))?;
-            }
-            Ok(())
+    let summary = simulate_frames(
+        FramesJob {
+            scene: &scene,
+            built: &built,
+            out,
+            format,
+            checkpoint_every,
+            checkpoint,
+            started,
         },
-        |t| {
+        |line| pb.suspend(|| eprintln!("{line}")),
+        |t, wall| {
             pb.set_position((t * 1000.0) as u64);
             if last_msg.elapsed() > Duration::from_millis(500) {
                 last_msg = Instant::now();
-                pb.set_message(format!("{:.1} s wall", wall.elapsed().as_secs_f64()));
+                pb.set_message(format!("{wall:.1} s wall"));
             }
         },
     );
     pb.finish_and_clear();
-    let (stats, error) = match result {
-        Ok(s) => (s, None),
-        Err(failure) => {
-            let (s, e) = *failure;
-            (s, Some(e))
-        }
-    };
-    let summary = make_summary(&scene, &stats, &built, &solver, started, format, &error);
-    let json = serde_json::to_string_pretty(&summary)?;
-    rivulet_particles::atomic_write(&out.join("summary.json"), |w| w.write_all(json.as_bytes()))
-        .with_context(|| format!("{}: cannot write summary.json", out.display()))?;
-    if let Some(e) = error {
-        let kept = writer.paths().len();
-        match e {
-            RunError::Solver(e) => bail!(
-                "{}: {e}; the {kept} frames written so far are kept in {}",
-                scene.name,
-                out.display()
-            ),
-            RunError::Frame(e) => bail!("{e}"),
-        }
-    }
+    let summary = summary?;
     eprintln!(
         "{} steps in {:.2} s ({:.2} ms/step, {:.3} µs per particle-step), density error avg {:.4} % max {:.3} %, {} escaped",
         summary.steps,
@@ -367,50 +224,6 @@ pub fn simulate_into(
         summary.escaped_particles
     );
     Ok(summary)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn make_summary<E: std::fmt::Display>(
-    scene: &Scene,
-    stats: &RunStats,
-    built: &rivulet_scene::SceneParticles,
-    solver: &Dfsph,
-    started: Instant,
-    format: FrameFormat,
-    error: &Option<RunError<E>>,
-) -> Summary {
-    let steps = stats.steps.max(1) as f64;
-    let n = solver.fluid_count();
-    Summary {
-        scene: scene.name.clone(),
-        status: match error {
-            None => "ok".into(),
-            Some(e) => e.to_string(),
-        },
-        fluid_particles: n,
-        boundary_particles: solver.boundary_count(),
-        steps: stats.steps,
-        frames: stats.frames,
-        simulated_s: stats.simulated_s,
-        wall_s: stats.wall_s,
-        total_wall_s: started.elapsed().as_secs_f64(),
-        ms_per_step: stats.wall_s / steps * 1e3,
-        us_per_particle_step: stats.wall_s / steps / n as f64 * 1e6,
-        wall_per_sim_s_per_particle_us: stats.wall_s / stats.simulated_s.max(1e-12) / n as f64
-            * 1e6,
-        density_error_avg_pct: stats.density_error_avg * 100.0,
-        density_error_max_pct: stats.density_error_max * 100.0,
-        escaped_particles: built.count_outside(&solver.positions()),
-        threads: rayon::current_num_threads(),
-        pressure_iterations_avg: stats.pressure_iterations_avg,
-        divergence_iterations_avg: stats.divergence_iterations_avg,
-        viscosity_iterations_avg: stats.viscosity_iterations_avg,
-        mean_neighbors: stats.mean_neighbors,
-        dropped_in_obstacles: built.dropped_in_obstacles,
-        dropped_too_close: built.dropped_too_close,
-        format: format.to_string(),
-        phase_times_s: solver.phase_times(),
-    }
 }
 
 /// `rivulet scenes`.
