@@ -8,7 +8,7 @@ use indicatif::ProgressBar;
 use rivulet_particles::FrameFormat;
 use rivulet_pipeline::{
     run_pipeline, FinetuneParams, Parameters, PredictParams, Progress, ReportParams, RunSummary,
-    VelocityParams,
+    VelocityParams, ViscosityFitMethod,
 };
 use rivulet_vision::sequence::EmptyFrames;
 
@@ -87,10 +87,12 @@ pub struct RunArgs {
     /// Fine-tuning iterations on the observed sequence (0: none).
     #[arg(long, default_value_t = 30)]
     pub finetune_iterations: usize,
-    /// Fit the model's viscosity input to the observed sequence (summary.json:
-    /// viscosity_estimate, viscosity_interval); the estimate replaces --viscosity.
-    #[arg(long)]
-    pub fit_viscosity: bool,
+    /// Fit the viscosity to the observed sequence (summary.json: viscosity_estimate,
+    /// viscosity_interval); the estimate replaces --viscosity. `solver` (the default):
+    /// the reference solver simulates from observed frames at each candidate viscosity;
+    /// `network`: the model's viscosity input by its two-step error.
+    #[arg(long, num_args = 0..=1, default_missing_value = "solver", value_name = "FIT")]
+    pub fit_viscosity: Option<ViscosityFitMethod>,
     /// Fine-tuning learning rate.
     #[arg(long, default_value_t = 1e-4)]
     pub finetune_lr: f32,
@@ -387,7 +389,7 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
         velocity_window: 3,
         finetune_iterations: opts.finetune_iterations,
         finetune_lr: 1e-4,
-        fit_viscosity: false,
+        fit_viscosity: None,
         format: "ply".into(),
         // Meshes for Blender, Houdini or ParaView beside the predicted particles.
         surface: true,

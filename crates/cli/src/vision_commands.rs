@@ -15,7 +15,7 @@ use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::pipeline::{refine_to_count, Refine};
 use rivulet_vision::reconstruct::{candidates, ReconstructOptions};
-use rivulet_vision::render::{Backdrop, Solid};
+use rivulet_vision::render::Backdrop;
 use rivulet_vision::segment::{segment, SegmentOptions};
 use rivulet_vision::sequence::{
     ffmpeg_available, read_frames, reconstruct_sequence, EmptyFrames, Event, FrameSource,
@@ -109,17 +109,7 @@ fn particle_frames(dir: &Path) -> Result<Vec<PathBuf>> {
 pub fn backdrop(camera: &Camera, scene: Option<&Scene>) -> Result<Backdrop> {
     let view = camera.view();
     match scene {
-        Some(s) => {
-            let (meshes, bounds) = s.meshes()?;
-            let solids: Vec<Solid> = meshes
-                .iter()
-                .map(|(what, m)| Solid {
-                    mesh: m,
-                    container: what == "[container]",
-                })
-                .collect();
-            Ok(Backdrop::new(view, &solids, bounds.0.y))
-        }
+        Some(s) => Ok(Backdrop::of_scene(view, s)?),
         None => Ok(Backdrop::new(view, &[], 0.0)),
     }
 }

@@ -36,6 +36,7 @@
 //! reconstructed fluid, fewer than two frames, a model file of another architecture.
 
 mod report;
+pub mod viscosity;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -52,6 +53,7 @@ use rivulet_vision::sequence::{reconstruct_sequence, FrameFlag, SequenceParams};
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 pub use report::{previews, write_html, Previews};
+pub use viscosity::{ViscosityFit, ViscosityFitMethod, VISCOSITY_GRID};
 
 /// Why a run stopped. Every message names the file or the stage.
 #[derive(Debug, thiserror::Error)]
@@ -124,9 +126,9 @@ pub struct FinetuneParams {
     pub batch_size: usize,
     pub learning_rate: f32,
     pub seed: u64,
-    /// Fit the model's viscosity input to the observed sequence first (see
-    /// [`fit_viscosity`]); the estimate then replaces `PredictParams::viscosity`.
-    pub fit_viscosity: bool,
+    /// Fit the viscosity to the observed sequence first (see [`viscosity`]); the
+    /// estimate then replaces `PredictParams::viscosity` as the network's input.
+    pub fit_viscosity: Option<ViscosityFitMethod>,
 }
 
 impl Default for FinetuneParams {
@@ -138,7 +140,7 @@ impl Default for FinetuneParams {
             batch_size: 1,
             learning_rate: 1e-4,
             seed: 0,
-            fit_viscosity: false,
+            fit_viscosity: None,
         }
     }
 }
@@ -245,73 +247,6 @@ pub struct FinetuneDone {
     /// The viscosity fit, when asked.
     pub viscosity: Option<ViscosityFit>,
     pub seconds: f64,
-}
-
-/// The viscosity input that best explains the observed sequence.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct ViscosityFit {
-    /// Kinematic viscosity, m²/s.
-    pub viscosity_estimate: f64,
-    /// [low, high]: the neighbouring grid values of the best one, widened to every grid
-    /// value whose error is within 1 % of the best (a resolution interval of the fit, not
-    /// a statistical one).
-    pub viscosity_interval: [f64; 2],
-    /// (viscosity, err_n2 in metres) per grid value.
-    pub curve: Vec<(f64, f64)>,
-}
-
-/// The grid of [`fit_viscosity`]: half-decades from water-like to lava-like, m²/s.
-pub const VISCOSITY_GRID: [f64; 9] = [0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0];
-
-/// Fits the network's viscosity input to the observed sequence: the grid value that
-/// minimises err_n2 (the mean position error after two network steps from observed
-/// states, as DLF's metric) over the sequence. `None` when the sequence cannot tell
-/// (fewer than 3 frames, so no two-step sample, or no grid value with a finite error):
-/// the caller keeps the given viscosity.
-pub fn fit_viscosity(
-    net: &rivulet_cconv::network::CConvNet,
-    record: &SceneRecord,
-    progress: &mut dyn FnMut(Progress),
-) -> Option<ViscosityFit> {
-    if record.frames < 3 {
-        return None;
-    }
-    let stride = (record.frames / 5).max(1);
-    let mut curve = Vec::new();
-    for (i, nu) in VISCOSITY_GRID.iter().enumerate() {
-        let mut r = record.clone();
-        r.viscosity.iter_mut().for_each(|v| *v = *nu as f32);
-        let e = rivulet_cconv::eval::step_errors(net, std::slice::from_ref(&r), stride);
-        curve.push((*nu, e.err_n2));
-        progress(Progress::Step {
-            done: i + 1,
-            total: VISCOSITY_GRID.len(),
-            message: format!("viscosity {nu} m²/s: err_n2 {:.4} m", e.err_n2),
-        });
-    }
-    // A grid value where the network blew up (NaN, ∞) is never the best.
-    let best = (0..curve.len())
-        .filter(|&i| curve[i].1.is_finite())
-        .min_by(|&a, &b| curve[a].1.total_cmp(&curve[b].1))?;
-    let tol = curve[best].1 * 1.01;
-    let near: Vec<usize> = (0..curve.len()).filter(|&i| curve[i].1 <= tol).collect();
-    let lo = near
-        .iter()
-        .min()
-        .copied()
-        .unwrap_or(best)
-        .min(best.saturating_sub(1));
-    let hi = near
-        .iter()
-        .max()
-        .copied()
-        .unwrap_or(best)
-        .max((best + 1).min(curve.len() - 1));
-    Some(ViscosityFit {
-        viscosity_estimate: curve[best].0,
-        viscosity_interval: [curve[lo].0, curve[hi].0],
-        curve,
-    })
 }
 
 /// The prediction stage's record.
@@ -742,6 +677,18 @@ fn observed_record(
     })
 }
 
+/// The reconstruction stage's fluid masks, as the solver viscosity fit's reference.
+fn observed_masks(p: &Parameters) -> Result<viscosity::MaskMismatch, PipelineError> {
+    let dir = p.out.join("reconstruction").join("masks");
+    let masks = rivulet_vision::images::list_frames(&dir)?
+        .iter()
+        .map(|f| rivulet_vision::images::read_mask(f))
+        .collect::<Result<Vec<_>, _>>()?;
+    let backdrop = rivulet_vision::render::Backdrop::of_scene(p.reconstruct.camera.view(), &p.scene)?;
+    viscosity::MaskMismatch::new(backdrop, 1.5 * p.scene.solver.particle_radius, &masks)
+        .map_err(|e| file_error(&dir, e.to_string()))
+}
+
 /// Stage 3: Algorithm 1's step 12, a bounded fine-tuning on the observed sequence.
 fn finetune_stage(
     p: &Parameters,
@@ -754,18 +701,40 @@ fn finetune_stage(
     let mut fitted = None;
     let owned;
     let mut record = record;
-    let fit = if p.finetune.fit_viscosity {
-        let fit = fit_viscosity(model.net(), record, progress);
-        if fit.is_none() {
-            progress(Progress::Warning(&format!(
-                "viscosity fit skipped: {} observed frames give no finite two-step error; the prediction keeps viscosity {} m²/s",
-                record.frames, p.predict.viscosity
-            )));
+    let fit = match p.finetune.fit_viscosity {
+        Some(ViscosityFitMethod::Solver) => {
+            let params = viscosity::SolverFitParams::new(p.scene.solver.clone());
+            match observed_masks(p).and_then(|score| {
+                viscosity::fit_viscosity_solver(record, &score, &params, progress)
+                    .map_err(|e| PipelineError::Invalid(e.to_string()))
+            }) {
+                Ok(fit) => Some(fit),
+                Err(e) => {
+                    progress(Progress::Warning(&format!(
+                        "{e}; the prediction keeps viscosity {} m²/s",
+                        p.predict.viscosity
+                    )));
+                    None
+                }
+            }
         }
-        fit
-    } else {
-        None
+        Some(ViscosityFitMethod::Network) => {
+            let fit = viscosity::fit_viscosity_network(model.net(), record, progress);
+            if fit.is_none() {
+                progress(Progress::Warning(&format!(
+                    "viscosity fit skipped: {} observed frames give no finite two-step error; the prediction keeps viscosity {} m²/s",
+                    record.frames, p.predict.viscosity
+                )));
+            }
+            fit
+        }
+        None => None,
     };
+    if let Some(fit) = &fit {
+        for note in &fit.notes {
+            progress(Progress::Warning(&format!("viscosity fit: {note}")));
+        }
+    }
     if let Some(fit) = fit {
         let mut r = record.clone();
         r.viscosity

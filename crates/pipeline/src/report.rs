@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use base64::Engine;
 use plotters::prelude::*;
 use rayon::prelude::*;
-use rivulet_vision::render::{Backdrop, Solid};
+use rivulet_vision::render::Backdrop;
 use rivulet_vision::sequence::SequenceSummary;
 
 use crate::{file_error, particle_frames, Parameters, PipelineError, Progress, RunSummary};
@@ -52,15 +52,7 @@ pub fn previews(
     let dir = p.out.join("previews");
     std::fs::create_dir_all(&dir).map_err(|e| file_error(&dir, format!("cannot create: {e}")))?;
     let camera = &p.reconstruct.camera;
-    let (meshes, bounds) = p.scene.meshes()?;
-    let solids: Vec<Solid> = meshes
-        .iter()
-        .map(|(what, m)| Solid {
-            mesh: m,
-            container: what == "[container]",
-        })
-        .collect();
-    let backdrop = Backdrop::new(camera.view(), &solids, bounds.0.y);
+    let backdrop = Backdrop::of_scene(camera.view(), &p.scene)?;
     let splat = 1.5 * p.scene.solver.particle_radius;
     let k = p.report.previews;
     let save = |img: &image::RgbImage, name: &str| -> Result<PathBuf, PipelineError> {
@@ -324,7 +316,7 @@ pub fn write_html(path: &Path, s: &RunSummary, previews: &Previews) -> Result<()
     if let (Some(e), Some([lo, hi])) = (s.viscosity_estimate, s.viscosity_interval) {
         row(
             "viscosity estimate [interval] (m²/s)",
-            format!("{e} [{lo}, {hi}]"),
+            format!("{e:.4} [{lo:.4}, {hi:.4}]"),
         );
     }
     row(
@@ -416,12 +408,27 @@ pub fn write_html(path: &Path, s: &RunSummary, previews: &Previews) -> Result<()
     }
     if let Some(v) = &s.finetune.viscosity {
         let pts: Vec<(f64, f64)> = v.curve.iter().map(|(nu, e)| (nu.log10(), *e)).collect();
+        let (title, axis, name) = match v.method {
+            crate::ViscosityFitMethod::Solver => (
+                "Viscosity fit: the reference solver's silhouettes against the video's masks",
+                "mean 1 − IoU",
+                "1 − IoU",
+            ),
+            crate::ViscosityFitMethod::Network => (
+                "Viscosity fit: err_n2 against the network's viscosity input",
+                "err_n2 (m)",
+                "err_n2",
+            ),
+        };
         h.push_str(&plot(
-            "Viscosity fit: err_n2 against the viscosity input",
+            title,
             "log10 viscosity (m²/s)",
-            "err_n2 (m)",
-            &[("err_n2", BLUE, pts)],
+            axis,
+            &[(name, BLUE, pts)],
         ));
+        for note in &v.notes {
+            h.push_str(&format!("<p>Viscosity fit: {}</p>\n", esc(note)));
+        }
     }
     h.push_str(&plot(
         "Density error over the predicted frames",

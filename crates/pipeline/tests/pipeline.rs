@@ -277,7 +277,7 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
     let mut vtu = parameters(&fx, SOLIDS, "vtu");
     vtu.predict.format = FrameFormat::Vtu;
     vtu.finetune.iterations = 0;
-    vtu.finetune.fit_viscosity = true;
+    vtu.finetune.fit_viscosity = Some(rivulet_pipeline::ViscosityFitMethod::Network);
     vtu.predict.frames = 2;
     let (r, log) = events(&vtu);
     let s = r.unwrap();

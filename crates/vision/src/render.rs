@@ -10,6 +10,7 @@
 use glam::Vec3;
 use image::{GrayImage, Luma, Rgb, RgbImage};
 use rivulet_geometry::TriMesh;
+use rivulet_scene::{Scene, SceneError};
 
 use crate::camera::View;
 use crate::images::DepthMap;
@@ -105,16 +106,35 @@ impl Backdrop {
         &self.view
     }
 
-    /// Renders one frame: the backdrop with `particles` as spheres of radius `radius`.
-    pub fn render(&self, particles: &[[f32; 3]], radius: f32) -> Frame {
+    /// The static scene of `scene` (its container and obstacles, the floor at the
+    /// container's bottom) seen through `view`.
+    pub fn of_scene(view: View, scene: &Scene) -> Result<Backdrop, SceneError> {
+        let (meshes, bounds) = scene.meshes()?;
+        let solids: Vec<Solid> = meshes
+            .iter()
+            .map(|(what, m)| Solid {
+                mesh: m,
+                container: what == "[container]",
+            })
+            .collect();
+        Ok(Backdrop::new(view, &solids, bounds.0.y))
+    }
+
+    /// Splats `particles` as spheres of radius `radius` into `depth` (a copy of the
+    /// backdrop's), calling `hit(i, du, dv, nz)` wherever a sphere is the nearest surface
+    /// so far at pixel i: (du, dv) is the pixel's offset from the sphere's centre in radii
+    /// and nz the sphere's normal towards the camera.
+    fn splat(
+        &self,
+        particles: impl Iterator<Item = Vec3>,
+        radius: f32,
+        depth: &mut [f32],
+        mut hit: impl FnMut(usize, f32, f32, f32),
+    ) {
         let view = &self.view;
         let (w, h) = (view.width as usize, view.height as usize);
-        let mut rgb = self.rgb.clone();
-        let mut depth = self.depth.clone();
-        let mut fluid = vec![false; w * h];
-        let l = light();
         for p in particles {
-            let Some((u, v, z)) = view.project(Vec3::from(*p)) else {
+            let Some((u, v, z)) = view.project(p) else {
                 continue;
             };
             if z <= radius {
@@ -143,12 +163,37 @@ impl Backdrop {
                         continue;
                     }
                     depth[i] = zs;
-                    fluid[i] = true;
-                    let n = view.right * du - view.up * dv - view.forward * nz;
-                    rgb[i] = shade_water(n, -view.forward, l);
+                    hit(i, du, dv, nz);
                 }
             }
         }
+    }
+
+    /// The fluid mask alone of [`Backdrop::render`] (row-major, true = fluid), without
+    /// shading: what an analysis-by-synthesis fit compares with observed masks.
+    pub fn mask(&self, particles: &[Vec3], radius: f32) -> Vec<bool> {
+        let mut depth = self.depth.clone();
+        let mut fluid = vec![false; depth.len()];
+        self.splat(particles.iter().copied(), radius, &mut depth, |i, _, _, _| {
+            fluid[i] = true
+        });
+        fluid
+    }
+
+    /// Renders one frame: the backdrop with `particles` as spheres of radius `radius`.
+    pub fn render(&self, particles: &[[f32; 3]], radius: f32) -> Frame {
+        let view = &self.view;
+        let w = view.width as usize;
+        let mut rgb = self.rgb.clone();
+        let mut depth = self.depth.clone();
+        let mut fluid = vec![false; depth.len()];
+        let l = light();
+        let points = particles.iter().map(|p| Vec3::from(*p));
+        self.splat(points, radius, &mut depth, |i, du, dv, nz| {
+            fluid[i] = true;
+            let n = view.right * du - view.up * dv - view.forward * nz;
+            rgb[i] = shade_water(n, -view.forward, l);
+        });
         let depth_map = DepthMap {
             width: view.width,
             height: view.height,
@@ -290,5 +335,34 @@ mod tests {
             "{}",
             f.depth.at(40, 30)
         );
+    }
+
+    #[test]
+    fn mask_alone_matches_the_rendered_mask() {
+        let view = camera().view();
+        let boxm = TriMesh::box_mesh(Vec3::new(-0.3, -0.3, -0.3), Vec3::new(0.0, 0.3, 0.3));
+        let bd = Backdrop::new(
+            view,
+            &[Solid {
+                mesh: &boxm,
+                container: false,
+            }],
+            -1.0,
+        );
+        // Particles in front of, inside and behind the obstacle, and off screen.
+        let particles: Vec<[f32; 3]> = (0..40)
+            .map(|i| {
+                let t = i as f32 / 40.0;
+                [-0.6 + 1.2 * t, 0.2 * (7.0 * t).sin(), -0.8 + 1.6 * t]
+            })
+            .chain([[50.0, 0.0, 0.0]])
+            .collect();
+        let f = bd.render(&particles, 0.08);
+        let points: Vec<Vec3> = particles.iter().map(|p| Vec3::from(*p)).collect();
+        let m = bd.mask(&points, 0.08);
+        let from_render: Vec<bool> = f.mask.pixels().map(|p| p.0[0] > 0).collect();
+        assert_eq!(m, from_render);
+        // Some of them are hidden by the obstacle, some seen.
+        assert!(m.iter().any(|&b| b) && !m.iter().all(|&b| b));
     }
 }
