@@ -1,6 +1,6 @@
 #!/bin/bash
 # Viscosity from video: the §4.4 scene at known viscosities, simulated 1 s, filmed, and
-# `rivulet run --fit-viscosity` (no fine-tuning, one predicted frame).
+# `rivulet run --fit-viscosity $FIT` (solver by default; no fine-tuning, one predicted frame).
 #   bash bench/pipeline/viscosity.sh RIVULET_BINARY WORK_DIR
 set -e
 B=${1:-target/release/rivulet}
@@ -21,6 +21,6 @@ for nu in 0.01 0.1 1.0 5.0; do
   rm -rf "$D/run"
   $B --threads 2 run --frames "$D/video" --camera "$CAM" --scene "$D/scene.toml" --predict 1 \
     --out "$D/run" --background "$D/video/background/background.png" \
-    --finetune-iterations 0 --fit-viscosity 2>&1 | grep -v "^stage" | tail -2
-  python3 -c "import json; s=json.load(open('$D/run/summary.json')); print('nu $nu: estimate', s['viscosity_estimate'], 'interval', s['viscosity_interval'], 'curve', [(c[0], round(c[1],5)) for c in s['finetune']['viscosity']['curve']])"
+    --finetune-iterations 0 --fit-viscosity ${FIT:-solver} 2>&1 | grep -v "^stage" | tail -2
+  python3 -c "import json; s=json.load(open('$D/run/summary.json')); print('nu $nu: estimate', s['viscosity_estimate'], 'ratio', s['viscosity_estimate'] / $nu, 'interval', s['viscosity_interval'], 'curve', [(c[0], round(c[1],5)) for c in s['finetune']['viscosity']['curve']])"
 done

@@ -110,9 +110,11 @@ pub struct RunArgs {
     /// smoothing length).
     #[arg(long, default_value_t = 4.0, requires = "surface")]
     pub surface_support: f32,
-    /// After each step, push particles that crossed a solid back out.
+    /// Leave out the safeguard after each step's constraint solve that pushes particles
+    /// that still crossed a solid back out (on by default in `run`: the solve alone let
+    /// 0–2 of ~400,000 particle-frames into solids in bench/pipeline/results.md).
     #[arg(long)]
-    pub project_boundary: bool,
+    pub no_project_boundary: bool,
     /// Leave out the PBD density and boundary constraint solve (Algorithm 2) that follows
     /// each network step by default (it keeps reconstructed fluid out of the solids).
     #[arg(long)]
@@ -185,7 +187,7 @@ impl RunArgs {
                 model: self.model.clone(),
                 frames: self.predict,
                 format,
-                project_boundary: self.project_boundary,
+                project_boundary: !self.no_project_boundary,
                 constrain: !self.no_constrain,
                 max_speed: self.max_speed,
                 viscosity: self.viscosity,
@@ -397,7 +399,7 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
         surface_support: 4.0,
         // The safeguard after the constraint solve: the constraint alone let 2 of 400,000
         // particle-frames into a solid here (bench/pipeline/results.md), with it none.
-        project_boundary: true,
+        no_project_boundary: false,
         no_constrain: false,
         viscosity: 0.01,
         max_speed: 200.0,

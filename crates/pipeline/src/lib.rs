@@ -127,7 +127,8 @@ pub struct FinetuneParams {
     pub learning_rate: f32,
     pub seed: u64,
     /// Fit the viscosity to the observed sequence first (see [`viscosity`]); the
-    /// estimate then replaces `PredictParams::viscosity` as the network's input.
+    /// estimate (clamped to the network's training range, [`ViscosityFit::network_input`])
+    /// then replaces `PredictParams::viscosity` as the network's input.
     pub fit_viscosity: Option<ViscosityFitMethod>,
 }
 
@@ -684,7 +685,8 @@ fn observed_masks(p: &Parameters) -> Result<viscosity::MaskMismatch, PipelineErr
         .iter()
         .map(|f| rivulet_vision::images::read_mask(f))
         .collect::<Result<Vec<_>, _>>()?;
-    let backdrop = rivulet_vision::render::Backdrop::of_scene(p.reconstruct.camera.view(), &p.scene)?;
+    let backdrop =
+        rivulet_vision::render::Backdrop::of_scene(p.reconstruct.camera.view(), &p.scene)?;
     viscosity::MaskMismatch::new(backdrop, 1.5 * p.scene.solver.particle_radius, &masks)
         .map_err(|e| file_error(&dir, e.to_string()))
 }
@@ -739,7 +741,7 @@ fn finetune_stage(
         let mut r = record.clone();
         r.viscosity
             .iter_mut()
-            .for_each(|v| *v = fit.viscosity_estimate as f32);
+            .for_each(|v| *v = fit.network_input as f32);
         owned = r;
         fitted = Some(fit);
         record = &owned;
@@ -1250,7 +1252,7 @@ pub fn run_pipeline(
             let last = xs.len() - 1;
             let mut pp = p.clone();
             if let Some(v) = &fdone.viscosity {
-                pp.predict.viscosity = v.viscosity_estimate as f32;
+                pp.predict.viscosity = v.network_input as f32;
             }
             let d = predict_stage(&pp, &fdone.model, &xs[last], &vs[last], &dir, progress)?;
             write_json(&done_path(&p.out, "prediction"), &d)?;

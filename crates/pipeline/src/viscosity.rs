@@ -146,8 +146,13 @@ pub struct ViscosityFit {
     /// The score of each window's relaxed start against its own frame.
     #[serde(default)]
     pub start_mismatch: Vec<f64>,
+    /// The viscosity input the network gets for fine-tuning and prediction: the estimate,
+    /// clamped to the viscosities the shipped networks were trained on
+    /// ([`rivulet_dataset::random_scene::VISCOSITY_RANGE`]); a network fed an input far
+    /// outside them diverges.
+    pub network_input: f64,
     /// Something the user should know: a flat error curve, an estimate at the grid's
-    /// edge, windows where the solver failed.
+    /// edge, windows where the solver failed, a clamped network input.
     #[serde(default)]
     pub notes: Vec<String>,
 }
@@ -417,7 +422,15 @@ pub fn fit_viscosity_solver(
             VISCOSITY_GRID[0], VISCOSITY_GRID[8]
         ));
     }
+    let (lo_in, hi_in) = rivulet_dataset::random_scene::VISCOSITY_RANGE;
+    let network_input = estimate.clamp(lo_in as f64, hi_in as f64);
+    if network_input != estimate {
+        notes.push(format!(
+            "the estimate {estimate:.3} m²/s is outside the {lo_in}–{hi_in} m²/s the shipped networks were trained on; their viscosity input is clamped to {network_input} m²/s, so the prediction moves like the nearest fluid they know"
+        ));
+    }
     Ok(ViscosityFit {
+        network_input,
         viscosity_estimate: estimate,
         viscosity_interval: [lo, hi],
         curve,
@@ -440,9 +453,7 @@ fn mean_of(e: &[f64], pick: &[usize]) -> f64 {
 /// The candidate with the least mean error over `pick` (the first of equals).
 fn best_candidate(evaluated: &[(f64, Vec<f64>)], pick: &[usize]) -> usize {
     (0..evaluated.len())
-        .min_by(|&a, &b| {
-            mean_of(&evaluated[a].1, pick).total_cmp(&mean_of(&evaluated[b].1, pick))
-        })
+        .min_by(|&a, &b| mean_of(&evaluated[a].1, pick).total_cmp(&mean_of(&evaluated[b].1, pick)))
         .expect("at least one candidate")
 }
 
@@ -519,6 +530,7 @@ pub fn fit_viscosity_network(
         .unwrap_or(best)
         .max((best + 1).min(curve.len() - 1));
     Some(ViscosityFit {
+        network_input: curve[best].0,
         viscosity_estimate: curve[best].0,
         viscosity_interval: [curve[lo].0, curve[hi].0],
         curve,

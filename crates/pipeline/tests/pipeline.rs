@@ -277,22 +277,23 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
     let mut vtu = parameters(&fx, SOLIDS, "vtu");
     vtu.predict.format = FrameFormat::Vtu;
     vtu.finetune.iterations = 0;
-    vtu.finetune.fit_viscosity = Some(rivulet_pipeline::ViscosityFitMethod::Network);
+    vtu.finetune.fit_viscosity = Some(rivulet_pipeline::ViscosityFitMethod::Solver);
     vtu.predict.frames = 2;
     let (r, log) = events(&vtu);
     let s = r.unwrap();
-    // The viscosity fit: the grid value of least err_n2, inside its interval, in
-    // summary.json, and the prediction's viscosity input.
+    // The solver viscosity fit: its estimate inside its interval, in summary.json, the 9
+    // grid values and 2 refinements, and the prediction's viscosity input, clamped to the
+    // network's training range.
     let fit = s.finetune.viscosity.as_ref().unwrap();
-    let best = fit.curve.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
-    assert_eq!(s.viscosity_estimate, Some(best.0));
+    assert_eq!(fit.method, rivulet_pipeline::ViscosityFitMethod::Solver);
+    let e = fit.viscosity_estimate;
+    assert_eq!(s.viscosity_estimate, Some(e));
     let [lo, hi] = s.viscosity_interval.unwrap();
-    assert!(
-        lo < best.0 && best.0 <= hi || lo <= best.0 && best.0 < hi,
-        "{lo} {} {hi}",
-        best.0
-    );
-    assert_eq!(fit.curve.len(), rivulet_pipeline::VISCOSITY_GRID.len());
+    assert!(lo <= e && e <= hi, "{lo} {e} {hi}");
+    assert_eq!(fit.curve.len(), rivulet_pipeline::VISCOSITY_GRID.len() + 2);
+    assert_eq!(fit.windows, vec![0], "six frames leave one start");
+    let (a, b) = rivulet_dataset::random_scene::VISCOSITY_RANGE;
+    assert_eq!(fit.network_input, e.clamp(a as f64, b as f64));
     let json = std::fs::read_to_string(vtu.out.join("summary.json")).unwrap();
     assert!(json.contains("\"viscosity_estimate\"") && json.contains("\"viscosity_interval\""));
     let first =
@@ -301,7 +302,7 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
         .viscosity
         .unwrap()
         .iter()
-        .all(|v| (*v as f64 - best.0).abs() < 1e-6));
+        .all(|v| (*v as f64 - fit.network_input).abs() < 1e-6));
     assert!(vtu.out.join("prediction/fluid.pvd").is_file(), "{log:?}");
     assert!(vtu.out.join("prediction/fluid_00002.vtu").is_file());
     assert_eq!(s.prediction.frames, 2);
@@ -311,9 +312,21 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
     many.reconstruct.count = Some(1500);
     many.reconstruct.recon.max_inflation = 1.0;
     many.finetune.iterations = 0;
+    many.finetune.fit_viscosity = Some(rivulet_pipeline::ViscosityFitMethod::Network);
     many.predict.frames = 1;
     let (r, log) = events(&many);
     let s = r.unwrap();
+    // The network fit: the grid value of least err_n2, inside its interval.
+    let fit = s.finetune.viscosity.as_ref().unwrap();
+    let best = fit.curve.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+    assert_eq!(s.viscosity_estimate, Some(best.0));
+    let [lo, hi] = s.viscosity_interval.unwrap();
+    assert!(
+        lo <= best.0 && best.0 <= hi && lo < hi,
+        "{lo} {} {hi}",
+        best.0
+    );
+    assert_eq!(fit.curve.len(), rivulet_pipeline::VISCOSITY_GRID.len());
     assert_eq!(s.flagged_frames.len(), 6, "{log:?}");
     assert_eq!(s.particles, 1500);
     assert!(

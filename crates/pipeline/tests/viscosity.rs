@@ -115,10 +115,16 @@ fn mask_mismatch_is_zero_on_the_truth_and_refuses_other_sizes() {
     let record = rivulet_dataset::simulate_record(&s, |_| {}).unwrap();
     let score = masks(&s, &record);
     let n = record.particles;
-    let frame: Vec<Vec3> = record.positions[5 * n..6 * n].iter().map(|p| Vec3::from(*p)).collect();
+    let frame: Vec<Vec3> = record.positions[5 * n..6 * n]
+        .iter()
+        .map(|p| Vec3::from(*p))
+        .collect();
     use rivulet_pipeline::viscosity::FrameScore;
     assert_eq!(score.score(5, &frame), 0.0);
-    let shifted: Vec<Vec3> = frame.iter().map(|p| *p + Vec3::new(0.2, 0.0, 0.0)).collect();
+    let shifted: Vec<Vec3> = frame
+        .iter()
+        .map(|p| *p + Vec3::new(0.2, 0.0, 0.0))
+        .collect();
     assert!(score.score(5, &shifted) > 0.1);
     let camera = Camera::from_toml(CAMERA, Path::new("camera.toml")).unwrap();
     let bd = Backdrop::of_scene(camera.view(), &s).unwrap();

@@ -174,9 +174,12 @@ impl Backdrop {
     pub fn mask(&self, particles: &[Vec3], radius: f32) -> Vec<bool> {
         let mut depth = self.depth.clone();
         let mut fluid = vec![false; depth.len()];
-        self.splat(particles.iter().copied(), radius, &mut depth, |i, _, _, _| {
-            fluid[i] = true
-        });
+        self.splat(
+            particles.iter().copied(),
+            radius,
+            &mut depth,
+            |i, _, _, _| fluid[i] = true,
+        );
         fluid
     }
 
