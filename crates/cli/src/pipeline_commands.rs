@@ -84,6 +84,11 @@ pub struct RunArgs {
     /// trajectories that gives each frame's velocity (0: the next-frame difference, eq. 2).
     #[arg(long, default_value_t = 3)]
     pub velocity_window: usize,
+    /// Relax every observed frame to the liquid's density and the walls (positions only)
+    /// before fine-tuning and prediction: a monocular reconstruction is denser than the
+    /// liquid where the silhouette hides its depth.
+    #[arg(long)]
+    pub relax: bool,
     /// Fine-tuning iterations on the observed sequence (0: none).
     #[arg(long, default_value_t = 30)]
     pub finetune_iterations: usize,
@@ -176,6 +181,7 @@ impl RunArgs {
                 smooth: (self.smooth > 0.0).then_some(self.smooth),
                 mean: self.mean_velocity,
                 window: self.velocity_window,
+                relax: self.relax,
             },
             finetune: FinetuneParams {
                 iterations: self.finetune_iterations,
@@ -389,6 +395,7 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
         smooth: 0.15,
         mean_velocity: false,
         velocity_window: 3,
+        relax: false,
         finetune_iterations: opts.finetune_iterations,
         finetune_lr: 1e-4,
         fit_viscosity: None,

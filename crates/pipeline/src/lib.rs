@@ -35,6 +35,7 @@
 //! Bad inputs fail before any long work: a scene whose container does not hold the
 //! reconstructed fluid, fewer than two frames, a model file of another architecture.
 
+pub mod relax;
 mod report;
 pub mod viscosity;
 
@@ -105,6 +106,10 @@ pub struct VelocityParams {
     /// a 2r lattice moves in steps of 2r, so one difference is quantised; a quadratic
     /// is exact under constant acceleration (free fall).
     pub window: usize,
+    /// Relax every observed frame to the liquid's density and the walls, positions only,
+    /// after the velocities are taken ([`relax::Relaxation`]): the fine-tuning and the
+    /// prediction then start from states the liquid can be in.
+    pub relax: bool,
 }
 
 impl Default for VelocityParams {
@@ -114,6 +119,7 @@ impl Default for VelocityParams {
             smooth: Some(0.15),
             mean: false,
             window: 3,
+            relax: false,
         }
     }
 }
@@ -227,6 +233,10 @@ pub struct VelocityDone {
     pub mean_distance: Vec<f64>,
     /// The optimal assignment's certified relative gap, worst pair.
     pub worst_gap_ratio: f64,
+    /// With `relax`: per frame, the mean over particles of max(ρ/ρ0 − 1, 0) in % of the
+    /// reconstruction before it was relaxed.
+    #[serde(default)]
+    pub compression_before_relax_pct: Option<Vec<f64>>,
     pub seconds: f64,
 }
 
@@ -632,6 +642,37 @@ fn velocity_stage(
             vel[f] = rivulet_matching::velocity::smooth_velocities(&ordered[f], &vel[f], r);
         }
     }
+    let mut compression = None;
+    if p.velocity.relax {
+        let b = p.scene.build_boundary()?;
+        let v3 = |v: &[[f32; 3]]| -> Vec<Vec3> { v.iter().map(|p| Vec3::from(*p)).collect() };
+        let relaxation = relax::Relaxation::new(
+            p.scene.solver.particle_radius,
+            &b.boundary.positions,
+            &b.boundary.normals,
+        )
+        .map_err(|e| PipelineError::Invalid(format!("velocity: relaxation: {e}")))?;
+        let mut before = Vec::with_capacity(k);
+        for (f, x) in ordered.iter_mut().enumerate() {
+            let relaxing = |e: rivulet_energy::EnergyError| {
+                PipelineError::Invalid(format!("velocity: relaxing frame {f}: {e}"))
+            };
+            let x3 = v3(x);
+            before.push(relaxation.compression(&x3).map_err(relaxing)? * 100.0);
+            *x = relaxation
+                .relax(&x3)
+                .map_err(relaxing)?
+                .into_iter()
+                .map(<[f32; 3]>::from)
+                .collect();
+            progress(Progress::Step {
+                done: f + 1,
+                total: k,
+                message: "frames relaxed".into(),
+            });
+        }
+        compression = Some(before);
+    }
     for (i, (x, v)) in ordered.iter().zip(&vel).enumerate() {
         let set = ParticleSet {
             positions: x.clone(),
@@ -646,6 +687,7 @@ fn velocity_stage(
         particles: frames[0].len(),
         mean_distance,
         worst_gap_ratio: worst_gap,
+        compression_before_relax_pct: compression,
         seconds: t0.elapsed().as_secs_f64(),
     };
     Ok((done, ordered, vel))

@@ -213,9 +213,8 @@ pub enum ViscosityFitError {
 /// The starts: a monocular reconstruction is denser than the liquid (by 15–35 % where the
 /// silhouette hides its depth), and DFSPH removes such compression within one step by an
 /// outward kick that would read as splashing. So each candidate start is first relaxed
-/// to the density and wall constraints with positions only (the PBD projection of
-/// [`rivulet_energy::Solver::solve_dynamics`] from a zero update, velocities kept), and
-/// the `windows` starts whose relaxed state best matches their own mask are used. The candidates are
+/// ([`crate::relax::Relaxation`], velocities kept), and the `windows` starts whose relaxed
+/// state best matches their own mask are used. The candidates are
 /// [`VISCOSITY_GRID`], then a quarter-decade either side of the best; the estimate is the
 /// minimum of a parabola in log ν through the best candidate and its neighbours.
 ///
@@ -253,22 +252,16 @@ pub fn fit_viscosity_solver(
     };
     let vec3s = |v: &[[f32; 3]]| -> Vec<Vec3> { v.iter().map(|p| Vec3::from(*p)).collect() };
     let boundary = vec3s(&record.boundary_positions);
-    let relax_solver = {
-        let cfg = rivulet_energy::SolverConfig {
-            particle_radius: record.particle_radius,
-            kernel_radius: 4.0 * record.particle_radius,
-            max_iterations: 100,
-            ..Default::default()
-        };
-        rivulet_energy::Solver::new(cfg, &boundary, &vec3s(&record.boundary_normals))
-            .map_err(|e| ViscosityFitError::Invalid(format!("relaxation: {e}")))?
-    };
+    let relaxation = crate::relax::Relaxation::new(
+        record.particle_radius,
+        &boundary,
+        &vec3s(&record.boundary_normals),
+    )
+    .map_err(|e| ViscosityFitError::Invalid(format!("relaxation: {e}")))?;
     let relax = |s: usize| -> Result<Vec<Vec3>, ViscosityFitError> {
-        let x = frame_of(&record.positions, s);
-        let sol = relax_solver
-            .solve_dynamics(&x, &vec![Vec3::ZERO; n], None)
-            .map_err(|e| ViscosityFitError::Invalid(format!("relaxing frame {s}: {e}")))?;
-        Ok(x.iter().zip(&sol.y).map(|(a, b)| *a + *b).collect())
+        relaxation
+            .relax(&frame_of(&record.positions, s))
+            .map_err(|e| ViscosityFitError::Invalid(format!("relaxing frame {s}: {e}")))
     };
     let last_start = frames - 1 - params.min_horizon.min(frames - 1);
     let step = (last_start / 16).max(1);
@@ -288,7 +281,7 @@ pub fn fit_viscosity_solver(
     settings.viscosity_method = ViscosityMethod::Implicit;
     let dt = 1.0 / record.fps;
     let mut failures = Vec::new();
-    // errors[c][w]: candidate c, window w.
+    // One error per window at viscosity ν.
     let evaluate = |nu: f64, failures: &mut Vec<String>| -> Vec<f64> {
         starts
             .iter()
@@ -353,8 +346,7 @@ pub fn fit_viscosity_solver(
             failures.first().cloned().unwrap_or_default(),
         ));
     }
-    let all: Vec<usize> = keep.clone();
-    let coarse_best = best_candidate(&evaluated, &all);
+    let coarse_best = best_candidate(&evaluated, &keep);
     let centre = evaluated[coarse_best].0;
     for (j, nu) in [centre / 10f64.powf(0.25), centre * 10f64.powf(0.25)]
         .into_iter()
@@ -365,13 +357,13 @@ pub fn fit_viscosity_solver(
         evaluated.push((nu, e));
     }
     evaluated.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let estimate = parabolic_minimum(&evaluated, &all);
+    let estimate = parabolic_minimum(&evaluated, &keep);
     // The interval: the same estimate over bootstrap resamples of the windows.
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
     let mut boot: Vec<f64> = (0..params.resamples)
         .map(|_| {
-            let pick: Vec<usize> = (0..all.len())
-                .map(|_| all[rng.random_range(0..all.len())])
+            let pick: Vec<usize> = (0..keep.len())
+                .map(|_| keep[rng.random_range(0..keep.len())])
                 .collect();
             parabolic_minimum(&evaluated, &pick)
         })
@@ -385,7 +377,7 @@ pub fn fit_viscosity_solver(
     };
     let curve: Vec<(f64, f64)> = evaluated
         .iter()
-        .map(|(nu, e)| (*nu, mean_of(e, &all)))
+        .map(|(nu, e)| (*nu, mean_of(e, &keep)))
         .collect();
     let mut notes = Vec::new();
     if keep.len() < starts.len() {
