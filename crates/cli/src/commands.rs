@@ -61,11 +61,6 @@ pub struct SimulateOptions {
     pub checkpoint_every_s: f64,
 }
 
-/// `rivulet simulate`.
-pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<SimulationSummary> {
-    simulate_into(scene_name, out, opts, false)
-}
-
 /// A checkpoint is written after a frame once this much wall time (seconds) has passed
 /// since the last: `simulate --checkpoint-every`'s default.
 pub const CHECKPOINT_EVERY_S: f64 = 20.0;
@@ -77,12 +72,8 @@ fn scene_without_duration(scene: &Scene) -> String {
     s.to_toml()
 }
 
-pub fn simulate_into(
-    scene_name: &str,
-    out: &Path,
-    opts: &SimulateOptions,
-    demo: bool,
-) -> Result<SimulationSummary> {
+/// `rivulet simulate`.
+pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<SimulationSummary> {
     let started = Instant::now();
     let SimulateOptions {
         seconds,
@@ -166,7 +157,7 @@ pub fn simulate_into(
         lock = rivulet_particles::OutputLock::acquire(out)?;
         Some(cp)
     } else {
-        lock = prepare_output_dir(out, force, demo)?;
+        lock = prepare_output_dir(out, force, false)?;
         None
     };
     let _lock = lock;

@@ -3,18 +3,19 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use indicatif::ProgressBar;
 use rivulet_particles::FrameFormat;
+use rivulet_pipeline::demo::{run_demo, DemoParams};
 use rivulet_pipeline::{
     run_pipeline, FinetuneParams, Parameters, PredictParams, Progress, ReportParams, RunSummary,
     VelocityParams, ViscosityFitMethod,
 };
-use rivulet_vision::sequence::EmptyFrames;
+use rivulet_vision::Camera;
 
-use crate::commands::{bar, load_scene, simulate_into, SimulateOptions};
+use crate::commands::{bar, load_scene};
 use crate::output::{prepare_output_dir, resume_output_dir};
-use crate::vision_commands::{render, ReconstructArgs, RenderArgs};
+use crate::vision_commands::ReconstructArgs;
 
 #[derive(clap::Args, Clone)]
 pub struct RunArgs {
@@ -165,17 +166,10 @@ impl RunArgs {
             force: false,
             resume: self.resume,
         };
-        let mut reconstruct = recon.params()?;
-        // The particle count comes from frame 0 unless given (not from the scene's fluid
-        // bodies: the fluid is the video's); empty frames repeat the previous one.
-        reconstruct.count = self.count;
-        reconstruct.empty = EmptyFrames::Repeat;
-        reconstruct.min_frames = 2;
         let format: FrameFormat = self.format.parse().map_err(anyhow::Error::msg)?;
+        let mut p = Parameters::new(self.out.clone(), scene, recon.params()?);
+        p.reconstruct.count = self.count;
         Ok(Parameters {
-            out: self.out.clone(),
-            scene,
-            reconstruct,
             velocity: VelocityParams {
                 dt: 0.02,
                 smooth: (self.smooth > 0.0).then_some(self.smooth),
@@ -208,6 +202,7 @@ impl RunArgs {
                 previews: self.previews,
             },
             resume: self.resume,
+            ..p
         })
     }
 }
@@ -312,107 +307,17 @@ pub struct DemoOptions {
 /// `rivulet demo`: the whole pipeline on the paper's §4.4 scene.
 pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
     let started = Instant::now();
-    let fps = 50.0;
-    // Checked before minutes of simulation and rendering.
-    for (flag, s) in [
-        ("--observed", opts.observed_s),
-        ("--predicted", opts.predicted_s),
-    ] {
-        if !(s.is_finite() && s * fps >= 2.0 && s <= 60.0) {
-            bail!("{flag} must be between {} and 60 s, got {s}", 2.0 / fps);
-        }
-    }
-    let _lock = prepare_output_dir(out, false, true)?;
-    let truth = out.join("truth");
-    eprintln!(
-        "demo 1/4: the reference solver simulates cube_obstacles (the paper's §4.4 scene) for {} s",
-        opts.observed_s
-    );
-    let sim = |seconds: f64, resume: bool| {
-        simulate_into(
-            "cube_obstacles",
-            &truth,
-            &SimulateOptions {
-                seconds: Some(seconds),
-                fps: Some(fps),
-                format: "ply".into(),
-                force: false,
-                resume,
-                max_particles: None,
-                checkpoint_every_s: crate::commands::CHECKPOINT_EVERY_S,
-            },
-            false,
-        )
-    };
-    sim(opts.observed_s, false)?;
-    eprintln!(
-        "demo 2/4: rendering the video of its first {} s",
-        opts.observed_s
-    );
-    let cam = out.join("camera.toml");
-    rivulet_particles::atomic_write(&cam, |w| w.write_all(DEMO_CAMERA.as_bytes()))
-        .with_context(|| format!("{}: cannot write", cam.display()))?;
-    let video = out.join("video");
-    render(&RenderArgs {
-        simdir: truth.clone(),
-        camera: cam.to_string_lossy().into_owned(),
-        scene: None,
-        out: video.clone(),
-        depth: false,
-        masks: false,
-        video: None,
-        fps,
-        radius: None,
-        splat_scale: 1.5,
-        force: false,
-    })?;
-    eprintln!(
-        "demo 3/4: the solver goes on to {} s for the ground truth",
-        opts.observed_s + opts.predicted_s
-    );
-    sim(opts.observed_s + opts.predicted_s, true)?;
-    eprintln!("demo 4/4: rivulet run: reconstruct, match, fine-tune, predict, compare, report");
-    let frames = (opts.predicted_s * fps).round() as usize;
-    let args = RunArgs {
-        frames: Some(video.clone()),
-        video: None,
-        camera: cam.to_string_lossy().into_owned(),
-        scene: "cube_obstacles".into(),
-        predict: frames,
-        out: out.join("run"),
-        model: "default".into(),
-        resume: false,
-        force: false,
-        truth: Some(truth.clone()),
-        count: None,
-        background: Some(video.join("background/background.png")),
-        masks: None,
-        depth: None,
-        mid_depth: None,
-        max_inflation: 3.0,
-        no_mls: false,
-        no_outlier: false,
-        smooth: 0.15,
-        mean_velocity: false,
-        velocity_window: 3,
-        relax: false,
+    let params = DemoParams {
+        out: out.to_path_buf(),
+        scene: load_scene("cube_obstacles")?,
+        camera: Camera::from_toml(DEMO_CAMERA, Path::new("cameras/cube_obstacles.toml"))?,
+        observed_s: opts.observed_s,
+        predicted_s: opts.predicted_s,
         finetune_iterations: opts.finetune_iterations,
-        finetune_lr: 1e-4,
-        fit_viscosity: None,
-        format: "ply".into(),
-        // Meshes for Blender, Houdini or ParaView beside the predicted particles.
-        surface: true,
-        surface_cube_size: 0.75,
-        surface_support: 4.0,
-        // The safeguard after the constraint solve: the constraint alone let 2 of 400,000
-        // particle-frames into a solid here (bench/pipeline/results.md), with it none.
-        no_project_boundary: false,
-        no_constrain: false,
-        viscosity: 0.01,
-        max_speed: 200.0,
-        previews: 5,
     };
-    run(&args)?;
+    let _lock = prepare_output_dir(out, false, true)?;
+    let summary = run_demo(&params, &mut progress_printer())?;
+    print_summary(&summary);
     eprintln!(
         "demo: done in {:.0} s. Open {} (the report); the frames are in {}",
         started.elapsed().as_secs_f64(),

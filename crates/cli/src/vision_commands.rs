@@ -7,7 +7,6 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use glam::Vec3;
 use image::{GrayImage, RgbImage};
-use rayon::prelude::*;
 use rivulet_particles::read_particles;
 use rivulet_scene::Scene;
 use rivulet_vision::images::{self, DepthMap};
@@ -15,7 +14,7 @@ use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::pipeline::{refine_to_count, Refine};
 use rivulet_vision::reconstruct::{candidates, ReconstructOptions};
-use rivulet_vision::render::Backdrop;
+use rivulet_vision::render::{render_frames, Backdrop, RenderJob};
 use rivulet_vision::segment::{segment, SegmentOptions};
 use rivulet_vision::sequence::{
     ffmpeg_available, read_frames, reconstruct_sequence, EmptyFrames, Event, FrameSource,
@@ -143,39 +142,21 @@ pub fn render(args: &RenderArgs) -> Result<()> {
     let r = radius_of(scene.as_ref(), args.radius);
     let splat = r * args.splat_scale;
     let bd = backdrop(&camera, scene.as_ref())?;
-    for (on, sub) in [
-        (true, "background"),
-        (args.depth, "depth"),
-        (args.masks, "masks"),
-    ] {
-        if on {
-            let d = args.out.join(sub);
-            std::fs::create_dir_all(&d)
-                .with_context(|| format!("{}: cannot create", d.display()))?;
-        }
-    }
-    let clean = bd.render(&[], splat);
-    images::write_rgb(&args.out.join("background/background.png"), &clean.rgb)?;
     let pb = bar(
         frames.len() as u64,
         "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames rendered ({eta} left)",
     );
-    frames
-        .par_iter()
-        .enumerate()
-        .try_for_each(|(k, path)| -> Result<()> {
-            let set = read_particles(path)?;
-            let f = bd.render(&set.positions, splat);
-            images::write_rgb(&args.out.join(format!("frame_{k:05}.png")), &f.rgb)?;
-            if args.depth {
-                images::write_depth(&args.out.join(format!("depth/depth_{k:05}.png")), &f.depth)?;
-            }
-            if args.masks {
-                images::write_gray(&args.out.join(format!("masks/mask_{k:05}.png")), &f.mask)?;
-            }
-            pb.inc(1);
-            Ok(())
-        })?;
+    render_frames(
+        &RenderJob {
+            frames: &frames,
+            backdrop: &bd,
+            splat_radius: splat,
+            out: &args.out,
+            depth: args.depth,
+            masks: args.masks,
+        },
+        &|| pb.inc(1),
+    )?;
     pb.finish_and_clear();
     let mut video = None;
     if let Some(v) = &args.video {
@@ -306,68 +287,51 @@ impl ReconstructArgs {
     pub fn params(&self) -> Result<SequenceParams> {
         let camera = load_camera(&self.camera)?;
         let scene = self.scene.as_deref().map(load_scene).transpose()?;
-        let r = radius_of(scene.as_ref(), self.radius);
+        let frames = match (&self.frames, &self.video) {
+            (Some(d), _) => FrameSource::Dir(d.clone()),
+            (None, Some(v)) => FrameSource::Video(v.clone()),
+            (None, None) => bail!("give --frames DIR or --video FILE"),
+        };
+        let mut p = SequenceParams::new(frames, camera, scene)?;
+        let r = self.radius.unwrap_or(p.recon.radius);
         if !(r.is_finite() && r > 0.0) {
             bail!("--radius must be positive, got {r}");
         }
-        let view = camera.view();
-        let count = match (self.count, &scene) {
-            (Some(n), _) => Some(n),
-            (None, Some(s)) if !s.fluids.is_empty() => Some(s.build()?.fluid.positions.len()),
-            _ => None,
-        };
-        let bounds = scene
-            .as_ref()
-            .map(|s| s.build_boundary().map(|b| b.bounds))
-            .transpose()?;
+        p.recon.radius = r;
+        if let Some(d) = self.mid_depth {
+            p.recon.mid_depth = d;
+        }
+        p.recon.max_inflation = self.max_inflation;
+        if self.count.is_some() {
+            p.count = self.count;
+        }
         let mut mls = MlsOptions::for_radius(r);
         if let Some(m) = self.mls_radius {
             mls.search_radius = m;
         }
         mls.sqr_gauss_param = self.mls_sqr_gauss;
         mls.surface_only = self.mls_surface_only;
-        let frames = match (&self.frames, &self.video) {
-            (Some(d), _) => FrameSource::Dir(d.clone()),
-            (None, Some(v)) => FrameSource::Video(v.clone()),
-            (None, None) => bail!("give --frames DIR or --video FILE"),
+        p.depth = self.depth.clone();
+        p.masks = self.masks.clone();
+        p.background = self.background.clone();
+        p.segment = SegmentOptions {
+            open_radius: self.open_radius,
+            close_radius: self.close_radius,
+            min_difference: self.min_difference,
+            ..Default::default()
         };
-        Ok(SequenceParams {
-            frames,
-            scene,
-            depth: self.depth.clone(),
-            masks: self.masks.clone(),
-            background: self.background.clone(),
-            recon: ReconstructOptions {
-                radius: r,
-                mid_depth: self
-                    .mid_depth
-                    .unwrap_or_else(|| view.depth_of(Vec3::from(camera.look_at))),
-                max_inflation: self.max_inflation,
-                bounds,
-            },
-            segment: SegmentOptions {
-                open_radius: self.open_radius,
-                close_radius: self.close_radius,
-                min_difference: self.min_difference,
-                ..Default::default()
-            },
-            refine: Refine {
-                mls: (!self.no_mls).then_some(mls),
-                outlier: (!self.no_outlier).then_some(OutlierOptions {
-                    mean_k: self.outlier_k,
-                    std_mul: self.outlier_std,
-                }),
-            },
-            camera,
-            count,
-            empty: if self.skip_empty {
-                EmptyFrames::Skip
-            } else {
-                EmptyFrames::Fail
-            },
-            min_frames: 1,
-            resume: self.resume,
-        })
+        p.refine = Refine {
+            mls: (!self.no_mls).then_some(mls),
+            outlier: (!self.no_outlier).then_some(OutlierOptions {
+                mean_k: self.outlier_k,
+                std_mul: self.outlier_std,
+            }),
+        };
+        if self.skip_empty {
+            p.empty = EmptyFrames::Skip;
+        }
+        p.resume = self.resume;
+        Ok(p)
     }
 }
 

@@ -126,7 +126,7 @@ const MAX_FLOOR_AREA: f32 = 6.25;
 
 /// The kinematic viscosities (m²/s) of the random scenes, drawn log-uniformly: the range
 /// a network trained on them has seen as its viscosity input.
-pub const VISCOSITY_RANGE: (f32, f32) = (0.002, 0.05);
+pub const VISCOSITY_RANGE: (f64, f64) = (0.002, 0.05);
 
 /// An OBJ obstacle the generator may place: its absolute path and its vertices in its own
 /// frame (for the placed bounds).
@@ -311,7 +311,8 @@ pub fn random_scene(seed: u64, index: u64, opts: &SceneOptions) -> Scene {
         rng.random_range(1.5..(MAX_FLOOR_AREA / width).clamp(1.5001, 2.5)),
     );
     let density = rng.random_range(500.0..2000.0f32);
-    let viscosity = (rng.random_range(VISCOSITY_RANGE.0.ln()..VISCOSITY_RANGE.1.ln())).exp();
+    let (lo, hi) = (VISCOSITY_RANGE.0 as f32, VISCOSITY_RANGE.1 as f32);
+    let viscosity = (rng.random_range(lo.ln()..hi.ln())).exp();
     let bodies = rng.random_range(1..=3usize);
     let settings = liquid3d_settings();
     let margin = 3.0 * settings.particle_radius;

@@ -35,6 +35,7 @@
 //! Bad inputs fail before any long work: a scene whose container does not hold the
 //! reconstructed fluid, fewer than two frames, a model file of another architecture.
 
+pub mod demo;
 pub mod relax;
 mod report;
 pub mod viscosity;
@@ -173,6 +174,23 @@ pub struct PredictParams {
     pub surface: Option<rivulet_geometry::SurfaceOptions>,
 }
 
+impl Default for PredictParams {
+    /// The shipped model, 150 PLY frames (3 s), its constraint solve and the boundary
+    /// projection after each step, water-like viscosity 0.01 m²/s, no meshes.
+    fn default() -> Self {
+        Self {
+            model: "default".into(),
+            frames: 150,
+            format: FrameFormat::Ply,
+            project_boundary: true,
+            constrain: true,
+            max_speed: 200.0,
+            viscosity: 0.01,
+            surface: None,
+        }
+    }
+}
+
 /// Stage 5: the report.
 #[derive(Clone, Debug)]
 pub struct ReportParams {
@@ -181,6 +199,15 @@ pub struct ReportParams {
     pub truth: Option<PathBuf>,
     /// Preview renders per row of the report.
     pub previews: usize,
+}
+
+impl Default for ReportParams {
+    fn default() -> Self {
+        Self {
+            truth: None,
+            previews: 5,
+        }
+    }
 }
 
 /// Everything a run needs, one sub-struct per stage.
@@ -196,6 +223,28 @@ pub struct Parameters {
     pub report: ReportParams,
     /// Continue from the last finished stage of an earlier run in `out`.
     pub resume: bool,
+}
+
+impl Parameters {
+    /// `rivulet run`'s defaults for the video that `reconstruct` describes, into `out`:
+    /// the particle count from frame 0 (not from the scene's fluid bodies: the fluid is the
+    /// video's), empty frames repeating the previous one, at least two frames; every other
+    /// stage at its `Default`, the shipped model and 150 predicted frames (3 s).
+    pub fn new(out: PathBuf, scene: Scene, mut reconstruct: SequenceParams) -> Parameters {
+        reconstruct.count = None;
+        reconstruct.empty = rivulet_vision::sequence::EmptyFrames::Repeat;
+        reconstruct.min_frames = 2;
+        Parameters {
+            out,
+            scene,
+            reconstruct,
+            velocity: VelocityParams::default(),
+            finetune: FinetuneParams::default(),
+            predict: PredictParams::default(),
+            report: ReportParams::default(),
+            resume: false,
+        }
+    }
 }
 
 /// What [`run_pipeline`] reports while it runs.

@@ -193,7 +193,7 @@ fn plot(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> String 
                 .configure_mesh()
                 .x_desc(x_label)
                 .y_desc(y_label)
-                .x_label_formatter(&|v| format!("{v:.0}"))
+                .x_label_formatter(&|v| x_tick(*v))
                 .y_label_formatter(&|v| tick(*v))
                 .draw();
             for (name, colour, data) in series {
@@ -230,6 +230,17 @@ fn tick(v: f64) -> String {
         format!("{v:.decimals$}")
     } else {
         format!("{v:.2e}")
+    }
+}
+
+/// An x tick: frames as integers, other values (log10 ν) with up to two decimals, trailing
+/// zeros dropped, so that neighbouring ticks never print the same.
+fn x_tick(v: f64) -> String {
+    if v.fract() == 0.0 {
+        format!("{v:.0}")
+    } else {
+        let s = format!("{v:.2}");
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
     }
 }
 
@@ -420,11 +431,17 @@ pub fn write_html(path: &Path, s: &RunSummary, previews: &Previews) -> Result<()
                 "err_n2",
             ),
         };
+        // The estimate as a vertical line across the curve's range.
+        let finite = pts.iter().map(|p| p.1).filter(|y| y.is_finite());
+        let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| {
+            (a.min(y), b.max(y))
+        });
+        let x = v.viscosity_estimate.log10();
         h.push_str(&plot(
             title,
             "log10 viscosity (m²/s)",
             axis,
-            &[(name, BLUE, pts)],
+            &[(name, BLUE, pts), ("estimate", RED, vec![(x, lo), (x, hi)])],
         ));
         for note in &v.notes {
             h.push_str(&format!("<p>Viscosity fit: {}</p>\n", esc(note)));
@@ -505,6 +522,10 @@ mod tests {
         assert_eq!(tick(12.345), "12.3");
         assert_eq!(tick(2000.0), "2000");
         assert_eq!(tick(0.00123), "1.23e-3");
+        assert_eq!(x_tick(20.0), "20");
+        assert_eq!(x_tick(-2.5), "-2.5");
+        assert_eq!(x_tick(1.25), "1.25");
+        assert_eq!(x_tick(-0.1), "-0.1");
         let v: Vec<(f64, f64)> = (0..6).map(|i| (i as f64, i as f64)).collect();
         let m = running_mean(&v, 3);
         // Brute force: the mean of the last ≤ 3 values.

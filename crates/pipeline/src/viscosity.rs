@@ -415,7 +415,7 @@ pub fn fit_viscosity_solver(
         ));
     }
     let (lo_in, hi_in) = rivulet_dataset::random_scene::VISCOSITY_RANGE;
-    let network_input = estimate.clamp(lo_in as f64, hi_in as f64);
+    let network_input = estimate.clamp(lo_in, hi_in);
     if network_input != estimate {
         notes.push(format!(
             "the estimate {estimate:.3} m²/s is outside the {lo_in}–{hi_in} m²/s the shipped networks were trained on; their viscosity input is clamped to {network_input} m²/s, so the prediction moves like the nearest fluid they know"

@@ -293,7 +293,7 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
     assert_eq!(fit.curve.len(), rivulet_pipeline::VISCOSITY_GRID.len() + 2);
     assert_eq!(fit.windows, vec![0], "six frames leave one start");
     let (a, b) = rivulet_dataset::random_scene::VISCOSITY_RANGE;
-    assert_eq!(fit.network_input, e.clamp(a as f64, b as f64));
+    assert_eq!(fit.network_input, e.clamp(a, b));
     let json = std::fs::read_to_string(vtu.out.join("summary.json")).unwrap();
     assert!(json.contains("\"viscosity_estimate\"") && json.contains("\"viscosity_interval\""));
     let first =
@@ -484,4 +484,44 @@ fn predict_accepts_a_solids_only_scene() {
     .unwrap()
     .to_string();
     assert!(e.contains("no fluid body"), "{e}");
+}
+
+#[test]
+fn demo_simulates_films_runs_and_compares() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    let p = rivulet_pipeline::demo::DemoParams {
+        out: out.clone(),
+        scene: Scene::from_toml(SCENE, &tmp.path().join("scene.toml")).unwrap(),
+        camera: Camera::from_toml(CAMERA, Path::new("camera.toml")).unwrap(),
+        observed_s: 0.1,
+        predicted_s: 0.06,
+        finetune_iterations: 1,
+    };
+    let mut stages = Vec::new();
+    let s = rivulet_pipeline::demo::run_demo(&p, &mut |e| {
+        if let Progress::Stage(s) = e {
+            stages.push(s.to_string())
+        }
+    })
+    .unwrap();
+    assert_eq!(stages[..2], ["simulate the truth", "film the video"]);
+    // The truth covers the observed and predicted frames; the video the observed ones.
+    assert!(out.join("truth/fluid_00008.ply").is_file());
+    assert!(!out.join("truth/fluid_00009.ply").exists());
+    assert!(out.join("video/frame_00005.png").is_file());
+    assert!(!out.join("video/frame_00006.png").exists());
+    assert!(out.join("video/background/background.png").is_file());
+    assert_eq!((s.frames_observed, s.prediction.frames), (6, 3));
+    let t = s.truth.as_ref().expect("compared with the truth");
+    assert!(t.chamfer_mean.is_finite());
+    assert!(out.join("run/report.html").is_file());
+    assert!(out.join("run/prediction/surface_00003.obj").is_file());
+    // Bad times are refused before any work.
+    let mut bad = p.clone();
+    bad.out = tmp.path().join("bad");
+    bad.predicted_s = 0.0;
+    let err = rivulet_pipeline::demo::run_demo(&bad, &mut |_| {}).unwrap_err();
+    assert!(err.to_string().contains("predicted time"), "{err}");
+    assert!(!bad.out.exists());
 }

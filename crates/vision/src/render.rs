@@ -12,8 +12,13 @@ use image::{GrayImage, Luma, Rgb, RgbImage};
 use rivulet_geometry::TriMesh;
 use rivulet_scene::{Scene, SceneError};
 
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
 use crate::camera::View;
-use crate::images::DepthMap;
+use crate::images::{self, DepthMap};
+use crate::VisionError;
 
 /// What a render produces for one frame.
 pub struct Frame {
@@ -219,6 +224,54 @@ impl Backdrop {
             }),
         }
     }
+}
+
+/// What [`render_frames`] films.
+pub struct RenderJob<'a> {
+    /// Particle files (PLY, VTU, VTK, BGEO), one per frame, in order.
+    pub frames: &'a [PathBuf],
+    pub backdrop: &'a Backdrop,
+    /// Particles are drawn as spheres of this radius (metres).
+    pub splat_radius: f32,
+    pub out: &'a Path,
+    /// Also write 16-bit depth PNGs into `out/depth/`.
+    pub depth: bool,
+    /// Also write fluid masks into `out/masks/`.
+    pub masks: bool,
+}
+
+/// Films `job.frames`: `out/background/background.png` (the clean plate), then
+/// `out/frame_NNNNN.png` per frame (and depth and masks when asked), every file written
+/// atomically, frames in parallel. `tick` is called after each frame.
+pub fn render_frames(job: &RenderJob, tick: &(dyn Fn() + Sync)) -> Result<(), VisionError> {
+    for (on, sub) in [
+        (true, "background"),
+        (job.depth, "depth"),
+        (job.masks, "masks"),
+    ] {
+        if on {
+            let d = job.out.join(sub);
+            std::fs::create_dir_all(&d).map_err(|e| VisionError::io(&d, e))?;
+        }
+    }
+    let clean = job.backdrop.render(&[], job.splat_radius);
+    images::write_rgb(&job.out.join("background/background.png"), &clean.rgb)?;
+    job.frames
+        .par_iter()
+        .enumerate()
+        .try_for_each(|(k, path)| -> Result<(), VisionError> {
+            let set = rivulet_particles::read_particles(path)?;
+            let f = job.backdrop.render(&set.positions, job.splat_radius);
+            images::write_rgb(&job.out.join(format!("frame_{k:05}.png")), &f.rgb)?;
+            if job.depth {
+                images::write_depth(&job.out.join(format!("depth/depth_{k:05}.png")), &f.depth)?;
+            }
+            if job.masks {
+                images::write_gray(&job.out.join(format!("masks/mask_{k:05}.png")), &f.mask)?;
+            }
+            tick();
+            Ok(())
+        })
 }
 
 fn shade_water(n: Vec3, to_eye: Vec3, l: Vec3) -> Vec3 {

@@ -30,6 +30,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::{Camera, View};
 use crate::images::{self, DepthMap};
+use crate::mls::MlsOptions;
+use crate::outlier::OutlierOptions;
 use crate::pipeline::{refine_to_count, Refine};
 use crate::reconstruct::{aggregate_background, candidates, Candidates, ReconstructOptions};
 use crate::segment::{median_background, segment, SegmentOptions};
@@ -102,6 +104,51 @@ pub struct SequenceParams {
 }
 
 impl SequenceParams {
+    /// The defaults of `rivulet reconstruct` for `frames` seen by `camera` in `scene`:
+    /// the scene's particle radius (else 0.025 m) and container bounds; the fluid's
+    /// mid-plane at the camera's look-at depth; inflation up to 3; the default
+    /// segmentation; MLS and outlier refinement; the count of the scene's fluid bodies, if
+    /// it has any (else frame 0's); an empty frame is an error; one frame suffices.
+    pub fn new(
+        frames: FrameSource,
+        camera: Camera,
+        scene: Option<Scene>,
+    ) -> Result<SequenceParams, SequenceError> {
+        let r = scene.as_ref().map_or(0.025, |s| s.solver.particle_radius);
+        let count = match &scene {
+            Some(s) if !s.fluids.is_empty() => Some(s.build()?.fluid.positions.len()),
+            _ => None,
+        };
+        let bounds = scene
+            .as_ref()
+            .map(|s| s.build_boundary().map(|b| b.bounds))
+            .transpose()?;
+        let mid_depth = camera.view().depth_of(Vec3::from(camera.look_at));
+        Ok(SequenceParams {
+            frames,
+            camera,
+            scene,
+            depth: None,
+            masks: None,
+            background: None,
+            recon: ReconstructOptions {
+                radius: r,
+                mid_depth,
+                max_inflation: 3.0,
+                bounds,
+            },
+            segment: SegmentOptions::default(),
+            refine: Refine {
+                mls: Some(MlsOptions::for_radius(r)),
+                outlier: Some(OutlierOptions::default()),
+            },
+            count,
+            empty: EmptyFrames::Fail,
+            min_frames: 1,
+            resume: false,
+        })
+    }
+
     /// The parameters as `progress.json` records them: everything but `resume`.
     fn fingerprint(&self) -> String {
         let mut p = self.clone();
