@@ -129,7 +129,9 @@ pub struct ViscosityFit {
     /// Kinematic viscosity, m²/s.
     pub viscosity_estimate: f64,
     /// [low, high], m²/s. Solver fit: the 5th and 95th percentiles of the estimate over
-    /// bootstrap resamples of the observed windows, widened to hold the estimate. Network
+    /// bootstrap resamples of the observed windows, widened to at least
+    /// [`SOLVER_FIT_FACTOR`] either side of the estimate (the bootstrap sees only the
+    /// spread between windows, not the reconstruction's bias). Network
     /// fit: the neighbouring grid values of the best one, widened to every grid value
     /// within 1 % of the best error (a resolution interval, not a statistical one).
     pub viscosity_interval: [f64; 2],
@@ -160,6 +162,12 @@ pub struct ViscosityFit {
 fn network_method() -> ViscosityFitMethod {
     ViscosityFitMethod::Network
 }
+
+/// The largest factor between the solver fit's estimate and the true viscosity measured
+/// on its validation (1.96: the §4.4 scene at 0.01–5 m²/s, simulated by rivulet and by
+/// SPlisHSPlasH, filmed and reconstructed; `bench/pipeline/viscosity.md`), rounded up: the
+/// solver fit's interval spans at least this factor either side of its estimate.
+pub const SOLVER_FIT_FACTOR: f64 = 2.0;
 
 /// The coarse grid of both fits: half-decades from water-like to lava-like, m²/s.
 pub const VISCOSITY_GRID: [f64; 9] = [0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0];
@@ -373,8 +381,12 @@ pub fn fit_viscosity_solver(
         (estimate, estimate)
     } else {
         let q = |p: f64| boot[((boot.len() - 1) as f64 * p).round() as usize];
-        (q(0.05).min(estimate), q(0.95).max(estimate))
+        (q(0.05), q(0.95))
     };
+    let (lo, hi) = (
+        lo.min(estimate / SOLVER_FIT_FACTOR),
+        hi.max(estimate * SOLVER_FIT_FACTOR),
+    );
     let curve: Vec<(f64, f64)> = evaluated
         .iter()
         .map(|(nu, e)| (*nu, mean_of(e, &keep)))
