@@ -369,6 +369,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             method: args.constrain.flatten().map(Into::into),
             constraint_config: args.constraint_config,
             max_speed: args.max_speed,
+            network_only: false,
         },
         &scene,
     )?;

@@ -122,7 +122,8 @@ pub struct RunArgs {
     #[arg(long)]
     pub no_project_boundary: bool,
     /// Leave out the PBD density and boundary constraint solve (Algorithm 2) that follows
-    /// each network step by default (it keeps reconstructed fluid out of the solids).
+    /// each network step by default (it keeps reconstructed fluid out of the solids); with
+    /// an energy model, its own solve: the network alone predicts.
     #[arg(long)]
     pub no_constrain: bool,
     /// The fluid's kinematic viscosity (m²/s), the model's viscosity input.

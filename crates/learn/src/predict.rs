@@ -35,6 +35,9 @@ pub struct PredictOptions {
     pub constraint_config: Option<PathBuf>,
     /// Stop when a particle gets faster than this (m/s).
     pub max_speed: f32,
+    /// The network alone: an energy model without its own constraint solve (the CConv
+    /// baseline of the same weights). No effect on a CConv model.
+    pub network_only: bool,
 }
 
 /// A checked prediction, ready to run: nothing has been written yet.
@@ -167,7 +170,11 @@ impl Prediction {
     /// The predictor: the network, then the projection, then the constraint solve, as
     /// asked.
     fn predictor(&self) -> Result<Box<dyn Predictor + '_>, LearnError> {
-        let m = &self.model;
+        let m: &dyn Predictor = if self.options.network_only {
+            self.model.net()
+        } else {
+            &self.model
+        };
         let base: Box<dyn Predictor + '_> = if self.options.project_boundary {
             Box::new(Projected(m))
         } else {

@@ -17,6 +17,11 @@
 //!    velocity, N frames;
 //! 5. **report**: `report.html` (self-contained) and `summary.json`.
 //!
+//! Beside the stages: [`viscosity`] estimates the fluid's viscosity from the video
+//! (analysis by synthesis with the reference solver) before fine-tuning; [`relax`] moves
+//! reconstructed particles onto the liquid's density; [`demo`] is `rivulet demo`, a
+//! simulated, filmed scene with a known future run through all of it.
+//!
 //! # Layout of the output folder
 //! ```text
 //! DIR/parameters.txt            the run's parameters (a resumed run must match them)
@@ -163,8 +168,8 @@ pub struct PredictParams {
     pub format: FrameFormat,
     /// Push particles that crossed a solid back out after each step.
     pub project_boundary: bool,
-    /// The PBD density and boundary constraint solve after each step (Algorithm 2) of a
-    /// plain CConv model; an energy model always runs its own.
+    /// The PBD density and boundary constraint solve after each step (Algorithm 2): a CConv
+    /// model gets one, an energy model runs its own; off, either runs its network alone.
     pub constrain: bool,
     pub max_speed: f32,
     /// The viscosity input (kinematic, m²/s) of the predicted fluid.
@@ -998,8 +1003,8 @@ fn predict_stage(
     };
     let init_path = p.out.join("finetune").join("initial_state.ply");
     rivulet_particles::formats::ply::write(&init_path, &init)?;
-    // An energy model runs its own constraint solve after every step; the run's `constrain`
-    // adds the solve after a plain CConv model.
+    // An energy model runs its own constraint solve after every step, unless `constrain`
+    // is off (then the network alone); `constrain` adds the solve after a CConv model.
     let model = load_model(model_spec)?;
     let prediction = Prediction::prepare(
         PredictOptions {
@@ -1011,6 +1016,7 @@ fn predict_stage(
             method: None,
             constraint_config: None,
             max_speed: p.predict.max_speed,
+            network_only: !p.predict.constrain,
         },
         &p.scene,
     )?;

@@ -458,6 +458,7 @@ fn predict_accepts_a_solids_only_scene() {
             method: None,
             constraint_config: None,
             max_speed: 200.0,
+            network_only: false,
         },
         &scene,
     )
@@ -466,6 +467,33 @@ fn predict_accepts_a_solids_only_scene() {
     std::fs::create_dir(&out).unwrap();
     let s = pred.run(&out, FrameFormat::Ply, |_, _| {}).unwrap();
     assert_eq!((s.frames, s.particles), (2, n));
+    // The network alone: the energy model without its solve is the CConv model of the
+    // same weights, frame for frame.
+    let frame2 = |model: &str, network_only: bool| {
+        let pred = Prediction::prepare(
+            PredictOptions {
+                model: model.into(),
+                init: Some(tmp.path().join("init.ply")),
+                frames: 2,
+                project_boundary: false,
+                constrain: false,
+                method: None,
+                constraint_config: None,
+                max_speed: 200.0,
+                network_only,
+            },
+            &scene,
+        )
+        .unwrap();
+        let out = tmp.path().join(format!("{model}_{network_only}"));
+        std::fs::create_dir(&out).unwrap();
+        pred.run(&out, FrameFormat::Ply, |_, _| {}).unwrap();
+        rivulet_particles::read_particles(&out.join("fluid_00002.ply"))
+            .unwrap()
+            .positions
+    };
+    let alone = frame2("default-energy", true);
+    assert_eq!(alone, frame2("default-cconv", false));
     // Without --init there is no fluid to predict: a clear error.
     let e = Prediction::prepare(
         PredictOptions {
@@ -477,6 +505,7 @@ fn predict_accepts_a_solids_only_scene() {
             method: None,
             constraint_config: None,
             max_speed: 200.0,
+            network_only: false,
         },
         &scene,
     )
