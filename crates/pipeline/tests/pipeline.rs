@@ -448,21 +448,18 @@ fn predict_accepts_a_solids_only_scene() {
         },
     )
     .unwrap();
-    let pred = Prediction::prepare(
-        PredictOptions {
-            model: "default".into(),
-            init: Some(init),
-            frames: 2,
-            project_boundary: false,
-            constrain: false,
-            method: None,
-            constraint_config: None,
-            max_speed: 200.0,
-            network_only: false,
-        },
-        &scene,
-    )
-    .unwrap();
+    let options = |model: &str, init: Option<PathBuf>, network_only: bool| PredictOptions {
+        model: model.into(),
+        init,
+        frames: 2,
+        project_boundary: false,
+        constrain: false,
+        method: None,
+        constraint_config: None,
+        max_speed: 200.0,
+        network_only,
+    };
+    let pred = Prediction::prepare(options("default", Some(init.clone()), false), &scene).unwrap();
     let out = tmp.path().join("out");
     std::fs::create_dir(&out).unwrap();
     let s = pred.run(&out, FrameFormat::Ply, |_, _| {}).unwrap();
@@ -470,21 +467,8 @@ fn predict_accepts_a_solids_only_scene() {
     // The network alone: the energy model without its solve is the CConv model of the
     // same weights, frame for frame.
     let frame2 = |model: &str, network_only: bool| {
-        let pred = Prediction::prepare(
-            PredictOptions {
-                model: model.into(),
-                init: Some(tmp.path().join("init.ply")),
-                frames: 2,
-                project_boundary: false,
-                constrain: false,
-                method: None,
-                constraint_config: None,
-                max_speed: 200.0,
-                network_only,
-            },
-            &scene,
-        )
-        .unwrap();
+        let pred =
+            Prediction::prepare(options(model, Some(init.clone()), network_only), &scene).unwrap();
         let out = tmp.path().join(format!("{model}_{network_only}"));
         std::fs::create_dir(&out).unwrap();
         pred.run(&out, FrameFormat::Ply, |_, _| {}).unwrap();
@@ -495,23 +479,10 @@ fn predict_accepts_a_solids_only_scene() {
     let alone = frame2("default-energy", true);
     assert_eq!(alone, frame2("default-cconv", false));
     // Without --init there is no fluid to predict: a clear error.
-    let e = Prediction::prepare(
-        PredictOptions {
-            model: "default".into(),
-            init: None,
-            frames: 2,
-            project_boundary: false,
-            constrain: false,
-            method: None,
-            constraint_config: None,
-            max_speed: 200.0,
-            network_only: false,
-        },
-        &scene,
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    let e = Prediction::prepare(options("default", None, false), &scene)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("no fluid body"), "{e}");
 }
 
