@@ -4,7 +4,7 @@
 # model, on the §4.4 scene and on two scenes in no training set.
 #   bash bench/pipeline/compare.sh RIVULET_BINARY WORK_DIR
 # Each scene: the reference solver simulates 1 s, `render` films it, the solver goes on to
-# 4 s (the truth), then `rivulet run` predicts 150 frames (3 s) in three variants.
+# 4 s (the truth), then `rivulet run` predicts 150 frames (3 s) in six variants.
 set -e
 B=${1:-target/release/rivulet}
 W=${2:-/tmp/rivulet_compare}
@@ -22,7 +22,8 @@ for scene in cube_obstacles "$HERE/sphere_hemisphere.toml" "$HERE/column_torus.t
   for v in "ft20:--finetune-iterations 20" "ft0:--finetune-iterations 0" \
       "ft20_noproj:--finetune-iterations 20 --no-project-boundary" \
       "ft20_cconv:--finetune-iterations 20 --no-constrain --no-project-boundary" \
-      "ft20_e2e:--finetune-iterations 20 --model $HERE/../../models/energy_next.safetensors"; do
+      "ft20_e2e:--finetune-iterations 20 --model $HERE/../../models/energy_next.safetensors" \
+      "ft20_relax:--finetune-iterations 20 --relax"; do
     tag=${v%%:*}; flags=${v#*:}
     rm -rf "$D/run_$tag"
     $B --threads 2 run --frames "$D/video" --camera "$HERE/../../cameras/cube_obstacles.toml" \
