@@ -298,6 +298,15 @@ fn kill_and_resume(
     let (ok, text) = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(ok, "{job}, the last resume: {text}");
     assert_complete(&killed, job);
+    // The resumed jobs removed what the kills left mid-write.
+    let left: Vec<PathBuf> = list(&killed)
+        .into_iter()
+        .filter(|p| is_temporary(&p.file_name().unwrap().to_string_lossy()))
+        .collect();
+    assert!(
+        left.is_empty(),
+        "{job}: temporaries left after the last resume: {left:?}"
+    );
     assert_same_outputs(&whole, &killed, job);
     eprintln!(
         "{job}: {full:.1} s and {total} units uninterrupted; {hits} of {kills} kills hit the running job"

@@ -33,19 +33,37 @@ pub struct OutputLock {
 }
 
 impl OutputLock {
-    /// Creates `dir` if needed and takes its lock, or says which process holds it.
+    /// Creates `dir` if needed and takes its lock, or says which process holds it. Then
+    /// removes the temporaries that a killed job's atomic writes left in `dir` and its
+    /// sub-folders: with the lock held, no live job is writing them.
     pub fn acquire(dir: &Path) -> Result<OutputLock, LockError> {
-        std::fs::create_dir_all(dir).map_err(|source| LockError::Io {
+        let io = |source| LockError::Io {
             path: dir.to_path_buf(),
             source,
-        })?;
-        Self::acquire_file(&dir.join(LOCK_FILE), dir)
+        };
+        std::fs::create_dir_all(dir).map_err(io)?;
+        let lock = Self::acquire_file(&dir.join(LOCK_FILE), dir)?;
+        crate::atomic::remove_stale_temporaries(dir, "", true).map_err(io)?;
+        Ok(lock)
     }
 
     /// The lock of one output file (e.g. a model and its checkpoint): `OUT.lock` beside it,
-    /// whose folder must exist.
+    /// whose folder must exist. Then removes the temporaries a killed job left for `OUT`
+    /// and the files named after it (`OUT.ckpt.safetensors`, ...).
     pub fn for_file(out: &Path) -> Result<OutputLock, LockError> {
-        Self::acquire_file(&Self::file_lock_path(out), out)
+        let lock = Self::acquire_file(&Self::file_lock_path(out), out)?;
+        let dir = match out.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        let name = out.file_name().unwrap_or_default().to_string_lossy();
+        crate::atomic::remove_stale_temporaries(dir, &name, false).map_err(|source| {
+            LockError::Io {
+                path: dir.to_path_buf(),
+                source,
+            }
+        })?;
+        Ok(lock)
     }
 
     /// `OUT.lock`, the lock file of [`OutputLock::for_file`]. Like a folder's lock file it
@@ -106,8 +124,14 @@ pub fn is_lock_file(name: &std::ffi::OsStr) -> bool {
 mod tests {
     use super::*;
 
+    /// A child spawned by one test holds, between its fork and its exec, a copy of every
+    /// descriptor open in this process, locks included: the tests that spawn and the tests
+    /// that expect a drop to release a lock at once take turns.
+    static SPAWN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
     #[test]
     fn a_second_lock_is_refused_with_the_owner_and_released_on_drop() {
+        let _turn = SPAWN.lock().unwrap_or_else(|e| e.into_inner());
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("out");
         let first = OutputLock::acquire(&out).unwrap();
@@ -124,6 +148,7 @@ mod tests {
 
     #[test]
     fn a_file_lock_sits_beside_the_file_and_refuses_a_second_job() {
+        let _turn = SPAWN.lock().unwrap_or_else(|e| e.into_inner());
         let dir = tempfile::tempdir().unwrap();
         let model = dir.path().join("m.safetensors");
         let first = OutputLock::for_file(&model).unwrap();
@@ -153,6 +178,7 @@ mod tests {
     #[test]
     fn another_process_holding_the_lock_is_refused() {
         // flock locks belong to the open file: a child process holding it must block us.
+        let _turn = SPAWN.lock().unwrap_or_else(|e| e.into_inner());
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join(LOCK_FILE);
         std::fs::write(&path, "").unwrap();
