@@ -61,10 +61,6 @@ pub struct SimulateOptions {
     pub checkpoint_every_s: f64,
 }
 
-/// A checkpoint is written after a frame once this much wall time (seconds) has passed
-/// since the last: `simulate --checkpoint-every`'s default.
-pub const CHECKPOINT_EVERY_S: f64 = 20.0;
-
 /// The scene's TOML with its duration left out, to compare a scene with a checkpoint's.
 fn scene_without_duration(scene: &Scene) -> String {
     let mut s = scene.clone();

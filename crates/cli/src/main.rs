@@ -80,7 +80,7 @@ enum Command {
         max_particles: Option<u64>,
         /// Write checkpoint.json after the first frame that ends this many seconds of wall
         /// time after the last one (and always after the last frame).
-        #[arg(long, default_value_t = 20.0)]
+        #[arg(long, default_value_t = rivulet_dataset::CHECKPOINT_EVERY.as_secs_f64())]
         checkpoint_every: f64,
     },
     /// Lists the built-in scenes, or prints one (`rivulet scenes dam_break`).

@@ -5,25 +5,20 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use glam::Vec3;
-use image::{GrayImage, RgbImage};
-use rivulet_particles::read_particles;
+use rivulet_pipeline::recon_eval::{EvalReconParams, EvalRow};
 use rivulet_scene::Scene;
-use rivulet_vision::images::{self, DepthMap};
 use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
-use rivulet_vision::pipeline::{refine_to_count, Refine};
-use rivulet_vision::reconstruct::{candidates, ReconstructOptions};
+use rivulet_vision::pipeline::Refine;
 use rivulet_vision::render::{render_frames, Backdrop, RenderJob};
-use rivulet_vision::segment::{segment, SegmentOptions};
+use rivulet_vision::segment::SegmentOptions;
 use rivulet_vision::sequence::{
-    ffmpeg_available, read_frames, reconstruct_sequence, EmptyFrames, Event, FrameSource,
-    SequenceParams,
+    ffmpeg_available, reconstruct_sequence, EmptyFrames, Event, FrameSource, SequenceParams,
 };
-use rivulet_vision::{metrics, Camera};
+use rivulet_vision::Camera;
 use serde::Serialize;
 
-use crate::commands::{bar, load_scene, simulate, SimulateOptions};
+use crate::commands::{bar, load_scene};
 use crate::output::{prepare_output_dir, resume_output_dir};
 
 /// The built-in frontal camera (`cameras/front.toml`), used when `--camera front`.
@@ -428,59 +423,21 @@ pub struct EvalReconArgs {
     pub force: bool,
 }
 
-#[derive(Serialize, Clone)]
-pub struct EvalRow {
-    pub shape: String,
-    pub row: String,
-    pub particles: usize,
-    pub frames: usize,
-    /// Mean over frames of eq. 13, m².
-    pub chamfer_m2: f64,
-    /// Mean over frames of the EMD: the mean distance ‖p − q‖ between matched particles under
-    /// the exact one-to-one assignment minimising Σ‖p − q‖² (`rivulet_matching`), metres.
-    pub emd_m: Option<f64>,
-    /// Mean over frames of √(Σ‖p − q‖² / n) under that assignment (the 2-Wasserstein
-    /// distance), metres.
-    pub emd_rms_m: Option<f64>,
-    pub mask_iou: f64,
-    pub ms_per_frame: f64,
-}
-
-const ROWS: [&str; 5] = [
-    "raw",
-    "+MLS",
-    "+MLS+outlier",
-    "depth-given",
-    "lattice floor",
-];
-
-/// The truth snapped to the reconstruction's lattice (sites at (k + ½)·2r), duplicates
-/// merged: the best any cloud on that lattice can score, the floor of eq. 13 here.
-fn lattice_floor(truth: &[Vec3], r: f32) -> Vec<Vec3> {
-    let s = 2.0 * r;
-    let mut keys: Vec<[i64; 3]> = truth
-        .iter()
-        .map(|p| (*p / s - 0.5).round().as_i64vec3().to_array())
-        .collect();
-    keys.sort_unstable();
-    keys.dedup();
-    keys.iter()
-        .map(|k| (glam::I64Vec3::from_array(*k).as_vec3() + 0.5) * s)
-        .collect()
-}
-
 /// `rivulet eval-recon`: Table 1 for our data.
 pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
-    let shapes: Vec<String> = if args.shapes.is_empty() {
+    let names: Vec<String> = if args.shapes.is_empty() {
         crate::builtin::FALLING_SHAPES.map(String::from).to_vec()
     } else {
         args.shapes.clone()
     };
-    let pictures = shapes.iter().filter_map(|sh| {
-        let name = load_scene(sh).ok()?.name;
+    let scenes = names
+        .iter()
+        .map(|n| load_scene(n))
+        .collect::<Result<Vec<_>>>()?;
+    let pictures = scenes.iter().filter_map(|s| {
         args.pictures
             .as_ref()
-            .map(|p| p.join(format!("{name}.png")))
+            .map(|p| p.join(format!("{}.png", s.name)))
     });
     for p in args.json.iter().cloned().chain(pictures) {
         if p.exists() && !args.force {
@@ -488,224 +445,25 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
         }
     }
     let _lock = prepare_output_dir(&args.work, args.force, false)?;
-    if let Some(p) = &args.pictures {
-        std::fs::create_dir_all(p).with_context(|| format!("{}: cannot create", p.display()))?;
-    }
-    let camera = load_camera(&args.camera)?;
-    let mut rows = Vec::new();
-    for shape in &shapes {
-        rows.extend(eval_shape(args, &camera, shape)?);
-    }
-    let md = markdown(&rows);
-    println!("{md}");
+    let rows = rivulet_pipeline::recon_eval::eval_recon(&EvalReconParams {
+        scenes,
+        seconds: args.seconds,
+        fps: args.fps,
+        camera: load_camera(&args.camera)?,
+        work: args.work.clone(),
+        pictures: args.pictures.clone(),
+        mls_radius: args.mls_radius,
+        mls_surface_only: args.mls_surface_only,
+        outlier: OutlierOptions {
+            mean_k: args.outlier_k,
+            std_mul: args.outlier_std,
+        },
+        emd: !args.no_emd,
+    })?;
+    println!("{}", rivulet_pipeline::recon_eval::markdown(&rows));
     write_json(&args.work.join("summary.json"), &rows)?;
     if let Some(j) = &args.json {
         write_json(j, &rows)?;
     }
     Ok(rows)
-}
-
-fn eval_shape(args: &EvalReconArgs, camera: &Camera, shape: &str) -> Result<Vec<EvalRow>> {
-    let scene = load_scene(shape)?;
-    let name = scene.name.clone();
-    let dir = args.work.join(&name);
-    let sim = dir.join("sim");
-    simulate(
-        shape,
-        &sim,
-        &SimulateOptions {
-            seconds: Some(args.seconds),
-            fps: Some(args.fps),
-            format: "ply".into(),
-            force: false,
-            resume: false,
-            max_particles: None,
-            checkpoint_every_s: crate::commands::CHECKPOINT_EVERY_S,
-        },
-    )?;
-    let cam_path = dir.join("camera.toml");
-    rivulet_particles::atomic_write(&cam_path, |w| w.write_all(camera.to_toml().as_bytes()))
-        .with_context(|| format!("{}: cannot write", cam_path.display()))?;
-    let frames_dir = dir.join("frames");
-    render(&RenderArgs {
-        simdir: sim.clone(),
-        camera: cam_path.to_string_lossy().into_owned(),
-        scene: None,
-        out: frames_dir.clone(),
-        depth: true,
-        masks: true,
-        video: None,
-        fps: args.fps,
-        radius: None,
-        splat_scale: 1.5,
-        force: false,
-    })?;
-    let truth: Vec<Vec<Vec3>> = particle_frames(&sim)?
-        .iter()
-        .map(|p| {
-            Ok(read_particles(p)?
-                .positions
-                .iter()
-                .map(|q| Vec3::from(*q))
-                .collect())
-        })
-        .collect::<Result<_>>()?;
-    let paths = images::list_frames(&frames_dir)?
-        .into_iter()
-        .filter(|p| {
-            p.file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with("frame_"))
-        })
-        .collect::<Vec<_>>();
-    let frames = read_frames(&paths, camera)?;
-    let plate = images::read_rgb(&frames_dir.join("background/background.png"))?;
-    let truth_masks: Vec<GrayImage> = images::list_frames(&frames_dir.join("masks"))?
-        .iter()
-        .map(|p| images::read_mask(p).map_err(anyhow::Error::from))
-        .collect::<Result<_>>()?;
-    let truth_depth: Vec<DepthMap> = images::list_frames(&frames_dir.join("depth"))?
-        .iter()
-        .map(|p| images::read_depth(p).map_err(anyhow::Error::from))
-        .collect::<Result<_>>()?;
-    let r = scene.solver.particle_radius;
-    let view = camera.view();
-    let recon = ReconstructOptions {
-        radius: r,
-        mid_depth: view.depth_of(Vec3::from(camera.look_at)),
-        max_inflation: 3.0,
-        bounds: Some(scene.build_boundary()?.bounds),
-    };
-    let n = truth[0].len();
-    let mut mls = MlsOptions::for_radius(r);
-    mls.search_radius = args.mls_radius.unwrap_or(mls.search_radius);
-    mls.surface_only = args.mls_surface_only;
-    let outlier = OutlierOptions {
-        mean_k: args.outlier_k,
-        std_mul: args.outlier_std,
-    };
-    let refines = [
-        Refine::default(),
-        Refine {
-            mls: Some(mls.clone()),
-            outlier: None,
-        },
-        Refine {
-            mls: Some(mls),
-            outlier: Some(outlier),
-        },
-        Refine::default(),
-    ];
-    let mut cd = [0.0f64; 5];
-    let mut emd = [0.0f64; 5];
-    let mut emd_rms = [0.0f64; 5];
-    let mut ms = [0.0f64; 5];
-    let mut iou = 0.0;
-    let mut last = Vec::new();
-    let mut survival = [1.0f64; 4];
-    let opts = SegmentOptions::default();
-    for (k, frame) in frames.iter().enumerate() {
-        let t0 = Instant::now();
-        let mask = segment(frame, &plate, &opts).mask;
-        let seg_ms = t0.elapsed().as_secs_f64() * 1e3;
-        iou += metrics::mask_iou(&mask, &truth_masks[k]);
-        let floor = lattice_floor(&truth[k], r);
-        cd[4] += metrics::chamfer(&floor, &truth[k]);
-        for (row, refine) in refines.iter().enumerate() {
-            let t = Instant::now();
-            let d = (row == 3).then_some(&truth_depth[k]);
-            let c = candidates(&view, &mask, d, &recon);
-            let pts = refine_to_count(&c, n, refine, &mut survival[row]).with_context(|| {
-                format!("{name}: frame {k}: the silhouette holds fewer than {n} sites")
-            })?;
-            ms[row] += seg_ms + t.elapsed().as_secs_f64() * 1e3;
-            cd[row] += metrics::chamfer(&pts, &truth[k]);
-            if !args.no_emd {
-                let (mean, rms) = emd_of(&pts, &truth[k])
-                    .with_context(|| format!("{name}: frame {k}: EMD of row {}", ROWS[row]))?;
-                emd[row] += mean;
-                emd_rms[row] += rms;
-            }
-            if row == 2 && k + 1 == frames.len() {
-                last = pts;
-            }
-        }
-    }
-    if let Some(pics) = &args.pictures {
-        let bd = backdrop(camera, Some(&scene))?;
-        let rec = bd.render(
-            &last.iter().map(|p| p.to_array()).collect::<Vec<_>>(),
-            1.5 * r,
-        );
-        let input = frames.last().expect("frames");
-        let (w, h) = input.dimensions();
-        let mut side = RgbImage::new(2 * w, h);
-        image::imageops::overlay(&mut side, input, 0, 0);
-        image::imageops::overlay(&mut side, &rec.rgb, w as i64, 0);
-        images::write_rgb(&pics.join(format!("{name}.png")), &side)?;
-    }
-    let m = frames.len() as f64;
-    Ok(ROWS
-        .iter()
-        .enumerate()
-        .map(|(row, label)| EvalRow {
-            shape: name.clone(),
-            row: label.to_string(),
-            particles: n,
-            frames: frames.len(),
-            chamfer_m2: cd[row] / m,
-            // The lattice floor has fewer points than the truth (duplicates merged): no EMD.
-            emd_m: (row != 4 && !args.no_emd).then(|| emd[row] / m),
-            emd_rms_m: (row != 4 && !args.no_emd).then(|| emd_rms[row] / m),
-            mask_iou: iou / m,
-            ms_per_frame: if row == 4 { 0.0 } else { ms[row] / m },
-        })
-        .collect())
-}
-
-/// EMD between equal-size clouds: (mean distance, RMS distance) under the exact assignment
-/// minimising the sum of squared distances.
-fn emd_of(a: &[Vec3], b: &[Vec3]) -> Result<(f64, f64)> {
-    let (a, b): (Vec<[f32; 3]>, Vec<[f32; 3]>) = (
-        a.iter().map(|p| p.to_array()).collect(),
-        b.iter().map(|p| p.to_array()).collect(),
-    );
-    let asg = rivulet_matching::optimal_assignment(&a, &b, &Default::default())?;
-    let n = a.len() as f64;
-    let mean = a
-        .iter()
-        .zip(&asg.target_of)
-        .map(|(p, &j)| (Vec3::from(*p) - Vec3::from(b[j])).length() as f64)
-        .sum::<f64>()
-        / n;
-    Ok((mean, (asg.cost / n).sqrt()))
-}
-
-fn markdown(rows: &[EvalRow]) -> String {
-    let mut s = String::from(
-        "| shape | row | particles | CD (eq. 13, ×1e-3 m²) | EMD mean (m) | EMD RMS (m) | mask IoU | ms/frame |\n|---|---|---|---|---|---|---|---|\n",
-    );
-    for r in rows {
-        s += &format!(
-            "| {} | {} | {} | {:.3} | {} | {} | {:.3} | {:.1} |\n",
-            r.shape,
-            r.row,
-            r.particles,
-            r.chamfer_m2 * 1e3,
-            r.emd_m.map_or("—".into(), |e| format!("{e:.4}")),
-            r.emd_rms_m.map_or("—".into(), |e| format!("{e:.4}")),
-            r.mask_iou,
-            r.ms_per_frame
-        );
-    }
-    for chunk in rows.chunks(ROWS.len()) {
-        if let [raw, _, full, ..] = chunk {
-            s += &format!(
-                "\n{}: raw / (+MLS+outlier) CD ratio {:.2}, time {:+.0} %",
-                raw.shape,
-                raw.chamfer_m2 / full.chamfer_m2,
-                (full.ms_per_frame / raw.ms_per_frame - 1.0) * 100.0
-            );
-        }
-    }
-    s
 }

@@ -87,6 +87,10 @@ impl Checkpoint {
     }
 }
 
+/// A checkpoint is written after a frame once this much wall time has passed since the
+/// last: `simulate --checkpoint-every`'s default.
+pub const CHECKPOINT_EVERY: Duration = Duration::from_secs(20);
+
 /// What [`simulate_frames`] runs: a checked scene, its particles, and where to write.
 pub struct FramesJob<'a> {
     pub scene: &'a Scene,

@@ -8,7 +8,7 @@
 //!    rest and compares it with the truth (`DIR/run/`, with `report.html`).
 
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use rivulet_particles::FrameFormat;
 use rivulet_scene::Scene;
@@ -70,7 +70,7 @@ pub fn run_demo(
             built: &built,
             out: &truth,
             format: FrameFormat::Ply,
-            checkpoint_every: Duration::from_secs(20),
+            checkpoint_every: rivulet_dataset::CHECKPOINT_EVERY,
             checkpoint: None,
             started: Instant::now(),
         },

@@ -20,7 +20,8 @@
 //! Beside the stages: [`viscosity`] estimates the fluid's viscosity from the video
 //! (analysis by synthesis with the reference solver) before fine-tuning; [`relax`] moves
 //! reconstructed particles onto the liquid's density; [`demo`] is `rivulet demo`, a
-//! simulated, filmed scene with a known future run through all of it.
+//! simulated, filmed scene with a known future run through all of it; [`recon_eval`] is
+//! `rivulet eval-recon`, the paper's Table 1 for simulated, filmed scenes.
 //!
 //! # Layout of the output folder
 //! ```text
@@ -41,6 +42,7 @@
 //! reconstructed fluid, fewer than two frames, a model file of another architecture.
 
 pub mod demo;
+pub mod recon_eval;
 pub mod relax;
 mod report;
 pub mod viscosity;

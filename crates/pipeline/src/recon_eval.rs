@@ -1,0 +1,324 @@
+//! The paper's Table 1 for our data (`rivulet eval-recon`): scenes simulated by the
+//! reference solver, filmed, segmented against the clean plate and reconstructed, every
+//! frame compared with the true particles.
+//!
+//! Rows per scene: the raw silhouette-inflation cloud, + MLS, + MLS + outlier removal (the
+//! paper's refinement), the reconstruction given the true depth (the bound), and the
+//! lattice floor (the truth snapped to the reconstruction's lattice: the best any cloud on
+//! it can score). Columns: Chamfer distance (eq. 13), EMD under the exact assignment, mask
+//! IoU against the true masks, and the milliseconds per frame.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use glam::Vec3;
+use image::{GrayImage, RgbImage};
+use rivulet_particles::FrameFormat;
+use rivulet_scene::Scene;
+use rivulet_vision::images::{self, DepthMap};
+use rivulet_vision::mls::MlsOptions;
+use rivulet_vision::outlier::OutlierOptions;
+use rivulet_vision::pipeline::{refine_to_count, Refine};
+use rivulet_vision::reconstruct::{candidates, ReconstructOptions};
+use rivulet_vision::render::{render_frames, Backdrop, RenderJob};
+use rivulet_vision::segment::{segment, SegmentOptions};
+use rivulet_vision::sequence::read_frames;
+use rivulet_vision::{metrics, Camera};
+use serde::Serialize;
+
+use crate::{file_error, PipelineError};
+
+/// What [`eval_recon`] evaluates.
+#[derive(Clone, Debug)]
+pub struct EvalReconParams {
+    /// The scenes, with their fluid bodies.
+    pub scenes: Vec<Scene>,
+    /// Simulated seconds per scene, filmed at `fps` from t = 0.
+    pub seconds: f64,
+    pub fps: f64,
+    pub camera: Camera,
+    /// A prepared (empty, locked) working folder: per scene `NAME/sim/`, `NAME/frames/`.
+    pub work: PathBuf,
+    /// Side-by-side pictures (input frame | render of the refined reconstruction from the
+    /// same camera), `NAME.png` in this folder.
+    pub pictures: Option<PathBuf>,
+    /// MLS search radius in metres (default 3r) and its surface-only option.
+    pub mls_radius: Option<f32>,
+    pub mls_surface_only: Option<f32>,
+    pub outlier: OutlierOptions,
+    /// The EMD columns (the exact assignment dominates the run time for large clouds).
+    pub emd: bool,
+}
+
+/// One row of the table.
+#[derive(Serialize, Clone, Debug)]
+pub struct EvalRow {
+    pub shape: String,
+    pub row: String,
+    pub particles: usize,
+    pub frames: usize,
+    /// Mean over frames of eq. 13, m².
+    pub chamfer_m2: f64,
+    /// Mean over frames of the EMD: the mean distance ‖p − q‖ between matched particles under
+    /// the exact one-to-one assignment minimising Σ‖p − q‖² (`rivulet_matching`), metres.
+    pub emd_m: Option<f64>,
+    /// Mean over frames of √(Σ‖p − q‖² / n) under that assignment (the 2-Wasserstein
+    /// distance), metres.
+    pub emd_rms_m: Option<f64>,
+    pub mask_iou: f64,
+    pub ms_per_frame: f64,
+}
+
+/// The rows of each scene, in order.
+pub const ROWS: [&str; 5] = [
+    "raw",
+    "+MLS",
+    "+MLS+outlier",
+    "depth-given",
+    "lattice floor",
+];
+
+/// Evaluates every scene (see the module doc).
+pub fn eval_recon(p: &EvalReconParams) -> Result<Vec<EvalRow>, PipelineError> {
+    if let Some(dir) = &p.pictures {
+        std::fs::create_dir_all(dir).map_err(|e| file_error(dir, format!("cannot create: {e}")))?;
+    }
+    let mut rows = Vec::new();
+    for scene in &p.scenes {
+        rows.extend(eval_scene(p, scene)?);
+    }
+    Ok(rows)
+}
+
+/// The truth snapped to the reconstruction's lattice (sites at (k + ½)·2r), duplicates
+/// merged: the best any cloud on that lattice can score, the floor of eq. 13 here.
+fn lattice_floor(truth: &[Vec3], r: f32) -> Vec<Vec3> {
+    let s = 2.0 * r;
+    let mut keys: Vec<[i64; 3]> = truth
+        .iter()
+        .map(|p| (*p / s - 0.5).round().as_i64vec3().to_array())
+        .collect();
+    keys.sort_unstable();
+    keys.dedup();
+    keys.iter()
+        .map(|k| (glam::I64Vec3::from_array(*k).as_vec3() + 0.5) * s)
+        .collect()
+}
+
+/// Simulates `scene` into `NAME/sim/` and films it into `NAME/frames/` (with depth and
+/// masks): the true particles per frame.
+fn simulate_and_film(
+    p: &EvalReconParams,
+    scene: &Scene,
+) -> Result<(Vec<Vec<Vec3>>, PathBuf), PipelineError> {
+    let mut scene = scene.clone();
+    scene.duration = Some(p.seconds);
+    scene.fps = p.fps;
+    scene.validate()?;
+    scene.validate_simulation()?;
+    let built = scene.build()?;
+    let dir = p.work.join(&scene.name);
+    let sim = dir.join("sim");
+    std::fs::create_dir_all(&sim).map_err(|e| file_error(&sim, format!("cannot create: {e}")))?;
+    rivulet_dataset::simulate_frames(
+        rivulet_dataset::FramesJob {
+            scene: &scene,
+            built: &built,
+            out: &sim,
+            format: FrameFormat::Ply,
+            checkpoint_every: rivulet_dataset::CHECKPOINT_EVERY,
+            checkpoint: None,
+            started: Instant::now(),
+        },
+        |_| {},
+        |_, _| {},
+    )
+    .map_err(|e| PipelineError::Invalid(format!("{}: the reference solver: {e}", scene.name)))?;
+    let files = crate::particle_frames(&sim)?;
+    let frames = dir.join("frames");
+    let backdrop = Backdrop::of_scene(p.camera.view(), &scene)?;
+    render_frames(
+        &RenderJob {
+            frames: &files,
+            backdrop: &backdrop,
+            splat_radius: 1.5 * scene.solver.particle_radius,
+            out: &frames,
+            depth: true,
+            masks: true,
+        },
+        &|| {},
+    )?;
+    let truth = files
+        .iter()
+        .map(|f| {
+            Ok(rivulet_particles::read_particles(f)?
+                .positions
+                .iter()
+                .map(|q| Vec3::from(*q))
+                .collect())
+        })
+        .collect::<Result<_, PipelineError>>()?;
+    Ok((truth, frames))
+}
+
+fn eval_scene(p: &EvalReconParams, scene: &Scene) -> Result<Vec<EvalRow>, PipelineError> {
+    let name = scene.name.clone();
+    let (truth, frames_dir) = simulate_and_film(p, scene)?;
+    let paths: Vec<PathBuf> = images::list_frames(&frames_dir)?
+        .into_iter()
+        .filter(|f| {
+            f.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("frame_"))
+        })
+        .collect();
+    let camera = &p.camera;
+    let frames = read_frames(&paths, camera)?;
+    let plate = images::read_rgb(&frames_dir.join("background/background.png"))?;
+    let truth_masks: Vec<GrayImage> = images::list_frames(&frames_dir.join("masks"))?
+        .iter()
+        .map(|f| images::read_mask(f))
+        .collect::<Result<_, _>>()?;
+    let truth_depth: Vec<DepthMap> = images::list_frames(&frames_dir.join("depth"))?
+        .iter()
+        .map(|f| images::read_depth(f))
+        .collect::<Result<_, _>>()?;
+    let r = scene.solver.particle_radius;
+    let view = camera.view();
+    let recon = ReconstructOptions {
+        radius: r,
+        mid_depth: view.depth_of(Vec3::from(camera.look_at)),
+        max_inflation: 3.0,
+        bounds: Some(scene.build_boundary()?.bounds),
+    };
+    let n = truth[0].len();
+    let mut mls = MlsOptions::for_radius(r);
+    mls.search_radius = p.mls_radius.unwrap_or(mls.search_radius);
+    mls.surface_only = p.mls_surface_only;
+    let refines = [
+        Refine::default(),
+        Refine {
+            mls: Some(mls.clone()),
+            outlier: None,
+        },
+        Refine {
+            mls: Some(mls),
+            outlier: Some(p.outlier.clone()),
+        },
+        Refine::default(),
+    ];
+    let mut cd = [0.0f64; 5];
+    let mut emd = [0.0f64; 5];
+    let mut emd_rms = [0.0f64; 5];
+    let mut ms = [0.0f64; 5];
+    let mut iou = 0.0;
+    let mut last = Vec::new();
+    let mut survival = [1.0f64; 4];
+    let opts = SegmentOptions::default();
+    for (k, frame) in frames.iter().enumerate() {
+        let t0 = Instant::now();
+        let mask = segment(frame, &plate, &opts).mask;
+        let seg_ms = t0.elapsed().as_secs_f64() * 1e3;
+        iou += metrics::mask_iou(&mask, &truth_masks[k]);
+        let floor = lattice_floor(&truth[k], r);
+        cd[4] += metrics::chamfer(&floor, &truth[k]);
+        for (row, refine) in refines.iter().enumerate() {
+            let t = Instant::now();
+            let d = (row == 3).then_some(&truth_depth[k]);
+            let c = candidates(&view, &mask, d, &recon);
+            let pts = refine_to_count(&c, n, refine, &mut survival[row]).ok_or_else(|| {
+                PipelineError::Invalid(format!(
+                    "{name}: frame {k}: the silhouette holds fewer than {n} sites"
+                ))
+            })?;
+            ms[row] += seg_ms + t.elapsed().as_secs_f64() * 1e3;
+            cd[row] += metrics::chamfer(&pts, &truth[k]);
+            if p.emd {
+                let (mean, rms) = emd_of(&pts, &truth[k])?;
+                emd[row] += mean;
+                emd_rms[row] += rms;
+            }
+            if row == 2 && k + 1 == frames.len() {
+                last = pts;
+            }
+        }
+    }
+    if let Some(pics) = &p.pictures {
+        let bd = Backdrop::of_scene(view, scene)?;
+        let rec = bd.render(
+            &last.iter().map(|q| q.to_array()).collect::<Vec<_>>(),
+            1.5 * r,
+        );
+        let input = frames.last().expect("frames");
+        let (w, h) = input.dimensions();
+        let mut side = RgbImage::new(2 * w, h);
+        image::imageops::overlay(&mut side, input, 0, 0);
+        image::imageops::overlay(&mut side, &rec.rgb, w as i64, 0);
+        images::write_rgb(&pics.join(format!("{name}.png")), &side)?;
+    }
+    let m = frames.len() as f64;
+    Ok(ROWS
+        .iter()
+        .enumerate()
+        .map(|(row, label)| EvalRow {
+            shape: name.clone(),
+            row: label.to_string(),
+            particles: n,
+            frames: frames.len(),
+            chamfer_m2: cd[row] / m,
+            // The lattice floor has fewer points than the truth (duplicates merged): no EMD.
+            emd_m: (row != 4 && p.emd).then(|| emd[row] / m),
+            emd_rms_m: (row != 4 && p.emd).then(|| emd_rms[row] / m),
+            mask_iou: iou / m,
+            ms_per_frame: if row == 4 { 0.0 } else { ms[row] / m },
+        })
+        .collect())
+}
+
+/// EMD between equal-size clouds: (mean distance, RMS distance) under the exact assignment
+/// minimising the sum of squared distances.
+fn emd_of(a: &[Vec3], b: &[Vec3]) -> Result<(f64, f64), PipelineError> {
+    let (a, b): (Vec<[f32; 3]>, Vec<[f32; 3]>) = (
+        a.iter().map(|q| q.to_array()).collect(),
+        b.iter().map(|q| q.to_array()).collect(),
+    );
+    let asg = rivulet_matching::optimal_assignment(&a, &b, &Default::default())?;
+    let n = a.len() as f64;
+    let mean = a
+        .iter()
+        .zip(&asg.target_of)
+        .map(|(q, &j)| (Vec3::from(*q) - Vec3::from(b[j])).length() as f64)
+        .sum::<f64>()
+        / n;
+    Ok((mean, (asg.cost / n).sqrt()))
+}
+
+/// The table as Markdown, with the raw / refined Chamfer ratio and time per scene.
+pub fn markdown(rows: &[EvalRow]) -> String {
+    let mut s = String::from(
+        "| shape | row | particles | CD (eq. 13, ×1e-3 m²) | EMD mean (m) | EMD RMS (m) | mask IoU | ms/frame |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        s += &format!(
+            "| {} | {} | {} | {:.3} | {} | {} | {:.3} | {:.1} |\n",
+            r.shape,
+            r.row,
+            r.particles,
+            r.chamfer_m2 * 1e3,
+            r.emd_m.map_or("—".into(), |e| format!("{e:.4}")),
+            r.emd_rms_m.map_or("—".into(), |e| format!("{e:.4}")),
+            r.mask_iou,
+            r.ms_per_frame
+        );
+    }
+    for chunk in rows.chunks(ROWS.len()) {
+        if let [raw, _, full, ..] = chunk {
+            s += &format!(
+                "\n{}: raw / (+MLS+outlier) CD ratio {:.2}, time {:+.0} %",
+                raw.shape,
+                raw.chamfer_m2 / full.chamfer_m2,
+                (full.ms_per_frame / raw.ms_per_frame - 1.0) * 100.0
+            );
+        }
+    }
+    s
+}
