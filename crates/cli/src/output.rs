@@ -55,7 +55,11 @@ pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<OutputL
         } else {
             std::fs::remove_file(&p)
         };
-        removed.with_context(|| format!("{}: cannot clear", p.display()))?;
+        match removed {
+            // Taking the lock removed a killed job's temporaries among them.
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            r => r.with_context(|| format!("{}: cannot clear", p.display()))?,
+        }
     }
     if demo {
         std::fs::write(

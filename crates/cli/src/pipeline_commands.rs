@@ -316,6 +316,7 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
         predicted_s: opts.predicted_s,
         finetune_iterations: opts.finetune_iterations,
     };
+    params.validate()?;
     let _lock = prepare_output_dir(out, false, true)?;
     let summary = run_demo(&params, &mut progress_printer())?;
     print_summary(&summary);

@@ -69,7 +69,7 @@ pub struct RenderArgs {
     pub radius: Option<f32>,
     /// Particles are drawn as spheres of this many radii, so that a liquid at spacing 2r
     /// shows no gaps between particles (1 = radius r).
-    #[arg(long, default_value_t = 1.5)]
+    #[arg(long, default_value_t = rivulet_vision::render::SPLAT_SCALE)]
     pub splat_scale: f32,
     #[arg(long)]
     pub force: bool,
@@ -297,9 +297,12 @@ impl ReconstructArgs {
             p.recon.mid_depth = d;
         }
         p.recon.max_inflation = self.max_inflation;
-        if self.count.is_some() {
-            p.count = self.count;
-        }
+        // The count: as given, else the scene's fluid bodies', if it has any.
+        p.count = match (self.count, &p.scene) {
+            (Some(n), _) => Some(n),
+            (None, Some(s)) if !s.fluids.is_empty() => Some(s.build()?.fluid.positions.len()),
+            _ => None,
+        };
         let mut mls = MlsOptions::for_radius(r);
         if let Some(m) = self.mls_radius {
             mls.search_radius = m;

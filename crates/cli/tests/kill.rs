@@ -355,6 +355,32 @@ fn simulate_survives_kill_9() {
     let frames = |d: &Path| count_files(d, "fluid_", ".ply");
     let hits = kill_and_resume(tmp.path(), "simulate", (&base, &resume), &frames, 4, 1);
     assert!(hits >= 3, "only {hits} kills hit the running job");
+    // What a kill mid-write leaves, planted where the kills may have missed: a resume
+    // removes it, and a --force rerun clears the folder around it.
+    let killed = tmp.path().join("killed");
+    let plant = || {
+        std::fs::create_dir_all(killed.join("sub")).unwrap();
+        for f in [".fluid_00003.ply.999999999.tmp", "sub/.x.ply.999999999.tmp"] {
+            std::fs::write(killed.join(f), b"half").unwrap();
+        }
+    };
+    let temporaries = || {
+        list(&killed)
+            .into_iter()
+            .filter(|p| is_temporary(&p.file_name().unwrap().to_string_lossy()))
+            .count()
+    };
+    plant();
+    let args = resume(&killed);
+    let (ok, text) = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(ok, "resume over planted temporaries: {text}");
+    assert_eq!(temporaries(), 0);
+    plant();
+    let mut args = base(&killed);
+    args.push("--force".into());
+    let (ok, text) = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(ok, "--force over planted temporaries: {text}");
+    assert_eq!(temporaries(), 0);
 }
 
 #[test]

@@ -245,10 +245,11 @@ impl Prediction {
             dt,
             penetrations: s.penetrations,
             project_boundary: self.options.project_boundary,
+            // An energy model's own solve, unless its network runs alone.
             constrain: self
                 .constraint
                 .as_ref()
-                .or(self.model.solver())
+                .or(self.model.solver().filter(|_| !self.options.network_only))
                 .map(|c| method_name(c.method).into()),
             solve_iterations_per_step: s.solve_iterations as f64 / s.frames.max(1) as f64,
             unconverged_solves: s.unconverged_solves,

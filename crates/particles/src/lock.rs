@@ -34,21 +34,20 @@ pub struct OutputLock {
 
 impl OutputLock {
     /// Creates `dir` if needed and takes its lock, or says which process holds it. Then
-    /// removes the temporaries that a killed job's atomic writes left in `dir` and its
-    /// sub-folders: with the lock held, no live job is writing them.
+    /// removes the temporaries that killed jobs' atomic writes left in `dir` and its
+    /// sub-folders (see [`crate::atomic::remove_stale_temporaries`]).
     pub fn acquire(dir: &Path) -> Result<OutputLock, LockError> {
-        let io = |source| LockError::Io {
+        std::fs::create_dir_all(dir).map_err(|source| LockError::Io {
             path: dir.to_path_buf(),
             source,
-        };
-        std::fs::create_dir_all(dir).map_err(io)?;
+        })?;
         let lock = Self::acquire_file(&dir.join(LOCK_FILE), dir)?;
-        crate::atomic::remove_stale_temporaries(dir, "", true).map_err(io)?;
+        crate::atomic::remove_stale_temporaries(dir, "", true);
         Ok(lock)
     }
 
     /// The lock of one output file (e.g. a model and its checkpoint): `OUT.lock` beside it,
-    /// whose folder must exist. Then removes the temporaries a killed job left for `OUT`
+    /// whose folder must exist. Then removes the temporaries killed jobs left for `OUT`
     /// and the files named after it (`OUT.ckpt.safetensors`, ...).
     pub fn for_file(out: &Path) -> Result<OutputLock, LockError> {
         let lock = Self::acquire_file(&Self::file_lock_path(out), out)?;
@@ -57,12 +56,7 @@ impl OutputLock {
             _ => Path::new("."),
         };
         let name = out.file_name().unwrap_or_default().to_string_lossy();
-        crate::atomic::remove_stale_temporaries(dir, &name, false).map_err(|source| {
-            LockError::Io {
-                path: dir.to_path_buf(),
-                source,
-            }
-        })?;
+        crate::atomic::remove_stale_temporaries(dir, &name, false);
         Ok(lock)
     }
 

@@ -785,8 +785,12 @@ fn observed_masks(p: &Parameters) -> Result<viscosity::MaskMismatch, PipelineErr
         .collect::<Result<Vec<_>, _>>()?;
     let backdrop =
         rivulet_vision::render::Backdrop::of_scene(p.reconstruct.camera.view(), &p.scene)?;
-    viscosity::MaskMismatch::new(backdrop, 1.5 * p.scene.solver.particle_radius, &masks)
-        .map_err(|e| file_error(&dir, e.to_string()))
+    viscosity::MaskMismatch::new(
+        backdrop,
+        rivulet_vision::render::SPLAT_SCALE * p.scene.solver.particle_radius,
+        &masks,
+    )
+    .map_err(|e| file_error(&dir, e.to_string()))
 }
 
 /// Stage 3: Algorithm 1's step 12, a bounded fine-tuning on the observed sequence.

@@ -11,16 +11,17 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use crate::demo::Filming;
+
 use glam::Vec3;
 use image::{GrayImage, RgbImage};
-use rivulet_particles::FrameFormat;
 use rivulet_scene::Scene;
 use rivulet_vision::images::{self, DepthMap};
 use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::pipeline::{refine_to_count, Refine};
 use rivulet_vision::reconstruct::{candidates, ReconstructOptions};
-use rivulet_vision::render::{render_frames, Backdrop, RenderJob};
+use rivulet_vision::render::{Backdrop, SPLAT_SCALE};
 use rivulet_vision::segment::{segment, SegmentOptions};
 use rivulet_vision::sequence::read_frames;
 use rivulet_vision::{metrics, Camera};
@@ -83,6 +84,15 @@ pub fn eval_recon(p: &EvalReconParams) -> Result<Vec<EvalRow>, PipelineError> {
     if let Some(dir) = &p.pictures {
         std::fs::create_dir_all(dir).map_err(|e| file_error(dir, format!("cannot create: {e}")))?;
     }
+    for (i, a) in p.scenes.iter().enumerate() {
+        if p.scenes[..i].iter().any(|b| b.name == a.name) {
+            return Err(PipelineError::Invalid(format!(
+                "two scenes are named `{}`: their folders in {} would be one",
+                a.name,
+                p.work.display()
+            )));
+        }
+    }
     let mut rows = Vec::new();
     for scene in &p.scenes {
         rows.extend(eval_scene(p, scene)?);
@@ -114,39 +124,19 @@ fn simulate_and_film(
     let mut scene = scene.clone();
     scene.duration = Some(p.seconds);
     scene.fps = p.fps;
-    scene.validate()?;
-    scene.validate_simulation()?;
-    let built = scene.build()?;
     let dir = p.work.join(&scene.name);
-    let sim = dir.join("sim");
-    std::fs::create_dir_all(&sim).map_err(|e| file_error(&sim, format!("cannot create: {e}")))?;
-    rivulet_dataset::simulate_frames(
-        rivulet_dataset::FramesJob {
-            scene: &scene,
-            built: &built,
-            out: &sim,
-            format: FrameFormat::Ply,
-            checkpoint_every: rivulet_dataset::CHECKPOINT_EVERY,
-            checkpoint: None,
-            started: Instant::now(),
+    let (sim, frames) = (dir.join("sim"), dir.join("frames"));
+    let files = crate::demo::simulate_and_film(
+        &scene,
+        &Filming {
+            sim: &sim,
+            film: &frames,
+            camera: &p.camera,
+            last: None,
+            depth_and_masks: true,
         },
-        |_| {},
-        |_, _| {},
-    )
-    .map_err(|e| PipelineError::Invalid(format!("{}: the reference solver: {e}", scene.name)))?;
-    let files = crate::particle_frames(&sim)?;
-    let frames = dir.join("frames");
-    let backdrop = Backdrop::of_scene(p.camera.view(), &scene)?;
-    render_frames(
-        &RenderJob {
-            frames: &files,
-            backdrop: &backdrop,
-            splat_radius: 1.5 * scene.solver.particle_radius,
-            out: &frames,
-            depth: true,
-            masks: true,
-        },
-        &|| {},
+        &mut |_| {},
+        &mut |w| eprintln!("note: {w}"),
     )?;
     let truth = files
         .iter()
@@ -233,7 +223,12 @@ fn eval_scene(p: &EvalReconParams, scene: &Scene) -> Result<Vec<EvalRow>, Pipeli
             ms[row] += seg_ms + t.elapsed().as_secs_f64() * 1e3;
             cd[row] += metrics::chamfer(&pts, &truth[k]);
             if p.emd {
-                let (mean, rms) = emd_of(&pts, &truth[k])?;
+                let (mean, rms) = emd_of(&pts, &truth[k]).map_err(|e| {
+                    PipelineError::Invalid(format!(
+                        "{name}: frame {k}: EMD of row {}: {e}",
+                        ROWS[row]
+                    ))
+                })?;
                 emd[row] += mean;
                 emd_rms[row] += rms;
             }
@@ -246,7 +241,7 @@ fn eval_scene(p: &EvalReconParams, scene: &Scene) -> Result<Vec<EvalRow>, Pipeli
         let bd = Backdrop::of_scene(view, scene)?;
         let rec = bd.render(
             &last.iter().map(|q| q.to_array()).collect::<Vec<_>>(),
-            1.5 * r,
+            SPLAT_SCALE * r,
         );
         let input = frames.last().expect("frames");
         let (w, h) = input.dimensions();

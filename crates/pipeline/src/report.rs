@@ -53,7 +53,7 @@ pub fn previews(
     std::fs::create_dir_all(&dir).map_err(|e| file_error(&dir, format!("cannot create: {e}")))?;
     let camera = &p.reconstruct.camera;
     let backdrop = Backdrop::of_scene(camera.view(), &p.scene)?;
-    let splat = 1.5 * p.scene.solver.particle_radius;
+    let splat = rivulet_vision::render::SPLAT_SCALE * p.scene.solver.particle_radius;
     let k = p.report.previews;
     let save = |img: &image::RgbImage, name: &str| -> Result<PathBuf, PipelineError> {
         let path = dir.join(name);

@@ -139,7 +139,7 @@ pub struct ViscosityFit {
     /// [`FrameScore`] over the windows' simulated frames (1 − IoU in `run`); network fit:
     /// err_n2 (m).
     pub curve: Vec<(f64, f64)>,
-    /// Which fit made it (absent in older summaries: the network fit).
+    /// Which fit made it.
     #[serde(default = "network_method")]
     pub method: ViscosityFitMethod,
     /// The first observed frame of each window the solver fit simulated from.
@@ -246,9 +246,9 @@ pub fn fit_viscosity_solver(
             score.frames()
         )));
     }
-    if params.windows == 0 || params.horizon == 0 {
+    if params.windows == 0 || params.horizon == 0 || params.min_horizon == 0 {
         return Err(ViscosityFitError::Invalid(
-            "windows and horizon must be at least 1".into(),
+            "windows, horizon and min_horizon must be at least 1".into(),
         ));
     }
     let n = record.particles;
@@ -274,9 +274,18 @@ pub fn fit_viscosity_solver(
     let last_start = frames - 1 - params.min_horizon.min(frames - 1);
     let step = (last_start / 16).max(1);
     let mut candidates = Vec::new();
+    let mut failures = Vec::new();
     for s in (0..=last_start).step_by(step) {
-        let x = relax(s)?;
-        candidates.push((score.score(s, &x), s, x));
+        match relax(s) {
+            Ok(x) => candidates.push((score.score(s, &x), s, x)),
+            Err(e) => failures.push(e.to_string()),
+        }
+    }
+    if candidates.is_empty() {
+        return Err(ViscosityFitError::Invalid(format!(
+            "no observed frame could be relaxed: {}",
+            failures.first().cloned().unwrap_or_default()
+        )));
     }
     candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     candidates.truncate(params.windows);
@@ -288,7 +297,6 @@ pub fn fit_viscosity_solver(
     let mut settings = params.solver.clone();
     settings.viscosity_method = ViscosityMethod::Implicit;
     let dt = 1.0 / record.fps;
-    let mut failures = Vec::new();
     // One error per window at viscosity ν.
     let evaluate = |nu: f64, failures: &mut Vec<String>| -> Vec<f64> {
         starts
@@ -345,15 +353,17 @@ pub fn fit_viscosity_solver(
         report(i + 1, nu, &e, progress);
         evaluated.push((nu, e));
     }
-    // Windows where the solver failed at every candidate say nothing.
+    // Candidates are compared on the same windows: a window where the solver failed at
+    // any grid value is left out.
     let keep: Vec<usize> = (0..starts.len())
-        .filter(|&w| evaluated.iter().any(|(_, e)| e[w].is_finite()))
+        .filter(|&w| evaluated.iter().all(|(_, e)| e[w].is_finite()))
         .collect();
     if keep.is_empty() {
         return Err(ViscosityFitError::Solver(
             failures.first().cloned().unwrap_or_default(),
         ));
     }
+    let mut notes = Vec::new();
     let coarse_best = best_candidate(&evaluated, &keep);
     let centre = evaluated[coarse_best].0;
     for (j, nu) in [centre / 10f64.powf(0.25), centre * 10f64.powf(0.25)]
@@ -362,7 +372,13 @@ pub fn fit_viscosity_solver(
     {
         let e = evaluate(nu, &mut failures);
         report(VISCOSITY_GRID.len() + j + 1, nu, &e, progress);
-        evaluated.push((nu, e));
+        if keep.iter().all(|&w| e[w].is_finite()) {
+            evaluated.push((nu, e));
+        } else {
+            notes.push(format!(
+                "the refinement at {nu:.4} m²/s was left out: the solver failed"
+            ));
+        }
     }
     evaluated.sort_by(|a, b| a.0.total_cmp(&b.0));
     let estimate = parabolic_minimum(&evaluated, &keep);
@@ -391,10 +407,9 @@ pub fn fit_viscosity_solver(
         .iter()
         .map(|(nu, e)| (*nu, mean_of(e, &keep)))
         .collect();
-    let mut notes = Vec::new();
     if keep.len() < starts.len() {
         notes.push(format!(
-            "{} of {} windows dropped: the solver failed at every viscosity",
+            "{} of {} windows left out: the solver failed there at some viscosity",
             starts.len() - keep.len(),
             starts.len()
         ));
@@ -405,34 +420,24 @@ pub fn fit_viscosity_solver(
             failures.len()
         ));
     }
-    let finite: Vec<f64> = curve
+    // Every curve value is a mean over the kept windows, each finite.
+    let (emin, emax) = curve
         .iter()
-        .map(|c| c.1)
-        .filter(|e| e.is_finite())
-        .collect();
-    let (emin, emax) = finite
-        .iter()
-        .fold((f64::INFINITY, 0f64), |(a, b), &e| (a.min(e), b.max(e)));
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), c| {
+            (a.min(c.1), b.max(c.1))
+        });
+    let (first, last) = (curve[0].0, curve[curve.len() - 1].0);
     if emax <= emin * 1.02 {
         notes.push(format!(
-            "the error changes by under 2 % over {}–{} m²/s: the sequence barely tells viscosities apart",
-            VISCOSITY_GRID[0],
-            VISCOSITY_GRID[VISCOSITY_GRID.len() - 1]
+            "the score changes by under 2 % over {first:.4}–{last:.4} m²/s: the sequence barely tells viscosities apart"
         ));
     }
-    if estimate <= VISCOSITY_GRID[0] * 1.0001 || estimate >= VISCOSITY_GRID[8] * 0.9999 {
+    if estimate <= first * 1.0001 || estimate >= last * 0.9999 {
         notes.push(format!(
-            "the estimate lies at the edge of the searched range {}–{} m²/s",
-            VISCOSITY_GRID[0], VISCOSITY_GRID[8]
+            "the estimate lies at the edge of the searched range {first:.4}–{last:.4} m²/s"
         ));
     }
-    let (lo_in, hi_in) = rivulet_dataset::random_scene::VISCOSITY_RANGE;
-    let network_input = estimate.clamp(lo_in, hi_in);
-    if network_input != estimate {
-        notes.push(format!(
-            "the estimate {estimate:.3} m²/s is outside the {lo_in}–{hi_in} m²/s the shipped networks were trained on; their viscosity input is clamped to {network_input} m²/s, so the prediction moves like the nearest fluid they know"
-        ));
-    }
+    let network_input = clamped_input(estimate, &mut notes);
     Ok(ViscosityFit {
         network_input,
         viscosity_estimate: estimate,
@@ -443,6 +448,19 @@ pub fn fit_viscosity_solver(
         start_mismatch: keep.iter().map(|&w| start_mismatch[w]).collect(),
         notes,
     })
+}
+
+/// `estimate` clamped to the viscosities the shipped networks were trained on
+/// ([`rivulet_dataset::random_scene::VISCOSITY_RANGE`]), with a note when that changes it.
+fn clamped_input(estimate: f64, notes: &mut Vec<String>) -> f64 {
+    let (lo, hi) = rivulet_dataset::random_scene::VISCOSITY_RANGE;
+    let input = estimate.clamp(lo, hi);
+    if input != estimate {
+        notes.push(format!(
+            "the estimate {estimate:.3} m²/s is outside the {lo}–{hi} m²/s the shipped networks were trained on; their viscosity input is clamped to {input} m²/s, so the prediction moves like the nearest fluid they know"
+        ));
+    }
+    input
 }
 
 fn mean(e: &[f64]) -> f64 {
@@ -508,17 +526,18 @@ pub fn fit_viscosity_network(
         let mut r = record.clone();
         r.viscosity.iter_mut().for_each(|v| *v = *nu as f32);
         let e = rivulet_cconv::eval::step_errors(net, std::slice::from_ref(&r), stride);
-        curve.push((*nu, e.err_n2));
+        // A grid value where the network blew up (NaN, ∞) is never the best, and JSON
+        // has no ∞: it is left out of the curve.
+        if e.err_n2.is_finite() {
+            curve.push((*nu, e.err_n2));
+        }
         progress(Progress::Step {
             done: i + 1,
             total: VISCOSITY_GRID.len(),
             message: format!("viscosity {nu} m²/s: err_n2 {:.4} m", e.err_n2),
         });
     }
-    // A grid value where the network blew up (NaN, ∞) is never the best.
-    let best = (0..curve.len())
-        .filter(|&i| curve[i].1.is_finite())
-        .min_by(|&a, &b| curve[a].1.total_cmp(&curve[b].1))?;
+    let best = (0..curve.len()).min_by(|&a, &b| curve[a].1.total_cmp(&curve[b].1))?;
     let tol = curve[best].1 * 1.01;
     let near: Vec<usize> = (0..curve.len()).filter(|&i| curve[i].1 <= tol).collect();
     let lo = near
@@ -533,15 +552,17 @@ pub fn fit_viscosity_network(
         .copied()
         .unwrap_or(best)
         .max((best + 1).min(curve.len() - 1));
+    let mut notes = Vec::new();
+    let network_input = clamped_input(curve[best].0, &mut notes);
     Some(ViscosityFit {
-        network_input: curve[best].0,
+        network_input,
         viscosity_estimate: curve[best].0,
         viscosity_interval: [curve[lo].0, curve[hi].0],
         curve,
         method: ViscosityFitMethod::Network,
         windows: Vec::new(),
         start_mismatch: Vec::new(),
-        notes: Vec::new(),
+        notes,
     })
 }
 

@@ -429,10 +429,11 @@ fn predict_accepts_a_solids_only_scene() {
     for i in 0..5 {
         for j in 0..5 {
             for k in 0..5 {
+                // Closer than the rest spacing 2r = 0.05 m: the constraint solve has work.
                 x.push([
-                    0.4 + 0.05 * i as f32,
-                    0.3 + 0.05 * j as f32,
-                    0.4 + 0.05 * k as f32,
+                    0.4 + 0.042 * i as f32,
+                    0.3 + 0.042 * j as f32,
+                    0.4 + 0.042 * k as f32,
                 ]);
             }
         }
@@ -471,13 +472,18 @@ fn predict_accepts_a_solids_only_scene() {
             Prediction::prepare(options(model, Some(init.clone()), network_only), &scene).unwrap();
         let out = tmp.path().join(format!("{model}_{network_only}"));
         std::fs::create_dir(&out).unwrap();
-        pred.run(&out, FrameFormat::Ply, |_, _| {}).unwrap();
-        rivulet_particles::read_particles(&out.join("fluid_00002.ply"))
+        let s = pred.run(&out, FrameFormat::Ply, |_, _| {}).unwrap();
+        let x = rivulet_particles::read_particles(&out.join("fluid_00002.ply"))
             .unwrap()
-            .positions
+            .positions;
+        (x, s.constrain)
     };
-    let alone = frame2("default-energy", true);
-    assert_eq!(alone, frame2("default-cconv", false));
+    let (alone, solve) = frame2("default-energy", true);
+    assert_eq!(solve, None, "the network alone reports no solve");
+    assert_eq!(alone, frame2("default-cconv", false).0);
+    let (solved, solve) = frame2("default-energy", false);
+    assert_eq!(solve.as_deref(), Some("jacobi"));
+    assert_ne!(alone, solved, "the solve moved the compressed block");
     // Without --init there is no fluid to predict: a clear error.
     let e = Prediction::prepare(options("default", None, false), &scene)
         .err()
@@ -505,7 +511,7 @@ fn demo_simulates_films_runs_and_compares() {
         }
     })
     .unwrap();
-    assert_eq!(stages[..2], ["simulate the truth", "film the video"]);
+    assert_eq!(stages[0], "simulate the truth, film the video");
     // The truth covers the observed and predicted frames; the video the observed ones.
     assert!(out.join("truth/fluid_00008.ply").is_file());
     assert!(!out.join("truth/fluid_00009.ply").exists());

@@ -62,7 +62,8 @@ viscosity = {nu}
 
 #[test]
 fn solver_fit_recovers_the_viscosity_within_a_factor_of_two() {
-    for truth in [0.03, 1.0] {
+    // 0.2 lies between grid values: the parabola, not the grid, has to find it.
+    for truth in [0.03, 0.2, 1.0] {
         let s = scene(truth);
         let record = rivulet_dataset::simulate_record(&s, |_| {}).unwrap();
         let mut params = SolverFitParams::new(s.solver.clone());
@@ -77,8 +78,11 @@ fn solver_fit_recovers_the_viscosity_within_a_factor_of_two() {
             "truth {truth}: estimate {e}, curve {:?}",
             fit.curve
         );
+        // The interval holds the truth, and spans at least the validated factor either side.
         let [lo, hi] = fit.viscosity_interval;
-        assert!(lo <= e && e <= hi, "{lo} {e} {hi}");
+        assert!(lo <= truth && truth <= hi, "{lo} {truth} {hi}");
+        let f = rivulet_pipeline::viscosity::SOLVER_FIT_FACTOR;
+        assert!(e / lo >= f * 0.999 && hi / e >= f * 0.999, "{lo} {e} {hi}");
         // 9 grid values and 2 refinements, sorted, all finite.
         assert_eq!(fit.curve.len(), 11);
         assert!(fit.curve.windows(2).all(|w| w[0].0 < w[1].0));
@@ -103,8 +107,14 @@ fn solver_fit_refuses_a_single_frame() {
     let params = SolverFitParams::new(s.solver.clone());
     let err = fit_viscosity_solver(&record, &score, &params, &mut |_| {}).unwrap_err();
     assert!(err.to_string().contains("at least 2"), "{err}");
-    // Fewer masks than frames: refused, not a panic.
+    // No frame left to compare with: refused, not a NaN score.
+    let mut none = params.clone();
+    none.min_horizon = 0;
     let full = rivulet_dataset::simulate_record(&s, |_| {}).unwrap();
+    let all = masks(&s, &full);
+    let err = fit_viscosity_solver(&full, &all, &none, &mut |_| {}).unwrap_err();
+    assert!(err.to_string().contains("min_horizon"), "{err}");
+    // Fewer masks than frames: refused, not a panic.
     let err = fit_viscosity_solver(&full, &score, &params, &mut |_| {}).unwrap_err();
     assert!(err.to_string().contains("frames to compare with"), "{err}");
 }

@@ -226,6 +226,10 @@ impl Backdrop {
     }
 }
 
+/// Particles are drawn as spheres of this many particle radii, so that a liquid at
+/// spacing 2r shows no gaps between particles.
+pub const SPLAT_SCALE: f32 = 1.5;
+
 /// What [`render_frames`] films.
 pub struct RenderJob<'a> {
     /// Particle files (PLY, VTU, VTK, BGEO), one per frame, in order.

@@ -104,21 +104,17 @@ pub struct SequenceParams {
 }
 
 impl SequenceParams {
-    /// The defaults of `rivulet reconstruct` for `frames` seen by `camera` in `scene`:
-    /// the scene's particle radius (else 0.025 m) and container bounds; the fluid's
-    /// mid-plane at the camera's look-at depth; inflation up to 3; the default
-    /// segmentation; MLS and outlier refinement; the count of the scene's fluid bodies, if
-    /// it has any (else frame 0's); an empty frame is an error; one frame suffices.
+    /// The defaults for `frames` seen by `camera` in `scene`: the scene's particle radius
+    /// (else 0.025 m) and container bounds; the fluid's mid-plane at the camera's look-at
+    /// depth; inflation up to 3; the default segmentation; MLS and outlier refinement;
+    /// frame 0's particle count; an empty frame is an error; one frame suffices.
     pub fn new(
         frames: FrameSource,
         camera: Camera,
         scene: Option<Scene>,
     ) -> Result<SequenceParams, SequenceError> {
         let r = scene.as_ref().map_or(0.025, |s| s.solver.particle_radius);
-        let count = match &scene {
-            Some(s) if !s.fluids.is_empty() => Some(s.build()?.fluid.positions.len()),
-            _ => None,
-        };
+        let count = None;
         let bounds = scene
             .as_ref()
             .map(|s| s.build_boundary().map(|b| b.bounds))
