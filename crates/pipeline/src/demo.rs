@@ -13,8 +13,7 @@ use std::time::Instant;
 use rivulet_particles::FrameFormat;
 use rivulet_scene::Scene;
 use rivulet_vision::render::{render_frames, Backdrop, RenderJob, SPLAT_SCALE};
-use rivulet_vision::sequence::FrameSource;
-use rivulet_vision::sequence::SequenceParams;
+use rivulet_vision::sequence::{FrameSource, SequenceParams};
 use rivulet_vision::Camera;
 
 use crate::{file_error, run_pipeline, Parameters, PipelineError, Progress, RunSummary};
@@ -24,7 +23,8 @@ use crate::{file_error, run_pipeline, Parameters, PipelineError, Progress, RunSu
 pub struct DemoParams {
     /// The demo's folder; the caller has made it ready (empty, locked).
     pub out: PathBuf,
-    /// The scene, with its fluid: the truth simulates it and `run` sees only its solids.
+    /// The scene, with its fluid: the truth simulates it; `run` takes its particle count
+    /// from the video's frame 0, not from the fluid bodies.
     pub scene: Scene,
     pub camera: Camera,
     /// Seconds filmed, and seconds predicted after them, at 50 fps.

@@ -226,14 +226,18 @@ pub enum ViscosityFitError {
 /// [`VISCOSITY_GRID`], then a quarter-decade either side of the best; the estimate is the
 /// minimum of a parabola in log ν through the best candidate and its neighbours.
 ///
-/// A window where the solver fails at some candidate counts as infinitely wrong there;
-/// a window where it fails everywhere is dropped, with a note.
+/// Candidates are compared on the same windows: a window where the solver fails at any
+/// grid value is left out, and so is a refinement value where it fails in a kept window
+/// (each with a note); with no window left the fit is an error.
 pub fn fit_viscosity_solver(
     record: &SceneRecord,
     score: &dyn FrameScore,
     params: &SolverFitParams,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<ViscosityFit, ViscosityFitError> {
+    record
+        .validate()
+        .map_err(|e| ViscosityFitError::Invalid(e.to_string()))?;
     let frames = record.frames;
     if frames < 2 {
         return Err(ViscosityFitError::Invalid(format!(
