@@ -7,7 +7,9 @@
 //! `summary.json` into the output folder.
 //!
 //! **Resuming.** After every frame, `progress.json` records where the run stands (the
-//! parameters, the count, the running survival estimate, the flags), atomically. With
+//! parameters, the count, the running survival estimate, the flags, the latest timings),
+//! atomically; every 256 frames the timings so far move to a chunk file of `timings/`, so
+//! the rewrite stays small however long the video. With
 //! [`SequenceParams::resume`] a run killed at any moment continues after its last finished
 //! frame and writes the same files an uninterrupted run writes.
 //!
@@ -166,11 +168,75 @@ struct SequenceProgress {
     survival_bits: u64,
     skipped: Vec<usize>,
     flagged: Vec<FrameFlag>,
+    /// The timings of frames `timings_flushed..next`; those before are in the chunk files
+    /// of [`TIMINGS_DIR`], so that each rewrite of this file stays small however long the
+    /// video.
     timings: Vec<FrameTiming>,
+    #[serde(default)]
+    timings_flushed: usize,
 }
 
 /// The name of the progress file in the output folder.
 pub const PROGRESS_FILE: &str = "progress.json";
+
+/// The folder of the timing chunks of a long reconstruction, `timings_NNNNNN.json` (the
+/// number is the chunk's first frame), each of [`TIMING_CHUNK`] frames.
+pub const TIMINGS_DIR: &str = "timings";
+
+/// Frames per timing chunk.
+pub const TIMING_CHUNK: usize = 256;
+
+fn chunk_path(out: &Path, first: usize) -> PathBuf {
+    out.join(TIMINGS_DIR)
+        .join(format!("timings_{first:06}.json"))
+}
+
+/// Writes the whole chunks of `timings` from `flushed` on (atomically, each a file) and
+/// returns the new count of timings in chunk files.
+fn flush_timing_chunks(
+    out: &Path,
+    timings: &[FrameTiming],
+    mut flushed: usize,
+    chunk: usize,
+) -> Result<usize, SequenceError> {
+    while timings.len() - flushed >= chunk {
+        let dir = out.join(TIMINGS_DIR);
+        std::fs::create_dir_all(&dir).map_err(|e| input(&dir, format!("cannot create: {e}")))?;
+        write_json(
+            &chunk_path(out, flushed),
+            &timings[flushed..flushed + chunk],
+        )?;
+        flushed += chunk;
+    }
+    Ok(flushed)
+}
+
+/// The timings of frames `0..flushed` from their chunk files.
+fn load_timing_chunks(
+    out: &Path,
+    flushed: usize,
+    chunk: usize,
+) -> Result<Vec<FrameTiming>, SequenceError> {
+    let mut all = Vec::with_capacity(flushed);
+    for first in (0..flushed).step_by(chunk.max(1)) {
+        let path = chunk_path(out, first);
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| input(&path, format!("cannot read: {e}")))?;
+        let part: Vec<FrameTiming> =
+            serde_json::from_str(&text).map_err(|e| input(&path, format!("corrupt: {e}")))?;
+        if part.len() != chunk || part.first().map(|t| t.frame) != Some(first) {
+            return Err(input(
+                &path,
+                format!(
+                    "holds {} timings, not frames {first}.. of {chunk}",
+                    part.len()
+                ),
+            ));
+        }
+        all.extend(part);
+    }
+    Ok(all)
+}
 
 /// Why a frame was not reconstructed as asked.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -732,6 +798,7 @@ pub fn reconstruct_sequence(
         skipped: Vec::new(),
         flagged: Vec::new(),
         timings: Vec::new(),
+        timings_flushed: 0,
     };
     let mut previous: Option<Vec<Vec3>> = None;
     if params.resume && progress_path.is_file() {
@@ -761,7 +828,18 @@ pub fn reconstruct_sequence(
     }
     let start = progress.next;
     let mut survival = f64::from_bits(progress.survival_bits);
-    let mut timings = std::mem::take(&mut progress.timings);
+    let mut timings = load_timing_chunks(out, progress.timings_flushed, TIMING_CHUNK)?;
+    timings.append(&mut progress.timings);
+    if timings.len() != start {
+        return Err(input(
+            &progress_path,
+            format!(
+                "records {} frames done but {} timings; start over with --force",
+                start,
+                timings.len()
+            ),
+        ));
+    }
     let mut skipped = std::mem::take(&mut progress.skipped);
     let mut flagged = std::mem::take(&mut progress.flagged);
     let mut first = Some(c0);
@@ -792,7 +870,7 @@ pub fn reconstruct_sequence(
                     skipped.push(k);
                     timings.push(timing);
                     save_progress(
-                        &progress_path,
+                        out,
                         &mut progress,
                         (k + 1, survival),
                         (&skipped, &flagged, &timings),
@@ -865,7 +943,7 @@ pub fn reconstruct_sequence(
         timing.total_ms = t0.elapsed().as_secs_f64() * 1e3 + segment_ms;
         timings.push(timing);
         save_progress(
-            &progress_path,
+            out,
             &mut progress,
             (k + 1, survival),
             (&skipped, &flagged, &timings),
@@ -904,24 +982,27 @@ pub fn reconstruct_sequence(
     Ok(summary)
 }
 
-/// Records that frames `..next` are done (with the running survival estimate and the
-/// per-frame lists so far), atomically.
+/// Records that frames `..next` are done (with the running survival estimate, the flags
+/// and the timings so far), atomically: whole chunks of timings first go to their own
+/// files, then `progress.json` takes the rest.
 fn save_progress(
-    path: &Path,
+    out: &Path,
     progress: &mut SequenceProgress,
     (next, survival): (usize, f64),
     (skipped, flagged, timings): (&[usize], &[FrameFlag], &[FrameTiming]),
 ) -> Result<(), SequenceError> {
+    progress.timings_flushed =
+        flush_timing_chunks(out, timings, progress.timings_flushed, TIMING_CHUNK)?;
     progress.next = next;
     progress.survival_bits = survival.to_bits();
     progress.skipped = skipped.to_vec();
     progress.flagged = flagged.to_vec();
-    progress.timings = timings.to_vec();
-    write_json(path, progress)
+    progress.timings = timings[progress.timings_flushed..].to_vec();
+    write_json(&out.join(PROGRESS_FILE), progress)
 }
 
 /// Writes `value` as pretty JSON, atomically.
-pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), SequenceError> {
+pub fn write_json<T: Serialize + ?Sized>(path: &Path, value: &T) -> Result<(), SequenceError> {
     let json = serde_json::to_string_pretty(value)
         .map_err(|e| input(path, format!("cannot encode: {e}")))?;
     rivulet_particles::atomic_write(path, |w| w.write_all(json.as_bytes()))
@@ -958,6 +1039,40 @@ fn static_boundary(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn timings_go_to_chunk_files_and_come_back() {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path();
+        let timings: Vec<FrameTiming> = (0..10)
+            .map(|frame| FrameTiming {
+                frame,
+                total_ms: frame as f64,
+                ..Default::default()
+            })
+            .collect();
+        // Chunks of 4: frames 0..8 in two files, 8 and 9 left for progress.json.
+        let flushed = flush_timing_chunks(out, &timings[..6], 0, 4).unwrap();
+        assert_eq!(flushed, 4);
+        let flushed = flush_timing_chunks(out, &timings, flushed, 4).unwrap();
+        assert_eq!(flushed, 8);
+        assert!(chunk_path(out, 4).is_file() && !chunk_path(out, 8).exists());
+        let back = load_timing_chunks(out, flushed, 4).unwrap();
+        assert_eq!(
+            back.iter().map(|t| t.frame).collect::<Vec<_>>(),
+            (0..8).collect::<Vec<_>>()
+        );
+        // A missing or short chunk is refused, naming the file.
+        std::fs::write(chunk_path(out, 4), "[]").unwrap();
+        let e = load_timing_chunks(out, 8, 4).unwrap_err().to_string();
+        assert!(
+            e.contains("timings_000004.json") && e.contains("holds 0"),
+            "{e}"
+        );
+        std::fs::remove_file(chunk_path(out, 4)).unwrap();
+        let e = load_timing_chunks(out, 8, 4).unwrap_err().to_string();
+        assert!(e.contains("cannot read"), "{e}");
+    }
+
     use super::*;
 
     #[test]
