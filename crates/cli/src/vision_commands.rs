@@ -288,6 +288,14 @@ impl ReconstructArgs {
             (None, None) => bail!("give --frames DIR or --video FILE"),
         };
         let mut p = SequenceParams::new(frames, camera, scene)?;
+        if let Some((lo, hi)) = p.recon.bounds {
+            if !p.camera.view().sees_box(lo, hi) {
+                bail!(
+                    "{}: the camera's view does not contain the scene's container ({lo} to {hi}); check its position, look_at and fov_y_deg",
+                    self.camera
+                );
+            }
+        }
         let r = self.radius.unwrap_or(p.recon.radius);
         if !(r.is_finite() && r > 0.0) {
             bail!("--radius must be positive, got {r}");

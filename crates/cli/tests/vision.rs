@@ -150,6 +150,32 @@ fn reconstruct_bad_input_names_the_file() {
         &["cam_bad.toml", "fov_y_deg"],
     );
 
+    // A camera that looks away from the scene's container: refused before any frame,
+    // naming the camera file.
+    let away = dir.join("away.toml");
+    std::fs::write(
+        &away,
+        std::fs::read_to_string(&cam)
+            .unwrap()
+            .replace("look_at = [1.0, 0.8, 1.0]", "look_at = [1.0, 1.5, 9.0]"),
+    )
+    .unwrap();
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&mixed),
+        "--camera",
+        s(&away),
+        "--scene",
+        "falling_block",
+        "--out",
+        s(&out("o4b")),
+    ]);
+    fails_with(
+        (ok, text),
+        &["away.toml", "does not contain the scene's container"],
+    );
+
     // A frame without fluid: stop, or skip when asked.
     let plain = dir.join("plain");
     std::fs::create_dir(&plain).unwrap();

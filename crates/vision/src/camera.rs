@@ -160,6 +160,35 @@ impl View {
     pub fn depth_of(&self, p: Vec3) -> f32 {
         (p - self.eye).dot(self.forward)
     }
+
+    /// Whether any of the box [`min`, `max`] may be in the image: false only when all its
+    /// corners lie behind the camera or beyond one side of the view frustum (the standard
+    /// plane test, which never misses a visible box).
+    pub fn sees_box(&self, min: Vec3, max: Vec3) -> bool {
+        let corners: Vec<Vec3> = (0..8)
+            .map(|i| {
+                let pick = |bit: usize, a: f32, b: f32| if i & bit == 0 { a } else { b };
+                self.to_camera(Vec3::new(
+                    pick(1, min.x, max.x),
+                    pick(2, min.y, max.y),
+                    pick(4, min.z, max.z),
+                ))
+            })
+            .collect();
+        let (w, h, f) = (self.width as f32, self.height as f32, self.focal);
+        // In front, and within the image's columns and rows: u = cx + f·x/z ∈ [0, w],
+        // v = cy − f·y/z ∈ [0, h], each a half-space through the eye.
+        let planes: [&dyn Fn(Vec3) -> f32; 5] = [
+            &|c| c.z,
+            &|c| f * c.x + self.cx * c.z,
+            &|c| (w - self.cx) * c.z - f * c.x,
+            &|c| self.cy * c.z - f * c.y,
+            &|c| f * c.y + (h - self.cy) * c.z,
+        ];
+        planes
+            .iter()
+            .all(|inside| corners.iter().any(|c| inside(*c) > 0.0))
+    }
 }
 
 /// A camera at (0, 0, 3) looking at the origin, for tests.
@@ -178,6 +207,46 @@ pub(crate) fn test_camera(width: u32, height: u32) -> Camera {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sees_box_matches_projected_points() {
+        let view = test_camera(80, 60).view();
+        // The camera at z = 3 looks at the origin down −z.
+        assert!(view.sees_box(Vec3::splat(-0.5), Vec3::splat(0.5)));
+        // Behind the camera, far to one side, far above: not seen.
+        assert!(!view.sees_box(Vec3::new(-1.0, -1.0, 4.0), Vec3::new(1.0, 1.0, 5.0)));
+        assert!(!view.sees_box(Vec3::new(50.0, -1.0, -1.0), Vec3::new(51.0, 1.0, 1.0)));
+        assert!(!view.sees_box(Vec3::new(-1.0, 40.0, -1.0), Vec3::new(1.0, 41.0, 1.0)));
+        // A room around the camera is seen; so is a box reaching into one edge.
+        assert!(view.sees_box(Vec3::splat(-10.0), Vec3::splat(10.0)));
+        assert!(view.sees_box(Vec3::new(1.0, -0.1, -0.1), Vec3::new(30.0, 0.1, 0.1)));
+        // Against brute force: a box is seen when a point sampled in it projects inside.
+        let inside = |p: Vec3| {
+            view.project(p)
+                .is_some_and(|(u, v, _)| (0.0..80.0).contains(&u) && (0.0..60.0).contains(&v))
+        };
+        for i in 0..200 {
+            let t = i as f32;
+            let c = Vec3::new(
+                (t * 0.37).sin() * 6.0,
+                (t * 0.71).cos() * 5.0,
+                (t * 0.13).sin() * 8.0,
+            );
+            let half = Vec3::splat(0.2 + (t * 0.05).cos().abs());
+            let (lo, hi) = (c - half, c + half);
+            let mut sampled = false;
+            for a in 0..6 {
+                for b in 0..6 {
+                    for d in 0..6 {
+                        let q = lo + (hi - lo) * Vec3::new(a as f32, b as f32, d as f32) / 5.0;
+                        sampled |= inside(q);
+                    }
+                }
+            }
+            // The plane test never misses a box that a sample shows.
+            assert!(!sampled || view.sees_box(lo, hi), "box {lo} {hi}");
+        }
+    }
 
     const TEXT: &str = "position = [1.0, 1.6, 4.6]\nlook_at = [1.0, 0.8, 1.0]\nup = [0.0, 1.0, 0.0]\nfov_y_deg = 40.0\nwidth = 64\nheight = 48\n";
 

@@ -699,6 +699,13 @@ pub fn reconstruct_sequence(
         }
     }
     let view = params.camera.view();
+    if let Some((lo, hi)) = params.recon.bounds {
+        if !view.sees_box(lo, hi) {
+            return Err(SequenceError::Invalid(format!(
+                "the camera's view does not contain the container ({lo} to {hi})"
+            )));
+        }
+    }
     if empty.len() == masks.len() {
         if params.empty != EmptyFrames::Skip {
             return Err(input(
