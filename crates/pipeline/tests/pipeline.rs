@@ -352,18 +352,28 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
 #[test]
 fn bad_inputs_fail_before_any_long_work() {
     let fx = fixture(3);
-    // 1. A container that does not hold the reconstructed fluid.
-    let far = SOLIDS.replace(
+    // 1. A container that does not hold the reconstructed fluid (in view, beside it).
+    let beside = SOLIDS.replace(
         "min = [0, 0, 0]\nmax = [1, 1, 1]",
-        "min = [3, 0, 0]\nmax = [4, 1, 1]",
+        "min = [1.2, 0, 0]\nmax = [2, 1, 1]",
     );
-    let p = parameters(&fx, &far, "far");
+    let p = parameters(&fx, &beside, "beside");
     let (r, _) = events(&p);
     let e = r.unwrap_err().to_string();
     assert!(
         e.contains("solids.toml") && e.contains("does not contain the fluid"),
         "{e}"
     );
+    assert!(!p.out.join("reconstruction/fluid_00000.ply").exists());
+    // Out of the camera's view altogether: refused as such.
+    let far = SOLIDS.replace(
+        "min = [0, 0, 0]\nmax = [1, 1, 1]",
+        "min = [30, 0, 0]\nmax = [31, 1, 1]",
+    );
+    let p = parameters(&fx, &far, "far");
+    let (r, _) = events(&p);
+    let e = r.unwrap_err().to_string();
+    assert!(e.contains("view does not contain the container"), "{e}");
     assert!(!p.out.join("reconstruction/fluid_00000.ply").exists());
 
     // 2. A video shorter than two frames.
