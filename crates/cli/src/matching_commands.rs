@@ -4,11 +4,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use rand::{RngExt, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rivulet_matching::velocity::{infer_velocities, Method, VelocityOptions};
 use rivulet_matching::{optimal_assignment, Assignment, AssignmentOptions};
 use rivulet_particles::{read_particles, FrameFormat, FrameWriter, ParticleSet};
+use rivulet_pipeline::velocity_eval::{self, EvalVelocityParams};
 use serde::Serialize;
 
 use crate::commands::{bar, load_scene};
@@ -337,208 +336,33 @@ pub fn match_clouds(args: &MatchArgs) -> Result<()> {
 }
 
 /// The methods of Table 2, plus the smoothed field.
-const EVAL_METHODS: [&str; 4] = ["nearest", "hungarian", "hungarian+mean", "hungarian+smooth"];
-
-#[derive(Serialize)]
-struct SceneResult {
-    scene: String,
-    particles: usize,
-    frame_pairs: usize,
-    /// MSE per method: mean over frame pairs and particles of |v̂ − v|², (m/s)².
-    mse: std::collections::BTreeMap<String, f64>,
-}
-
-#[derive(Serialize)]
-struct EvalRecord {
-    seconds: f64,
-    fps: f64,
-    sigma_m: f64,
-    smooth_radius_m: f64,
-    seed: u64,
-    ground_truth: &'static str,
-    scenes: Vec<SceneResult>,
-}
-
-/// The 64-bit FNV-1a hash of a name.
-fn fnv1a(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
-    })
-}
-
-/// One standard normal variate (Box–Muller).
-fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
-    let u1: f64 = 1.0 - rng.random::<f64>();
-    let u2: f64 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-}
-
-fn jittered(p: &[[f32; 3]], sigma: f64, rng: &mut ChaCha8Rng) -> Vec<[f32; 3]> {
-    p.iter()
-        .map(|q| q.map(|c| (c as f64 + sigma * gaussian(rng)) as f32))
-        .collect()
-}
-
-/// Simulates a scene and returns (positions, velocities) at every frame, in the
-/// particles' original order.
-type Frames = Vec<(Vec<[f32; 3]>, Vec<[f32; 3]>)>;
-fn simulate_frames(name: &str, seconds: f64, fps: f64) -> Result<(String, f32, Frames)> {
-    let mut scene = load_scene(name)?;
-    scene.duration = Some(seconds);
-    scene.fps = fps;
-    let built = scene.build()?;
-    let mut solver = rivulet_sph::Dfsph::new(
-        scene.solver.clone(),
-        built.fluid_init(),
-        &built.boundary.positions,
-    )
-    .with_context(|| format!("{}", scene.source.display()))?;
-    let mut frames: Frames = Vec::new();
-    let arr = |v: Vec<glam::Vec3>| v.into_iter().map(<[f32; 3]>::from).collect::<Vec<_>>();
-    rivulet_sph::run_frames(
-        &mut solver,
-        seconds,
-        fps,
-        |_, s: &rivulet_sph::Dfsph, _| -> Result<(), std::convert::Infallible> {
-            frames.push((arr(s.positions()), arr(s.velocities())));
-            Ok(())
-        },
-        |_| {},
-    )
-    .map_err(|f| anyhow::anyhow!("{}: {}", scene.name, f.1))?;
-    Ok((scene.name.clone(), scene.solver.particle_radius, frames))
-}
-
 /// `rivulet eval-velocity`: Table 2 on scenes simulated by the reference solver.
 pub fn eval_velocity(args: &EvalVelocityArgs) -> Result<()> {
     if let Some(j) = &args.json {
         refuse_existing(j, args.force)?;
     }
-    if !(args.seconds.is_finite() && args.seconds >= 0.04) {
-        bail!(
-            "--seconds must be at least 0.04 (two frames at 50 fps), got {}",
-            args.seconds
-        );
-    }
-    if !(args.sigma.is_finite() && args.sigma >= 0.0) {
-        bail!("--sigma must be ≥ 0, got {}", args.sigma);
-    }
-    if !(args.smooth.is_finite() && args.smooth > 0.0) {
-        bail!("--smooth must be positive, got {}", args.smooth);
-    }
-    let fps = 50.0;
-    let dt = 1.0 / fps;
     let names: Vec<String> = if args.scenes.is_empty() {
         crate::builtin::FALLING_SHAPES.map(String::from).to_vec()
     } else {
         args.scenes.clone()
     };
-    let mut results = Vec::new();
-    let (mut sigma_m, mut smooth_m) = (0.0, 0.0);
-    for name in &names {
-        let t0 = Instant::now();
-        let (scene, radius, frames) = simulate_frames(name, args.seconds, fps)?;
-        let spacing = 2.0 * radius as f64;
-        sigma_m = args.sigma * spacing;
-        smooth_m = args.smooth * spacing;
-        let mut sums = [0.0f64; 4];
-        let pairs = frames.len() - 1;
-        let pb = bar(
-            pairs as u64,
-            "{spinner} {msg} {bar:30} {pos}/{len} frame pairs",
-        );
-        pb.set_message(scene.clone());
-        for k in 0..pairs {
-            // Seeded by scene name and frame, so a scene's figures do not depend on the
-            // other scenes evaluated with it.
-            let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ fnv1a(&scene) ^ k as u64);
-            let (pa, va) = &frames[k];
-            let (pb_, vb) = &frames[k + 1];
-            let a = jittered(pa, sigma_m, &mut rng);
-            // B in a shuffled order: a reconstruction has no particle identity.
-            let mut order: Vec<usize> = (0..pb_.len()).collect();
-            for i in (1..order.len()).rev() {
-                order.swap(i, rng.random_range(0..=i));
-            }
-            let b_sorted = jittered(pb_, sigma_m, &mut rng);
-            let b: Vec<[f32; 3]> = order.iter().map(|&i| b_sorted[i]).collect();
-            // Ground truth: the velocity at the middle of the step, (v_k + v_{k+1}) / 2.
-            let gt: Vec<[f64; 3]> = va
-                .iter()
-                .zip(vb)
-                .map(|(x, y)| [0, 1, 2].map(|d| 0.5 * (x[d] as f64 + y[d] as f64)))
-                .collect();
-            let variants = [
-                (Method::Nearest, false, None),
-                (Method::Hungarian, false, None),
-                (Method::Hungarian, true, None),
-                (Method::Hungarian, false, Some(smooth_m as f32)),
-            ];
-            for (m, (method, mean, smooth)) in variants.into_iter().enumerate() {
-                let opts = VelocityOptions {
-                    method,
-                    mean,
-                    smooth,
-                    dt,
-                    ..Default::default()
-                };
-                let field = infer_velocities(&a, &b, &opts)
-                    .with_context(|| format!("{scene}, frames {k} → {}", k + 1))?;
-                let se: f64 = field
-                    .velocities
-                    .iter()
-                    .zip(&gt)
-                    .map(|(v, g)| (0..3).map(|d| (v[d] as f64 - g[d]).powi(2)).sum::<f64>())
-                    .sum();
-                sums[m] += se / a.len() as f64;
-            }
-            pb.inc(1);
-        }
-        pb.finish_and_clear();
-        eprintln!(
-            "{scene}: {} particles, {pairs} frame pairs, {:.1} s",
-            frames[0].0.len(),
-            t0.elapsed().as_secs_f64()
-        );
-        results.push(SceneResult {
-            scene,
-            particles: frames[0].0.len(),
-            frame_pairs: pairs,
-            mse: EVAL_METHODS
-                .iter()
-                .zip(sums)
-                .map(|(m, s)| (m.to_string(), s / pairs as f64))
-                .collect(),
-        });
-    }
-    println!(
-        "MSE of the velocity field (×10⁻³ m²/s²), {} s at 50 fps, noise σ = {:.4} m, smoothing radius {:.3} m, seed {}\n",
-        args.seconds, sigma_m, smooth_m, args.seed
-    );
-    let header: Vec<&str> = results.iter().map(|r| r.scene.as_str()).collect();
-    println!("| method | {} |", header.join(" | "));
-    println!("|---|{}", "---|".repeat(header.len()));
-    for m in EVAL_METHODS {
-        let cells: Vec<String> = results
-            .iter()
-            .map(|r| format!("{:.3}", r.mse[m] * 1e3))
-            .collect();
-        println!("| {m} | {} |", cells.join(" | "));
-    }
+    let params = EvalVelocityParams {
+        scenes: names.iter().map(|n| load_scene(n)).collect::<Result<_>>()?,
+        seconds: args.seconds,
+        sigma: args.sigma,
+        smooth: args.smooth,
+        seed: args.seed,
+    };
+    let pb = bar(0, "{spinner} {msg} {bar:30} {pos}/{len} frame pairs");
+    let table = velocity_eval::eval_velocity(&params, &mut |scene, done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+        pb.set_message(scene.to_string());
+    })?;
+    pb.finish_and_clear();
+    print!("{}", velocity_eval::markdown(&table));
     if let Some(j) = &args.json {
-        write_json(
-            j,
-            &EvalRecord {
-                seconds: args.seconds,
-                fps,
-                sigma_m,
-                smooth_radius_m: smooth_m,
-                seed: args.seed,
-                ground_truth:
-                    "(v_k + v_{k+1}) / 2 of the reference solver, per particle of frame k",
-                scenes: results,
-            },
-        )?;
+        write_json(j, &table)?;
     }
     Ok(())
 }

@@ -75,24 +75,9 @@ pub struct RenderArgs {
     pub force: bool,
 }
 
-/// The particle frames of a simulation folder, sorted by name.
+/// The particle frames of a simulation folder, sorted by name; none is an error.
 fn particle_frames(dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
-        .with_context(|| format!("{}: cannot read the simulation folder", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            let n = p
-                .file_name()
-                .unwrap_or_default()
-                .to_string_lossy()
-                .to_lowercase();
-            n.starts_with("fluid")
-                && [".ply", ".vtu", ".bgeo", ".bgeo.gz", ".vtk"]
-                    .iter()
-                    .any(|e| n.ends_with(e))
-        })
-        .collect();
-    v.sort();
+    let v = rivulet_particles::frame_files(dir)?;
     if v.is_empty() {
         bail!("{}: no fluid_*.ply/.vtu/.bgeo frames", dir.display());
     }

@@ -25,6 +25,6 @@ mod set;
 
 pub use atomic::atomic_write;
 pub use error::FormatError;
-pub use formats::{read_particles, FrameFormat, FrameWriter};
+pub use formats::{frame_files, read_particles, FrameFormat, FrameWriter};
 pub use lock::{LockError, OutputLock};
 pub use set::ParticleSet;

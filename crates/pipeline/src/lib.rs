@@ -21,7 +21,8 @@
 //! (analysis by synthesis with the reference solver) before fine-tuning; [`relax`] moves
 //! reconstructed particles onto the liquid's density; [`demo`] is `rivulet demo`, a
 //! simulated, filmed scene with a known future run through all of it; [`recon_eval`] is
-//! `rivulet eval-recon`, the paper's Table 1 for simulated, filmed scenes.
+//! `rivulet eval-recon`, the paper's Table 1 for simulated, filmed scenes;
+//! [`velocity_eval`] is `rivulet eval-velocity`, its Table 2.
 //!
 //! # Layout of the output folder
 //! ```text
@@ -45,6 +46,7 @@ pub mod demo;
 pub mod recon_eval;
 pub mod relax;
 mod report;
+pub mod velocity_eval;
 pub mod viscosity;
 
 use std::path::{Path, PathBuf};
@@ -544,25 +546,9 @@ pub fn check(p: &Parameters) -> Result<LoadedModel, PipelineError> {
     Ok(m)
 }
 
-fn sorted_frames(dir: &Path, prefix: &str) -> Result<Vec<PathBuf>, PipelineError> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| file_error(dir, format!("cannot list: {e}")))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            let n = p.file_name().unwrap_or_default().to_string_lossy();
-            n.starts_with(prefix)
-                && [".ply", ".vtu", ".bgeo", ".bgeo.gz", ".vtk"]
-                    .iter()
-                    .any(|e| n.ends_with(e))
-        })
-        .collect();
-    v.sort();
-    Ok(v)
-}
-
 /// The particle frames `fluid_NNNNN.*` of a folder, in order.
 pub fn particle_frames(dir: &Path) -> Result<Vec<PathBuf>, PipelineError> {
-    sorted_frames(dir, "fluid_")
+    Ok(rivulet_particles::frame_files(dir)?)
 }
 
 /// The weights w_j of frames `lo..lo + w.len()` such that Σ_j w_j x_j is the derivative at

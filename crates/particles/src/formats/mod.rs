@@ -65,6 +65,28 @@ impl FromStr for FrameFormat {
     }
 }
 
+/// The particle frames of a simulation folder, sorted by name: files `fluid*` (any case)
+/// with an extension [`read_particles`] reads. Possibly none.
+pub fn frame_files(dir: &Path) -> Result<Vec<PathBuf>, FormatError> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| FormatError::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            let n = p
+                .file_name()
+                .unwrap_or_default()
+                .to_string_lossy()
+                .to_ascii_lowercase();
+            n.starts_with("fluid")
+                && [".ply", ".vtu", ".bgeo", ".bgeo.gz", ".vtk"]
+                    .iter()
+                    .any(|e| n.ends_with(e))
+        })
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
 /// Reads a particle file, choosing the reader by extension: `.ply`, `.vtu` (as written by
 /// [`vtu::write`]), `.vtk` (legacy, as SPlisHSPlasH writes), `.bgeo` or `.bgeo.gz`
 /// (raw or gzipped either way). The result has passed [`ParticleSet::validate`].
