@@ -6,8 +6,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rivulet_dataset::{
-    generate, simulate_frames, Checkpoint, DatasetOptions, FramesJob, ImportOptions,
-    SimulationSummary,
+    generate, simulate_frames, DatasetOptions, FramesJob, ImportOptions, SimulationSummary,
 };
 use rivulet_particles::FrameFormat;
 use rivulet_scene::Scene;
@@ -61,13 +60,6 @@ pub struct SimulateOptions {
     pub checkpoint_every_s: f64,
 }
 
-/// The scene's TOML with its duration left out, to compare a scene with a checkpoint's.
-fn scene_without_duration(scene: &Scene) -> String {
-    let mut s = scene.clone();
-    s.duration = Some(1.0);
-    s.to_toml()
-}
-
 /// `rivulet simulate`.
 pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<SimulationSummary> {
     let started = Instant::now();
@@ -106,52 +98,26 @@ pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<
     scene.validate_simulation()?;
     let duration = scene.duration()?;
     let built = scene.build()?;
-    let checkpoint_path = out.join("checkpoint.json");
     // Held until the run ends: a second job into the same folder is refused.
     let lock;
-    // An earlier run's scene (its TOML, in `path`) must be this one, but for its duration.
-    let same_scene = |toml: &str, path: &Path| -> Result<()> {
-        let saved = Scene::from_toml(toml, path)?;
-        if scene_without_duration(&saved) != scene_without_duration(&scene) {
-            bail!(
-                "{}: the earlier run simulated a different scene (only --seconds may change on --resume)",
-                path.display()
-            );
-        }
-        Ok(())
-    };
-    let checkpoint: Option<Checkpoint> = if resume
-        && !checkpoint_path.exists()
-        && crate::output::started_here(out)
-    {
-        // Killed before its first checkpoint: nothing to keep, so the run starts over in
-        // the same folder (its frames are rewritten, identically).
-        let scene_path = out.join("scene.toml");
-        if let Ok(text) = std::fs::read_to_string(&scene_path) {
-            same_scene(&text, &scene_path)?;
-        }
-        lock = rivulet_particles::OutputLock::acquire(out)?;
-        eprintln!(
-            "{}: no checkpoint yet (the earlier run stopped before its first); starting from frame 0",
-            out.display()
-        );
-        None
-    } else if resume {
-        let cp = Checkpoint::load(&checkpoint_path)?;
-        same_scene(&cp.scene_toml, &checkpoint_path)?;
-        if cp.format != format.to_string() {
-            bail!(
-                "{}: the run wrote {} frames; pass --format {}",
-                checkpoint_path.display(),
-                cp.format,
-                cp.format
+    let checkpoint = if resume {
+        let cp = rivulet_dataset::resume_checkpoint(
+            out,
+            &scene,
+            format,
+            crate::output::started_here(out),
+        )?;
+        if cp.is_none() {
+            eprintln!(
+                "{}: no checkpoint yet (the earlier run stopped before its first); starting from frame 0",
+                out.display()
             );
         }
         // Taken once the checkpoint is known good (a mistyped --out gets no folder); a job
         // still running here is refused. Resuming is deterministic, so a checkpoint that a
         // job finishing meanwhile replaced gives the same frames.
         lock = rivulet_particles::OutputLock::acquire(out)?;
-        Some(cp)
+        cp
     } else {
         lock = prepare_output_dir(out, force, false)?;
         None

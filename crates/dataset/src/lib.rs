@@ -34,7 +34,9 @@ pub use generate::{
 pub use import::{frame_number, import_splishsplash, ImportOptions};
 pub use merge::{merge, MergeReport};
 pub use record::{simulate_record, DatasetError, SceneRecord, METADATA_KEY, RECORD_FORMAT};
-pub use simulate::{simulate_frames, Checkpoint, FramesJob, SimulationSummary, CHECKPOINT_EVERY};
+pub use simulate::{
+    resume_checkpoint, simulate_frames, Checkpoint, FramesJob, SimulationSummary, CHECKPOINT_EVERY,
+};
 pub use stats::{
     dataset_stats, scene_stats, stats_table, summarize, write_stats_json, SceneStats, StatsRow,
     StatsSummary, GRAVITY,

@@ -87,6 +87,56 @@ impl Checkpoint {
     }
 }
 
+/// The scene's TOML with its duration left out, to compare a scene with a checkpoint's.
+fn scene_without_duration(scene: &Scene) -> String {
+    let mut s = scene.clone();
+    s.duration = Some(1.0);
+    s.to_toml()
+}
+
+/// Where a `--resume` of `scene` into `out` continues: the checkpoint, or `None` when a
+/// job `started` there (its lock file exists) but was killed before its first checkpoint,
+/// so the run starts over in the same folder. Refuses a checkpoint (or, without one, the
+/// folder's `scene.toml`) of another scene (only the duration may change) or another
+/// frame format, and a folder with neither a checkpoint nor a started job.
+pub fn resume_checkpoint(
+    out: &Path,
+    scene: &Scene,
+    format: FrameFormat,
+    started: bool,
+) -> Result<Option<Checkpoint>, DatasetError> {
+    let same_scene = |toml: &str, path: &Path| -> Result<(), DatasetError> {
+        let saved = Scene::from_toml(toml, path)?;
+        if scene_without_duration(&saved) != scene_without_duration(scene) {
+            return Err(DatasetError::invalid(
+                path,
+                "the earlier run simulated a different scene (only --seconds may change on --resume)",
+            ));
+        }
+        Ok(())
+    };
+    let checkpoint_path = out.join("checkpoint.json");
+    if !checkpoint_path.exists() && started {
+        let scene_path = out.join("scene.toml");
+        if let Ok(text) = std::fs::read_to_string(&scene_path) {
+            same_scene(&text, &scene_path)?;
+        }
+        return Ok(None);
+    }
+    let cp = Checkpoint::load(&checkpoint_path)?;
+    same_scene(&cp.scene_toml, &checkpoint_path)?;
+    if cp.format != format.to_string() {
+        return Err(DatasetError::invalid(
+            &checkpoint_path,
+            format!(
+                "the run wrote {} frames; pass --format {}",
+                cp.format, cp.format
+            ),
+        ));
+    }
+    Ok(Some(cp))
+}
+
 /// A checkpoint is written after a frame once this much wall time has passed since the
 /// last: `simulate --checkpoint-every`'s default.
 pub const CHECKPOINT_EVERY: Duration = Duration::from_secs(20);

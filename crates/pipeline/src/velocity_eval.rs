@@ -120,7 +120,10 @@ pub fn eval_velocity(
             // other scenes evaluated with it.
             let mut rng = ChaCha8Rng::seed_from_u64(p.seed ^ fnv1a(&name) ^ k as u64);
             let (pa, va) = (record.frame_positions(k), record.frame_velocities(k));
-            let (pb, vb) = (record.frame_positions(k + 1), record.frame_velocities(k + 1));
+            let (pb, vb) = (
+                record.frame_positions(k + 1),
+                record.frame_velocities(k + 1),
+            );
             let a = jittered(pa, sigma_m, &mut rng);
             // B in a shuffled order: a reconstruction has no particle identity.
             let mut order: Vec<usize> = (0..pb.len()).collect();
