@@ -373,7 +373,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         },
         &scene,
     )?;
-    let _lock = crate::output::prepare_output_dir(&args.out, args.force, false)?;
+    let _lock = rivulet_particles::output::prepare_output_dir(&args.out, args.force, false)?;
     let pb = bar(
         args.frames as u64,
         "{bar:30} {pos}/{len} frames  ETA {eta}  {msg}",

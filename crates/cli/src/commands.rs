@@ -12,7 +12,7 @@ use rivulet_particles::FrameFormat;
 use rivulet_scene::Scene;
 
 use crate::builtin;
-use crate::output::prepare_output_dir;
+use rivulet_particles::output::prepare_output_dir;
 
 /// Loads a scene from a file, or a built-in scene by name.
 pub fn load_scene(name: &str) -> Result<Scene> {
@@ -105,7 +105,7 @@ pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<
             out,
             &scene,
             format,
-            crate::output::started_here(out),
+            rivulet_particles::output::started_here(out),
         )?;
         if cp.is_none() {
             eprintln!(

@@ -4,7 +4,6 @@ mod builtin;
 mod cconv_commands;
 mod commands;
 mod matching_commands;
-mod output;
 mod pipeline_commands;
 mod vision_commands;
 

@@ -14,8 +14,8 @@ use rivulet_pipeline::{
 use rivulet_vision::Camera;
 
 use crate::commands::{bar, load_scene};
-use crate::output::{prepare_output_dir, resume_output_dir};
 use crate::vision_commands::ReconstructArgs;
+use rivulet_particles::output::{prepare_output_dir, resume_output_dir};
 
 #[derive(clap::Args, Clone)]
 pub struct RunArgs {

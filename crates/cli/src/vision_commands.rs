@@ -19,7 +19,7 @@ use rivulet_vision::Camera;
 use serde::Serialize;
 
 use crate::commands::{bar, load_scene};
-use crate::output::{prepare_output_dir, resume_output_dir};
+use rivulet_particles::output::{prepare_output_dir, resume_output_dir};
 
 /// The built-in frontal camera (`cameras/front.toml`), used when `--camera front`.
 pub const FRONT_CAMERA: &str = include_str!("../../../cameras/front.toml");

@@ -15,12 +15,15 @@
 //! SPlisHSPlasH reorders particles every frame.
 //!
 //! All writers go through [`atomic_write`], so an interrupted write never leaves a
-//! half-written file in place of a good one.
+//! half-written file in place of a good one. Output folders are taken through
+//! [`output`]: one job per folder ([`OutputLock`]), never clearing a user's data, and
+//! `--resume` only where a job started.
 
 pub mod atomic;
 pub mod error;
 pub mod formats;
 pub mod lock;
+pub mod output;
 mod set;
 
 pub use atomic::atomic_write;

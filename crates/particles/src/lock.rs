@@ -18,6 +18,8 @@ pub const LOCK_FILE: &str = ".rivulet.lock";
 pub enum LockError {
     #[error("{}: another rivulet job{} is writing it; wait for it to finish or choose another output", dir.display(), pid.map(|p| format!(" (process {p})")).unwrap_or_default())]
     Busy { dir: PathBuf, pid: Option<u32> },
+    #[error("{}: {message}", dir.display())]
+    Refused { dir: PathBuf, message: String },
     #[error("{}: {source}", path.display())]
     Io {
         path: PathBuf,

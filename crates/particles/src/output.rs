@@ -1,10 +1,23 @@
-//! Output folders: never overwrite a user's data silently.
+//! Output folders of the long jobs: never overwrite a user's data silently, one job per
+//! folder ([`OutputLock`]), and `--resume` only where a job started.
 
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
-use rivulet_particles::lock::is_lock_file;
-use rivulet_particles::OutputLock;
+use crate::lock::{is_lock_file, LockError, OutputLock, LOCK_FILE};
+
+fn refused(dir: &Path, message: &str) -> LockError {
+    LockError::Refused {
+        dir: dir.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LockError + '_ {
+    move |source| LockError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
 
 /// The marker a folder written by `rivulet demo` carries, so a rerun may replace it.
 pub const DEMO_MARKER: &str = ".rivulet-demo";
@@ -15,9 +28,9 @@ pub const DEMO_MARKER: &str = ".rivulet-demo";
 ///
 /// Returns the folder's [`OutputLock`], taken before anything is cleared: hold it until the
 /// job ends, so that a second job into the same folder is refused, even with `--force`.
-pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<OutputLock> {
+pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<OutputLock, LockError> {
     if dir.exists() && !dir.is_dir() {
-        bail!("{}: exists and is not a folder", dir.display());
+        return Err(refused(dir, "exists and is not a folder"));
     }
     // A lock file left by an earlier job does not make the folder non-empty.
     let entries: Vec<_> = match std::fs::read_dir(dir) {
@@ -26,24 +39,24 @@ pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<OutputL
             .filter(|e| !is_lock_file(&e.file_name()))
             .collect(),
         Err(_) if !dir.exists() => Vec::new(),
-        Err(e) => return Err(e).with_context(|| format!("{}: cannot list", dir.display())),
+        Err(e) => return Err(io(dir)(e)),
     };
     if !entries.is_empty() {
         let is_demo = dir.join(DEMO_MARKER).exists();
         if !(force || (demo && is_demo)) {
-            bail!(
-                "{}: output folder exists and is not empty; choose another --out or pass --force to replace it",
-                dir.display()
-            );
+            return Err(refused(
+                dir,
+                "output folder exists and is not empty; choose another --out or pass --force to replace it",
+            ));
         }
         // Even with --force, only a folder that holds an earlier rivulet run is cleared:
         // a mistyped --out must not wipe unrelated data.
         let ours = is_demo || dir.join("summary.json").exists() || dir.join("scene.toml").exists();
         if !ours {
-            bail!(
-                "{}: not empty and not an earlier rivulet output (no summary.json); refusing to clear it even with --force",
-                dir.display()
-            );
+            return Err(refused(
+                dir,
+                "not empty and not an earlier rivulet output (no summary.json); refusing to clear it even with --force",
+            ));
         }
     }
     // Taken before anything is cleared, so a running job's folder is never wiped.
@@ -58,7 +71,7 @@ pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<OutputL
         match removed {
             // Taking the lock removed a killed job's temporaries among them.
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            r => r.with_context(|| format!("{}: cannot clear", p.display()))?,
+            r => r.map_err(io(&p))?,
         }
     }
     if demo {
@@ -66,7 +79,7 @@ pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<OutputL
             dir.join(DEMO_MARKER),
             "written by `rivulet demo`; a rerun replaces this folder\n",
         )
-        .with_context(|| format!("{}: cannot write", dir.display()))?;
+        .map_err(io(dir))?;
     }
     Ok(lock)
 }
@@ -74,18 +87,18 @@ pub fn prepare_output_dir(dir: &Path, force: bool, demo: bool) -> Result<OutputL
 /// The lock of an output folder that an earlier job of this command started (`--resume`):
 /// the folder must hold a rivulet lock file, which every job leaves behind, `kill -9`
 /// included. A mistyped `--out` is refused rather than started afresh.
-pub fn resume_output_dir(dir: &Path) -> Result<OutputLock> {
+pub fn resume_output_dir(dir: &Path) -> Result<OutputLock, LockError> {
     if !started_here(dir) {
-        bail!(
-            "{}: nothing to resume (no earlier rivulet job wrote into this folder)",
-            dir.display()
-        );
+        return Err(refused(
+            dir,
+            "nothing to resume (no earlier rivulet job wrote into this folder)",
+        ));
     }
-    Ok(OutputLock::acquire(dir)?)
+    OutputLock::acquire(dir)
 }
 
 /// Whether a rivulet job started writing into `dir`: its lock file is there. The file
 /// outlives the job (`kill -9` included), and nothing else creates it.
 pub fn started_here(dir: &Path) -> bool {
-    dir.join(rivulet_particles::lock::LOCK_FILE).is_file()
+    dir.join(LOCK_FILE).is_file()
 }
