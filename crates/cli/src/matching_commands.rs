@@ -6,6 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use rivulet_matching::velocity::{infer_velocities, Method, VelocityOptions};
 use rivulet_matching::{optimal_assignment, Assignment, AssignmentOptions};
+use rivulet_particles::write_json;
 use rivulet_particles::{read_particles, FrameFormat, FrameWriter, ParticleSet};
 use rivulet_pipeline::velocity_eval::{self, EvalVelocityParams};
 use serde::Serialize;
@@ -124,12 +125,6 @@ fn read_cloud(path: &Path) -> Result<ParticleSet> {
         bail!("{}: the file holds no particles", path.display());
     }
     Ok(set)
-}
-
-fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    let text = serde_json::to_string_pretty(value)? + "\n";
-    rivulet_particles::atomic_write(path, |w| w.write_all(text.as_bytes()))
-        .with_context(|| format!("{}: cannot write", path.display()))
 }
 
 /// Reads both clouds and infers the velocities of `from`'s particles.

@@ -4,7 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
+use rivulet_particles::write_json;
 use rivulet_pipeline::recon_eval::{EvalReconParams, EvalRow};
 use rivulet_scene::Scene;
 use rivulet_vision::mls::MlsOptions;
@@ -168,12 +169,6 @@ pub fn render(args: &RenderArgs) -> Result<()> {
         summary.ms_per_frame
     );
     Ok(())
-}
-
-fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
-    let json = serde_json::to_string_pretty(v)?;
-    rivulet_particles::atomic_write(path, |w| w.write_all(json.as_bytes()))
-        .with_context(|| format!("{}: cannot write", path.display()))
 }
 
 // ─────────────────────────── reconstruct ───────────────────────────

@@ -35,6 +35,17 @@ where
     result
 }
 
+/// Writes `value` as pretty-printed JSON through [`atomic_write`]; errors name the file.
+pub fn write_json<T: serde::Serialize + ?Sized>(
+    path: &Path,
+    value: &T,
+) -> Result<(), crate::FormatError> {
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| crate::FormatError::invalid(path, format!("cannot encode: {e}")))?;
+    atomic_write(path, |w| w.write_all(text.as_bytes()))
+        .map_err(|e| crate::FormatError::io(path, e))
+}
+
 /// The target name and writer's process id of an atomic write's temporary:
 /// `.NAME.PID.tmp` ([`atomic_write`]) or `.STEM.PID.tmp.EXT` (where a tool such as ffmpeg
 /// needs the extension last).

@@ -26,7 +26,7 @@ pub mod lock;
 pub mod output;
 mod set;
 
-pub use atomic::atomic_write;
+pub use atomic::{atomic_write, write_json};
 pub use error::FormatError;
 pub use formats::{frame_files, read_particles, FrameFormat, FrameWriter};
 pub use lock::{LockError, OutputLock};

@@ -390,10 +390,7 @@ fn done_path(out: &Path, stage: &str) -> PathBuf {
 }
 
 fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), PipelineError> {
-    let text = serde_json::to_string_pretty(v)
-        .map_err(|e| file_error(path, format!("cannot encode: {e}")))?;
-    rivulet_particles::atomic_write(path, |w| w.write_all(text.as_bytes()))
-        .map_err(|e| file_error(path, format!("cannot write: {e}")))
+    Ok(rivulet_particles::write_json(path, v)?)
 }
 
 fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T, PipelineError> {

@@ -1010,10 +1010,7 @@ fn save_progress(
 
 /// Writes `value` as pretty JSON, atomically.
 pub fn write_json<T: Serialize + ?Sized>(path: &Path, value: &T) -> Result<(), SequenceError> {
-    let json = serde_json::to_string_pretty(value)
-        .map_err(|e| input(path, format!("cannot encode: {e}")))?;
-    rivulet_particles::atomic_write(path, |w| w.write_all(json.as_bytes()))
-        .map_err(|e| input(path, format!("cannot write: {e}")))
+    Ok(rivulet_particles::write_json(path, value)?)
 }
 
 /// The static boundary: the scene's meshes sampled, or background points aggregated over
