@@ -11,6 +11,8 @@ use rivulet_pipeline::{
     run_pipeline, FinetuneParams, Parameters, PredictParams, Progress, ReportParams, RunSummary,
     VelocityParams, ViscosityFitMethod,
 };
+use rivulet_vision::outlier::OutlierOptions;
+use rivulet_vision::segment::SegmentOptions;
 use rivulet_vision::Camera;
 
 use crate::commands::{bar, load_scene};
@@ -140,6 +142,8 @@ pub struct RunArgs {
 impl RunArgs {
     fn parameters(&self) -> Result<Parameters> {
         let scene = load_scene(&self.scene)?;
+        // `reconstruct`'s defaults for what `run` has no flag for.
+        let (outlier, segment) = (OutlierOptions::default(), SegmentOptions::default());
         let recon = ReconstructArgs {
             frames: self.frames.clone(),
             video: self.video.clone(),
@@ -158,11 +162,11 @@ impl RunArgs {
             mls_sqr_gauss: None,
             mls_surface_only: None,
             no_outlier: self.no_outlier,
-            outlier_k: 16,
-            outlier_std: 1.0,
-            close_radius: 3,
-            open_radius: 1,
-            min_difference: 20,
+            outlier_k: outlier.mean_k,
+            outlier_std: outlier.std_mul,
+            close_radius: segment.close_radius,
+            open_radius: segment.open_radius,
+            min_difference: segment.min_difference,
             skip_empty: false,
             force: false,
             resume: self.resume,

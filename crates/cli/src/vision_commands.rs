@@ -230,19 +230,19 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub no_outlier: bool,
     /// Outlier removal: neighbours per point (PCL's MeanK).
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = OutlierOptions::default().mean_k)]
     pub outlier_k: usize,
     /// Outlier removal: standard deviations above the mean (PCL's StddevMulThresh).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = OutlierOptions::default().std_mul)]
     pub outlier_std: f32,
     /// Segmentation: closing radius (3 = 7×7).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = SegmentOptions::default().close_radius)]
     pub close_radius: u8,
     /// Segmentation: opening radius (1 = 3×3).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = SegmentOptions::default().open_radius)]
     pub open_radius: u8,
     /// Segmentation: colour differences below this (0–255) are never fluid.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = SegmentOptions::default().min_difference)]
     pub min_difference: u8,
     /// Skip frames where no fluid is found (default: stop with an error).
     #[arg(long)]
@@ -401,10 +401,10 @@ pub struct EvalReconArgs {
     #[arg(long)]
     pub mls_surface_only: Option<f32>,
     /// Outlier removal: neighbours per point.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = OutlierOptions::default().mean_k)]
     pub outlier_k: usize,
     /// Outlier removal: standard deviations above the mean.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = OutlierOptions::default().std_mul)]
     pub outlier_std: f32,
     /// Skip the EMD column (the exact assignment dominates the run time for large clouds).
     #[arg(long)]

@@ -289,7 +289,10 @@ fn tiny_scene_runs_end_to_end_and_resumes() {
     let e = fit.viscosity_estimate;
     assert_eq!(s.viscosity_estimate, Some(e));
     let [lo, hi] = s.viscosity_interval.unwrap();
-    assert!(lo <= e && e <= hi, "{lo} {e} {hi}");
+    // At least the validated factor either side of the estimate (the bootstrap of one
+    // window has no spread of its own).
+    let f = rivulet_pipeline::viscosity::SOLVER_FIT_FACTOR;
+    assert!(e / lo >= f * 0.999 && hi / e >= f * 0.999, "{lo} {e} {hi}");
     assert_eq!(fit.curve.len(), rivulet_pipeline::VISCOSITY_GRID.len() + 2);
     assert_eq!(fit.windows, vec![0], "six frames leave one start");
     let (a, b) = rivulet_dataset::random_scene::VISCOSITY_RANGE;
