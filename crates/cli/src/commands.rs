@@ -180,7 +180,13 @@ pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<
 }
 
 /// `rivulet scenes`.
-pub fn scenes(name: Option<&str>) -> Result<()> {
+pub fn scenes(name: Option<&str>, obj: Option<&Path>) -> Result<()> {
+    if let (Some(n), Some(dir)) = (name, obj) {
+        for path in rivulet_dataset::write_solid_meshes(&load_scene(n)?, dir)? {
+            println!("{}", path.display());
+        }
+        return Ok(());
+    }
     match name {
         None => {
             for (n, text) in builtin::SCENES {

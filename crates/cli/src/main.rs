@@ -82,8 +82,14 @@ enum Command {
         #[arg(long, default_value_t = rivulet_dataset::CHECKPOINT_EVERY.as_secs_f64())]
         checkpoint_every: f64,
     },
-    /// Lists the built-in scenes, or prints one (`rivulet scenes dam_break`).
-    Scenes { name: Option<String> },
+    /// Lists the built-in scenes, or prints one (`rivulet scenes dam_break`); with `--obj DIR`,
+    /// writes the scene's solids (a built-in scene or a scene file) as OBJ meshes.
+    Scenes {
+        name: Option<String>,
+        /// Write `container.obj` and `obstacle_K.obj` (world coordinates) into this folder.
+        #[arg(long, requires = "name")]
+        obj: Option<PathBuf>,
+    },
     /// Generates a Liquid3D-style dataset of random scenes (resumable), and prints each
     /// scene's fast-particle statistics.
     Dataset(commands::DatasetArgs),
@@ -213,7 +219,7 @@ fn main() {
             },
         )
         .map(|_| ()),
-        Command::Scenes { name } => commands::scenes(name.as_deref()),
+        Command::Scenes { name, obj } => commands::scenes(name.as_deref(), obj.as_deref()),
         Command::Convert {
             input,
             output,

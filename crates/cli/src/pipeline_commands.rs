@@ -12,7 +12,7 @@ use rivulet_pipeline::{
     VelocityParams, ViscosityFitMethod,
 };
 use rivulet_vision::outlier::OutlierOptions;
-use rivulet_vision::segment::SegmentOptions;
+use rivulet_vision::segment::{SegmentMethod, SegmentOptions};
 use rivulet_vision::Camera;
 
 use crate::commands::{bar, load_scene};
@@ -58,6 +58,10 @@ pub struct RunArgs {
     /// A clean plate (the scene without fluid); default: the median of the frames.
     #[arg(long)]
     pub background: Option<PathBuf>,
+    /// Segmentation: `colour` (opaque liquid) or `structure` (clear or tinted water), as
+    /// `reconstruct --segment`.
+    #[arg(long, default_value = "colour")]
+    pub segment: SegmentMethod,
     /// Fluid masks, one per frame, instead of segmenting.
     #[arg(long)]
     pub masks: Option<PathBuf>,
@@ -164,7 +168,8 @@ impl RunArgs {
             no_outlier: self.no_outlier,
             outlier_k: outlier.mean_k,
             outlier_std: outlier.std_mul,
-            close_radius: segment.close_radius,
+            segment: self.segment,
+            close_radius: None,
             open_radius: segment.open_radius,
             min_difference: segment.min_difference,
             skip_empty: false,

@@ -12,7 +12,7 @@ use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::pipeline::Refine;
 use rivulet_vision::render::{render_frames, Backdrop, RenderJob};
-use rivulet_vision::segment::SegmentOptions;
+use rivulet_vision::segment::{SegmentMethod, SegmentOptions};
 use rivulet_vision::sequence::{
     ffmpeg_available, reconstruct_sequence, EmptyFrames, Event, FrameSource, SequenceParams,
 };
@@ -235,9 +235,14 @@ pub struct ReconstructArgs {
     /// Outlier removal: standard deviations above the mean (PCL's StddevMulThresh).
     #[arg(long, default_value_t = OutlierOptions::default().std_mul)]
     pub outlier_std: f32,
-    /// Segmentation: closing radius (3 = 7×7).
-    #[arg(long, default_value_t = SegmentOptions::default().close_radius)]
-    pub close_radius: u8,
+    /// Segmentation: `colour` (the colour difference to the background; opaque liquid) or
+    /// `structure` (also the change of local structure that refraction causes, shadows
+    /// excepted, holes and fragment hulls filled; clear or tinted water).
+    #[arg(long, default_value = "colour")]
+    pub segment: SegmentMethod,
+    /// Segmentation: closing radius (3 = 7×7; default 3 for colour, 5 for structure).
+    #[arg(long)]
+    pub close_radius: Option<u8>,
     /// Segmentation: opening radius (1 = 3×3).
     #[arg(long, default_value_t = SegmentOptions::default().open_radius)]
     pub open_radius: u8,
@@ -300,11 +305,12 @@ impl ReconstructArgs {
         p.depth = self.depth.clone();
         p.masks = self.masks.clone();
         p.background = self.background.clone();
+        let defaults = SegmentOptions::for_method(self.segment);
         p.segment = SegmentOptions {
             open_radius: self.open_radius,
-            close_radius: self.close_radius,
+            close_radius: self.close_radius.unwrap_or(defaults.close_radius),
             min_difference: self.min_difference,
-            ..Default::default()
+            ..defaults
         };
         p.refine = Refine {
             mls: (!self.no_mls).then_some(mls),
@@ -373,9 +379,17 @@ pub fn reconstruct(args: &ReconstructArgs) -> Result<()> {
 
 #[derive(clap::Args)]
 pub struct EvalReconArgs {
-    /// Built-in scenes or scene files to evaluate (default: the four falling shapes).
+    /// Built-in scenes or scene files to evaluate (default: the four falling shapes, unless
+    /// --clips is given).
     #[arg(long = "shape")]
     pub shapes: Vec<String>,
+    /// Clip folders to score as they are: frames, `background/background.png`, `masks/`,
+    /// `depth/`, `truth/`, `camera.toml` and `scene.toml` (e.g. `bench/pathtraced/clips/*`).
+    #[arg(long, num_args = 1..)]
+    pub clips: Vec<PathBuf>,
+    /// Segmentation: `colour` or `structure` (see `rivulet reconstruct --segment`).
+    #[arg(long, default_value = "colour")]
+    pub segment: SegmentMethod,
     /// Simulated seconds per shape (frames at --fps from t = 0).
     #[arg(long, default_value_t = 0.4)]
     pub seconds: f64,
@@ -416,7 +430,7 @@ pub struct EvalReconArgs {
 
 /// `rivulet eval-recon`: Table 1 for our data.
 pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
-    let names: Vec<String> = if args.shapes.is_empty() {
+    let names: Vec<String> = if args.shapes.is_empty() && args.clips.is_empty() {
         crate::builtin::FALLING_SHAPES.map(String::from).to_vec()
     } else {
         args.shapes.clone()
@@ -425,11 +439,15 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
         .iter()
         .map(|n| load_scene(n))
         .collect::<Result<Vec<_>>>()?;
-    let pictures = scenes.iter().filter_map(|s| {
-        args.pictures
-            .as_ref()
-            .map(|p| p.join(format!("{}.png", s.name)))
-    });
+    let clip_names = args
+        .clips
+        .iter()
+        .map(|c| c.file_name().map(|n| n.to_string_lossy().into_owned()));
+    let pictures = scenes
+        .iter()
+        .map(|s| Some(s.name.clone()))
+        .chain(clip_names)
+        .filter_map(|n| Some(args.pictures.as_ref()?.join(format!("{}.png", n?))));
     for p in args.json.iter().cloned().chain(pictures) {
         if p.exists() && !args.force {
             bail!("{}: exists; pass --force to replace it", p.display());
@@ -450,6 +468,8 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
             std_mul: args.outlier_std,
         },
         emd: !args.no_emd,
+        clips: args.clips.clone(),
+        segment: SegmentOptions::for_method(args.segment),
     })?;
     println!("{}", rivulet_pipeline::recon_eval::markdown(&rows));
     write_json(&args.work.join("summary.json"), &rows)?;

@@ -35,7 +35,8 @@ pub use import::{frame_number, import_splishsplash, ImportOptions};
 pub use merge::{merge, MergeReport};
 pub use record::{simulate_record, DatasetError, SceneRecord, METADATA_KEY, RECORD_FORMAT};
 pub use simulate::{
-    resume_checkpoint, simulate_frames, Checkpoint, FramesJob, SimulationSummary, CHECKPOINT_EVERY,
+    resume_checkpoint, simulate_frames, write_solid_meshes, Checkpoint, FramesJob,
+    SimulationSummary, CHECKPOINT_EVERY,
 };
 pub use stats::{
     dataset_stats, scene_stats, stats_table, summarize, write_stats_json, SceneStats, StatsRow,

@@ -4,7 +4,7 @@
 //! (atomically, every `checkpoint_every` of wall time and after the last frame) and
 //! `summary.json`; from a [`Checkpoint`] it continues bit for bit.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use glam::Vec3;
@@ -49,6 +49,31 @@ pub struct SimulationSummary {
     pub format: String,
     /// Solver wall time per phase, seconds.
     pub phase_times_s: rivulet_sph::PhaseTimes,
+}
+
+/// Writes the scene's solids as Wavefront OBJ meshes in world coordinates, for a renderer
+/// or a DCC tool (Blender, Houdini, ParaView): `DIR/container.obj` and
+/// `DIR/obstacle_K.obj` and `DIR/boundary_K.obj` (K from 0, in the scene's order), each
+/// atomically. Normals face the
+/// fluid: inwards for the container, outwards for obstacles. Returns the files written.
+pub fn write_solid_meshes(scene: &Scene, dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
+    let (meshes, _) = scene.meshes()?;
+    std::fs::create_dir_all(dir).map_err(|e| DatasetError::io(dir, e))?;
+    let mut written = Vec::with_capacity(meshes.len());
+    for (what, mesh) in &meshes {
+        // "[container]" → container.obj, "obstacle[2]" → obstacle_2.obj,
+        // "boundary[0]" → boundary_0.obj.
+        let stem = what
+            .trim_matches(['[', ']'])
+            .replace('[', "_")
+            .replace(']', "");
+        let path = dir.join(format!("{stem}.obj"));
+        let text = mesh.to_obj();
+        rivulet_particles::atomic_write(&path, |w| w.write_all(text.as_bytes()))
+            .map_err(|e| DatasetError::io(&path, e))?;
+        written.push(path);
+    }
+    Ok(written)
 }
 
 fn to_set(solver: &Dfsph) -> ParticleSet {

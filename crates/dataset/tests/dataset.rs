@@ -384,3 +384,52 @@ fn simulates_given_scene_files_into_val_and_resumes() {
     assert!(e.contains("broken.toml"), "{e}");
     assert!(!dir.path().join("b").exists());
 }
+
+#[test]
+fn solid_meshes_are_written_as_obj_in_world_coordinates() {
+    let scene = rivulet_scene::Scene::from_toml(
+        r#"
+[container]
+shape = "box"
+min = [0, 0, 0]
+max = [2, 1, 1]
+[[obstacle]]
+shape = "sphere"
+radius = 0.2
+position = [1.0, 0.3, 0.5]
+[[obstacle]]
+shape = "box"
+size = [0.2, 0.2, 0.2]
+position = [1.6, 0.1, 0.5]
+"#,
+        Path::new("solids.toml"),
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let written = rivulet_dataset::write_solid_meshes(&scene, dir.path()).unwrap();
+    let names: Vec<String> = written
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["container.obj", "obstacle_0.obj", "obstacle_1.obj"]);
+    let (meshes, _) = scene.meshes().unwrap();
+    for (path, (_, mesh)) in written.iter().zip(&meshes) {
+        // The OBJ reader may renumber vertices: compare the surfaces, orientation included.
+        let back = rivulet_geometry::TriMesh::load_obj(path).unwrap();
+        assert_eq!(back.triangles.len(), mesh.triangles.len());
+        assert!((back.area() - mesh.area()).abs() < 1e-4 * mesh.area());
+        assert!((back.signed_volume() - mesh.signed_volume()).abs() < 1e-4);
+        assert_eq!(back.aabb(), mesh.aabb());
+    }
+    let (lo, hi) = rivulet_geometry::TriMesh::load_obj(&written[1])
+        .unwrap()
+        .aabb();
+    assert!(
+        (lo - glam::Vec3::new(0.8, 0.1, 0.3)).abs().max_element() < 0.01,
+        "{lo}"
+    );
+    assert!(
+        (hi - glam::Vec3::new(1.2, 0.5, 0.7)).abs().max_element() < 0.01,
+        "{hi}"
+    );
+}

@@ -103,7 +103,7 @@ impl TriMesh {
     pub fn to_obj(&self) -> String {
         use std::fmt::Write;
         let mut s = String::with_capacity(32 * (self.vertices.len() + self.triangles.len()));
-        s.push_str("# rivulet surface mesh\n");
+        s.push_str("# rivulet mesh\n");
         for v in &self.vertices {
             let _ = writeln!(s, "v {} {} {}", v.x, v.y, v.z);
         }

@@ -19,11 +19,11 @@ use rivulet_scene::Scene;
 use rivulet_vision::images::{self, DepthMap};
 use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
-use rivulet_vision::pipeline::{refine_to_count, Refine};
+use rivulet_vision::pipeline::Refine;
 use rivulet_vision::reconstruct::{candidates, ReconstructOptions};
 use rivulet_vision::render::{Backdrop, SPLAT_SCALE};
 use rivulet_vision::segment::{segment, SegmentOptions};
-use rivulet_vision::sequence::read_frames;
+use rivulet_vision::sequence::{read_frames, reconstruct_at_count};
 use rivulet_vision::{metrics, Camera};
 use serde::Serialize;
 
@@ -49,6 +49,10 @@ pub struct EvalReconParams {
     pub outlier: OutlierOptions,
     /// The EMD columns (the exact assignment dominates the run time for large clouds).
     pub emd: bool,
+    /// Footage of our own or of others, scored as it is (see [`eval_clip`]).
+    pub clips: Vec<PathBuf>,
+    /// The segmentation of every frame.
+    pub segment: SegmentOptions,
 }
 
 /// One row of the table.
@@ -68,6 +72,11 @@ pub struct EvalRow {
     pub emd_rms_m: Option<f64>,
     pub mask_iou: f64,
     pub ms_per_frame: f64,
+    /// Frames that could not be reconstructed as asked (more inflation, or lattice sites
+    /// added; as `reconstruct` flags them), among `frames`.
+    pub flagged_frames: usize,
+    /// Frames whose segmentation found no fluid: left out of the means.
+    pub empty_frames: usize,
 }
 
 /// The rows of each scene, in order.
@@ -95,7 +104,18 @@ pub fn eval_recon(p: &EvalReconParams) -> Result<Vec<EvalRow>, PipelineError> {
     }
     let mut rows = Vec::new();
     for scene in &p.scenes {
-        rows.extend(eval_scene(p, scene)?);
+        let (truth, frames_dir) = simulate_and_film(p, scene)?;
+        let footage = Footage {
+            name: scene.name.clone(),
+            scene: scene.clone(),
+            camera: p.camera.clone(),
+            frames_dir,
+            truth,
+        };
+        rows.extend(score_footage(p, &footage)?);
+    }
+    for dir in &p.clips {
+        rows.extend(eval_clip(p, dir)?);
     }
     Ok(rows)
 }
@@ -151,17 +171,79 @@ fn simulate_and_film(
     Ok((truth, frames))
 }
 
-fn eval_scene(p: &EvalReconParams, scene: &Scene) -> Result<Vec<EvalRow>, PipelineError> {
-    let name = scene.name.clone();
-    let (truth, frames_dir) = simulate_and_film(p, scene)?;
-    let paths: Vec<PathBuf> = images::list_frames(&frames_dir)?
+/// Filmed frames with their truth: a folder laid out as `rivulet render --depth --masks`
+/// writes it (`frame_NNNNN.png`, `background/background.png`, `masks/`, `depth/`).
+struct Footage {
+    name: String,
+    scene: Scene,
+    camera: Camera,
+    frames_dir: PathBuf,
+    /// The true particles of each frame.
+    truth: Vec<Vec<Vec3>>,
+}
+
+/// Scores a clip folder as it is, such as those `bench/pathtraced/make_clips.py` renders
+/// with Blender: the layout `rivulet render --depth --masks` writes, plus `camera.toml`,
+/// `scene.toml` and `truth/` (the true particles of each frame, any particle format). The
+/// row names are the folder's name.
+pub fn eval_clip(
+    p: &EvalReconParams,
+    dir: &std::path::Path,
+) -> Result<Vec<EvalRow>, PipelineError> {
+    let camera = Camera::load(&dir.join("camera.toml"))?;
+    let scene = Scene::load(&dir.join("scene.toml"))?;
+    let truth_files = rivulet_particles::frame_files(&dir.join("truth"))?;
+    let truth = truth_files
+        .iter()
+        .map(|f| {
+            Ok(rivulet_particles::read_particles(f)?
+                .positions
+                .iter()
+                .map(|q| Vec3::from(*q))
+                .collect())
+        })
+        .collect::<Result<Vec<Vec<Vec3>>, PipelineError>>()?;
+    let name = dir.file_name().map_or_else(
+        || dir.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    score_footage(
+        p,
+        &Footage {
+            name,
+            scene,
+            camera,
+            frames_dir: dir.to_path_buf(),
+            truth,
+        },
+    )
+}
+
+fn score_footage(p: &EvalReconParams, footage: &Footage) -> Result<Vec<EvalRow>, PipelineError> {
+    let (name, scene, truth, frames_dir) = (
+        footage.name.clone(),
+        &footage.scene,
+        &footage.truth,
+        &footage.frames_dir,
+    );
+    let paths: Vec<PathBuf> = images::list_frames(frames_dir)?
         .into_iter()
         .filter(|f| {
             f.file_name()
                 .is_some_and(|n| n.to_string_lossy().starts_with("frame_"))
         })
         .collect();
-    let camera = &p.camera;
+    if paths.len() != truth.len() {
+        return Err(file_error(
+            frames_dir,
+            format!(
+                "{} frames but {} true particle frames",
+                paths.len(),
+                truth.len()
+            ),
+        ));
+    }
+    let camera = &footage.camera;
     let frames = read_frames(&paths, camera)?;
     let plate = images::read_rgb(&frames_dir.join("background/background.png"))?;
     let truth_masks: Vec<GrayImage> = images::list_frames(&frames_dir.join("masks"))?
@@ -203,24 +285,39 @@ fn eval_scene(p: &EvalReconParams, scene: &Scene) -> Result<Vec<EvalRow>, Pipeli
     let mut iou = 0.0;
     let mut last = Vec::new();
     let mut survival = [1.0f64; 4];
-    let opts = SegmentOptions::default();
+    let mut flagged = [0usize; 5];
+    let mut empty = 0usize;
+    let mut last_mask = GrayImage::new(1, 1);
+    let mut last_frame = 0;
     for (k, frame) in frames.iter().enumerate() {
         let t0 = Instant::now();
-        let mask = segment(frame, &plate, &opts).mask;
+        let mask = segment(frame, &plate, &p.segment).mask;
         let seg_ms = t0.elapsed().as_secs_f64() * 1e3;
         iou += metrics::mask_iou(&mask, &truth_masks[k]);
-        let floor = lattice_floor(&truth[k], r);
-        cd[4] += metrics::chamfer(&floor, &truth[k]);
+        if mask.pixels().all(|q| q.0[0] == 0) {
+            empty += 1;
+            continue;
+        }
+        let mut done = Vec::with_capacity(refines.len());
         for (row, refine) in refines.iter().enumerate() {
             let t = Instant::now();
             let d = (row == 3).then_some(&truth_depth[k]);
             let c = candidates(&view, &mask, d, &recon);
-            let pts = refine_to_count(&c, n, refine, &mut survival[row]).ok_or_else(|| {
-                PipelineError::Invalid(format!(
-                    "{name}: frame {k}: the silhouette holds fewer than {n} sites"
-                ))
-            })?;
-            ms[row] += seg_ms + t.elapsed().as_secs_f64() * 1e3;
+            let f =
+                reconstruct_at_count(&view, (&mask, d), &recon, refine, n, &mut survival[row], c);
+            done.push((f, seg_ms + t.elapsed().as_secs_f64() * 1e3));
+        }
+        // A silhouette too small to hold any site scores as an empty frame.
+        if done.iter().any(|(f, _)| f.points.is_empty()) {
+            empty += 1;
+            continue;
+        }
+        let floor = lattice_floor(&truth[k], r);
+        cd[4] += metrics::chamfer(&floor, &truth[k]);
+        for (row, (f, t_ms)) in done.into_iter().enumerate() {
+            ms[row] += t_ms;
+            flagged[row] += usize::from(f.fallback.is_some());
+            let pts = f.points;
             cd[row] += metrics::chamfer(&pts, &truth[k]);
             if p.emd {
                 let (mean, rms) = emd_of(&pts, &truth[k]).map_err(|e| {
@@ -232,25 +329,37 @@ fn eval_scene(p: &EvalReconParams, scene: &Scene) -> Result<Vec<EvalRow>, Pipeli
                 emd[row] += mean;
                 emd_rms[row] += rms;
             }
-            if row == 2 && k + 1 == frames.len() {
+            if row == 2 {
                 last = pts;
+                last_mask = mask.clone();
+                last_frame = k;
             }
         }
     }
+    if empty == frames.len() {
+        return Err(file_error(
+            frames_dir,
+            "segmentation found no fluid in any frame".to_string(),
+        ));
+    }
     if let Some(pics) = &p.pictures {
+        // Input frame | mask | the refined reconstruction rendered from the same camera.
         let bd = Backdrop::of_scene(view, scene)?;
         let rec = bd.render(
             &last.iter().map(|q| q.to_array()).collect::<Vec<_>>(),
             SPLAT_SCALE * r,
         );
-        let input = frames.last().expect("frames");
+        let input = &frames[last_frame];
         let (w, h) = input.dimensions();
-        let mut side = RgbImage::new(2 * w, h);
+        let mut side = RgbImage::new(3 * w, h);
         image::imageops::overlay(&mut side, input, 0, 0);
-        image::imageops::overlay(&mut side, &rec.rgb, w as i64, 0);
+        let mask_rgb = image::DynamicImage::ImageLuma8(last_mask).to_rgb8();
+        image::imageops::overlay(&mut side, &mask_rgb, w as i64, 0);
+        image::imageops::overlay(&mut side, &rec.rgb, 2 * w as i64, 0);
         images::write_rgb(&pics.join(format!("{name}.png")), &side)?;
     }
-    let m = frames.len() as f64;
+    let scored = (frames.len() - empty) as f64;
+    let m = scored;
     Ok(ROWS
         .iter()
         .enumerate()
@@ -263,8 +372,10 @@ fn eval_scene(p: &EvalReconParams, scene: &Scene) -> Result<Vec<EvalRow>, Pipeli
             // The lattice floor has fewer points than the truth (duplicates merged): no EMD.
             emd_m: (row != 4 && p.emd).then(|| emd[row] / m),
             emd_rms_m: (row != 4 && p.emd).then(|| emd_rms[row] / m),
-            mask_iou: iou / m,
+            mask_iou: iou / frames.len() as f64,
             ms_per_frame: if row == 4 { 0.0 } else { ms[row] / m },
+            flagged_frames: flagged[row],
+            empty_frames: empty,
         })
         .collect())
 }
@@ -290,11 +401,11 @@ fn emd_of(a: &[Vec3], b: &[Vec3]) -> Result<(f64, f64), PipelineError> {
 /// The table as Markdown, with the raw / refined Chamfer ratio and time per scene.
 pub fn markdown(rows: &[EvalRow]) -> String {
     let mut s = String::from(
-        "| shape | row | particles | CD (eq. 13, ×1e-3 m²) | EMD mean (m) | EMD RMS (m) | mask IoU | ms/frame |\n|---|---|---|---|---|---|---|---|\n",
+        "| shape | row | particles | CD (eq. 13, ×1e-3 m²) | EMD mean (m) | EMD RMS (m) | mask IoU | ms/frame | flagged / empty frames |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         s += &format!(
-            "| {} | {} | {} | {:.3} | {} | {} | {:.3} | {:.1} |\n",
+            "| {} | {} | {} | {:.3} | {} | {} | {:.3} | {:.1} | {} / {} of {} |\n",
             r.shape,
             r.row,
             r.particles,
@@ -302,7 +413,10 @@ pub fn markdown(rows: &[EvalRow]) -> String {
             r.emd_m.map_or("—".into(), |e| format!("{e:.4}")),
             r.emd_rms_m.map_or("—".into(), |e| format!("{e:.4}")),
             r.mask_iou,
-            r.ms_per_frame
+            r.ms_per_frame,
+            r.flagged_frames,
+            r.empty_frames,
+            r.frames
         );
     }
     for chunk in rows.chunks(ROWS.len()) {

@@ -1,16 +1,53 @@
 //! Frames → fluid masks, without downloaded weights: a background model (the
-//! per-pixel median of the frames, or a clean plate), the colour difference to it, an Otsu
+//! per-pixel median of the frames, or a clean plate), a per-pixel difference to it, an Otsu
 //! threshold, morphological opening and closing, and the largest connected components.
+//!
+//! Two [`SegmentMethod`]s give the difference:
+//! * [`SegmentMethod::Colour`]: the colour difference alone. Right for opaque liquid; clear
+//!   water, which shows the background through it, comes out full of holes.
+//! * [`SegmentMethod::Structure`]: also the change of local structure. Refraction distorts
+//!   the background seen through the liquid, which lowers the local normalised
+//!   cross-correlation with the plate where the plate is textured, and adds edges and
+//!   highlights where it is flat. Shadows (darker, same chromaticity, same structure) are
+//!   not fluid. The mask's enclosed holes are filled, and each cluster of fragments by its
+//!   convex hull: a transparent body is often seen only by its outline.
+
+use std::str::FromStr;
 
 use image::{GrayImage, Luma, RgbImage};
 use imageproc::contrast::otsu_level;
 use imageproc::distance_transform::Norm;
-use imageproc::morphology::{close, open};
+use imageproc::drawing::draw_polygon_mut;
+use imageproc::geometry::convex_hull;
+use imageproc::morphology::{close, dilate, open};
+use imageproc::point::Point;
 use imageproc::region_labelling::{connected_components, Connectivity};
+
+/// What makes a pixel differ from the background (see the module doc).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum SegmentMethod {
+    #[default]
+    Colour,
+    Structure,
+}
+
+impl FromStr for SegmentMethod {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "colour" | "color" => Ok(Self::Colour),
+            "structure" => Ok(Self::Structure),
+            _ => Err(format!(
+                "unknown segmentation method `{s}` (expected colour or structure)"
+            )),
+        }
+    }
+}
 
 /// Segmentation settings.
 #[derive(Clone, Debug)]
 pub struct SegmentOptions {
+    pub method: SegmentMethod,
     /// Radius of the opening (removes specks); 0 = none. The square is (2k+1)².
     pub open_radius: u8,
     /// Radius of the closing (fills gaps between particles); 3 = a 7×7 closing.
@@ -24,9 +61,26 @@ pub struct SegmentOptions {
     pub min_component_pixels: u32,
 }
 
+impl SegmentOptions {
+    /// The settings for `method`: [`SegmentMethod::Structure`] closes over 11×11, since a
+    /// transparent body's outline comes in fragments.
+    pub fn for_method(method: SegmentMethod) -> Self {
+        let close_radius = match method {
+            SegmentMethod::Colour => 3,
+            SegmentMethod::Structure => 5,
+        };
+        Self {
+            method,
+            close_radius,
+            ..Self::default()
+        }
+    }
+}
+
 impl Default for SegmentOptions {
     fn default() -> Self {
         Self {
+            method: SegmentMethod::Colour,
             open_radius: 1,
             close_radius: 3,
             min_difference: 20,
@@ -73,9 +127,173 @@ pub struct Segmentation {
     pub components: usize,
 }
 
+/// Half-width of the window of [`structure_difference`]'s local statistics (7×7).
+const STRUCTURE_WINDOW: usize = 3;
+/// The plate's local standard deviation (grey levels) from which it counts as fully
+/// textured, so that a drop of the correlation means distortion rather than noise.
+const TEXTURED_STD: f32 = 6.0;
+/// Weight of the correlation drop (1 − NCC ∈ [0, 2]) on a textured plate, grey levels.
+const CORRELATION_WEIGHT: f32 = 60.0;
+/// New local contrast on a flat plate (edges, highlights) counts above this many grey
+/// levels of standard deviation, with this weight.
+const NEW_CONTRAST_FLOOR: f32 = 2.0;
+const NEW_CONTRAST_WEIGHT: f32 = 4.0;
+/// A shadow: every channel darker than this ratio of the plate, the channels' ratios within
+/// this spread of each other (the chromaticity kept), and the structure kept (correlation
+/// above this) where the plate is textured.
+const SHADOW_RATIO: f32 = 0.97;
+const SHADOW_CHROMA_SPREAD: f32 = 0.1;
+const SHADOW_MIN_CORRELATION: f32 = 0.3;
+/// Fragments closer than this (pixels, L∞) are one cluster for the convex-hull fill.
+const HULL_GAP: u8 = 4;
+
+/// Means over (2k+1)² windows (clamped at the borders) of several images at once, from
+/// summed-area tables. By hand: imageproc's box filter takes 8-bit images and rounds, and
+/// the correlation needs sums of products in floating point.
+fn box_means(planes: &[Vec<f32>], w: usize, h: usize, k: usize) -> Vec<Vec<f32>> {
+    planes
+        .iter()
+        .map(|p| {
+            let mut sat = vec![0.0f64; (w + 1) * (h + 1)];
+            for y in 0..h {
+                let mut row = 0.0f64;
+                for x in 0..w {
+                    row += p[y * w + x] as f64;
+                    sat[(y + 1) * (w + 1) + x + 1] = sat[y * (w + 1) + x + 1] + row;
+                }
+            }
+            let mut out = vec![0.0f32; w * h];
+            for y in 0..h {
+                let (y0, y1) = (y.saturating_sub(k), (y + k + 1).min(h));
+                for x in 0..w {
+                    let (x0, x1) = (x.saturating_sub(k), (x + k + 1).min(w));
+                    let s =
+                        sat[y1 * (w + 1) + x1] - sat[y0 * (w + 1) + x1] - sat[y1 * (w + 1) + x0]
+                            + sat[y0 * (w + 1) + x0];
+                    out[y * w + x] = (s / ((y1 - y0) * (x1 - x0)) as f64) as f32;
+                }
+            }
+            out
+        })
+        .collect()
+}
+
+/// [`SegmentMethod::Structure`]'s difference, 0–255: the largest of the colour difference,
+/// the weighted drop of the local correlation with the plate (where the plate is textured)
+/// and the new local contrast (where it is flat); 0 where the change looks like a shadow.
+pub fn structure_difference(frame: &RgbImage, background: &RgbImage) -> GrayImage {
+    let (w, h) = (frame.width() as usize, frame.height() as usize);
+    let grey = |img: &RgbImage| -> Vec<f32> {
+        img.pixels()
+            .map(|p| (p.0[0] as f32 + p.0[1] as f32 + p.0[2] as f32) / 3.0)
+            .collect()
+    };
+    let (f, b) = (grey(frame), grey(background));
+    let prod = |a: &[f32], c: &[f32]| a.iter().zip(c).map(|(x, y)| x * y).collect::<Vec<_>>();
+    let planes = [
+        f.clone(),
+        b.clone(),
+        prod(&f, &f),
+        prod(&b, &b),
+        prod(&f, &b),
+    ];
+    let m = box_means(&planes, w, h, STRUCTURE_WINDOW);
+    let colour = difference(frame, background);
+    GrayImage::from_fn(w as u32, h as u32, |x, y| {
+        let i = y as usize * w + x as usize;
+        let var_f = (m[2][i] - m[0][i] * m[0][i]).max(0.0);
+        let var_b = (m[3][i] - m[1][i] * m[1][i]).max(0.0);
+        let ncc =
+            ((m[4][i] - m[0][i] * m[1][i]) / (var_f * var_b).max(1e-6).sqrt()).clamp(-1.0, 1.0);
+        let textured = (var_b.sqrt() / TEXTURED_STD).min(1.0);
+        let (a, c) = (frame.get_pixel(x, y).0, background.get_pixel(x, y).0);
+        let ratio: [f32; 3] = std::array::from_fn(|k| (a[k] as f32 + 4.0) / (c[k] as f32 + 4.0));
+        let (lo, hi) = (
+            ratio.iter().copied().fold(f32::INFINITY, f32::min),
+            ratio.iter().copied().fold(0.0, f32::max),
+        );
+        let shadow = hi < SHADOW_RATIO
+            && hi - lo < SHADOW_CHROMA_SPREAD
+            && (ncc > SHADOW_MIN_CORRELATION || textured < 1.0);
+        if shadow {
+            return Luma([0]);
+        }
+        let decorrelated = (1.0 - ncc) * textured * CORRELATION_WEIGHT;
+        let new_contrast = (var_f.sqrt() - var_b.sqrt() - NEW_CONTRAST_FLOOR).max(0.0)
+            * NEW_CONTRAST_WEIGHT
+            * (1.0 - textured);
+        let d = (colour.get_pixel(x, y).0[0] as f32)
+            .max(decorrelated)
+            .max(new_contrast);
+        Luma([d.round().min(255.0) as u8])
+    })
+}
+
+/// Fills the holes of a mask: background regions (4-connected) that do not reach the image
+/// border.
+pub fn fill_holes(mask: &GrayImage) -> GrayImage {
+    let inverse = GrayImage::from_fn(mask.width(), mask.height(), |x, y| {
+        Luma([255 - mask.get_pixel(x, y).0[0]])
+    });
+    let (w, h) = mask.dimensions();
+    if w < 3 || h < 3 {
+        // Every pixel is on the border (and imageproc's labelling fails on such strips).
+        return mask.clone();
+    }
+    let labels = connected_components(&inverse, Connectivity::Four, Luma([0u8]));
+    let mut open_to_border = std::collections::HashSet::new();
+    for x in 0..w {
+        open_to_border.insert(labels.get_pixel(x, 0).0[0]);
+        open_to_border.insert(labels.get_pixel(x, h - 1).0[0]);
+    }
+    for y in 0..h {
+        open_to_border.insert(labels.get_pixel(0, y).0[0]);
+        open_to_border.insert(labels.get_pixel(w - 1, y).0[0]);
+    }
+    GrayImage::from_fn(w, h, |x, y| {
+        let l = labels.get_pixel(x, y).0[0];
+        Luma([if l == 0 || !open_to_border.contains(&l) {
+            255
+        } else {
+            0
+        }])
+    })
+}
+
+/// Fills the convex hull of each cluster of fragments (fragments within `gap` pixels of each
+/// other, L∞, are one cluster).
+pub fn fill_cluster_hulls(mask: &GrayImage, gap: u8) -> GrayImage {
+    let clusters = connected_components(
+        &dilate(mask, Norm::LInf, gap),
+        Connectivity::Eight,
+        Luma([0u8]),
+    );
+    let mut points: Vec<Vec<Point<i32>>> = Vec::new();
+    for (x, y, p) in mask.enumerate_pixels() {
+        if p.0[0] > 0 {
+            let l = clusters.get_pixel(x, y).0[0] as usize;
+            if points.len() < l {
+                points.resize(l, Vec::new());
+            }
+            points[l - 1].push(Point::new(x as i32, y as i32));
+        }
+    }
+    let mut out = mask.clone();
+    for pts in points {
+        let hull = convex_hull(pts);
+        if hull.len() >= 3 {
+            draw_polygon_mut(&mut out, &hull, Luma([255]));
+        }
+    }
+    out
+}
+
 /// Segments one frame against a background of the same size.
 pub fn segment(frame: &RgbImage, background: &RgbImage, opts: &SegmentOptions) -> Segmentation {
-    let diff = difference(frame, background);
+    let diff = match opts.method {
+        SegmentMethod::Colour => difference(frame, background),
+        SegmentMethod::Structure => structure_difference(frame, background),
+    };
     let threshold = otsu_level(&diff).max(opts.min_difference);
     let mut mask = GrayImage::from_fn(diff.width(), diff.height(), |x, y| {
         Luma([if diff.get_pixel(x, y).0[0] > threshold {
@@ -89,6 +307,9 @@ pub fn segment(frame: &RgbImage, background: &RgbImage, opts: &SegmentOptions) -
     }
     if opts.close_radius > 0 {
         mask = close(&mask, Norm::LInf, opts.close_radius);
+    }
+    if opts.method == SegmentMethod::Structure {
+        mask = fill_cluster_hulls(&fill_holes(&mask), HULL_GAP);
     }
     let (mask, components) = keep_large_components(&mask, opts);
     Segmentation {
@@ -147,6 +368,150 @@ mod tests {
         assert_eq!(s.mask.get_pixel(3, 3).0[0], 0);
         let empty = segment(&bg, &bg, &SegmentOptions::default());
         assert!(empty.mask.pixels().all(|p| p.0[0] == 0));
+    }
+
+    /// A hole is a background pixel with no 4-connected background path to the border:
+    /// the obvious breadth-first reference for [`fill_holes`].
+    fn holes_by_flood(mask: &GrayImage) -> GrayImage {
+        let (w, h) = mask.dimensions();
+        let mut reached = vec![false; (w * h) as usize];
+        let mut queue = std::collections::VecDeque::new();
+        for y in 0..h {
+            for x in 0..w {
+                let border = x == 0 || y == 0 || x == w - 1 || y == h - 1;
+                if border && mask.get_pixel(x, y).0[0] == 0 {
+                    reached[(y * w + x) as usize] = true;
+                    queue.push_back((x, y));
+                }
+            }
+        }
+        while let Some((x, y)) = queue.pop_front() {
+            let n = [
+                (x.wrapping_sub(1), y),
+                (x + 1, y),
+                (x, y.wrapping_sub(1)),
+                (x, y + 1),
+            ];
+            for (a, b) in n {
+                if a < w
+                    && b < h
+                    && mask.get_pixel(a, b).0[0] == 0
+                    && !reached[(b * w + a) as usize]
+                {
+                    reached[(b * w + a) as usize] = true;
+                    queue.push_back((a, b));
+                }
+            }
+        }
+        GrayImage::from_fn(w, h, |x, y| {
+            Luma([if reached[(y * w + x) as usize] {
+                0
+            } else {
+                255
+            }])
+        })
+    }
+
+    #[test]
+    fn fill_holes_matches_a_flood_fill_on_random_masks() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..50 {
+            let (w, h) = (rng.random_range(1..24), rng.random_range(1..24));
+            let p = rng.random_range(0.2..0.7);
+            let m = GrayImage::from_fn(w, h, |_, _| {
+                Luma([if rng.random_bool(p) { 255 } else { 0 }])
+            });
+            assert_eq!(fill_holes(&m), holes_by_flood(&m));
+        }
+        // A ring is filled; a ring open to the border is not.
+        let ring = |open: bool| {
+            GrayImage::from_fn(20, 20, |x, y| {
+                let on = (4..=15).contains(&x)
+                    && (4..=15).contains(&y)
+                    && !((6..=13).contains(&x) && (6..=13).contains(&y));
+                let gap = open && x >= 14 && (9..=10).contains(&y);
+                Luma([if on && !gap { 255 } else { 0 }])
+            })
+        };
+        assert_eq!(fill_holes(&ring(false)).get_pixel(10, 10).0[0], 255);
+        assert_eq!(fill_holes(&ring(true)).get_pixel(10, 10).0[0], 0);
+    }
+
+    #[test]
+    fn hulls_close_an_outline_in_fragments_but_keep_far_clusters_apart() {
+        // The four sides of a square outline, with 3-pixel gaps at the corners.
+        let mut m = GrayImage::new(60, 30);
+        for t in 3..=17 {
+            for (x, y) in [(t, 0), (t, 20), (0, t), (20, t)] {
+                m.put_pixel(x + 2, y + 2, Luma([255]));
+            }
+        }
+        // A speck far to the right.
+        m.put_pixel(55, 10, Luma([255]));
+        let f = fill_cluster_hulls(&m, HULL_GAP);
+        assert_eq!(f.get_pixel(12, 12).0[0], 255, "inside the outline");
+        assert_eq!(f.get_pixel(40, 12).0[0], 0, "between the clusters");
+        assert_eq!(f.get_pixel(55, 10).0[0], 255);
+    }
+
+    /// A textured plate (a sine grating) and a frame that shows it through a "lens" (the
+    /// texture shifted inside a disc), darkened by a shadow elsewhere.
+    fn refraction_and_shadow() -> (RgbImage, RgbImage) {
+        let tex = |x: f32, y: f32| (128.0 + 60.0 * (x * 0.7).sin() * (y * 0.5).cos()) as u8;
+        let plate = RgbImage::from_fn(80, 40, |x, y| {
+            let v = tex(x as f32, y as f32);
+            image::Rgb([v, v, v.saturating_add(10)])
+        });
+        let frame = RgbImage::from_fn(80, 40, |x, y| {
+            let (dx, dy) = (x as f32 - 20.0, y as f32 - 20.0);
+            if dx * dx + dy * dy < 100.0 {
+                let v = tex(x as f32 + 2.3, y as f32 - 1.7);
+                image::Rgb([v, v, v.saturating_add(10)])
+            } else if x >= 50 {
+                let p = plate.get_pixel(x, y).0;
+                image::Rgb(p.map(|c| (c as f32 * 0.6) as u8))
+            } else {
+                *plate.get_pixel(x, y)
+            }
+        });
+        (plate, frame)
+    }
+
+    #[test]
+    fn structure_sees_refraction_where_colour_barely_does_and_ignores_shadows() {
+        let (plate, frame) = refraction_and_shadow();
+        let d = structure_difference(&frame, &plate);
+        let mean = |img: &GrayImage, keep: &dyn Fn(u32, u32) -> bool| {
+            let v: Vec<f32> = img
+                .enumerate_pixels()
+                .filter(|(x, y, _)| keep(*x, *y))
+                .map(|(_, _, p)| p.0[0] as f32)
+                .collect();
+            v.iter().sum::<f32>() / v.len() as f32
+        };
+        let lens = |x: u32, y: u32| (x as f32 - 20.0).powi(2) + (y as f32 - 20.0).powi(2) < 64.0;
+        let shadow = |x: u32, _y: u32| x >= 54;
+        assert!(mean(&d, &lens) > 40.0, "refraction: {}", mean(&d, &lens));
+        assert!(mean(&d, &shadow) < 1.0, "shadow: {}", mean(&d, &shadow));
+        // The colour difference calls the shadow fluid.
+        let c = difference(&frame, &plate);
+        assert!(mean(&c, &shadow) > 30.0);
+        let opts = SegmentOptions::for_method(SegmentMethod::Structure);
+        let s = segment(&frame, &plate, &opts);
+        assert_eq!(s.mask.get_pixel(20, 20).0[0], 255);
+        assert_eq!(s.mask.get_pixel(65, 20).0[0], 0);
+    }
+
+    #[test]
+    fn method_names_parse() {
+        assert_eq!("structure".parse(), Ok(SegmentMethod::Structure));
+        assert_eq!("colour".parse(), Ok(SegmentMethod::Colour));
+        assert_eq!("color".parse(), Ok(SegmentMethod::Colour));
+        assert!("edges"
+            .parse::<SegmentMethod>()
+            .unwrap_err()
+            .contains("edges"));
     }
 
     #[test]

@@ -537,10 +537,74 @@ pub fn grow_to_count(
 /// scene's container before the scene is refused as not holding the fluid.
 pub const OUTSIDE_CONTAINER_LIMIT: f64 = 0.2;
 
-/// One frame reconstructed at `n` particles, as asked or with a fallback (then `Some(why)`).
-fn reconstruct_frame(
+/// One frame reconstructed at a fixed count ([`reconstruct_at_count`]).
+pub struct CountedFrame {
+    pub points: Vec<Vec3>,
+    /// The inflation the count needed, where known.
+    pub inflation: Option<f32>,
+    /// Why the frame could not be reconstructed as asked, when it could not.
+    pub fallback: Option<String>,
+}
+
+/// One frame reconstructed at `n` particles from its first `candidates` (made with
+/// `recon`): refined as asked; else with more inflation (×2, ×4); else every site,
+/// unrefined, grown by neighbouring lattice sites to the count ([`grow_to_count`]). The last
+/// two are fallbacks, and say why. An empty silhouette gives no points.
+#[allow(clippy::too_many_arguments)]
+pub fn reconstruct_at_count(
     view: &View,
     (mask, depth): (&GrayImage, Option<&DepthMap>),
+    recon: &ReconstructOptions,
+    refine: &Refine,
+    n: usize,
+    survival: &mut f64,
+    first: Candidates,
+) -> CountedFrame {
+    if let Some(points) = refine_to_count(&first, n, refine, survival) {
+        return CountedFrame {
+            points,
+            inflation: first.inflation_for(n),
+            fallback: None,
+        };
+    }
+    let asked = recon.max_inflation;
+    let short = first.sites.len();
+    // More inflation first: the silhouette may just be thinner than the prior says.
+    let mut best = first;
+    for factor in [2.0f32, 4.0] {
+        let mut o = recon.clone();
+        o.max_inflation = asked * factor;
+        let c = candidates(view, mask, depth, &o);
+        if let Some(points) = refine_to_count(&c, n, refine, survival) {
+            let inflation = c.inflation_for(n);
+            return CountedFrame {
+                points,
+                inflation,
+                fallback: Some(format!(
+                    "only {short} sites fit the silhouette within inflation {asked}; {n} particles needed inflation {:.2}",
+                    inflation.unwrap_or(f32::NAN)
+                )),
+            };
+        }
+        best = c;
+    }
+    // Every site, unrefined, grown by neighbouring lattice sites to the count.
+    let (points, added) = grow_to_count(&best.sites, n, recon.radius, recon.bounds);
+    CountedFrame {
+        points,
+        inflation: best.inflation.last().copied(),
+        fallback: Some(format!(
+            "only {short} sites fit the silhouette within inflation {asked} ({} within {}); {n} particles are needed: kept them unrefined and added {added} lattice sites next to the cloud",
+            best.sites.len(),
+            asked * 4.0
+        )),
+    }
+}
+
+/// [`reconstruct_at_count`] with the sequence's options, timed into `timing`.
+fn reconstruct_frame(
+    view: &View,
+    images: (&GrayImage, Option<&DepthMap>),
     params: &SequenceParams,
     n: usize,
     survival: &mut f64,
@@ -548,42 +612,18 @@ fn reconstruct_frame(
     timing: &mut FrameTiming,
 ) -> (Vec<Vec3>, Option<String>) {
     let t2 = Instant::now();
-    if let Some(p) = refine_to_count(&first, n, &params.refine, survival) {
-        timing.refine_ms = t2.elapsed().as_secs_f64() * 1e3;
-        timing.inflation = first.inflation_for(n);
-        return (p, None);
-    }
-    let asked = params.recon.max_inflation;
-    let short = first.sites.len();
-    // More inflation first: the silhouette may just be thinner than the prior says.
-    let mut best = first;
-    for factor in [2.0f32, 4.0] {
-        let mut o = params.recon.clone();
-        o.max_inflation = asked * factor;
-        let c = candidates(view, mask, depth, &o);
-        if let Some(p) = refine_to_count(&c, n, &params.refine, survival) {
-            timing.refine_ms = t2.elapsed().as_secs_f64() * 1e3;
-            timing.inflation = c.inflation_for(n);
-            return (
-                p,
-                Some(format!(
-                    "only {short} sites fit the silhouette within inflation {asked}; {n} particles needed inflation {:.2}",
-                    timing.inflation.unwrap_or(f32::NAN)
-                )),
-            );
-        }
-        best = c;
-    }
-    // Every site, unrefined, grown by neighbouring lattice sites to the count.
-    let (pts, added) = grow_to_count(&best.sites, n, params.recon.radius, params.recon.bounds);
-    timing.refine_ms = t2.elapsed().as_secs_f64() * 1e3;
-    timing.inflation = best.inflation.last().copied();
-    let reason = format!(
-        "only {short} sites fit the silhouette within inflation {asked} ({} within {}); {n} particles are needed: kept them unrefined and added {added} lattice sites next to the cloud",
-        best.sites.len(),
-        asked * 4.0
+    let f = reconstruct_at_count(
+        view,
+        images,
+        &params.recon,
+        &params.refine,
+        n,
+        survival,
+        first,
     );
-    (pts, Some(reason))
+    timing.refine_ms = t2.elapsed().as_secs_f64() * 1e3;
+    timing.inflation = f.inflation;
+    (f.points, f.fallback)
 }
 
 /// Reconstructs the sequence into `out` (an existing folder). See the module doc.

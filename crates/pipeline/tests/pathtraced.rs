@@ -1,0 +1,77 @@
+//! `rivulet eval-recon --clips` on a committed path-traced clip (Blender Cycles, opaque
+//! honey-coloured liquid; `bench/pathtraced/make_clips.py`), and a broken clip refused.
+
+use std::path::{Path, PathBuf};
+
+use rivulet_pipeline::recon_eval::{eval_recon, EvalReconParams};
+use rivulet_vision::outlier::OutlierOptions;
+use rivulet_vision::segment::SegmentOptions;
+use rivulet_vision::Camera;
+
+fn clip(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../bench/pathtraced/clips")
+        .join(name)
+}
+
+fn params(clips: Vec<PathBuf>, work: &Path) -> EvalReconParams {
+    EvalReconParams {
+        scenes: Vec::new(),
+        seconds: 0.0,
+        fps: 50.0,
+        camera: Camera::load(&clip("opaque_wedge").join("camera.toml")).unwrap(),
+        work: work.to_path_buf(),
+        pictures: Some(work.join("pictures")),
+        mls_radius: None,
+        mls_surface_only: None,
+        outlier: OutlierOptions::default(),
+        emd: false,
+        clips,
+        segment: SegmentOptions::default(),
+    }
+}
+
+#[test]
+fn a_path_traced_clip_is_scored_against_its_truth() {
+    let work = tempfile::tempdir().unwrap();
+    let rows = eval_recon(&params(vec![clip("opaque_wedge")], work.path())).unwrap();
+    let row = |name: &str| rows.iter().find(|r| r.row == name).unwrap();
+    assert_eq!(rows.len(), 5);
+    assert!(rows
+        .iter()
+        .all(|r| r.shape == "opaque_wedge" && r.frames == 20));
+    assert_eq!(row("raw").particles, 1056);
+    // Measured when written: IoU 0.92; CD raw 22.7e-3, depth-given 2.8e-3, floor 0.58e-3.
+    assert!(row("raw").mask_iou > 0.85, "{}", row("raw").mask_iou);
+    assert!(row("depth-given").chamfer_m2 < 0.5 * row("raw").chamfer_m2);
+    assert!(row("lattice floor").chamfer_m2 < row("depth-given").chamfer_m2);
+    assert!(rows
+        .iter()
+        .all(|r| r.chamfer_m2.is_finite() && r.empty_frames == 0));
+    assert!(work.path().join("pictures/opaque_wedge.png").exists());
+}
+
+#[test]
+fn a_clip_whose_truth_does_not_match_its_frames_is_refused_naming_it() {
+    let work = tempfile::tempdir().unwrap();
+    let broken = work.path().join("broken");
+    let src = clip("opaque_wedge");
+    for sub in ["", "background", "masks", "depth", "truth"] {
+        std::fs::create_dir_all(broken.join(sub)).unwrap();
+        for e in std::fs::read_dir(src.join(sub)).unwrap() {
+            let e = e.unwrap();
+            if e.file_type().unwrap().is_file() {
+                std::fs::copy(e.path(), broken.join(sub).join(e.file_name())).unwrap();
+            }
+        }
+    }
+    std::fs::remove_file(broken.join("truth/fluid_00019.ply")).unwrap();
+    let err = eval_recon(&params(vec![broken.clone()], work.path()))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("broken"), "{err}");
+    assert!(
+        err.contains("20 frames but 19 true particle frames"),
+        "{err}"
+    );
+}
