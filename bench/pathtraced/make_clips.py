@@ -25,6 +25,7 @@ rivulet's pinhole model: pixel (i, j) looks through its centre (i + 0.5, j + 0.5
     pip install bpy==5.0.1 pysplashsurf==0.14.1.0     # Python 3.11
     cargo build --release
     python3 bench/pathtraced/make_clips.py --out bench/pathtraced/clips [--only NAME ...]
+    python3 bench/pathtraced/make_clips.py --renderer rivulet --out out/own_clips
 
 A rerun skips the frames already written, so an interrupted run resumes. CI never runs this:
 the clips it makes are committed.
@@ -77,6 +78,12 @@ CLIPS = [
          split="tune"),
     dict(name="opaque_wedge", scene="falling_wedge", material="honey", background="tiles",
          light="sun_hard", elevation=14.0, azimuth=15.0, start=8, count=20, split="tune"),
+    dict(name="clear_hemisphere", scene="falling_hemisphere", material="clear",
+         background="marble", light="area_soft", elevation=24.0, azimuth=12.0, start=8,
+         count=20, split="tune"),
+    dict(name="clear_throw", scene=("thrown_ball_c", dict(height=0.8, speed=3.8, sideways=-0.4,
+         viscosity=0.005)), material="clear", background="tiles", light="sun_low",
+         elevation=16.0, azimuth=-10.0, start=14, count=20, split="tune"),
     dict(name="clear_obstacles", scene="cube_obstacles", material="clear", background="marble",
          light="sun_hard", elevation=25.0, azimuth=10.0, start=12, count=20, split="heldout"),
     dict(name="clear_splash", scene=("thrown_ball_a", dict(height=0.7, speed=4.0, sideways=0.3,
@@ -85,6 +92,23 @@ CLIPS = [
     dict(name="opaque_splash", scene=("thrown_ball_b", dict(height=0.9, speed=4.5, sideways=-0.2,
          viscosity=0.005)), material="honey", background="checker", light="sun_hard",
          elevation=20.0, azimuth=20.0, start=14, count=20, split="heldout"),
+]
+
+# Training clips filmed by rivulet's own renderer (`rivulet render`: shaded spheres over a
+# checkered floor) from the same kind of cameras: `--renderer rivulet`. Fast, so not
+# committed; the learned reconstruction trains on them beside the "tune" clips above.
+OWN_CLIPS = [
+    dict(name=f"own_{scene}_{int(elev)}", scene=scene, elevation=elev, azimuth=az, start=st,
+         count=20, split="train")
+    for scene, st in [("falling_block", 4), ("falling_hemisphere", 4), ("falling_wedge", 4),
+                      ("falling_donut", 4), ("cube_obstacles", 10)]
+    for elev, az in [(8.0, 0.0), (22.0, -18.0), (36.0, 14.0)]
+] + [
+    dict(name=f"own_thrown_{k}", scene=(f"thrown_ball_own{k}", dict(height=h, speed=v,
+         sideways=sd, viscosity=0.005)), elevation=el, azimuth=az, start=12, count=20,
+         split="train")
+    for k, (h, v, sd, el, az) in enumerate([(0.6, 3.5, 0.2, 12.0, 10.0),
+                                            (1.0, 4.2, -0.3, 30.0, -20.0)])
 ]
 
 WIDTH, HEIGHT, FOV_Y = 320, 240, 40.0
@@ -452,6 +476,42 @@ def scene_arg(clip, work):
     return path, name
 
 
+def make_own_clip(clip, out_root, work):
+    """A clip filmed by `rivulet render` (depth and masks by its z-buffer), in the same
+    layout as the path-traced ones."""
+    rivulet = rivulet_bin()
+    out = os.path.join(out_root, clip["name"])
+    if os.path.exists(os.path.join(out, "clip.json")):
+        return
+    scene, scene_name = scene_arg(clip, work)
+    seconds = (clip["start"] + clip["count"]) / 50.0 + 0.02
+    sim = os.path.join(work, f"sim_{scene_name}")
+    if not os.path.exists(os.path.join(sim, "summary.json")):
+        run([rivulet, "simulate", scene, "--out", sim, "--seconds", f"{seconds}", "--force"])
+    with open(os.path.join(sim, "scene.toml"), "rb") as f:
+        spec = tomllib.load(f)
+    cam = camera_for(spec["container"]["min"], spec["container"]["max"], clip["elevation"],
+                     clip["azimuth"])
+    picked = os.path.join(work, f"picked_{clip['name']}")
+    shutil.rmtree(picked, ignore_errors=True)
+    os.makedirs(picked)
+    for k in range(clip["count"]):
+        shutil.copy(os.path.join(sim, f"fluid_{clip['start'] + k:05d}.ply"),
+                    os.path.join(picked, f"fluid_{k:05d}.ply"))
+    cam_path = os.path.join(work, f"camera_{clip['name']}.toml")
+    with open(cam_path, "w") as f:
+        f.write(camera_toml(cam))
+    run([rivulet, "render", picked, "--camera", cam_path, "--scene",
+         os.path.join(sim, "scene.toml"), "--out", out, "--depth", "--masks", "--force"])
+    shutil.copy(cam_path, os.path.join(out, "camera.toml"))
+    shutil.copy(os.path.join(sim, "scene.toml"), os.path.join(out, "scene.toml"))
+    shutil.copytree(picked, os.path.join(out, "truth"), dirs_exist_ok=True)
+    meta = dict(clip, scene=scene_name, renderer="rivulet render", width=WIDTH, height=HEIGHT,
+                fps=50, first_simulated_frame=clip["start"])
+    with open(os.path.join(out, "clip.json"), "w") as f:
+        json.dump(meta, f, indent=1)
+
+
 def make_clip(clip, out_root, work):
     rivulet = rivulet_bin()
     out = os.path.join(out_root, clip["name"])
@@ -535,8 +595,16 @@ def main():
     ap.add_argument("--out", default=os.path.join(HERE, "clips"))
     ap.add_argument("--work", default="/tmp/rivulet_pathtraced")
     ap.add_argument("--only", nargs="*")
+    ap.add_argument("--renderer", choices=["cycles", "rivulet"], default="cycles",
+                    help="cycles: the path-traced clips (Blender); rivulet: the training "
+                         "clips filmed by `rivulet render`")
     args = ap.parse_args()
     os.makedirs(args.work, exist_ok=True)
+    if args.renderer == "rivulet":
+        for clip in OWN_CLIPS:
+            if not args.only or clip["name"] in args.only:
+                make_own_clip(clip, args.out, args.work)
+        return
     for clip in CLIPS:
         if args.only and clip["name"] not in args.only:
             continue

@@ -161,6 +161,9 @@ enum Command {
     Reconstruct(vision_commands::ReconstructArgs),
     /// Table 1 for our data: the four falling shapes simulated, rendered, reconstructed.
     EvalRecon(vision_commands::EvalReconArgs),
+    /// Trains the learned monocular reconstruction (eq. 12–14) on clip folders with true
+    /// masks and depth.
+    TrainRecon(vision_commands::TrainReconArgs),
     /// Infers particle velocities from two frames (or a folder of frames) by matching (§3.1).
     Velocity(matching_commands::VelocityArgs),
     /// Writes the optimal one-to-one assignment between two clouds, with its certificate.
@@ -248,6 +251,7 @@ fn main() {
         Command::Render(a) => vision_commands::render(&a),
         Command::Reconstruct(a) => vision_commands::reconstruct(&a),
         Command::EvalRecon(a) => vision_commands::eval_recon(&a).map(|_| ()),
+        Command::TrainRecon(a) => vision_commands::train_recon(&a),
         Command::Velocity(args) => matching_commands::velocity(&args),
         Command::Match(args) => matching_commands::match_clouds(&args),
         Command::EvalVelocity(args) => matching_commands::eval_velocity(&args),

@@ -62,6 +62,12 @@ pub struct RunArgs {
     /// `reconstruct --segment`.
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
+    /// Without --depth: `inflation` or `learned`, as `reconstruct --recon`.
+    #[arg(long, default_value = "inflation")]
+    pub recon: crate::vision_commands::ReconMethod,
+    /// The learned reconstruction's model: `default` (shipped) or a file.
+    #[arg(long, default_value = "default")]
+    pub recon_model: String,
     /// Fluid masks, one per frame, instead of segmenting.
     #[arg(long)]
     pub masks: Option<PathBuf>,
@@ -169,6 +175,8 @@ impl RunArgs {
             outlier_k: outlier.mean_k,
             outlier_std: outlier.std_mul,
             segment: self.segment,
+            recon: self.recon,
+            recon_model: self.recon_model.clone(),
             close_radius: None,
             open_radius: segment.open_radius,
             min_difference: segment.min_difference,

@@ -8,6 +8,7 @@ use anyhow::{bail, Result};
 use rivulet_particles::write_json;
 use rivulet_pipeline::recon_eval::{EvalReconParams, EvalRow};
 use rivulet_scene::Scene;
+use rivulet_vision::learned::{DepthNet, TrainOptions};
 use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::pipeline::Refine;
@@ -31,6 +32,14 @@ pub fn load_camera(name: &str) -> Result<Camera> {
         return Ok(Camera::from_toml(FRONT_CAMERA, Path::new("builtin:front"))?);
     }
     Ok(Camera::load(Path::new(name))?)
+}
+
+/// The learned reconstruction's model: `default` (shipped in the binary) or a file.
+pub fn load_depth_net(name: &str) -> Result<DepthNet> {
+    if name == "default" && !Path::new(name).exists() {
+        return Ok(DepthNet::shipped());
+    }
+    Ok(DepthNet::load(Path::new(name))?)
 }
 
 fn radius_of(scene: Option<&Scene>, radius: Option<f32>) -> f32 {
@@ -240,6 +249,13 @@ pub struct ReconstructArgs {
     /// excepted, holes and fragment hulls filled; clear or tinted water).
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
+    /// Without --depth: `inflation` (silhouette inflation about the mid-plane) or `learned`
+    /// (the learned reconstruction predicts each frame's depth; see --recon-model).
+    #[arg(long, default_value = "inflation")]
+    pub recon: ReconMethod,
+    /// The learned reconstruction's model: `default` (shipped) or a file from `train-recon`.
+    #[arg(long, default_value = "default")]
+    pub recon_model: String,
     /// Segmentation: closing radius (3 = 7×7; default 3 for colour, 5 for structure).
     #[arg(long)]
     pub close_radius: Option<u8>,
@@ -322,6 +338,9 @@ impl ReconstructArgs {
         if self.skip_empty {
             p.empty = EmptyFrames::Skip;
         }
+        if self.recon == ReconMethod::Learned {
+            p.learned_depth = Some(load_depth_net(&self.recon_model)?);
+        }
         p.resume = self.resume;
         Ok(p)
     }
@@ -375,6 +394,13 @@ pub fn reconstruct(args: &ReconstructArgs) -> Result<()> {
     Ok(())
 }
 
+/// How `reconstruct` gets depth without depth frames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ReconMethod {
+    Inflation,
+    Learned,
+}
+
 // ─────────────────────────── eval-recon ───────────────────────────
 
 #[derive(clap::Args)]
@@ -390,6 +416,13 @@ pub struct EvalReconArgs {
     /// Segmentation: `colour` or `structure` (see `rivulet reconstruct --segment`).
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
+    /// The learned reconstruction's model for the `learned` rows: `default` (shipped) or a
+    /// file.
+    #[arg(long, default_value = "default")]
+    pub recon_model: String,
+    /// Leave out the learned reconstruction's rows.
+    #[arg(long)]
+    pub no_learned: bool,
     /// Simulated seconds per shape (frames at --fps from t = 0).
     #[arg(long, default_value_t = 0.4)]
     pub seconds: f64,
@@ -470,6 +503,9 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
         emd: !args.no_emd,
         clips: args.clips.clone(),
         segment: SegmentOptions::for_method(args.segment),
+        learned: (!args.no_learned)
+            .then(|| load_depth_net(&args.recon_model))
+            .transpose()?,
     })?;
     println!("{}", rivulet_pipeline::recon_eval::markdown(&rows));
     write_json(&args.work.join("summary.json"), &rows)?;
@@ -477,4 +513,64 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
         write_json(j, &rows)?;
     }
     Ok(rows)
+}
+
+// ─────────────────────────── train-recon ───────────────────────────
+
+#[derive(clap::Args)]
+pub struct TrainReconArgs {
+    /// Clip folders with true masks and depth (e.g. `bench/pathtraced/clips/*`).
+    #[arg(long, num_args = 1.., required = true)]
+    pub clips: Vec<PathBuf>,
+    /// The model file to write (safetensors).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = TrainOptions::default().iterations)]
+    pub iterations: usize,
+    #[arg(long, default_value_t = TrainOptions::default().learning_rate)]
+    pub lr: f32,
+    /// eq. 14's α.
+    #[arg(long, default_value_t = TrainOptions::default().orth_weight)]
+    pub orth_weight: f32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Replace an existing model file.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// `rivulet train-recon`: the learned reconstruction trained on clip folders.
+pub fn train_recon(args: &TrainReconArgs) -> Result<()> {
+    if args.out.exists() && !args.force {
+        bail!("{}: exists; pass --force to replace it", args.out.display());
+    }
+    let opts = TrainOptions {
+        iterations: args.iterations,
+        learning_rate: args.lr,
+        seed: args.seed,
+        orth_weight: args.orth_weight,
+    };
+    let pb = crate::commands::bar(
+        opts.iterations as u64,
+        "{bar:40} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
+    );
+    let (net, log) = rivulet_pipeline::recon_train::train_recon(&args.clips, &opts, |it, line| {
+        pb.set_position(it as u64);
+        if let Some(l) = line {
+            pb.set_message(format!("CD {:.4} (2r)², orth {:.4}", l.chamfer, l.orth));
+        }
+    })?;
+    pb.finish_and_clear();
+    net.save(&args.out)?;
+    let last = log.last().expect("iterations");
+    println!(
+        "{} iterations on {} frames in {} s: CD {:.4} (2r)², orth {:.4} → {}",
+        opts.iterations,
+        net.metadata.get("frames").map_or("?", String::as_str),
+        net.metadata.get("wall_s").map_or("?", String::as_str),
+        last.chamfer,
+        last.orth,
+        args.out.display()
+    );
+    Ok(())
 }

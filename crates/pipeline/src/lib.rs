@@ -44,6 +44,7 @@
 
 pub mod demo;
 pub mod recon_eval;
+pub mod recon_train;
 pub mod relax;
 mod report;
 pub mod velocity_eval;

@@ -17,6 +17,7 @@ use glam::Vec3;
 use image::{GrayImage, RgbImage};
 use rivulet_scene::Scene;
 use rivulet_vision::images::{self, DepthMap};
+use rivulet_vision::learned::{DepthNet, Geometry};
 use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::pipeline::Refine;
@@ -53,6 +54,8 @@ pub struct EvalReconParams {
     pub clips: Vec<PathBuf>,
     /// The segmentation of every frame.
     pub segment: SegmentOptions,
+    /// The learned reconstruction, for its two rows (without it they are left out).
+    pub learned: Option<DepthNet>,
 }
 
 /// One row of the table.
@@ -80,13 +83,26 @@ pub struct EvalRow {
 }
 
 /// The rows of each scene, in order.
-pub const ROWS: [&str; 5] = [
+pub const ROWS: [&str; 7] = [
     "raw",
     "+MLS",
     "+MLS+outlier",
     "depth-given",
     "lattice floor",
+    "learned",
+    "learned+MLS+outlier",
 ];
+
+/// Where a row's depth comes from.
+#[derive(Clone, Copy, PartialEq)]
+enum DepthSource {
+    /// Silhouette inflation about the mid-plane.
+    None,
+    /// The true depth frames (the bound).
+    True,
+    /// The learned reconstruction's prediction.
+    Learned,
+}
 
 /// Evaluates every scene (see the module doc).
 pub fn eval_recon(p: &EvalReconParams) -> Result<Vec<EvalRow>, PipelineError> {
@@ -266,26 +282,41 @@ fn score_footage(p: &EvalReconParams, footage: &Footage) -> Result<Vec<EvalRow>,
     let mut mls = MlsOptions::for_radius(r);
     mls.search_radius = p.mls_radius.unwrap_or(mls.search_radius);
     mls.surface_only = p.mls_surface_only;
-    let refines = [
-        Refine::default(),
-        Refine {
-            mls: Some(mls.clone()),
-            outlier: None,
-        },
-        Refine {
-            mls: Some(mls),
-            outlier: Some(p.outlier.clone()),
-        },
-        Refine::default(),
+    let full = Refine {
+        mls: Some(mls.clone()),
+        outlier: Some(p.outlier.clone()),
+    };
+    // (row, refinement, depth) of every reconstructed row; row 4 is the lattice floor.
+    let mut plan = vec![
+        (0, Refine::default(), DepthSource::None),
+        (
+            1,
+            Refine {
+                mls: Some(mls),
+                outlier: None,
+            },
+            DepthSource::None,
+        ),
+        (2, full.clone(), DepthSource::None),
+        (3, Refine::default(), DepthSource::True),
     ];
-    let mut cd = [0.0f64; 5];
-    let mut emd = [0.0f64; 5];
-    let mut emd_rms = [0.0f64; 5];
-    let mut ms = [0.0f64; 5];
+    if p.learned.is_some() {
+        plan.push((5, Refine::default(), DepthSource::Learned));
+        plan.push((6, full, DepthSource::Learned));
+    }
+    let geometry = Geometry {
+        view,
+        bounds: recon.bounds,
+        reference_depth: recon.mid_depth,
+    };
+    let mut cd = [0.0f64; ROWS.len()];
+    let mut emd = [0.0f64; ROWS.len()];
+    let mut emd_rms = [0.0f64; ROWS.len()];
+    let mut ms = [0.0f64; ROWS.len()];
     let mut iou = 0.0;
     let mut last = Vec::new();
-    let mut survival = [1.0f64; 4];
-    let mut flagged = [0usize; 5];
+    let mut survival = [1.0f64; ROWS.len()];
+    let mut flagged = [0usize; ROWS.len()];
     let mut empty = 0usize;
     let mut last_mask = GrayImage::new(1, 1);
     let mut last_frame = 0;
@@ -298,23 +329,33 @@ fn score_footage(p: &EvalReconParams, footage: &Footage) -> Result<Vec<EvalRow>,
             empty += 1;
             continue;
         }
-        let mut done = Vec::with_capacity(refines.len());
-        for (row, refine) in refines.iter().enumerate() {
+        let t_learned = Instant::now();
+        let learned = p
+            .learned
+            .as_ref()
+            .map(|net| net.depth_map(frame, &mask, &geometry));
+        let learned_ms = t_learned.elapsed().as_secs_f64() * 1e3;
+        let mut done = Vec::with_capacity(plan.len());
+        for (row, refine, source) in &plan {
             let t = Instant::now();
-            let d = (row == 3).then_some(&truth_depth[k]);
+            let (d, extra_ms) = match source {
+                DepthSource::None => (None, 0.0),
+                DepthSource::True => (Some(&truth_depth[k]), 0.0),
+                DepthSource::Learned => (learned.as_ref(), learned_ms),
+            };
             let c = candidates(&view, &mask, d, &recon);
             let f =
-                reconstruct_at_count(&view, (&mask, d), &recon, refine, n, &mut survival[row], c);
-            done.push((f, seg_ms + t.elapsed().as_secs_f64() * 1e3));
+                reconstruct_at_count(&view, (&mask, d), &recon, refine, n, &mut survival[*row], c);
+            done.push((*row, f, seg_ms + extra_ms + t.elapsed().as_secs_f64() * 1e3));
         }
         // A silhouette too small to hold any site scores as an empty frame.
-        if done.iter().any(|(f, _)| f.points.is_empty()) {
+        if done.iter().any(|(_, f, _)| f.points.is_empty()) {
             empty += 1;
             continue;
         }
         let floor = lattice_floor(&truth[k], r);
         cd[4] += metrics::chamfer(&floor, &truth[k]);
-        for (row, (f, t_ms)) in done.into_iter().enumerate() {
+        for (row, f, t_ms) in done {
             ms[row] += t_ms;
             flagged[row] += usize::from(f.fallback.is_some());
             let pts = f.points;
@@ -360,9 +401,12 @@ fn score_footage(p: &EvalReconParams, footage: &Footage) -> Result<Vec<EvalRow>,
     }
     let scored = (frames.len() - empty) as f64;
     let m = scored;
-    Ok(ROWS
-        .iter()
-        .enumerate()
+    let rows_made: Vec<usize> = (0..5)
+        .chain(plan.iter().map(|e| e.0).filter(|r| *r > 4))
+        .collect();
+    Ok(rows_made
+        .into_iter()
+        .map(|row| (row, ROWS[row]))
         .map(|(row, label)| EvalRow {
             shape: name.clone(),
             row: label.to_string(),
@@ -419,14 +463,18 @@ pub fn markdown(rows: &[EvalRow]) -> String {
             r.frames
         );
     }
-    for chunk in rows.chunks(ROWS.len()) {
-        if let [raw, _, full, ..] = chunk {
-            s += &format!(
-                "\n{}: raw / (+MLS+outlier) CD ratio {:.2}, time {:+.0} %",
-                raw.shape,
-                raw.chamfer_m2 / full.chamfer_m2,
-                (full.ms_per_frame / raw.ms_per_frame - 1.0) * 100.0
-            );
+    let find = |shape: &str, row: &str| rows.iter().find(|r| r.shape == shape && r.row == row);
+    let mut shapes: Vec<&str> = rows.iter().map(|r| r.shape.as_str()).collect();
+    shapes.dedup();
+    for shape in shapes {
+        for (raw, full) in [("raw", "+MLS+outlier"), ("learned", "learned+MLS+outlier")] {
+            if let (Some(a), Some(b)) = (find(shape, raw), find(shape, full)) {
+                s += &format!(
+                    "\n{shape}: {raw} / ({full}) CD ratio {:.2}, time {:+.0} %",
+                    a.chamfer_m2 / b.chamfer_m2,
+                    (b.ms_per_frame / a.ms_per_frame - 1.0) * 100.0
+                );
+            }
         }
     }
     s

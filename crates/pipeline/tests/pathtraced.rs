@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use rivulet_pipeline::recon_eval::{eval_recon, EvalReconParams};
+use rivulet_vision::learned::DepthNet;
 use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::segment::SegmentOptions;
 use rivulet_vision::Camera;
@@ -28,6 +29,7 @@ fn params(clips: Vec<PathBuf>, work: &Path) -> EvalReconParams {
         emd: false,
         clips,
         segment: SegmentOptions::default(),
+        learned: Some(DepthNet::shipped()),
     }
 }
 
@@ -36,7 +38,7 @@ fn a_path_traced_clip_is_scored_against_its_truth() {
     let work = tempfile::tempdir().unwrap();
     let rows = eval_recon(&params(vec![clip("opaque_wedge")], work.path())).unwrap();
     let row = |name: &str| rows.iter().find(|r| r.row == name).unwrap();
-    assert_eq!(rows.len(), 5);
+    assert_eq!(rows.len(), 7);
     assert!(rows
         .iter()
         .all(|r| r.shape == "opaque_wedge" && r.frames == 20));
@@ -74,4 +76,26 @@ fn a_clip_whose_truth_does_not_match_its_frames_is_refused_naming_it() {
         err.contains("20 frames but 19 true particle frames"),
         "{err}"
     );
+}
+
+#[test]
+fn reconstruct_with_the_learned_depth_keeps_the_count_on_every_frame() {
+    use rivulet_vision::sequence::{reconstruct_sequence, FrameSource, SequenceParams};
+    let dir = clip("opaque_wedge");
+    let scene = rivulet_scene::Scene::load(&dir.join("scene.toml")).unwrap();
+    let camera = Camera::load(&dir.join("camera.toml")).unwrap();
+    let mut p = SequenceParams::new(FrameSource::Dir(dir.clone()), camera, Some(scene)).unwrap();
+    p.background = Some(dir.join("background/background.png"));
+    p.count = Some(1056);
+    p.learned_depth = Some(DepthNet::shipped());
+    let out = tempfile::tempdir().unwrap();
+    let summary = reconstruct_sequence(&p, out.path(), |_| {}).unwrap();
+    assert!(summary.learned_depth && !summary.depth_given);
+    assert_eq!(summary.frames_written, 20);
+    for k in 0..20 {
+        let set = rivulet_particles::read_particles(&out.path().join(format!("fluid_{k:05}.ply")))
+            .unwrap();
+        assert_eq!(set.positions.len(), 1056);
+        assert!(set.positions.iter().flatten().all(|c| c.is_finite()));
+    }
 }

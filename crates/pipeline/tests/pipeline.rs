@@ -130,6 +130,7 @@ fn parameters(fx: &Fixture, solids: &str, out: &str) -> Parameters {
             camera,
             count: None,
             empty: EmptyFrames::Repeat,
+            learned_depth: None,
             min_frames: 2,
             resume: false,
         },

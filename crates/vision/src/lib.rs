@@ -10,6 +10,9 @@
 //!   of frames or a clean plate), colour difference, Otsu, morphology, connected components.
 //! * [`reconstruct`]: masks (and optional depth) → a volumetric particle cloud at spacing 2r,
 //!   with the same particle count in every frame.
+//! * [`learned`]: the learned monocular reconstruction (eq. 12–14): a per-pixel network
+//!   that predicts the depth of the visible fluid surface, trained on path-traced and own
+//!   clips, shipped in the binary.
 //! * [`mls`]: moving-least-squares refinement with PCL's `MovingLeastSquares` semantics.
 //! * [`outlier`]: statistical outlier removal with PCL's `StatisticalOutlierRemoval` semantics.
 //! * [`pipeline`]: one frame through carving, MLS and outlier removal at a fixed count.
@@ -24,6 +27,7 @@
 
 pub mod camera;
 pub mod images;
+pub mod learned;
 pub mod metrics;
 pub mod mls;
 pub mod outlier;

@@ -35,6 +35,16 @@ impl KdTree {
             .collect()
     }
 
+    /// The index of the nearest point and its squared distance.
+    pub fn nearest_one(&self, p: Vec3) -> (usize, f32) {
+        let n = self
+            .tree
+            .query(&p.to_array())
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
+        (n.item as usize, n.distance)
+    }
+
     /// Squared distance to the nearest point.
     pub fn nearest_one_sq(&self, p: Vec3) -> f32 {
         self.tree

@@ -32,6 +32,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::{Camera, View};
 use crate::images::{self, DepthMap};
+use crate::learned::{DepthNet, Geometry};
 use crate::mls::MlsOptions;
 use crate::outlier::OutlierOptions;
 use crate::pipeline::{refine_to_count, Refine};
@@ -98,6 +99,9 @@ pub struct SequenceParams {
     /// Particles per frame; default: frame 0's count at the disc-exact inflation s = 1.
     pub count: Option<usize>,
     pub empty: EmptyFrames,
+    /// Without `depth`: predict each frame's depth with this network (the learned
+    /// reconstruction, [`crate::learned`]) instead of silhouette inflation's mid-plane.
+    pub learned_depth: Option<DepthNet>,
     /// The fewest frames accepted (velocities need two).
     pub min_frames: usize,
     /// Continue after the last frame that `progress.json` in the output folder records
@@ -142,6 +146,7 @@ impl SequenceParams {
             },
             count,
             empty: EmptyFrames::Fail,
+            learned_depth: None,
             min_frames: 1,
             resume: false,
         })
@@ -269,6 +274,9 @@ pub struct SequenceSummary {
     pub radius: f32,
     pub mid_depth: f32,
     pub depth_given: bool,
+    /// Depth predicted by the learned reconstruction (no depth given).
+    #[serde(default)]
+    pub learned_depth: bool,
     pub masks_given: bool,
     pub background: String,
     pub boundary: String,
@@ -739,6 +747,27 @@ pub fn reconstruct_sequence(
         }
     }
     let view = params.camera.view();
+    // The learned reconstruction: predicted depth maps stand in for given ones below; the
+    // static boundary is still never aggregated from them.
+    let given_depth = depth.is_some();
+    let depth = match (depth, &params.learned_depth) {
+        (None, Some(net)) => {
+            let g = Geometry {
+                view,
+                bounds: params.recon.bounds,
+                reference_depth: params.recon.mid_depth,
+            };
+            Some(
+                frames
+                    .iter()
+                    .zip(&masks)
+                    .map(|(f, m)| net.depth_map(f, m, &g))
+                    .collect(),
+            )
+        }
+        (d, _) => d,
+    };
+    let boundary_depth = depth.as_deref().filter(|_| given_depth);
     if let Some((lo, hi)) = params.recon.bounds {
         if !view.sees_box(lo, hi) {
             return Err(SequenceError::Invalid(format!(
@@ -760,7 +789,7 @@ pub fn reconstruct_sequence(
                 p.display()
             )));
         }
-        let (boundary, note) = static_boundary(params, &view, &masks, depth.as_deref())?;
+        let (boundary, note) = static_boundary(params, &view, &masks, boundary_depth)?;
         let summary = SequenceSummary {
             frames: frames.len(),
             frames_written: 0,
@@ -769,7 +798,8 @@ pub fn reconstruct_sequence(
             particles_per_frame: 0,
             radius: r,
             mid_depth: params.recon.mid_depth,
-            depth_given: depth.is_some(),
+            depth_given: given_depth,
+            learned_depth: params.learned_depth.is_some() && !given_depth,
             masks_given: given_masks,
             background: background_note,
             boundary: note,
@@ -997,7 +1027,7 @@ pub fn reconstruct_sequence(
         )?;
         on_event(Event::Frame { frame: k });
     }
-    let (boundary, note) = static_boundary(params, &view, &masks, depth.as_deref())?;
+    let (boundary, note) = static_boundary(params, &view, &masks, boundary_depth)?;
     if !boundary.is_empty() {
         rivulet_particles::formats::ply::write(
             &out.join("boundary.ply"),
@@ -1013,7 +1043,8 @@ pub fn reconstruct_sequence(
         particles_per_frame: n,
         radius: r,
         mid_depth: params.recon.mid_depth,
-        depth_given: depth.is_some(),
+        depth_given: given_depth,
+        learned_depth: params.learned_depth.is_some() && !given_depth,
         masks_given: given_masks,
         background: background_note,
         boundary: note,

@@ -1,0 +1,116 @@
+//! `rivulet train-recon`: trains the learned monocular reconstruction
+//! ([`rivulet_vision::learned`]) on clip folders (the layout of `rivulet render --depth
+//! --masks` plus `camera.toml` and `scene.toml`, as `bench/pathtraced/make_clips.py`
+//! writes), and records what it cost in the model's metadata.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use glam::Vec3;
+use rivulet_scene::Scene;
+use rivulet_vision::images;
+use rivulet_vision::learned::{self, DepthNet, Geometry, TrainLog, TrainOptions, TrainingFrame};
+use rivulet_vision::Camera;
+
+use crate::{file_error, PipelineError};
+
+/// Training pixels: every `PIXEL_STRIDE`-th in each direction.
+pub const PIXEL_STRIDE: u32 = 2;
+
+/// The training frames of one clip: its true masks and depth, its camera and its scene's
+/// container.
+pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
+    let camera = Camera::load(&dir.join("camera.toml"))?;
+    let scene = Scene::load(&dir.join("scene.toml"))?;
+    let (_, bounds) = scene.meshes()?;
+    let view = camera.view();
+    let g = Geometry {
+        view,
+        bounds: Some(bounds),
+        reference_depth: view.depth_of(Vec3::from(camera.look_at)),
+    };
+    let frames: Vec<PathBuf> = images::list_frames(dir)?
+        .into_iter()
+        .filter(|f| {
+            f.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("frame_"))
+        })
+        .collect();
+    let masks = images::list_frames(&dir.join("masks"))?;
+    let depth = images::list_frames(&dir.join("depth"))?;
+    if masks.len() != frames.len() || depth.len() != frames.len() {
+        return Err(file_error(
+            dir,
+            format!(
+                "{} frames, {} masks and {} depth maps: one of each per frame is needed",
+                frames.len(),
+                masks.len(),
+                depth.len()
+            ),
+        ));
+    }
+    let spacing = 2.0 * scene.solver.particle_radius;
+    frames
+        .iter()
+        .zip(masks.iter().zip(&depth))
+        .map(|(f, (m, d))| {
+            let rgb = images::read_rgb(f)?;
+            let mask = images::read_mask(m)?;
+            let z = images::read_depth(d)?;
+            if mask.dimensions() != rgb.dimensions() || (z.width, z.height) != rgb.dimensions() {
+                return Err(file_error(
+                    f,
+                    "the frame, its mask and its depth map differ in size".to_string(),
+                ));
+            }
+            Ok(TrainingFrame::new(
+                &rgb,
+                &mask,
+                &z,
+                &g,
+                spacing,
+                PIXEL_STRIDE,
+            ))
+        })
+        .collect()
+}
+
+/// Trains on every frame of `clips` and returns the model, with its provenance (clips,
+/// frames, iterations, seed, wall time, final losses) in its metadata, and the log.
+pub fn train_recon(
+    clips: &[PathBuf],
+    opts: &TrainOptions,
+    tick: impl FnMut(usize, Option<&TrainLog>),
+) -> Result<(DepthNet, Vec<TrainLog>), PipelineError> {
+    let started = Instant::now();
+    let mut frames = Vec::new();
+    for c in clips {
+        frames.extend(clip_frames(c)?);
+    }
+    let (mut net, log) = learned::train(&frames, opts, tick)?;
+    let names: Vec<String> = clips
+        .iter()
+        .map(|c| {
+            c.file_name().map_or_else(
+                || c.display().to_string(),
+                |n| n.to_string_lossy().into_owned(),
+            )
+        })
+        .collect();
+    let last = log.last().expect("at least one iteration");
+    for (k, v) in [
+        ("clips", names.join(",")),
+        ("frames", frames.len().to_string()),
+        ("iterations", opts.iterations.to_string()),
+        ("learning_rate", opts.learning_rate.to_string()),
+        ("orth_weight", opts.orth_weight.to_string()),
+        ("seed", opts.seed.to_string()),
+        ("wall_s", format!("{:.1}", started.elapsed().as_secs_f64())),
+        ("threads", rayon::current_num_threads().to_string()),
+        ("final_chamfer_spacing2", format!("{:.4}", last.chamfer)),
+        ("final_orth", format!("{:.4}", last.orth)),
+    ] {
+        net.metadata.insert(k.into(), v);
+    }
+    Ok((net, log))
+}

@@ -1,0 +1,797 @@
+//! The learned monocular reconstruction (the paper's §4.2, eq. 12–14): a small network that
+//! predicts, for every fluid pixel, the planar depth of the liquid's visible surface. The
+//! depth map it predicts then goes through the depth-given reconstruction of
+//! [`crate::reconstruct`] (sites behind the surface, thickness by inflation), as a true depth
+//! map would.
+//!
+//! **Why this representation.** A per-pixel network over a few features trains in seconds on
+//! 2 CPU cores and needs no GPU; an image-to-point-cloud network (PSGN-style) would need
+//! days here. Silhouette inflation fails mostly through depth, not shape: from an elevated
+//! camera a puddle on the floor is inflated into a heap standing at the look-at depth.
+//!
+//! **Inputs** (per pixel of the mask): the distance to the silhouette's edge over the
+//! component's largest (D/R), the component's angular size, where the pixel's ray enters and
+//! leaves the container and meets its floor (relative to the look-at depth), the pixel's
+//! place in its component's bounding box, the ray's elevation, the frame's brightness and
+//! inflation's front depth.
+//! **Output**: a fraction σ ∈ (0, 1) of the way from where the ray enters the container to
+//! where it leaves it (or meets the floor): the visible surface is always inside the
+//! container. The network's output is added to the logit of silhouette inflation's own
+//! front surface, so it learns a correction to inflation, and an untrained network
+//! reconstructs as inflation does.
+//!
+//! **Training** ([`train`]): eq. 14, L = L_CD + α·L_Orth with α = 100. L_CD is eq. 13 between
+//! the predicted visible surface (the mask's pixels back-projected at the predicted depth)
+//! and the true one (at the true depth), in units of the particle spacing (2r)². L_Orth is
+//! eq. 12 over the network's hidden feature maps U_i (pixels × channels, scaled by 1/√n):
+//! the mean squared entry of U_iᵀU_i − I. Gradients are exact (hand-written backpropagation,
+//! checked against finite differences in the tests); the nearest neighbours of eq. 13 are
+//! held fixed within a step, as usual for Chamfer training. Adam, one frame per step.
+//!
+//! The weights ship inside the binary ([`DEFAULT_MODEL`]); `rivulet train-recon` retrains.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+use image::{GrayImage, Luma, RgbImage};
+use imageproc::distance_transform::euclidean_squared_distance_transform;
+use imageproc::region_labelling::{connected_components, Connectivity};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use safetensors::tensor::{Dtype, TensorView};
+use safetensors::SafeTensors;
+
+use crate::camera::View;
+use crate::images::DepthMap;
+use crate::metrics::KdTree;
+use crate::VisionError;
+
+/// Inputs per pixel.
+pub const FEATURES: usize = 10;
+/// Channels of each of the two hidden layers.
+pub const HIDDEN: usize = 32;
+/// eq. 14's α.
+pub const ORTH_WEIGHT: f32 = 100.0;
+/// The model shipped in the binary (`models/recon_depth.safetensors`).
+pub static DEFAULT_MODEL: &[u8] = include_bytes!("../../../models/recon_depth.safetensors");
+/// The file's `format` metadata; a file without it, or with another, is refused.
+pub const MODEL_FORMAT: &str = "rivulet-recon-depth-2";
+
+/// The per-pixel depth network: FEATURES → HIDDEN → HIDDEN → 1, tanh, sigmoid output.
+#[derive(Clone, PartialEq)]
+pub struct DepthNet {
+    /// Row-major (out × in) weights and biases of the three layers.
+    pub w: [Vec<f32>; 3],
+    pub b: [Vec<f32>; 3],
+    /// Training provenance, kept in the file's metadata.
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// Short, so that a reconstruction's recorded parameters stay readable: a digest of the
+/// weights (FNV-1a over their bits) stands for them.
+impl std::fmt::Debug for DepthNet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let mut h: u64 = 0xcbf29ce484222325;
+        for v in self.w.iter().chain(&self.b).flatten() {
+            for byte in v.to_bits().to_le_bytes() {
+                h = (h ^ byte as u64).wrapping_mul(0x100000001b3);
+            }
+        }
+        write!(f, "DepthNet({h:016x})")
+    }
+}
+
+const SHAPES: [(usize, usize); 3] = [(HIDDEN, FEATURES), (HIDDEN, HIDDEN), (1, HIDDEN)];
+
+/// One fluid pixel's inputs and the depth range its ray spends inside the container.
+#[derive(Clone, Debug)]
+pub struct PixelInputs {
+    pub x: u32,
+    pub y: u32,
+    pub features: [f32; FEATURES],
+    /// Planar depths where the ray enters the container and leaves it (or meets the floor).
+    pub z_in: f32,
+    pub z_out: f32,
+    /// The logit of silhouette inflation's front surface (the mid-plane less the
+    /// half-thickness) within [z_in, z_out]: the network predicts a correction to it, so
+    /// that an untrained network reconstructs as inflation does.
+    pub prior_logit: f32,
+}
+
+/// The scene geometry the features need: the container's inside, if known.
+#[derive(Clone, Copy, Debug)]
+pub struct Geometry {
+    pub view: View,
+    pub bounds: Option<(Vec3, Vec3)>,
+    /// The look-at depth: the scale of every depth feature.
+    pub reference_depth: f32,
+}
+
+/// The planar depths [t0, t1] over which a pixel's ray is inside the box, if it meets it.
+fn ray_box(view: &View, u: f32, v: f32, lo: Vec3, hi: Vec3) -> Option<(f32, f32)> {
+    // `ray` advances planar depth by 1 per unit step.
+    let d = view.ray(u, v);
+    let (mut t0, mut t1) = (0.0f32, f32::INFINITY);
+    for k in 0..3 {
+        let (o, dk) = (view.eye[k], d[k]);
+        if dk.abs() < 1e-9 {
+            if o < lo[k] || o > hi[k] {
+                return None;
+            }
+            continue;
+        }
+        let (a, b) = ((lo[k] - o) / dk, (hi[k] - o) / dk);
+        t0 = t0.max(a.min(b));
+        t1 = t1.min(a.max(b));
+    }
+    (t1 > t0).then_some((t0, t1))
+}
+
+/// The inputs of every fluid pixel of `mask` (non-zero = fluid) in `frame`.
+pub fn pixel_inputs(frame: &RgbImage, mask: &GrayImage, g: &Geometry) -> Vec<PixelInputs> {
+    let (w, h) = mask.dimensions();
+    let labels = connected_components(mask, Connectivity::Eight, Luma([0u8]));
+    let outside = GrayImage::from_fn(w, h, |x, y| {
+        Luma([if mask.get_pixel(x, y).0[0] > 0 {
+            0
+        } else {
+            255
+        }])
+    });
+    let dist = euclidean_squared_distance_transform(&outside);
+    // Per component: largest distance and bounding box.
+    let mut comp: Vec<(f32, u32, u32, u32, u32)> = Vec::new();
+    for (x, y, l) in labels.enumerate_pixels() {
+        let l = l.0[0] as usize;
+        if l == 0 {
+            continue;
+        }
+        if comp.len() < l {
+            comp.resize(l, (0.0, u32::MAX, 0, u32::MAX, 0));
+        }
+        let c = &mut comp[l - 1];
+        c.0 = c.0.max(dist.get_pixel(x, y).0[0].sqrt() as f32);
+        (c.1, c.2, c.3, c.4) = (c.1.min(x), c.2.max(x), c.3.min(y), c.4.max(y));
+    }
+    let zr = g.reference_depth.max(1e-3);
+    let half_thickness = crate::reconstruct::inflation_field(mask);
+    let rel = |z: f32| ((z - zr) / zr).clamp(-1.0, 1.0);
+    let mut out = Vec::new();
+    for (x, y, l) in labels.enumerate_pixels() {
+        let l = l.0[0] as usize;
+        if l == 0 {
+            continue;
+        }
+        let (rmax, x0, x1, y0, y1) = comp[l - 1];
+        let (u, v) = (x as f32 + 0.5, y as f32 + 0.5);
+        let (z_in, z_out, z_exit) = match g.bounds {
+            Some((lo, hi)) => {
+                let Some((t0, t1)) = ray_box(&g.view, u, v, lo, hi) else {
+                    continue;
+                };
+                // The floor is the box's bottom: where a downward ray leaves it there.
+                (t0.max(1e-3), t1, t1)
+            }
+            None => (0.5 * zr, 2.0 * zr, 2.0 * zr),
+        };
+        let dir = g.view.ray(u, v).normalize();
+        let floor = match g.bounds {
+            Some((lo, _)) if dir.y < -1e-6 => {
+                let t = (lo.y - g.view.eye.y) / g.view.ray(u, v).y;
+                rel(t)
+            }
+            _ => 1.0,
+        };
+        let d = dist.get_pixel(x, y).0[0].sqrt() as f32;
+        let z_prior = zr - half_thickness[(y * w + x) as usize] * zr / g.view.focal;
+        let z_out = z_out.max(z_in + 1e-3);
+        let frac = ((z_prior - z_in) / (z_out - z_in)).clamp(0.02, 0.98);
+        let p = frame.get_pixel(x, y).0;
+        let grey = (p[0] as f32 + p[1] as f32 + p[2] as f32) / (3.0 * 255.0);
+        let features = [
+            d / rmax.max(1.0),
+            10.0 * rmax / g.view.focal,
+            rel(z_in),
+            rel(z_exit),
+            floor,
+            (y - y0) as f32 / (y1 - y0 + 1) as f32 - 0.5,
+            (x - x0) as f32 / (x1 - x0 + 1) as f32 - 0.5,
+            dir.y,
+            grey - 0.5,
+            rel(z_prior),
+        ];
+        out.push(PixelInputs {
+            x,
+            y,
+            features,
+            z_in,
+            z_out,
+            prior_logit: (frac / (1.0 - frac)).ln(),
+        });
+    }
+    out
+}
+
+/// Activations of one forward pass over n pixels (row-major n × channels).
+struct Pass {
+    h1: Vec<f32>,
+    h2: Vec<f32>,
+    /// The output fraction σ per pixel.
+    s: Vec<f32>,
+}
+
+fn dense(input: &[f32], n: usize, w: &[f32], b: &[f32], (o, i): (usize, usize)) -> Vec<f32> {
+    let mut out = vec![0.0f32; n * o];
+    for r in 0..n {
+        let x = &input[r * i..(r + 1) * i];
+        for c in 0..o {
+            let row = &w[c * i..(c + 1) * i];
+            out[r * o + c] = b[c] + row.iter().zip(x).map(|(a, b)| a * b).sum::<f32>();
+        }
+    }
+    out
+}
+
+impl DepthNet {
+    /// Glorot-uniform weights, zero biases.
+    pub fn new(seed: u64) -> DepthNet {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let w = SHAPES.map(|(o, i)| {
+            let a = (6.0 / (o + i) as f32).sqrt();
+            (0..o * i).map(|_| rng.random_range(-a..a)).collect()
+        });
+        DepthNet {
+            w,
+            b: SHAPES.map(|(o, _)| vec![0.0; o]),
+            metadata: BTreeMap::new(),
+        }
+    }
+
+    fn forward(&self, x: &[f32], prior: &[f32], n: usize) -> Pass {
+        let mut h1 = dense(x, n, &self.w[0], &self.b[0], SHAPES[0]);
+        h1.iter_mut().for_each(|v| *v = v.tanh());
+        let mut h2 = dense(&h1, n, &self.w[1], &self.b[1], SHAPES[1]);
+        h2.iter_mut().for_each(|v| *v = v.tanh());
+        let o = dense(&h2, n, &self.w[2], &self.b[2], SHAPES[2]);
+        let s = o
+            .iter()
+            .zip(prior)
+            .map(|(v, p)| 1.0 / (1.0 + (-(v + p)).exp()))
+            .collect();
+        Pass { h1, h2, s }
+    }
+
+    /// The predicted planar depth of each pixel's visible fluid surface.
+    pub fn predict(&self, pixels: &[PixelInputs]) -> Vec<f32> {
+        let x: Vec<f32> = pixels.iter().flat_map(|p| p.features).collect();
+        let prior: Vec<f32> = pixels.iter().map(|p| p.prior_logit).collect();
+        let pass = self.forward(&x, &prior, pixels.len());
+        pixels
+            .iter()
+            .zip(&pass.s)
+            .map(|(p, s)| p.z_in + s * (p.z_out - p.z_in))
+            .collect()
+    }
+
+    /// The predicted depth map of a frame: the visible fluid surface on the mask's pixels,
+    /// 0 ("unknown") elsewhere.
+    pub fn depth_map(&self, frame: &RgbImage, mask: &GrayImage, g: &Geometry) -> DepthMap {
+        let (w, h) = mask.dimensions();
+        let pixels = pixel_inputs(frame, mask, g);
+        let z = self.predict(&pixels);
+        let mut out = DepthMap {
+            width: w,
+            height: h,
+            z: vec![0.0; (w * h) as usize],
+        };
+        for (p, z) in pixels.iter().zip(z) {
+            out.z[(p.y * w + p.x) as usize] = z;
+        }
+        out
+    }
+
+    /// Reads a model file; errors name it and say what is wrong (not a safetensors file,
+    /// another format or architecture, a missing or misshapen tensor, a non-finite weight).
+    pub fn load(path: &Path) -> Result<DepthNet, VisionError> {
+        let bytes = std::fs::read(path).map_err(|e| VisionError::io(path, e))?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// [`DepthNet::load`] on bytes in memory; `path` names them in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<DepthNet, VisionError> {
+        let bad = |m: String| VisionError::invalid(path, m);
+        let (_, meta) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| bad(format!("not a safetensors model file: {e}")))?;
+        let metadata: BTreeMap<String, String> = meta
+            .metadata()
+            .clone()
+            .map(|m| m.into_iter().collect())
+            .unwrap_or_default();
+        match metadata.get("format") {
+            Some(f) if f == MODEL_FORMAT => {}
+            Some(f) => {
+                return Err(bad(format!(
+                    "a `{f}` model, not a reconstruction depth model ({MODEL_FORMAT})"
+                )))
+            }
+            None => {
+                return Err(bad(format!(
+                    "no `format` metadata: not a reconstruction depth model ({MODEL_FORMAT}); a CConv or energy model goes to --model"
+                )))
+            }
+        }
+        let st = SafeTensors::deserialize(bytes).map_err(|e| bad(format!("{e}")))?;
+        let mut net = DepthNet::new(0);
+        for (k, (o, i)) in SHAPES.iter().enumerate() {
+            for (name, len, dst) in [
+                (format!("w{k}"), o * i, &mut net.w[k]),
+                (format!("b{k}"), *o, &mut net.b[k]),
+            ] {
+                let t = st
+                    .tensor(&name)
+                    .map_err(|_| bad(format!("tensor `{name}` is missing")))?;
+                if t.dtype() != Dtype::F32 || t.shape().iter().product::<usize>() != len {
+                    return Err(bad(format!(
+                        "tensor `{name}`: {:?} {:?}, expected F32 with {len} values (another architecture)",
+                        t.dtype(),
+                        t.shape()
+                    )));
+                }
+                *dst = t
+                    .data()
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect();
+                if dst.iter().any(|v| !v.is_finite()) {
+                    return Err(bad(format!("tensor `{name}` has non-finite values")));
+                }
+            }
+        }
+        net.metadata = metadata;
+        Ok(net)
+    }
+
+    /// The model shipped in the binary.
+    pub fn shipped() -> DepthNet {
+        Self::from_bytes(DEFAULT_MODEL, Path::new("builtin:recon_depth"))
+            .expect("the shipped reconstruction model is valid")
+    }
+
+    /// Writes the model (with its metadata) atomically.
+    pub fn save(&self, path: &Path) -> Result<(), VisionError> {
+        let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = (0..3)
+            .flat_map(|k| {
+                let (o, i) = SHAPES[k];
+                [
+                    (format!("w{k}"), &self.w[k], vec![o, i]),
+                    (format!("b{k}"), &self.b[k], vec![o]),
+                ]
+            })
+            .map(|(n, v, s)| (n, v.iter().flat_map(|x| x.to_le_bytes()).collect(), s))
+            .collect();
+        let views: Vec<(String, TensorView)> = bytes
+            .iter()
+            .map(|(n, d, s)| {
+                (
+                    n.clone(),
+                    TensorView::new(Dtype::F32, s.clone(), d).expect("shape matches"),
+                )
+            })
+            .collect();
+        let mut meta: std::collections::HashMap<String, String> =
+            self.metadata.clone().into_iter().collect();
+        meta.insert("format".into(), MODEL_FORMAT.into());
+        let data = safetensors::serialize(views, Some(meta))
+            .map_err(|e| VisionError::invalid(path, format!("cannot serialise: {e}")))?;
+        rivulet_particles::atomic_write(path, |w| w.write_all(&data))
+            .map_err(|e| VisionError::io(path, e))
+    }
+}
+
+/// One training frame: its fluid pixels and the true visible surface.
+pub struct TrainingFrame {
+    pub view: View,
+    pub pixels: Vec<PixelInputs>,
+    /// The true planar depth of each pixel's visible surface.
+    pub true_depth: Vec<f32>,
+    /// The particle spacing 2r: eq. 13 is measured in its square.
+    pub spacing: f32,
+}
+
+impl TrainingFrame {
+    /// A frame's training pixels: those of the true mask with a true depth inside the
+    /// container, every `stride`-th in each direction.
+    pub fn new(
+        frame: &RgbImage,
+        mask: &GrayImage,
+        depth: &DepthMap,
+        g: &Geometry,
+        spacing: f32,
+        stride: u32,
+    ) -> TrainingFrame {
+        let mut pixels = Vec::new();
+        let mut true_depth = Vec::new();
+        for p in pixel_inputs(frame, mask, g) {
+            let z = depth.at(p.x, p.y);
+            if p.x % stride == 0 && p.y % stride == 0 && z > p.z_in && z < p.z_out {
+                true_depth.push(z);
+                pixels.push(p);
+            }
+        }
+        TrainingFrame {
+            view: g.view,
+            pixels,
+            true_depth,
+            spacing,
+        }
+    }
+
+    fn points(&self, z: &[f32]) -> Vec<Vec3> {
+        self.pixels
+            .iter()
+            .zip(z)
+            .map(|(p, z)| self.view.unproject(p.x as f32 + 0.5, p.y as f32 + 0.5, *z))
+            .collect()
+    }
+}
+
+/// eq. 14 on one frame, and its gradient with respect to every weight (same layout as
+/// the net's), with eq. 13's nearest neighbours fixed at the current prediction.
+pub struct LossAndGradient {
+    pub chamfer: f32,
+    pub orth: f32,
+    pub gw: [Vec<f32>; 3],
+    pub gb: [Vec<f32>; 3],
+}
+
+/// eq. 12 on one feature map (n × c, row-major): the mean squared entry of UᵀU − I with
+/// U = H/√n, and its gradient with respect to H.
+fn orthogonality(h: &[f32], n: usize, c: usize) -> (f32, Vec<f32>) {
+    let mut g = vec![0.0f32; c * c];
+    for r in 0..n {
+        let row = &h[r * c..(r + 1) * c];
+        for a in 0..c {
+            for b in 0..c {
+                g[a * c + b] += row[a] * row[b];
+            }
+        }
+    }
+    for a in 0..c {
+        for b in 0..c {
+            g[a * c + b] = g[a * c + b] / n as f32 - if a == b { 1.0 } else { 0.0 };
+        }
+    }
+    let loss = g.iter().map(|v| v * v).sum::<f32>() / (c * c) as f32;
+    // d/dH of Σ G² / c², G = HᵀH/n − I: 4·H·G / (n·c²).
+    let k = 4.0 / (n * c * c) as f32;
+    let mut dh = vec![0.0f32; n * c];
+    for r in 0..n {
+        for a in 0..c {
+            dh[r * c + a] = k * (0..c).map(|b| h[r * c + b] * g[b * c + a]).sum::<f32>();
+        }
+    }
+    (loss, dh)
+}
+
+/// Backpropagates dL/d(dense output) through a dense layer: adds weight and bias gradients
+/// and returns dL/d(input).
+fn dense_backward(
+    input: &[f32],
+    d_out: &[f32],
+    n: usize,
+    w: &[f32],
+    (o, i): (usize, usize),
+    gw: &mut [f32],
+    gb: &mut [f32],
+) -> Vec<f32> {
+    let mut d_in = vec![0.0f32; n * i];
+    for r in 0..n {
+        let x = &input[r * i..(r + 1) * i];
+        for c in 0..o {
+            let g = d_out[r * o + c];
+            if g == 0.0 {
+                continue;
+            }
+            gb[c] += g;
+            for j in 0..i {
+                gw[c * i + j] += g * x[j];
+                d_in[r * i + j] += g * w[c * i + j];
+            }
+        }
+    }
+    d_in
+}
+
+impl DepthNet {
+    /// eq. 14 on `frame` and its gradient (see [`LossAndGradient`]).
+    pub fn loss_and_gradient(&self, frame: &TrainingFrame, orth_weight: f32) -> LossAndGradient {
+        let n = frame.pixels.len();
+        let x: Vec<f32> = frame.pixels.iter().flat_map(|p| p.features).collect();
+        let prior: Vec<f32> = frame.pixels.iter().map(|p| p.prior_logit).collect();
+        let pass = self.forward(&x, &prior, n);
+        let z: Vec<f32> = frame
+            .pixels
+            .iter()
+            .zip(&pass.s)
+            .map(|(p, s)| p.z_in + s * (p.z_out - p.z_in))
+            .collect();
+        let pred = frame.points(&z);
+        let truth = frame.points(&frame.true_depth);
+        let unit = frame.spacing * frame.spacing;
+        // eq. 13 both ways, with the gradient on the predicted points.
+        let mut grad_p = vec![Vec3::ZERO; n];
+        let mut chamfer = 0.0f32;
+        if n > 0 {
+            let (tt, tp) = (KdTree::new(&truth), KdTree::new(&pred));
+            for (i, p) in pred.iter().enumerate() {
+                let (j, d2) = tt.nearest_one(*p);
+                chamfer += d2 / (n as f32 * unit);
+                grad_p[i] += 2.0 * (*p - truth[j]) / (n as f32 * unit);
+            }
+            for q in &truth {
+                let (j, d2) = tp.nearest_one(*q);
+                chamfer += d2 / (n as f32 * unit);
+                grad_p[j] += 2.0 * (pred[j] - *q) / (n as f32 * unit);
+            }
+        }
+        // Through p = unproject(u, v, z) = eye + z·ray, z = z_in + σ(o)(z_out − z_in).
+        let d_o: Vec<f32> = (0..n)
+            .map(|i| {
+                let px = &frame.pixels[i];
+                let ray = frame.view.ray(px.x as f32 + 0.5, px.y as f32 + 0.5);
+                let s = pass.s[i];
+                grad_p[i].dot(ray) * (px.z_out - px.z_in) * s * (1.0 - s)
+            })
+            .collect();
+        let mut gw = SHAPES.map(|(o, i)| vec![0.0f32; o * i]);
+        let mut gb = SHAPES.map(|(o, _)| vec![0.0f32; o]);
+        let [gw0, gw1, gw2] = &mut gw;
+        let [gb0, gb1, gb2] = &mut gb;
+        let mut d_h2 = dense_backward(&pass.h2, &d_o, n, &self.w[2], SHAPES[2], gw2, gb2);
+        let (orth2, o2) = orthogonality(&pass.h2, n, HIDDEN);
+        let (orth1, o1) = orthogonality(&pass.h1, n, HIDDEN);
+        for (d, (o, h)) in d_h2.iter_mut().zip(o2.iter().zip(&pass.h2)) {
+            *d = (*d + orth_weight * o) * (1.0 - h * h);
+        }
+        let mut d_h1 = dense_backward(&pass.h1, &d_h2, n, &self.w[1], SHAPES[1], gw1, gb1);
+        for (d, (o, h)) in d_h1.iter_mut().zip(o1.iter().zip(&pass.h1)) {
+            *d = (*d + orth_weight * o) * (1.0 - h * h);
+        }
+        dense_backward(&x, &d_h1, n, &self.w[0], SHAPES[0], gw0, gb0);
+        LossAndGradient {
+            chamfer,
+            orth: orth1 + orth2,
+            gw,
+            gb,
+        }
+    }
+}
+
+/// How [`train`] runs.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub iterations: usize,
+    pub learning_rate: f32,
+    pub seed: u64,
+    pub orth_weight: f32,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        Self {
+            iterations: 3000,
+            learning_rate: 3e-3,
+            seed: 0,
+            orth_weight: ORTH_WEIGHT,
+        }
+    }
+}
+
+/// One line of the training log.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TrainLog {
+    pub iteration: usize,
+    /// Means over the iterations since the last line.
+    pub chamfer: f32,
+    pub orth: f32,
+}
+
+/// Trains a fresh network with Adam on `frames`, one random frame per step; `tick` is
+/// called after every step with the log line when one is due (every 100 steps).
+pub fn train(
+    frames: &[TrainingFrame],
+    opts: &TrainOptions,
+    mut tick: impl FnMut(usize, Option<&TrainLog>),
+) -> Result<(DepthNet, Vec<TrainLog>), VisionError> {
+    let usable: Vec<&TrainingFrame> = frames.iter().filter(|f| f.pixels.len() >= 8).collect();
+    if usable.is_empty() {
+        return Err(VisionError::Invalid {
+            path: PathBuf::from("training frames"),
+            message: "no frame has fluid pixels with a true depth inside the container".into(),
+        });
+    }
+    let mut net = DepthNet::new(opts.seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed);
+    let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
+    let mut m: Vec<Vec<f32>> = SHAPES
+        .iter()
+        .flat_map(|(o, i)| [vec![0.0; o * i], vec![0.0; *o]])
+        .collect();
+    let mut v = m.clone();
+    let mut log = Vec::new();
+    let (mut sum_cd, mut sum_orth, mut count) = (0.0f32, 0.0f32, 0usize);
+    for it in 1..=opts.iterations {
+        let f = usable[rng.random_range(0..usable.len())];
+        let g = net.loss_and_gradient(f, opts.orth_weight);
+        if !(g.chamfer.is_finite() && g.orth.is_finite()) {
+            return Err(VisionError::Invalid {
+                path: PathBuf::from("training"),
+                message: format!("the loss became non-finite at iteration {it}"),
+            });
+        }
+        sum_cd += g.chamfer;
+        sum_orth += g.orth;
+        count += 1;
+        let grads = [&g.gw[0], &g.gb[0], &g.gw[1], &g.gb[1], &g.gw[2], &g.gb[2]];
+        let (c1, c2) = (1.0 - b1.powi(it as i32), 1.0 - b2.powi(it as i32));
+        for (k, grad) in grads.iter().enumerate() {
+            let param = if k % 2 == 0 {
+                &mut net.w[k / 2]
+            } else {
+                &mut net.b[k / 2]
+            };
+            for j in 0..grad.len() {
+                m[k][j] = b1 * m[k][j] + (1.0 - b1) * grad[j];
+                v[k][j] = b2 * v[k][j] + (1.0 - b2) * grad[j] * grad[j];
+                param[j] -= opts.learning_rate * (m[k][j] / c1) / ((v[k][j] / c2).sqrt() + eps);
+            }
+        }
+        let line = (it % 100 == 0 || it == opts.iterations).then(|| {
+            let l = TrainLog {
+                iteration: it,
+                chamfer: sum_cd / count as f32,
+                orth: sum_orth / count as f32,
+            };
+            (sum_cd, sum_orth, count) = (0.0, 0.0, 0);
+            l
+        });
+        tick(it, line.as_ref());
+        if let Some(l) = line {
+            log.push(l);
+        }
+    }
+    Ok((net, log))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::test_camera;
+
+    /// A frame with a disc of fluid whose true depth varies across it.
+    fn toy_frame() -> TrainingFrame {
+        let cam = test_camera(40, 30);
+        let view = cam.view();
+        let mask = GrayImage::from_fn(40, 30, |x, y| {
+            let (dx, dy) = (x as f32 - 20.0, y as f32 - 15.0);
+            Luma([if dx * dx + dy * dy < 64.0 { 255 } else { 0 }])
+        });
+        let frame = RgbImage::from_pixel(40, 30, image::Rgb([90, 120, 200]));
+        let g = Geometry {
+            view,
+            bounds: Some((Vec3::splat(-1.0), Vec3::splat(1.0))),
+            reference_depth: 3.0,
+        };
+        let depth = DepthMap {
+            width: 40,
+            height: 30,
+            z: (0..1200).map(|i| 2.6 + 0.01 * (i % 40) as f32).collect(),
+        };
+        TrainingFrame::new(&frame, &mask, &depth, &g, 0.05, 1)
+    }
+
+    #[test]
+    fn the_gradient_matches_finite_differences() {
+        let frame = toy_frame();
+        assert!(frame.pixels.len() > 100);
+        let net = DepthNet::new(4);
+        let g = net.loss_and_gradient(&frame, ORTH_WEIGHT);
+        let loss = |n: &DepthNet| {
+            let l = n.loss_and_gradient(&frame, ORTH_WEIGHT);
+            (l.chamfer + ORTH_WEIGHT * l.orth) as f64
+        };
+        // Central differences on a spread of weights of every layer. eq. 13's nearest
+        // neighbours are piecewise constant, so steps stay small.
+        for (layer, idx) in [(0, 3), (0, 100), (1, 17), (1, 900), (2, 5), (2, 31)] {
+            let h = 1e-3f32;
+            let (mut up, mut down) = (net.clone(), net.clone());
+            up.w[layer][idx] += h;
+            down.w[layer][idx] -= h;
+            let fd = (loss(&up) - loss(&down)) / (2.0 * h as f64);
+            let an = g.gw[layer][idx] as f64;
+            assert!(
+                (fd - an).abs() <= 2e-2 * an.abs().max(fd.abs()) + 1e-4,
+                "w{layer}[{idx}]: finite difference {fd}, analytic {an}"
+            );
+        }
+        for (layer, idx) in [(0, 7), (1, 2), (2, 0)] {
+            let h = 1e-3f32;
+            let (mut up, mut down) = (net.clone(), net.clone());
+            up.b[layer][idx] += h;
+            down.b[layer][idx] -= h;
+            let fd = (loss(&up) - loss(&down)) / (2.0 * h as f64);
+            let an = g.gb[layer][idx] as f64;
+            assert!(
+                (fd - an).abs() <= 2e-2 * an.abs().max(fd.abs()) + 1e-4,
+                "b{layer}[{idx}]: finite difference {fd}, analytic {an}"
+            );
+        }
+    }
+
+    #[test]
+    fn training_lowers_the_chamfer_distance_of_a_toy_frame() {
+        let frame = toy_frame();
+        let before = DepthNet::new(0).loss_and_gradient(&frame, 0.0).chamfer;
+        let (net, log) = train(
+            std::slice::from_ref(&frame),
+            &TrainOptions {
+                iterations: 300,
+                ..Default::default()
+            },
+            |_, _| {},
+        )
+        .unwrap();
+        let after = net.loss_and_gradient(&frame, 0.0).chamfer;
+        assert!(after < 0.2 * before, "before {before}, after {after}");
+        assert_eq!(log.last().unwrap().iteration, 300);
+    }
+
+    #[test]
+    fn models_round_trip_and_other_files_are_refused_naming_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        let mut net = DepthNet::new(9);
+        net.metadata.insert("iterations".into(), "5".into());
+        net.save(&path).unwrap();
+        let back = DepthNet::load(&path).unwrap();
+        assert_eq!(back.w, net.w);
+        assert_eq!(
+            back.metadata.get("iterations").map(String::as_str),
+            Some("5")
+        );
+        // Another architecture: the first layer's weights of the wrong size.
+        let other = dir.path().join("other.safetensors");
+        let data: Vec<u8> = vec![0; 4 * 6];
+        let view = TensorView::new(Dtype::F32, vec![2, 3], &data).unwrap();
+        let meta = std::collections::HashMap::from([("format".into(), MODEL_FORMAT.into())]);
+        std::fs::write(
+            &other,
+            safetensors::serialize([("w0", view)], Some(meta)).unwrap(),
+        )
+        .unwrap();
+        let e = DepthNet::load(&other).unwrap_err().to_string();
+        assert!(
+            e.contains("other.safetensors") && e.contains("another architecture"),
+            "{e}"
+        );
+        let junk = dir.path().join("junk.safetensors");
+        std::fs::write(&junk, b"not a model").unwrap();
+        let e = DepthNet::load(&junk).unwrap_err().to_string();
+        assert!(
+            e.contains("junk.safetensors") && e.contains("not a safetensors"),
+            "{e}"
+        );
+        // A CConv model (no reconstruction format) is refused by name.
+        let cconv = dir.path().join("cconv.safetensors");
+        let view = TensorView::new(Dtype::F32, vec![2, 3], &data).unwrap();
+        std::fs::write(
+            &cconv,
+            safetensors::serialize([("w0", view)], None).unwrap(),
+        )
+        .unwrap();
+        let e = DepthNet::load(&cconv).unwrap_err().to_string();
+        assert!(e.contains("not a reconstruction depth model"), "{e}");
+        assert!(DepthNet::shipped().w[0].len() == HIDDEN * FEATURES);
+    }
+}
