@@ -21,7 +21,7 @@ use rivulet_vision::learned::{DepthNet, Geometry};
 use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::pipeline::Refine;
-use rivulet_vision::reconstruct::{candidates, ReconstructOptions};
+use rivulet_vision::reconstruct::{candidates_with, DepthPrior, ReconstructOptions};
 use rivulet_vision::render::{Backdrop, SPLAT_SCALE};
 use rivulet_vision::segment::{segment, SegmentOptions};
 use rivulet_vision::sequence::{read_frames, reconstruct_at_count};
@@ -338,12 +338,12 @@ fn score_footage(p: &EvalReconParams, footage: &Footage) -> Result<Vec<EvalRow>,
         let mut done = Vec::with_capacity(plan.len());
         for (row, refine, source) in &plan {
             let t = Instant::now();
-            let (d, extra_ms) = match source {
-                DepthSource::None => (None, 0.0),
-                DepthSource::True => (Some(&truth_depth[k]), 0.0),
-                DepthSource::Learned => (learned.as_ref(), learned_ms),
+            let (d, extra_ms) = match (source, &learned) {
+                (DepthSource::True, _) => (DepthPrior::Surface(&truth_depth[k]), 0.0),
+                (DepthSource::Learned, Some(l)) => (DepthPrior::MidSurface(l), learned_ms),
+                _ => (DepthPrior::MidPlane, 0.0),
             };
-            let c = candidates(&view, &mask, d, &recon);
+            let c = candidates_with(&view, &mask, d, &recon);
             let f =
                 reconstruct_at_count(&view, (&mask, d), &recon, refine, n, &mut survival[*row], c);
             done.push((*row, f, seg_ms + extra_ms + t.elapsed().as_secs_f64() * 1e3));

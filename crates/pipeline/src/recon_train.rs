@@ -10,6 +10,7 @@ use glam::Vec3;
 use rivulet_scene::Scene;
 use rivulet_vision::images;
 use rivulet_vision::learned::{self, DepthNet, Geometry, TrainLog, TrainOptions, TrainingFrame};
+use rivulet_vision::segment::{segment, SegmentMethod, SegmentOptions};
 use rivulet_vision::Camera;
 
 use crate::{file_error, PipelineError};
@@ -17,8 +18,10 @@ use crate::{file_error, PipelineError};
 /// Training pixels: every `PIXEL_STRIDE`-th in each direction.
 pub const PIXEL_STRIDE: u32 = 2;
 
-/// The training frames of one clip: its true masks and depth, its camera and its scene's
-/// container.
+/// The training frames of one clip: its camera and its scene's container, the mid-surface of
+/// its true particles (`truth/`) as the target, and each frame three times, with its true
+/// mask and with the masks of both segmentations against the clean plate
+/// (`background/background.png`), so that the network learns from the masks it will see.
 pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
     let camera = Camera::load(&dir.join("camera.toml"))?;
     let scene = Scene::load(&dir.join("scene.toml"))?;
@@ -37,42 +40,46 @@ pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
         })
         .collect();
     let masks = images::list_frames(&dir.join("masks"))?;
-    let depth = images::list_frames(&dir.join("depth"))?;
-    if masks.len() != frames.len() || depth.len() != frames.len() {
+    let truth = rivulet_particles::frame_files(&dir.join("truth"))?;
+    if masks.len() != frames.len() || truth.len() != frames.len() {
         return Err(file_error(
             dir,
             format!(
-                "{} frames, {} masks and {} depth maps: one of each per frame is needed",
+                "{} frames, {} masks and {} true particle frames: one of each per frame is needed",
                 frames.len(),
                 masks.len(),
-                depth.len()
+                truth.len()
             ),
         ));
     }
-    let spacing = 2.0 * scene.solver.particle_radius;
-    frames
-        .iter()
-        .zip(masks.iter().zip(&depth))
-        .map(|(f, (m, d))| {
-            let rgb = images::read_rgb(f)?;
-            let mask = images::read_mask(m)?;
-            let z = images::read_depth(d)?;
-            if mask.dimensions() != rgb.dimensions() || (z.width, z.height) != rgb.dimensions() {
-                return Err(file_error(
-                    f,
-                    "the frame, its mask and its depth map differ in size".to_string(),
-                ));
-            }
-            Ok(TrainingFrame::new(
-                &rgb,
-                &mask,
-                &z,
-                &g,
-                spacing,
-                PIXEL_STRIDE,
-            ))
-        })
-        .collect()
+    let r = scene.solver.particle_radius;
+    let spacing = 2.0 * r;
+    let plate = images::read_rgb(&dir.join("background/background.png"))?;
+    let segmentations = [SegmentMethod::Colour, SegmentMethod::Structure]
+        .map(SegmentOptions::for_method);
+    let mut out = Vec::new();
+    for (f, (m, t)) in frames.iter().zip(masks.iter().zip(&truth)) {
+        let rgb = images::read_rgb(f)?;
+        let mask = images::read_mask(m)?;
+        if mask.dimensions() != rgb.dimensions() || plate.dimensions() != rgb.dimensions() {
+            return Err(file_error(
+                f,
+                "the frame, its mask and the clean plate differ in size".to_string(),
+            ));
+        }
+        let particles: Vec<Vec3> = rivulet_particles::read_particles(t)?
+            .positions
+            .iter()
+            .map(|q| Vec3::from(*q))
+            .collect();
+        let z = learned::mid_depth_map(&view, &particles, r, rgb.dimensions());
+        out.push(TrainingFrame::new(&rgb, &mask, &z, &g, spacing, PIXEL_STRIDE));
+        for opts in &segmentations {
+            let seg = segment(&rgb, &plate, opts).mask;
+            out.push(TrainingFrame::new(&rgb, &seg, &z, &g, spacing, PIXEL_STRIDE));
+        }
+    }
+    Ok(out)
 }
 
 /// Trains on every frame of `clips` and returns the model, with its provenance (clips,

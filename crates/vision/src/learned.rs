@@ -1,8 +1,8 @@
 //! The learned monocular reconstruction (the paper's §4.2, eq. 12–14): a small network that
-//! predicts, for every fluid pixel, the planar depth of the liquid's visible surface. The
-//! depth map it predicts then goes through the depth-given reconstruction of
-//! [`crate::reconstruct`] (sites behind the surface, thickness by inflation), as a true depth
-//! map would.
+//! predicts, for every fluid pixel, the planar depth of the liquid's middle along the pixel's
+//! ray (halfway between where the ray enters and leaves the liquid). The map it predicts is
+//! the per-pixel mid-plane of silhouette inflation ([`crate::reconstruct::DepthPrior`]): the
+//! thickness stays inflation's, the placement in depth is learned.
 //!
 //! **Why this representation.** A per-pixel network over a few features trains in seconds on
 //! 2 CPU cores and needs no GPU; an image-to-point-cloud network (PSGN-style) would need
@@ -13,16 +13,17 @@
 //! component's largest (D/R), the component's angular size, where the pixel's ray enters and
 //! leaves the container and meets its floor (relative to the look-at depth), the pixel's
 //! place in its component's bounding box, the ray's elevation, the frame's brightness and
-//! inflation's front depth.
+//! inflation's half-thickness there.
 //! **Output**: a fraction σ ∈ (0, 1) of the way from where the ray enters the container to
 //! where it leaves it (or meets the floor): the visible surface is always inside the
-//! container. The network's output is added to the logit of silhouette inflation's own
-//! front surface, so it learns a correction to inflation, and an untrained network
-//! reconstructs as inflation does.
+//! container. The network's output is added to the logit of the look-at depth (inflation's
+//! mid-plane) on that range, so it learns a correction to inflation, and an untrained
+//! network reconstructs almost as inflation does.
 //!
 //! **Training** ([`train`]): eq. 14, L = L_CD + α·L_Orth with α = 100. L_CD is eq. 13 between
-//! the predicted visible surface (the mask's pixels back-projected at the predicted depth)
-//! and the true one (at the true depth), in units of the particle spacing (2r)². L_Orth is
+//! the predicted mid-surface (the mask's pixels back-projected at the predicted depth) and
+//! the true one ([`mid_depth_map`] of the true particles), in units of the particle spacing
+//! (2r)². L_Orth is
 //! eq. 12 over the network's hidden feature maps U_i (pixels × channels, scaled by 1/√n):
 //! the mean squared entry of U_iᵀU_i − I. Gradients are exact (hand-written backpropagation,
 //! checked against finite differences in the tests); the nearest neighbours of eq. 13 are
@@ -56,7 +57,7 @@ pub const ORTH_WEIGHT: f32 = 100.0;
 /// The model shipped in the binary (`models/recon_depth.safetensors`).
 pub static DEFAULT_MODEL: &[u8] = include_bytes!("../../../models/recon_depth.safetensors");
 /// The file's `format` metadata; a file without it, or with another, is refused.
-pub const MODEL_FORMAT: &str = "rivulet-recon-depth-2";
+pub const MODEL_FORMAT: &str = "rivulet-recon-mid-1";
 
 /// The per-pixel depth network: FEATURES → HIDDEN → HIDDEN → 1, tanh, sigmoid output.
 #[derive(Clone, PartialEq)]
@@ -93,9 +94,8 @@ pub struct PixelInputs {
     /// Planar depths where the ray enters the container and leaves it (or meets the floor).
     pub z_in: f32,
     pub z_out: f32,
-    /// The logit of silhouette inflation's front surface (the mid-plane less the
-    /// half-thickness) within [z_in, z_out]: the network predicts a correction to it, so
-    /// that an untrained network reconstructs as inflation does.
+    /// The logit of the look-at depth (inflation's mid-plane) within [z_in, z_out]: the
+    /// network predicts a correction to it.
     pub prior_logit: f32,
 }
 
@@ -184,9 +184,9 @@ pub fn pixel_inputs(frame: &RgbImage, mask: &GrayImage, g: &Geometry) -> Vec<Pix
             _ => 1.0,
         };
         let d = dist.get_pixel(x, y).0[0].sqrt() as f32;
-        let z_prior = zr - half_thickness[(y * w + x) as usize] * zr / g.view.focal;
+        let half = half_thickness[(y * w + x) as usize] * zr / g.view.focal;
         let z_out = z_out.max(z_in + 1e-3);
-        let frac = ((z_prior - z_in) / (z_out - z_in)).clamp(0.02, 0.98);
+        let frac = ((zr - z_in) / (z_out - z_in)).clamp(0.02, 0.98);
         let p = frame.get_pixel(x, y).0;
         let grey = (p[0] as f32 + p[1] as f32 + p[2] as f32) / (3.0 * 255.0);
         let features = [
@@ -199,7 +199,7 @@ pub fn pixel_inputs(frame: &RgbImage, mask: &GrayImage, g: &Geometry) -> Vec<Pix
             (x - x0) as f32 / (x1 - x0 + 1) as f32 - 0.5,
             dir.y,
             grey - 0.5,
-            rel(z_prior),
+            (half / zr).min(1.0),
         ];
         out.push(PixelInputs {
             x,
@@ -262,7 +262,7 @@ impl DepthNet {
         Pass { h1, h2, s }
     }
 
-    /// The predicted planar depth of each pixel's visible fluid surface.
+    /// The predicted planar depth of each pixel's fluid middle.
     pub fn predict(&self, pixels: &[PixelInputs]) -> Vec<f32> {
         let x: Vec<f32> = pixels.iter().flat_map(|p| p.features).collect();
         let prior: Vec<f32> = pixels.iter().map(|p| p.prior_logit).collect();
@@ -274,8 +274,8 @@ impl DepthNet {
             .collect()
     }
 
-    /// The predicted depth map of a frame: the visible fluid surface on the mask's pixels,
-    /// 0 ("unknown") elsewhere.
+    /// The predicted mid-surface map of a frame on the mask's pixels, 0 ("unknown")
+    /// elsewhere.
     pub fn depth_map(&self, frame: &RgbImage, mask: &GrayImage, g: &Geometry) -> DepthMap {
         let (w, h) = mask.dimensions();
         let pixels = pixel_inputs(frame, mask, g);
@@ -389,23 +389,68 @@ impl DepthNet {
     }
 }
 
-/// One training frame: its fluid pixels and the true visible surface.
+/// The true mid-surface of particles of radius `r`: per pixel, halfway between the nearest
+/// and the farthest sphere surface along its ray (planar depths); 0 where no particle is
+/// seen. Spheres are splatted as the renderer splats them.
+pub fn mid_depth_map(view: &View, particles: &[Vec3], r: f32, (w, h): (u32, u32)) -> DepthMap {
+    let mut near = vec![f32::INFINITY; (w * h) as usize];
+    let mut far = vec![0.0f32; (w * h) as usize];
+    for p in particles {
+        let Some((u, v, z)) = view.project(*p) else {
+            continue;
+        };
+        if z <= r {
+            continue;
+        }
+        let rp = view.focal * r / z;
+        let (x0, x1) = ((u - rp).floor().max(0.0), (u + rp).ceil().min(w as f32 - 1.0));
+        let (y0, y1) = ((v - rp).floor().max(0.0), (v + rp).ceil().min(h as f32 - 1.0));
+        if x1 < x0 || y1 < y0 {
+            continue;
+        }
+        for y in y0 as u32..=y1 as u32 {
+            for x in x0 as u32..=x1 as u32 {
+                let (du, dv) = ((x as f32 + 0.5 - u) / rp, (y as f32 + 0.5 - v) / rp);
+                let d2 = du * du + dv * dv;
+                if d2 > 1.0 {
+                    continue;
+                }
+                let dz = r * (1.0 - d2).sqrt();
+                let i = (y * w + x) as usize;
+                near[i] = near[i].min(z - dz);
+                far[i] = far[i].max(z + dz);
+            }
+        }
+    }
+    DepthMap {
+        width: w,
+        height: h,
+        z: near
+            .iter()
+            .zip(&far)
+            .map(|(a, b)| if a.is_finite() { 0.5 * (a + b) } else { 0.0 })
+            .collect(),
+    }
+}
+
+/// One training frame: its fluid pixels and the true mid-surface.
 pub struct TrainingFrame {
     pub view: View,
     pub pixels: Vec<PixelInputs>,
-    /// The true planar depth of each pixel's visible surface.
+    /// The true planar depth of each pixel's fluid middle.
     pub true_depth: Vec<f32>,
     /// The particle spacing 2r: eq. 13 is measured in its square.
     pub spacing: f32,
 }
 
 impl TrainingFrame {
-    /// A frame's training pixels: those of the true mask with a true depth inside the
-    /// container, every `stride`-th in each direction.
+    /// A frame's training pixels: those of the true mask with a true mid-surface depth
+    /// (`target`, e.g. [`mid_depth_map`]) inside the container, every `stride`-th in each
+    /// direction.
     pub fn new(
         frame: &RgbImage,
         mask: &GrayImage,
-        depth: &DepthMap,
+        target: &DepthMap,
         g: &Geometry,
         spacing: f32,
         stride: u32,
@@ -413,7 +458,7 @@ impl TrainingFrame {
         let mut pixels = Vec::new();
         let mut true_depth = Vec::new();
         for p in pixel_inputs(frame, mask, g) {
-            let z = depth.at(p.x, p.y);
+            let z = target.at(p.x, p.y);
             if p.x % stride == 0 && p.y % stride == 0 && z > p.z_in && z < p.z_out {
                 true_depth.push(z);
                 pixels.push(p);
@@ -745,6 +790,29 @@ mod tests {
         let after = net.loss_and_gradient(&frame, 0.0).chamfer;
         assert!(after < 0.2 * before, "before {before}, after {after}");
         assert_eq!(log.last().unwrap().iteration, 300);
+    }
+
+    #[test]
+    fn the_mid_surface_of_a_ball_is_its_centre_depth() {
+        let cam = test_camera(60, 40);
+        let view = cam.view();
+        // A ball of radius 0.3 at the origin, on the 2r lattice of r = 0.02.
+        let mut pts = Vec::new();
+        for i in -8..=8 {
+            for j in -8..=8 {
+                for k in -8..=8 {
+                    let p = Vec3::new(i as f32, j as f32, k as f32) * 0.04;
+                    if p.length() <= 0.3 {
+                        pts.push(p);
+                    }
+                }
+            }
+        }
+        let m = mid_depth_map(&view, &pts, 0.02, (60, 40));
+        let (u, v, z) = view.project(Vec3::ZERO).unwrap();
+        let centre = m.at(u as u32, v as u32);
+        assert!((centre - z).abs() < 0.03, "mid {centre}, centre depth {z}");
+        assert_eq!(m.at(0, 0), 0.0);
     }
 
     #[test]

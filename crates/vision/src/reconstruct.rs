@@ -10,6 +10,8 @@
 //!   z over pixel (u, v) is inside when |z − z_mid| ≤ s·h(u, v).
 //! * With a depth map, the visible surface is known: the first particle centres lie r behind
 //!   it, and a point is inside when 0 ≤ z − (front + r) ≤ 2s·h(u, v).
+//! * With a mid-surface map (the learned reconstruction's prediction, [`crate::learned`]),
+//!   the mid-plane varies per pixel: inside when |z − z_mid(u, v)| ≤ s·h(u, v).
 //!
 //! Candidate sites are the points of a world lattice of spacing 2r inside the container
 //! (the container's support, when the scene is given), each with the inflation s it needs.
@@ -115,6 +117,26 @@ pub fn inflation_field(mask: &GrayImage) -> Vec<f32> {
         .collect()
 }
 
+/// What fixes how deep a silhouette lies (see the module doc). Maps must match the mask's
+/// size; 0 in a map means unknown.
+#[derive(Clone, Copy, Debug)]
+pub enum DepthPrior<'a> {
+    /// Symmetric about the fronto-parallel plane at `mid_depth`.
+    MidPlane,
+    /// The visible surface's depth (depth frames).
+    Surface(&'a DepthMap),
+    /// The per-pixel depth of the fluid's middle (the learned reconstruction); pixels where
+    /// it is unknown use `mid_depth`.
+    MidSurface(&'a DepthMap),
+}
+
+impl<'a> DepthPrior<'a> {
+    /// [`DepthPrior::Surface`] when a depth map is given, else [`DepthPrior::MidPlane`].
+    pub fn from_depth(depth: Option<&'a DepthMap>) -> Self {
+        depth.map_or(DepthPrior::MidPlane, DepthPrior::Surface)
+    }
+}
+
 /// The candidate sites of one frame. `depth`, when given, must match the mask's size.
 pub fn candidates(
     view: &View,
@@ -122,10 +144,24 @@ pub fn candidates(
     depth: Option<&DepthMap>,
     opts: &ReconstructOptions,
 ) -> Candidates {
+    candidates_with(view, mask, DepthPrior::from_depth(depth), opts)
+}
+
+/// [`candidates`] under any [`DepthPrior`].
+pub fn candidates_with(
+    view: &View,
+    mask: &GrayImage,
+    prior: DepthPrior,
+    opts: &ReconstructOptions,
+) -> Candidates {
     let (w, h) = mask.dimensions();
     let field = inflation_field(mask);
-    let trusted = depth.map(|d| trusted_depth(view, mask, d));
-    let depth = trusted.as_ref();
+    let (depth, mid) = match prior {
+        DepthPrior::MidPlane => (None, None),
+        DepthPrior::Surface(d) => (Some(trusted_depth(view, mask, d)), None),
+        DepthPrior::MidSurface(m) => (None, Some(m)),
+    };
+    let depth = depth.as_ref();
     let r = opts.radius;
     let spacing = 2.0 * r;
     let smax = opts.max_inflation;
@@ -146,7 +182,7 @@ pub fn candidates(
                     }
                     z
                 }
-                None => opts.mid_depth,
+                None => mid_at(mid, opts, x, y),
             };
             (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
             zlo = zlo.min(z);
@@ -202,7 +238,7 @@ pub fn candidates(
                 let mut kx = k0.x;
                 while kx <= k1.x {
                     let p = (Vec3::new(kx, ky, kz) + 0.5) * spacing;
-                    if let Some(s) = site_inflation(view, mask, &field, depth, opts, p) {
+                    if let Some(s) = site_inflation(view, mask, &field, (depth, mid), opts, p) {
                         if s <= smax {
                             slice.push((s, p));
                         }
@@ -252,12 +288,20 @@ fn trusted_depth(view: &View, mask: &GrayImage, d: &DepthMap) -> DepthMap {
     out
 }
 
+/// The mid-plane's depth at pixel (x, y): the map's where it is known, else `mid_depth`.
+fn mid_at(mid: Option<&DepthMap>, opts: &ReconstructOptions, x: u32, y: u32) -> f32 {
+    match mid.map(|m| m.at(x, y)) {
+        Some(z) if z > 0.0 => z,
+        _ => opts.mid_depth,
+    }
+}
+
 /// The inflation s a lattice site needs to be inside, or `None` if no s puts it inside.
 fn site_inflation(
     view: &View,
     mask: &GrayImage,
     field: &[f32],
-    depth: Option<&DepthMap>,
+    (depth, mid): (Option<&DepthMap>, Option<&DepthMap>),
     opts: &ReconstructOptions,
     p: Vec3,
 ) -> Option<f32> {
@@ -271,7 +315,7 @@ fn site_inflation(
     }
     let hm = field[(y * mask.width() + x) as usize] * z / view.focal;
     match depth {
-        None => Some((z - opts.mid_depth).abs() / hm),
+        None => Some((z - mid_at(mid, opts, x, y)).abs() / hm),
         Some(d) => {
             let front = d.at(x, y);
             if front <= 0.0 || z < front {

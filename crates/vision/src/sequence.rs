@@ -36,7 +36,9 @@ use crate::learned::{DepthNet, Geometry};
 use crate::mls::MlsOptions;
 use crate::outlier::OutlierOptions;
 use crate::pipeline::{refine_to_count, Refine};
-use crate::reconstruct::{aggregate_background, candidates, Candidates, ReconstructOptions};
+use crate::reconstruct::{
+    aggregate_background, candidates_with, Candidates, DepthPrior, ReconstructOptions,
+};
 use crate::segment::{median_background, segment, SegmentOptions};
 
 /// Why a sequence cannot be reconstructed. Every message names the file or the option.
@@ -561,7 +563,7 @@ pub struct CountedFrame {
 #[allow(clippy::too_many_arguments)]
 pub fn reconstruct_at_count(
     view: &View,
-    (mask, depth): (&GrayImage, Option<&DepthMap>),
+    (mask, prior): (&GrayImage, DepthPrior),
     recon: &ReconstructOptions,
     refine: &Refine,
     n: usize,
@@ -582,7 +584,7 @@ pub fn reconstruct_at_count(
     for factor in [2.0f32, 4.0] {
         let mut o = recon.clone();
         o.max_inflation = asked * factor;
-        let c = candidates(view, mask, depth, &o);
+        let c = candidates_with(view, mask, prior, &o);
         if let Some(points) = refine_to_count(&c, n, refine, survival) {
             let inflation = c.inflation_for(n);
             return CountedFrame {
@@ -612,7 +614,7 @@ pub fn reconstruct_at_count(
 /// [`reconstruct_at_count`] with the sequence's options, timed into `timing`.
 fn reconstruct_frame(
     view: &View,
-    images: (&GrayImage, Option<&DepthMap>),
+    images: (&GrayImage, DepthPrior),
     params: &SequenceParams,
     n: usize,
     survival: &mut f64,
@@ -747,10 +749,9 @@ pub fn reconstruct_sequence(
         }
     }
     let view = params.camera.view();
-    // The learned reconstruction: predicted depth maps stand in for given ones below; the
-    // static boundary is still never aggregated from them.
+    // The learned reconstruction: a predicted mid-surface per frame, when no depth is given.
     let given_depth = depth.is_some();
-    let depth = match (depth, &params.learned_depth) {
+    let learned: Option<Vec<DepthMap>> = match (&depth, &params.learned_depth) {
         (None, Some(net)) => {
             let g = Geometry {
                 view,
@@ -765,9 +766,14 @@ pub fn reconstruct_sequence(
                     .collect(),
             )
         }
-        (d, _) => d,
+        _ => None,
     };
-    let boundary_depth = depth.as_deref().filter(|_| given_depth);
+    let prior_of = |k: usize| match (&depth, &learned) {
+        (Some(d), _) => DepthPrior::Surface(&d[k]),
+        (None, Some(l)) => DepthPrior::MidSurface(&l[k]),
+        (None, None) => DepthPrior::MidPlane,
+    };
+    let boundary_depth = depth.as_deref();
     if let Some((lo, hi)) = params.recon.bounds {
         if !view.sees_box(lo, hi) {
             return Err(SequenceError::Invalid(format!(
@@ -817,19 +823,14 @@ pub fn reconstruct_sequence(
     // Frame 0 decides the count and shows whether the container holds the fluid.
     let k0 = (0..masks.len()).find(|k| !empty.contains(k)).unwrap_or(0);
     let t0 = Instant::now();
-    let c0 = candidates(
-        &view,
-        &masks[k0],
-        depth.as_ref().map(|d| &d[k0]),
-        &params.recon,
-    );
+    let c0 = candidates_with(&view, &masks[k0], prior_of(k0), &params.recon);
     let carve0_ms = t0.elapsed().as_secs_f64() * 1e3;
     let n = params.count.unwrap_or_else(|| c0.natural_count());
     if let (Some(scene), Some(_)) = (&params.scene, params.recon.bounds) {
         // Carved without the container's support, frame 0 must lie (mostly) inside it.
         let mut free = params.recon.clone();
         free.bounds = None;
-        let c = candidates(&view, &masks[k0], depth.as_ref().map(|d| &d[k0]), &free);
+        let c = candidates_with(&view, &masks[k0], prior_of(k0), &free);
         let probe = c.take(n.min(c.sites.len())).unwrap_or_default();
         let solids = scene.build_boundary()?;
         let outside = solids.count_penetrations(&probe);
@@ -957,7 +958,7 @@ pub fn reconstruct_sequence(
                 }
             }
         } else {
-            let d = depth.as_ref().map(|d| &d[k]);
+            let d = prior_of(k);
             let c = match first.take() {
                 Some(c) if k == k0 => {
                     timing.carve_ms = carve0_ms;
@@ -965,7 +966,7 @@ pub fn reconstruct_sequence(
                 }
                 _ => {
                     let t1 = Instant::now();
-                    let c = candidates(&view, &masks[k], d, &params.recon);
+                    let c = candidates_with(&view, &masks[k], d, &params.recon);
                     timing.carve_ms = t1.elapsed().as_secs_f64() * 1e3;
                     c
                 }
