@@ -265,7 +265,8 @@ pub struct ReconstructArgs {
     /// Segmentation: colour differences below this (0–255) are never fluid.
     #[arg(long, default_value_t = SegmentOptions::default().min_difference)]
     pub min_difference: u8,
-    /// Skip frames where no fluid is found (default: stop with an error).
+    /// Skip frames where no fluid is found (default: give them the particles of the previous
+    /// frame, or of the first that shows fluid, and flag them).
     #[arg(long)]
     pub skip_empty: bool,
     /// Replace the contents of an existing output folder.
@@ -335,9 +336,12 @@ impl ReconstructArgs {
                 std_mul: self.outlier_std,
             }),
         };
-        if self.skip_empty {
-            p.empty = EmptyFrames::Skip;
-        }
+        // A frame without fluid is flagged, not the end of the run (unless skipped).
+        p.empty = if self.skip_empty {
+            EmptyFrames::Skip
+        } else {
+            EmptyFrames::Repeat
+        };
         if self.recon == ReconMethod::Learned {
             p.learned_depth = Some(load_depth_net(&self.recon_model)?);
         }

@@ -77,7 +77,8 @@ pub enum EmptyFrames {
     Fail,
     /// Leave them out (no `fluid_NNNNN.ply` for them).
     Skip,
-    /// Repeat the previous frame's particles and flag the frame (frame 0 must show fluid).
+    /// Repeat the previous frame's particles and flag the frame; frames before the first
+    /// that shows fluid take that frame's particles.
     Repeat,
 }
 
@@ -739,12 +740,6 @@ pub fn reconstruct_sequence(
                     ),
                 ))
             }
-            EmptyFrames::Repeat if k == 0 => {
-                return Err(input(
-                    &paths[0],
-                    format!("no fluid found in the first frame, which gives the particle count ({hint})"),
-                ))
-            }
             _ => {}
         }
     }
@@ -938,6 +933,31 @@ pub fn reconstruct_sequence(
                         reason: why,
                     });
                     p.clone()
+                }
+                (EmptyFrames::Repeat, None) => {
+                    // Leading frames without fluid (e.g. clear water not yet seen against a
+                    // flat wall): the first frame that shows fluid stands in for them.
+                    let c = candidates_with(&view, &masks[k0], prior_of(k0), &params.recon);
+                    let mut scratch = survival;
+                    let mut t = FrameTiming::default();
+                    let (p, _) = reconstruct_frame(
+                        &view,
+                        (&masks[k0], prior_of(k0)),
+                        params,
+                        n,
+                        &mut scratch,
+                        c,
+                        &mut t,
+                    );
+                    let why = format!(
+                        "no fluid found; used the particles of frame {k0}, the first that shows fluid"
+                    );
+                    on_event(Event::Warning(&format!("{}: {why}", paths[k].display())));
+                    flagged.push(FrameFlag {
+                        frame: k,
+                        reason: why,
+                    });
+                    p
                 }
                 _ => {
                     on_event(Event::Warning(&format!(
