@@ -176,6 +176,46 @@ fn reconstruct_bad_input_names_the_file() {
         &["away.toml", "does not contain the scene's container"],
     );
 
+    // A learned-reconstruction model of the wrong kind: refused, naming the file.
+    let junk = dir.join("junk.safetensors");
+    std::fs::write(&junk, b"not a model").unwrap();
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&mixed),
+        "--camera",
+        s(&cam),
+        "--recon",
+        "learned",
+        "--recon-model",
+        s(&junk),
+        "--out",
+        s(&out("o4c")),
+    ]);
+    fails_with((ok, text), &["junk.safetensors", "not a safetensors"]);
+    let cconv_model =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv_default.safetensors");
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&mixed),
+        "--camera",
+        s(&cam),
+        "--recon",
+        "learned",
+        "--recon-model",
+        s(&cconv_model),
+        "--out",
+        s(&out("o4d")),
+    ]);
+    fails_with(
+        (ok, text),
+        &[
+            "cconv_default.safetensors",
+            "not a reconstruction depth model",
+        ],
+    );
+
     // A frame without fluid: stop, or skip when asked.
     let plain = dir.join("plain");
     std::fs::create_dir(&plain).unwrap();
@@ -301,7 +341,8 @@ fn eval_recon_reports_every_row() {
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let rows = rows.as_array().unwrap();
-    assert_eq!(rows.len(), 5);
+    // Inflation ×3, depth-given, lattice floor, learned ×2.
+    assert_eq!(rows.len(), 7);
     for r in rows {
         assert!(r["chamfer_m2"].as_f64().unwrap().is_finite());
         if r["row"] != "lattice floor" {

@@ -55,8 +55,8 @@ pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
     let r = scene.solver.particle_radius;
     let spacing = 2.0 * r;
     let plate = images::read_rgb(&dir.join("background/background.png"))?;
-    let segmentations = [SegmentMethod::Colour, SegmentMethod::Structure]
-        .map(SegmentOptions::for_method);
+    let segmentations =
+        [SegmentMethod::Colour, SegmentMethod::Structure].map(SegmentOptions::for_method);
     let mut out = Vec::new();
     for (f, (m, t)) in frames.iter().zip(masks.iter().zip(&truth)) {
         let rgb = images::read_rgb(f)?;
@@ -73,10 +73,24 @@ pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
             .map(|q| Vec3::from(*q))
             .collect();
         let z = learned::mid_depth_map(&view, &particles, r, rgb.dimensions());
-        out.push(TrainingFrame::new(&rgb, &mask, &z, &g, spacing, PIXEL_STRIDE));
+        out.push(TrainingFrame::new(
+            &rgb,
+            &mask,
+            &z,
+            &g,
+            spacing,
+            PIXEL_STRIDE,
+        ));
         for opts in &segmentations {
             let seg = segment(&rgb, &plate, opts).mask;
-            out.push(TrainingFrame::new(&rgb, &seg, &z, &g, spacing, PIXEL_STRIDE));
+            out.push(TrainingFrame::new(
+                &rgb,
+                &seg,
+                &z,
+                &g,
+                spacing,
+                PIXEL_STRIDE,
+            ));
         }
     }
     Ok(out)

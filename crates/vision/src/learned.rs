@@ -403,8 +403,14 @@ pub fn mid_depth_map(view: &View, particles: &[Vec3], r: f32, (w, h): (u32, u32)
             continue;
         }
         let rp = view.focal * r / z;
-        let (x0, x1) = ((u - rp).floor().max(0.0), (u + rp).ceil().min(w as f32 - 1.0));
-        let (y0, y1) = ((v - rp).floor().max(0.0), (v + rp).ceil().min(h as f32 - 1.0));
+        let (x0, x1) = (
+            (u - rp).floor().max(0.0),
+            (u + rp).ceil().min(w as f32 - 1.0),
+        );
+        let (y0, y1) = (
+            (v - rp).floor().max(0.0),
+            (v + rp).ceil().min(h as f32 - 1.0),
+        );
         if x1 < x0 || y1 < y0 {
             continue;
         }
@@ -484,30 +490,31 @@ impl TrainingFrame {
 /// eq. 14 on one frame, and its gradient with respect to every weight (same layout as
 /// the net's), with eq. 13's nearest neighbours fixed at the current prediction.
 pub struct LossAndGradient {
-    pub chamfer: f32,
-    pub orth: f32,
+    pub chamfer: f64,
+    pub orth: f64,
     pub gw: [Vec<f32>; 3],
     pub gb: [Vec<f32>; 3],
 }
 
 /// eq. 12 on one feature map (n × c, row-major): the mean squared entry of UᵀU − I with
 /// U = H/√n, and its gradient with respect to H.
-fn orthogonality(h: &[f32], n: usize, c: usize) -> (f32, Vec<f32>) {
-    let mut g = vec![0.0f32; c * c];
+fn orthogonality(h: &[f32], n: usize, c: usize) -> (f64, Vec<f32>) {
+    let mut g64 = vec![0.0f64; c * c];
     for r in 0..n {
         let row = &h[r * c..(r + 1) * c];
         for a in 0..c {
             for b in 0..c {
-                g[a * c + b] += row[a] * row[b];
+                g64[a * c + b] += row[a] as f64 * row[b] as f64;
             }
         }
     }
     for a in 0..c {
         for b in 0..c {
-            g[a * c + b] = g[a * c + b] / n as f32 - if a == b { 1.0 } else { 0.0 };
+            g64[a * c + b] = g64[a * c + b] / n as f64 - if a == b { 1.0 } else { 0.0 };
         }
     }
-    let loss = g.iter().map(|v| v * v).sum::<f32>() / (c * c) as f32;
+    let loss = g64.iter().map(|v| v * v).sum::<f64>() / (c * c) as f64;
+    let g: Vec<f32> = g64.iter().map(|v| *v as f32).collect();
     // d/dH of Σ G² / c², G = HᵀH/n − I: 4·H·G / (n·c²).
     let k = 4.0 / (n * c * c) as f32;
     let mut dh = vec![0.0f32; n * c];
@@ -551,6 +558,17 @@ fn dense_backward(
 impl DepthNet {
     /// eq. 14 on `frame` and its gradient (see [`LossAndGradient`]).
     pub fn loss_and_gradient(&self, frame: &TrainingFrame, orth_weight: f32) -> LossAndGradient {
+        self.loss_with_pairs(frame, orth_weight, None).0
+    }
+
+    /// [`DepthNet::loss_and_gradient`] with eq. 13's nearest neighbours given (prediction →
+    /// truth, truth → prediction) instead of searched; returns the pairs used.
+    fn loss_with_pairs(
+        &self,
+        frame: &TrainingFrame,
+        orth_weight: f32,
+        pairs: Option<&(Vec<usize>, Vec<usize>)>,
+    ) -> (LossAndGradient, (Vec<usize>, Vec<usize>)) {
         let n = frame.pixels.len();
         let x: Vec<f32> = frame.pixels.iter().flat_map(|p| p.features).collect();
         let prior: Vec<f32> = frame.pixels.iter().map(|p| p.prior_logit).collect();
@@ -566,19 +584,27 @@ impl DepthNet {
         let unit = frame.spacing * frame.spacing;
         // eq. 13 both ways, with the gradient on the predicted points.
         let mut grad_p = vec![Vec3::ZERO; n];
-        let mut chamfer = 0.0f32;
-        if n > 0 {
-            let (tt, tp) = (KdTree::new(&truth), KdTree::new(&pred));
-            for (i, p) in pred.iter().enumerate() {
-                let (j, d2) = tt.nearest_one(*p);
-                chamfer += d2 / (n as f32 * unit);
-                grad_p[i] += 2.0 * (*p - truth[j]) / (n as f32 * unit);
+        let mut chamfer = 0.0f64;
+        let used = match pairs {
+            Some(p) => p.clone(),
+            None if n > 0 => {
+                let (tt, tp) = (KdTree::new(&truth), KdTree::new(&pred));
+                (
+                    pred.iter().map(|p| tt.nearest_one(*p).0).collect(),
+                    truth.iter().map(|q| tp.nearest_one(*q).0).collect(),
+                )
             }
-            for q in &truth {
-                let (j, d2) = tp.nearest_one(*q);
-                chamfer += d2 / (n as f32 * unit);
-                grad_p[j] += 2.0 * (pred[j] - *q) / (n as f32 * unit);
-            }
+            None => (Vec::new(), Vec::new()),
+        };
+        for (i, &j) in used.0.iter().enumerate() {
+            let d = pred[i] - truth[j];
+            chamfer += d.length_squared() as f64 / (n as f64 * unit as f64);
+            grad_p[i] += 2.0 * d / (n as f32 * unit);
+        }
+        for (q, &j) in truth.iter().zip(&used.1) {
+            let d = pred[j] - *q;
+            chamfer += d.length_squared() as f64 / (n as f64 * unit as f64);
+            grad_p[j] += 2.0 * d / (n as f32 * unit);
         }
         // Through p = unproject(u, v, z) = eye + z·ray, z = z_in + σ(o)(z_out − z_in).
         let d_o: Vec<f32> = (0..n)
@@ -604,12 +630,15 @@ impl DepthNet {
             *d = (*d + orth_weight * o) * (1.0 - h * h);
         }
         dense_backward(&x, &d_h1, n, &self.w[0], SHAPES[0], gw0, gb0);
-        LossAndGradient {
-            chamfer,
-            orth: orth1 + orth2,
-            gw,
-            gb,
-        }
+        (
+            LossAndGradient {
+                chamfer,
+                orth: orth1 + orth2,
+                gw,
+                gb,
+            },
+            used,
+        )
     }
 }
 
@@ -665,7 +694,7 @@ pub fn train(
         .collect();
     let mut v = m.clone();
     let mut log = Vec::new();
-    let (mut sum_cd, mut sum_orth, mut count) = (0.0f32, 0.0f32, 0usize);
+    let (mut sum_cd, mut sum_orth, mut count) = (0.0f64, 0.0f64, 0usize);
     for it in 1..=opts.iterations {
         let f = usable[rng.random_range(0..usable.len())];
         let g = net.loss_and_gradient(f, opts.orth_weight);
@@ -695,8 +724,8 @@ pub fn train(
         let line = (it % 100 == 0 || it == opts.iterations).then(|| {
             let l = TrainLog {
                 iteration: it,
-                chamfer: sum_cd / count as f32,
-                orth: sum_orth / count as f32,
+                chamfer: (sum_cd / count as f64) as f32,
+                orth: (sum_orth / count as f64) as f32,
             };
             (sum_cd, sum_orth, count) = (0.0, 0.0, 0);
             l
@@ -741,13 +770,14 @@ mod tests {
         let frame = toy_frame();
         assert!(frame.pixels.len() > 100);
         let net = DepthNet::new(4);
-        let g = net.loss_and_gradient(&frame, ORTH_WEIGHT);
+        let (g, pairs) = net.loss_with_pairs(&frame, ORTH_WEIGHT, None);
+        // The gradient is exact with eq. 13's nearest neighbours held fixed (as training
+        // holds them within a step): the differences hold them fixed too.
         let loss = |n: &DepthNet| {
-            let l = n.loss_and_gradient(&frame, ORTH_WEIGHT);
-            (l.chamfer + ORTH_WEIGHT * l.orth) as f64
+            let l = n.loss_with_pairs(&frame, ORTH_WEIGHT, Some(&pairs)).0;
+            l.chamfer + ORTH_WEIGHT as f64 * l.orth
         };
-        // Central differences on a spread of weights of every layer. eq. 13's nearest
-        // neighbours are piecewise constant, so steps stay small.
+        // Central differences on a spread of weights of every layer.
         for (layer, idx) in [(0, 3), (0, 100), (1, 17), (1, 900), (2, 5), (2, 31)] {
             let h = 1e-3f32;
             let (mut up, mut down) = (net.clone(), net.clone());
@@ -794,7 +824,8 @@ mod tests {
 
     #[test]
     fn the_mid_surface_of_a_ball_is_its_centre_depth() {
-        let cam = test_camera(60, 40);
+        // Large enough that the far spheres still cover pixel centres (radius ≈ 2.5 px).
+        let cam = test_camera(400, 300);
         let view = cam.view();
         // A ball of radius 0.3 at the origin, on the 2r lattice of r = 0.02.
         let mut pts = Vec::new();
@@ -808,7 +839,7 @@ mod tests {
                 }
             }
         }
-        let m = mid_depth_map(&view, &pts, 0.02, (60, 40));
+        let m = mid_depth_map(&view, &pts, 0.02, (400, 300));
         let (u, v, z) = view.project(Vec3::ZERO).unwrap();
         let centre = m.at(u as u32, v as u32);
         assert!((centre - z).abs() < 0.03, "mid {centre}, centre depth {z}");

@@ -725,23 +725,18 @@ pub fn reconstruct_sequence(
         .filter(|&k| masks[k].pixels().all(|p| p.0[0] == 0))
         .collect();
     let hint = "check --background / --min-difference, or the masks";
-    if let Some(&k) = empty.first() {
-        match params.empty {
-            EmptyFrames::Fail => {
-                return Err(input(
-                    &paths[k],
-                    format!(
-                        "no fluid found in this frame{} (pass --skip-empty to skip such frames, or {hint})",
-                        if empty.len() > 1 {
-                            format!(" and {} others", empty.len() - 1)
-                        } else {
-                            String::new()
-                        }
-                    ),
-                ))
-            }
-            _ => {}
-        }
+    if let (Some(&k), EmptyFrames::Fail) = (empty.first(), params.empty) {
+        return Err(input(
+            &paths[k],
+            format!(
+                "no fluid found in this frame{} (pass --skip-empty to skip such frames, or {hint})",
+                if empty.len() > 1 {
+                    format!(" and {} others", empty.len() - 1)
+                } else {
+                    String::new()
+                }
+            ),
+        ));
     }
     let view = params.camera.view();
     // The learned reconstruction: a predicted mid-surface per frame, when no depth is given.
