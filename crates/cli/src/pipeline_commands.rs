@@ -179,7 +179,7 @@ impl RunArgs {
             recon_model: self.recon_model.clone(),
             close_radius: None,
             open_radius: segment.open_radius,
-            min_difference: segment.min_difference,
+            min_difference: None,
             skip_empty: false,
             force: false,
             resume: self.resume,

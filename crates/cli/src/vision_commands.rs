@@ -262,9 +262,10 @@ pub struct ReconstructArgs {
     /// Segmentation: opening radius (1 = 3×3).
     #[arg(long, default_value_t = SegmentOptions::default().open_radius)]
     pub open_radius: u8,
-    /// Segmentation: colour differences below this (0–255) are never fluid.
-    #[arg(long, default_value_t = SegmentOptions::default().min_difference)]
-    pub min_difference: u8,
+    /// Segmentation: differences below this (0–255) are never fluid (default 20 for colour,
+    /// 14 for structure).
+    #[arg(long)]
+    pub min_difference: Option<u8>,
     /// Skip frames where no fluid is found (default: give them the particles of the previous
     /// frame, or of the first that shows fluid, and flag them).
     #[arg(long)]
@@ -326,7 +327,7 @@ impl ReconstructArgs {
         p.segment = SegmentOptions {
             open_radius: self.open_radius,
             close_radius: self.close_radius.unwrap_or(defaults.close_radius),
-            min_difference: self.min_difference,
+            min_difference: self.min_difference.unwrap_or(defaults.min_difference),
             ..defaults
         };
         p.refine = Refine {

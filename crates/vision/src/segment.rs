@@ -63,15 +63,17 @@ pub struct SegmentOptions {
 
 impl SegmentOptions {
     /// The settings for `method`: [`SegmentMethod::Structure`] closes over 11×11, since a
-    /// transparent body's outline comes in fragments.
+    /// transparent body's outline comes in fragments, and counts differences from 14 of 255
+    /// (its faint edges are the evidence).
     pub fn for_method(method: SegmentMethod) -> Self {
-        let close_radius = match method {
-            SegmentMethod::Colour => 3,
-            SegmentMethod::Structure => 5,
+        let (close_radius, min_difference) = match method {
+            SegmentMethod::Colour => (3, 20),
+            SegmentMethod::Structure => (5, 14),
         };
         Self {
             method,
             close_radius,
+            min_difference,
             ..Self::default()
         }
     }
@@ -130,8 +132,10 @@ pub struct Segmentation {
 /// Half-width of the window of [`structure_difference`]'s local statistics (7×7).
 const STRUCTURE_WINDOW: usize = 3;
 /// The plate's local standard deviation (grey levels) from which it counts as fully
-/// textured, so that a drop of the correlation means distortion rather than noise.
-const TEXTURED_STD: f32 = 6.0;
+/// textured, so that a drop of the correlation means distortion rather than noise. Chosen on
+/// the tune split of `bench/pathtraced` (6 → 1.5 raised its mean mask IoU 0.56 → 0.73, with
+/// the threshold floor below).
+const TEXTURED_STD: f32 = 1.5;
 /// Weight of the correlation drop (1 − NCC ∈ [0, 2]) on a textured plate, grey levels.
 const CORRELATION_WEIGHT: f32 = 60.0;
 /// New local contrast on a flat plate (edges, highlights) counts above this many grey

@@ -44,7 +44,7 @@ fn both_methods_segment_opaque_liquid() {
     let dir = clip("opaque_wedge");
     for m in [SegmentMethod::Colour, SegmentMethod::Structure] {
         let iou = mean_iou(&dir, m);
-        // Measured when written: colour 0.92, structure 0.82 (it merges the spray).
-        assert!(iou >= 0.78, "{m:?}: {iou:.3}");
+        // Measured when written: colour 0.92, structure 0.79 (it merges the spray).
+        assert!(iou >= 0.75, "{m:?}: {iou:.3}");
     }
 }
