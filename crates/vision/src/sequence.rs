@@ -739,30 +739,31 @@ pub fn reconstruct_sequence(
         ));
     }
     let view = params.camera.view();
-    // The learned reconstruction: a predicted mid-surface per frame, when no depth is given.
+    // The learned reconstruction: a predicted mid-surface per frame, when no depth is given,
+    // made when the frame is reconstructed (not kept for the whole video).
     let given_depth = depth.is_some();
-    let learned: Option<Vec<DepthMap>> = match (&depth, &params.learned_depth) {
-        (None, Some(net)) => {
-            let g = Geometry {
-                view,
-                bounds: params.recon.bounds,
-                reference_depth: params.recon.mid_depth,
-            };
-            Some(
-                frames
-                    .iter()
-                    .zip(&masks)
-                    .map(|(f, m)| net.depth_map(f, m, &g))
-                    .collect(),
-            )
+    let geometry = Geometry {
+        view,
+        bounds: params.recon.bounds,
+        reference_depth: params.recon.mid_depth,
+    };
+    let learned_at = |k: usize| -> Option<DepthMap> {
+        match (&depth, &params.learned_depth) {
+            (None, Some(net)) => Some(net.depth_map(&frames[k], &masks[k], &geometry)),
+            _ => None,
         }
-        _ => None,
     };
-    let prior_of = |k: usize| match (&depth, &learned) {
-        (Some(d), _) => DepthPrior::Surface(&d[k]),
-        (None, Some(l)) => DepthPrior::MidSurface(&l[k]),
-        (None, None) => DepthPrior::MidPlane,
-    };
+    fn prior_for<'a>(
+        depth: &'a Option<Vec<DepthMap>>,
+        k: usize,
+        learned: &'a Option<DepthMap>,
+    ) -> DepthPrior<'a> {
+        match (depth, learned) {
+            (Some(d), _) => DepthPrior::Surface(&d[k]),
+            (None, Some(l)) => DepthPrior::MidSurface(l),
+            (None, None) => DepthPrior::MidPlane,
+        }
+    }
     let boundary_depth = depth.as_deref();
     if let Some((lo, hi)) = params.recon.bounds {
         if !view.sees_box(lo, hi) {
@@ -813,14 +814,20 @@ pub fn reconstruct_sequence(
     // Frame 0 decides the count and shows whether the container holds the fluid.
     let k0 = (0..masks.len()).find(|k| !empty.contains(k)).unwrap_or(0);
     let t0 = Instant::now();
-    let c0 = candidates_with(&view, &masks[k0], prior_of(k0), &params.recon);
+    let learned0 = learned_at(k0);
+    let c0 = candidates_with(
+        &view,
+        &masks[k0],
+        prior_for(&depth, k0, &learned0),
+        &params.recon,
+    );
     let carve0_ms = t0.elapsed().as_secs_f64() * 1e3;
     let n = params.count.unwrap_or_else(|| c0.natural_count());
     if let (Some(scene), Some(_)) = (&params.scene, params.recon.bounds) {
         // Carved without the container's support, frame 0 must lie (mostly) inside it.
         let mut free = params.recon.clone();
         free.bounds = None;
-        let c = candidates_with(&view, &masks[k0], prior_of(k0), &free);
+        let c = candidates_with(&view, &masks[k0], prior_for(&depth, k0, &learned0), &free);
         let probe = c.take(n.min(c.sites.len())).unwrap_or_default();
         let solids = scene.build_boundary()?;
         let outside = solids.count_penetrations(&probe);
@@ -932,12 +939,13 @@ pub fn reconstruct_sequence(
                 (EmptyFrames::Repeat, None) => {
                     // Leading frames without fluid (e.g. clear water not yet seen against a
                     // flat wall): the first frame that shows fluid stands in for them.
-                    let c = candidates_with(&view, &masks[k0], prior_of(k0), &params.recon);
+                    let prior = prior_for(&depth, k0, &learned0);
+                    let c = candidates_with(&view, &masks[k0], prior, &params.recon);
                     let mut scratch = survival;
                     let mut t = FrameTiming::default();
                     let (p, _) = reconstruct_frame(
                         &view,
-                        (&masks[k0], prior_of(k0)),
+                        (&masks[k0], prior),
                         params,
                         n,
                         &mut scratch,
@@ -973,14 +981,15 @@ pub fn reconstruct_sequence(
                 }
             }
         } else {
-            let d = prior_of(k);
+            let t1 = Instant::now();
+            let learned = if k == k0 { None } else { learned_at(k) };
+            let d = prior_for(&depth, k, if k == k0 { &learned0 } else { &learned });
             let c = match first.take() {
                 Some(c) if k == k0 => {
                     timing.carve_ms = carve0_ms;
                     c
                 }
                 _ => {
-                    let t1 = Instant::now();
                     let c = candidates_with(&view, &masks[k], d, &params.recon);
                     timing.carve_ms = t1.elapsed().as_secs_f64() * 1e3;
                     c
