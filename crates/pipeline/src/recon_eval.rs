@@ -174,7 +174,12 @@ fn simulate_and_film(
         &mut |_| {},
         &mut |w| eprintln!("note: {w}"),
     )?;
-    let truth = files
+    Ok((read_positions(&files)?, frames))
+}
+
+/// The positions of each particle file.
+pub(crate) fn read_positions(files: &[PathBuf]) -> Result<Vec<Vec<Vec3>>, PipelineError> {
+    files
         .iter()
         .map(|f| {
             Ok(rivulet_particles::read_particles(f)?
@@ -183,8 +188,19 @@ fn simulate_and_film(
                 .map(|q| Vec3::from(*q))
                 .collect())
         })
-        .collect::<Result<_, PipelineError>>()?;
-    Ok((truth, frames))
+        .collect()
+}
+
+/// The colour frames of a clip or render folder (`frame_*`, sorted), not its plate, masks
+/// or depth.
+pub(crate) fn frame_images(dir: &std::path::Path) -> Result<Vec<PathBuf>, PipelineError> {
+    Ok(images::list_frames(dir)?
+        .into_iter()
+        .filter(|f| {
+            f.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("frame_"))
+        })
+        .collect())
 }
 
 /// Filmed frames with their truth: a folder laid out as `rivulet render --depth --masks`
@@ -208,17 +224,7 @@ pub fn eval_clip(
 ) -> Result<Vec<EvalRow>, PipelineError> {
     let camera = Camera::load(&dir.join("camera.toml"))?;
     let scene = Scene::load(&dir.join("scene.toml"))?;
-    let truth_files = rivulet_particles::frame_files(&dir.join("truth"))?;
-    let truth = truth_files
-        .iter()
-        .map(|f| {
-            Ok(rivulet_particles::read_particles(f)?
-                .positions
-                .iter()
-                .map(|q| Vec3::from(*q))
-                .collect())
-        })
-        .collect::<Result<Vec<Vec<Vec3>>, PipelineError>>()?;
+    let truth = read_positions(&rivulet_particles::frame_files(&dir.join("truth"))?)?;
     let name = dir.file_name().map_or_else(
         || dir.display().to_string(),
         |n| n.to_string_lossy().into_owned(),
@@ -242,13 +248,7 @@ fn score_footage(p: &EvalReconParams, footage: &Footage) -> Result<Vec<EvalRow>,
         &footage.truth,
         &footage.frames_dir,
     );
-    let paths: Vec<PathBuf> = images::list_frames(frames_dir)?
-        .into_iter()
-        .filter(|f| {
-            f.file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with("frame_"))
-        })
-        .collect();
+    let paths = frame_images(frames_dir)?;
     if paths.len() != truth.len() {
         return Err(file_error(
             frames_dir,

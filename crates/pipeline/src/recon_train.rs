@@ -32,13 +32,7 @@ pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
         bounds: Some(bounds),
         reference_depth: view.depth_of(Vec3::from(camera.look_at)),
     };
-    let frames: Vec<PathBuf> = images::list_frames(dir)?
-        .into_iter()
-        .filter(|f| {
-            f.file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with("frame_"))
-        })
-        .collect();
+    let frames = crate::recon_eval::frame_images(dir)?;
     let masks = images::list_frames(&dir.join("masks"))?;
     let truth = rivulet_particles::frame_files(&dir.join("truth"))?;
     if masks.len() != frames.len() || truth.len() != frames.len() {
@@ -67,11 +61,7 @@ pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
                 "the frame, its mask and the clean plate differ in size".to_string(),
             ));
         }
-        let particles: Vec<Vec3> = rivulet_particles::read_particles(t)?
-            .positions
-            .iter()
-            .map(|q| Vec3::from(*q))
-            .collect();
+        let particles = crate::recon_eval::read_positions(std::slice::from_ref(t))?.remove(0);
         let z = learned::mid_depth_map(&view, &particles, r, rgb.dimensions());
         out.push(TrainingFrame::new(
             &rgb,

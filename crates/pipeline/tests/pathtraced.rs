@@ -99,3 +99,50 @@ fn reconstruct_with_the_learned_depth_keeps_the_count_on_every_frame() {
         assert!(set.positions.iter().flatten().all(|c| c.is_finite()));
     }
 }
+
+#[test]
+fn frames_without_fluid_at_the_start_and_in_the_middle_are_flagged_not_fatal() {
+    use rivulet_vision::sequence::{
+        reconstruct_sequence, EmptyFrames, FrameSource, SequenceParams,
+    };
+    let src = clip("opaque_wedge");
+    let work = tempfile::tempdir().unwrap();
+    let frames = work.path().join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let plate = src.join("background/background.png");
+    for k in 0..6 {
+        // Frames 0 and 3 show only the background, as clear water against a flat wall can.
+        let from = if k == 0 || k == 3 {
+            plate.clone()
+        } else {
+            src.join(format!("frame_{k:05}.png"))
+        };
+        std::fs::copy(from, frames.join(format!("frame_{k:05}.png"))).unwrap();
+    }
+    let scene = rivulet_scene::Scene::load(&src.join("scene.toml")).unwrap();
+    let camera = Camera::load(&src.join("camera.toml")).unwrap();
+    let mut p = SequenceParams::new(FrameSource::Dir(frames), camera, Some(scene)).unwrap();
+    p.background = Some(plate);
+    p.count = Some(1056);
+    p.empty = EmptyFrames::Repeat;
+    let out = work.path().join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    let summary = reconstruct_sequence(&p, &out, |_| {}).unwrap();
+    assert_eq!(summary.frames_written, 6);
+    let flagged: Vec<usize> = summary.flagged.iter().map(|f| f.frame).collect();
+    assert_eq!(flagged, [0, 3], "{:?}", summary.flagged);
+    assert!(summary.flagged[0]
+        .reason
+        .contains("frame 1, the first that shows fluid"));
+    assert!(summary.flagged[1].reason.contains("previous frame"));
+    let read = |k: usize| {
+        rivulet_particles::read_particles(&out.join(format!("fluid_{k:05}.ply")))
+            .unwrap()
+            .positions
+    };
+    for k in 0..6 {
+        assert_eq!(read(k).len(), 1056);
+    }
+    assert_eq!(read(0), read(1));
+    assert_eq!(read(3), read(2));
+}
