@@ -6,8 +6,10 @@
 //!
 //! **Why this representation.** A per-pixel network over a few features trains in seconds on
 //! 2 CPU cores and needs no GPU; an image-to-point-cloud network (PSGN-style) would need
-//! days here. Silhouette inflation fails mostly through depth, not shape: from an elevated
-//! camera a puddle on the floor is inflated into a heap standing at the look-at depth.
+//! days here. Silhouette inflation fails mostly through placement in depth: it puts every
+//! body on one plane at the look-at depth, wherever it has splashed to. (A first version
+//! predicted the visible surface for the depth-given path instead, and lost to inflation on
+//! every tune clip of `bench/pathtraced`.)
 //!
 //! **Inputs** (per pixel of the mask): the distance to the silhouette's edge over the
 //! component's largest (D/R), the component's angular size, where the pixel's ray enters and
@@ -15,7 +17,7 @@
 //! place in its component's bounding box, the ray's elevation, the frame's brightness and
 //! inflation's half-thickness there.
 //! **Output**: a fraction σ ∈ (0, 1) of the way from where the ray enters the container to
-//! where it leaves it (or meets the floor): the visible surface is always inside the
+//! where it leaves it (or meets the floor): the predicted middle is always inside the
 //! container. The network's output is added to the logit of the look-at depth (inflation's
 //! mid-plane) on that range, so it learns a correction to inflation, and an untrained
 //! network reconstructs almost as inflation does.
@@ -23,9 +25,8 @@
 //! **Training** ([`train`]): eq. 14, L = L_CD + α·L_Orth with α = 100. L_CD is eq. 13 between
 //! the predicted mid-surface (the mask's pixels back-projected at the predicted depth) and
 //! the true one ([`mid_depth_map`] of the true particles), in units of the particle spacing
-//! (2r)². L_Orth is
-//! eq. 12 over the network's hidden feature maps U_i (pixels × channels, scaled by 1/√n):
-//! the mean squared entry of U_iᵀU_i − I. Gradients are exact (hand-written backpropagation,
+//! (2r)². L_Orth is eq. 12 over the network's hidden feature maps U_i (pixels × channels,
+//! scaled by 1/√n): the mean squared entry of U_iᵀU_i − I. Gradients are exact (hand-written backpropagation,
 //! checked against finite differences in the tests); the nearest neighbours of eq. 13 are
 //! held fixed within a step, as usual for Chamfer training. Adam, one frame per step.
 //!

@@ -7,12 +7,13 @@
 //!   spheres of radius r, the scene's container and obstacles, a checkered floor; colour,
 //!   16-bit depth (millimetres, planar camera z) and fluid masks.
 //! * [`segment`]: frames → fluid masks without downloaded weights: background model (median
-//!   of frames or a clean plate), colour difference, Otsu, morphology, connected components.
-//! * [`reconstruct`]: masks (and optional depth) → a volumetric particle cloud at spacing 2r,
-//!   with the same particle count in every frame.
+//!   of frames or a clean plate), the colour difference or (for clear water) the change of
+//!   local structure, Otsu, morphology, connected components.
+//! * [`reconstruct`]: masks (and optional depth or a learned mid-surface) → a volumetric
+//!   particle cloud at spacing 2r, with the same particle count in every frame.
 //! * [`learned`]: the learned monocular reconstruction (eq. 12–14): a per-pixel network
-//!   that predicts the depth of the visible fluid surface, trained on path-traced and own
-//!   clips, shipped in the binary.
+//!   that predicts where the liquid's middle lies in depth, silhouette inflation's per-pixel
+//!   mid-plane; trained on path-traced and own clips, shipped in the binary.
 //! * [`mls`]: moving-least-squares refinement with PCL's `MovingLeastSquares` semantics.
 //! * [`outlier`]: statistical outlier removal with PCL's `StatisticalOutlierRemoval` semantics.
 //! * [`pipeline`]: one frame through carving, MLS and outlier removal at a fixed count.

@@ -102,8 +102,9 @@ pub struct SequenceParams {
     /// Particles per frame; default: frame 0's count at the disc-exact inflation s = 1.
     pub count: Option<usize>,
     pub empty: EmptyFrames,
-    /// Without `depth`: predict each frame's depth with this network (the learned
-    /// reconstruction, [`crate::learned`]) instead of silhouette inflation's mid-plane.
+    /// Without `depth`: predict each frame's per-pixel mid-surface with this network (the
+    /// learned reconstruction, [`crate::learned`]) instead of silhouette inflation's one
+    /// mid-plane.
     pub learned_depth: Option<DepthNet>,
     /// The fewest frames accepted (velocities need two).
     pub min_frames: usize,
@@ -277,7 +278,7 @@ pub struct SequenceSummary {
     pub radius: f32,
     pub mid_depth: f32,
     pub depth_given: bool,
-    /// Depth predicted by the learned reconstruction (no depth given).
+    /// The mid-surface predicted by the learned reconstruction (no depth given).
     #[serde(default)]
     pub learned_depth: bool,
     pub masks_given: bool,
