@@ -442,8 +442,9 @@ pub struct EvalReconArgs {
     /// Also write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Write side-by-side pictures (input frame | render of the refined reconstruction from
-    /// the same camera), one per shape, into this folder.
+    /// Write side-by-side pictures (input frame | mask | the refined inflation reconstruction
+    /// | the learned one, rendered from the same camera), one per shape or clip, into this
+    /// folder.
     #[arg(long)]
     pub pictures: Option<PathBuf>,
     /// MLS search radius in metres (default 3r).

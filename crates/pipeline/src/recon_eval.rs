@@ -41,8 +41,9 @@ pub struct EvalReconParams {
     pub camera: Camera,
     /// A prepared (empty, locked) working folder: per scene `NAME/sim/`, `NAME/frames/`.
     pub work: PathBuf,
-    /// Side-by-side pictures (input frame | render of the refined reconstruction from the
-    /// same camera), `NAME.png` in this folder.
+    /// Side-by-side pictures of the last scored frame (input frame | mask | the refined
+    /// inflation reconstruction | the learned one, rendered from the same camera),
+    /// `NAME.png` in this folder.
     pub pictures: Option<PathBuf>,
     /// MLS search radius in metres (default 3r) and its surface-only option.
     pub mls_radius: Option<f32>,
@@ -315,6 +316,7 @@ fn score_footage(p: &EvalReconParams, footage: &Footage) -> Result<Vec<EvalRow>,
     let mut ms = [0.0f64; ROWS.len()];
     let mut iou = 0.0;
     let mut last = Vec::new();
+    let mut last_learned = Vec::new();
     let mut survival = [1.0f64; ROWS.len()];
     let mut flagged = [0usize; ROWS.len()];
     let mut empty = 0usize;
@@ -374,6 +376,8 @@ fn score_footage(p: &EvalReconParams, footage: &Footage) -> Result<Vec<EvalRow>,
                 last = pts;
                 last_mask = mask.clone();
                 last_frame = k;
+            } else if row == 5 {
+                last_learned = pts;
             }
         }
     }
@@ -384,19 +388,30 @@ fn score_footage(p: &EvalReconParams, footage: &Footage) -> Result<Vec<EvalRow>,
         ));
     }
     if let Some(pics) = &p.pictures {
-        // Input frame | mask | the refined reconstruction rendered from the same camera.
+        // Input frame | mask | the refined inflation reconstruction | the learned one (raw),
+        // each rendered by rivulet from the same camera.
         let bd = Backdrop::of_scene(view, scene)?;
-        let rec = bd.render(
-            &last.iter().map(|q| q.to_array()).collect::<Vec<_>>(),
-            SPLAT_SCALE * r,
-        );
+        let render = |pts: &[Vec3]| {
+            bd.render(
+                &pts.iter().map(|q| q.to_array()).collect::<Vec<_>>(),
+                SPLAT_SCALE * r,
+            )
+            .rgb
+        };
         let input = &frames[last_frame];
         let (w, h) = input.dimensions();
-        let mut side = RgbImage::new(3 * w, h);
-        image::imageops::overlay(&mut side, input, 0, 0);
-        let mask_rgb = image::DynamicImage::ImageLuma8(last_mask).to_rgb8();
-        image::imageops::overlay(&mut side, &mask_rgb, w as i64, 0);
-        image::imageops::overlay(&mut side, &rec.rgb, 2 * w as i64, 0);
+        let mut panels = vec![
+            input.clone(),
+            image::DynamicImage::ImageLuma8(last_mask).to_rgb8(),
+            render(&last),
+        ];
+        if !last_learned.is_empty() {
+            panels.push(render(&last_learned));
+        }
+        let mut side = RgbImage::new(panels.len() as u32 * w, h);
+        for (i, panel) in panels.iter().enumerate() {
+            image::imageops::overlay(&mut side, panel, i as i64 * w as i64, 0);
+        }
         images::write_rgb(&pics.join(format!("{name}.png")), &side)?;
     }
     let scored = (frames.len() - empty) as f64;
