@@ -86,8 +86,33 @@ pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
     Ok(out)
 }
 
-/// Trains on every frame of `clips` and returns the model, with its provenance (clips,
-/// frames, iterations, seed, wall time, final losses) in its metadata, and the log.
+/// The SHA-256 (hex) over every file [`clip_frames`] reads from `clips`, in order: the
+/// model's record of its training data.
+pub fn clips_sha256(clips: &[PathBuf]) -> Result<String, PipelineError> {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    for dir in clips {
+        let mut files = vec![
+            dir.join("camera.toml"),
+            dir.join("scene.toml"),
+            dir.join("background/background.png"),
+        ];
+        files.extend(crate::recon_eval::frame_images(dir)?);
+        files.extend(images::list_frames(&dir.join("masks"))?);
+        files.extend(rivulet_particles::frame_files(&dir.join("truth"))?);
+        for f in files {
+            let bytes =
+                std::fs::read(&f).map_err(|e| file_error(&f, format!("cannot read: {e}")))?;
+            h.update((bytes.len() as u64).to_le_bytes());
+            h.update(&bytes);
+        }
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Trains on every frame of `clips` and returns the model, with its provenance (clips and
+/// the SHA-256 of their files, frames, iterations, seed, wall time, final losses) in its
+/// metadata, and the log.
 pub fn train_recon(
     clips: &[PathBuf],
     opts: &TrainOptions,
@@ -110,6 +135,7 @@ pub fn train_recon(
         .collect();
     let last = log.last().expect("at least one iteration");
     for (k, v) in [
+        ("data_sha256", clips_sha256(clips)?),
         ("clips", names.join(",")),
         ("frames", frames.len().to_string()),
         ("iterations", opts.iterations.to_string()),
