@@ -219,6 +219,13 @@ def fluid_mesh(positions, r):
     return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.triangles, dtype=np.int64)
 
 
+def floor_plane(y0, half=30.0):
+    """The floor: a large square at the container's bottom, as (vertices, triangles)."""
+    v = np.array([[-half, y0, -half], [half, y0, -half], [half, y0, half], [-half, y0, half]],
+                 dtype=np.float64)
+    return v, np.array([[0, 2, 1], [0, 3, 2]])
+
+
 def facing(verts, tris, eye):
     """Triangles whose normal (facing the fluid) faces the camera: what an open-fronted
     view of the container shows, as rivulet's own renderer draws it."""
@@ -258,6 +265,18 @@ def material(bpy, name, kind):
     # Textured solids: procedural, so nothing is downloaded.
     coord = nt.nodes.new("ShaderNodeTexCoord")
     bsdf.inputs["Roughness"].default_value = 0.6
+
+    def ramped(node, inputs, lo, hi):
+        """A procedural texture in object coordinates, its factor mapped from lo to hi."""
+        tex = nt.nodes.new(node)
+        for k, v in inputs.items():
+            tex.inputs[k].default_value = v
+        ramp = nt.nodes.new("ShaderNodeValToRGB")
+        ramp.color_ramp.elements[0].color = (*lo, 1)
+        ramp.color_ramp.elements[1].color = (*hi, 1)
+        link(coord.outputs["Object"], tex.inputs["Vector"])
+        link(tex.outputs["Fac"], ramp.inputs["Fac"])
+        link(ramp.outputs["Color"], bsdf.inputs["Base Color"])
     if kind == "checker":
         tex = nt.nodes.new("ShaderNodeTexChecker")
         tex.inputs["Color1"].default_value = (0.75, 0.75, 0.72, 1)
@@ -274,38 +293,15 @@ def material(bpy, name, kind):
         link(coord.outputs["Object"], tex.inputs["Vector"])
         link(tex.outputs["Color"], bsdf.inputs["Base Color"])
     elif kind == "wood":
-        tex = nt.nodes.new("ShaderNodeTexWave")
-        tex.inputs["Scale"].default_value = 1.5
-        tex.inputs["Distortion"].default_value = 6.0
-        tex.inputs["Detail"].default_value = 3.0
-        ramp = nt.nodes.new("ShaderNodeValToRGB")
-        ramp.color_ramp.elements[0].color = (0.32, 0.17, 0.07, 1)
-        ramp.color_ramp.elements[1].color = (0.72, 0.5, 0.3, 1)
-        link(coord.outputs["Object"], tex.inputs["Vector"])
-        link(tex.outputs["Fac"], ramp.inputs["Fac"])
-        link(ramp.outputs["Color"], bsdf.inputs["Base Color"])
+        ramped("ShaderNodeTexWave", dict(Scale=1.5, Distortion=6.0, Detail=3.0),
+               (0.32, 0.17, 0.07), (0.72, 0.5, 0.3))
     elif kind == "marble":
-        tex = nt.nodes.new("ShaderNodeTexNoise")
-        tex.inputs["Scale"].default_value = 3.0
-        tex.inputs["Detail"].default_value = 8.0
-        tex.inputs["Distortion"].default_value = 2.0
-        ramp = nt.nodes.new("ShaderNodeValToRGB")
-        ramp.color_ramp.elements[0].color = (0.2, 0.22, 0.24, 1)
-        ramp.color_ramp.elements[1].color = (0.9, 0.9, 0.88, 1)
-        link(coord.outputs["Object"], tex.inputs["Vector"])
-        link(tex.outputs["Fac"], ramp.inputs["Fac"])
-        link(ramp.outputs["Color"], bsdf.inputs["Base Color"])
+        ramped("ShaderNodeTexNoise", dict(Scale=3.0, Detail=8.0, Distortion=2.0),
+               (0.2, 0.22, 0.24), (0.9, 0.9, 0.88))
         bsdf.inputs["Roughness"].default_value = 0.25
     elif kind == "concrete":
         # Nearly featureless: the hard case for seeing clear water against its background.
-        tex = nt.nodes.new("ShaderNodeTexNoise")
-        tex.inputs["Scale"].default_value = 40.0
-        ramp = nt.nodes.new("ShaderNodeValToRGB")
-        ramp.color_ramp.elements[0].color = (0.42, 0.42, 0.4, 1)
-        ramp.color_ramp.elements[1].color = (0.5, 0.5, 0.48, 1)
-        link(coord.outputs["Object"], tex.inputs["Vector"])
-        link(tex.outputs["Fac"], ramp.inputs["Fac"])
-        link(ramp.outputs["Color"], bsdf.inputs["Base Color"])
+        ramped("ShaderNodeTexNoise", dict(Scale=40.0), (0.42, 0.42, 0.4), (0.5, 0.5, 0.48))
         bsdf.inputs["Roughness"].default_value = 0.8
     else:
         raise ValueError(kind)
@@ -324,7 +320,7 @@ def add_mesh(bpy, name, verts, tris, mat, smooth=False):
     return ob
 
 
-def setup_blender(clip, cam, solids, lo):
+def setup_blender(clip, cam, solids, floor, lo):
     import bpy
     from mathutils import Matrix, Vector
 
@@ -353,11 +349,7 @@ def setup_blender(clip, cam, solids, lo):
 
     surround = material(bpy, "surround", clip["background"])
     wall = material(bpy, "wall", "concrete" if clip["background"] != "concrete" else "checker")
-    # The floor: a large plane at the container's bottom.
-    y0 = lo[1]
-    s = 30.0
-    floor_v = np.array([[-s, y0, -s], [s, y0, -s], [s, y0, s], [-s, y0, s]])
-    add_mesh(bpy, "floor", floor_v, np.array([[0, 2, 1], [0, 3, 2]]), surround)
+    add_mesh(bpy, "floor", *floor, surround)
     for name, (v, t) in solids.items():
         add_mesh(bpy, name, v, t, wall if name == "container" else surround)
 
@@ -543,9 +535,8 @@ def make_clip(clip, out_root, work):
             t = t[~np.all(np.isclose(v[t][:, :, 1], lo[1]), axis=1)]
         solids[fn[:-4]] = (v, t)
 
-    bpy, liquid = setup_blender(clip, cam, solids, lo)
-    floor = (np.array([[-30, lo[1], -30], [30, lo[1], -30], [30, lo[1], 30], [-30, lo[1], 30]],
-                      dtype=np.float64), np.array([[0, 2, 1], [0, 3, 2]]))
+    floor = floor_plane(lo[1])
+    bpy, liquid = setup_blender(clip, cam, solids, floor, lo)
     solid_list = [floor] + list(solids.values())
     cost = {"render_s": 0.0, "mesh_s": 0.0, "truth_s": 0.0}
     plate = os.path.join(out, "background", "background.png")
