@@ -36,9 +36,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use glam::Vec3;
-use image::{GrayImage, Luma, RgbImage};
-use imageproc::distance_transform::euclidean_squared_distance_transform;
-use imageproc::region_labelling::{connected_components, Connectivity};
+use image::{GrayImage, RgbImage};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use safetensors::tensor::{Dtype, TensorView};
@@ -47,6 +45,7 @@ use safetensors::SafeTensors;
 use crate::camera::View;
 use crate::images::DepthMap;
 use crate::metrics::KdTree;
+use crate::reconstruct::Silhouette;
 use crate::VisionError;
 
 /// Inputs per pixel.
@@ -131,40 +130,29 @@ fn ray_box(view: &View, u: f32, v: f32, lo: Vec3, hi: Vec3) -> Option<(f32, f32)
 
 /// The inputs of every fluid pixel of `mask` (non-zero = fluid) in `frame`.
 pub fn pixel_inputs(frame: &RgbImage, mask: &GrayImage, g: &Geometry) -> Vec<PixelInputs> {
-    let (w, h) = mask.dimensions();
-    let labels = connected_components(mask, Connectivity::Eight, Luma([0u8]));
-    let outside = GrayImage::from_fn(w, h, |x, y| {
-        Luma([if mask.get_pixel(x, y).0[0] > 0 {
-            0
-        } else {
-            255
-        }])
-    });
-    let dist = euclidean_squared_distance_transform(&outside);
-    // Per component: largest distance and bounding box.
-    let mut comp: Vec<(f32, u32, u32, u32, u32)> = Vec::new();
-    for (x, y, l) in labels.enumerate_pixels() {
-        let l = l.0[0] as usize;
-        if l == 0 {
-            continue;
+    let w = mask.width();
+    let sil = Silhouette::of(mask);
+    // Per component: bounding box.
+    let mut bbox: Vec<(u32, u32, u32, u32)> = vec![(u32::MAX, 0, u32::MAX, 0); sil.radius.len()];
+    for (i, &l) in sil.labels.iter().enumerate() {
+        if l > 0 {
+            let (x, y) = (i as u32 % w, i as u32 / w);
+            let c = &mut bbox[l as usize - 1];
+            *c = (c.0.min(x), c.1.max(x), c.2.min(y), c.3.max(y));
         }
-        if comp.len() < l {
-            comp.resize(l, (0.0, u32::MAX, 0, u32::MAX, 0));
-        }
-        let c = &mut comp[l - 1];
-        c.0 = c.0.max(dist.get_pixel(x, y).0[0].sqrt() as f32);
-        (c.1, c.2, c.3, c.4) = (c.1.min(x), c.2.max(x), c.3.min(y), c.4.max(y));
     }
     let zr = g.reference_depth.max(1e-3);
-    let half_thickness = crate::reconstruct::inflation_field(mask);
+    let half_thickness = sil.half_thickness();
     let rel = |z: f32| ((z - zr) / zr).clamp(-1.0, 1.0);
     let mut out = Vec::new();
-    for (x, y, l) in labels.enumerate_pixels() {
-        let l = l.0[0] as usize;
+    for (i, &l) in sil.labels.iter().enumerate() {
         if l == 0 {
             continue;
         }
-        let (rmax, x0, x1, y0, y1) = comp[l - 1];
+        let (x, y) = (i as u32 % w, i as u32 / w);
+        let (x0, x1, y0, y1) = bbox[l as usize - 1];
+        // The features keep the distances between pixel centres (D + ½, R + ½).
+        let rmax = sil.radius[l as usize - 1] + 0.5;
         let (u, v) = (x as f32 + 0.5, y as f32 + 0.5);
         let (z_in, z_out, z_exit) = match g.bounds {
             Some((lo, hi)) => {
@@ -184,8 +172,8 @@ pub fn pixel_inputs(frame: &RgbImage, mask: &GrayImage, g: &Geometry) -> Vec<Pix
             }
             _ => 1.0,
         };
-        let d = dist.get_pixel(x, y).0[0].sqrt() as f32;
-        let half = half_thickness[(y * w + x) as usize] * zr / g.view.focal;
+        let d = sil.distance[i] + 0.5;
+        let half = half_thickness[i] * zr / g.view.focal;
         let z_out = z_out.max(z_in + 1e-3);
         let frac = ((zr - z_in) / (z_out - z_in)).clamp(0.02, 0.98);
         let p = frame.get_pixel(x, y).0;
@@ -743,6 +731,7 @@ pub fn train(
 mod tests {
     use super::*;
     use crate::camera::test_camera;
+    use image::Luma;
 
     /// A frame with a disc of fluid whose true depth varies across it.
     fn toy_frame() -> TrainingFrame {

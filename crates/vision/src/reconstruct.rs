@@ -68,53 +68,83 @@ impl Candidates {
     }
 }
 
-/// The half-thickness field h (pixels) of a mask: √(D(2R − D)) per connected component.
-pub fn inflation_field(mask: &GrayImage) -> Vec<f32> {
-    let (w, h) = mask.dimensions();
-    let inv = GrayImage::from_fn(w, h, |x, y| {
-        Luma([if mask.get_pixel(x, y).0[0] > 0 {
-            0
-        } else {
-            255
-        }])
-    });
-    let d2 = euclidean_squared_distance_transform(&inv);
-    // Distances are between pixel centres; the edge lies half a pixel beyond the last fluid
-    // pixel's centre.
-    let d: Vec<f32> = d2
-        .pixels()
-        .map(|p| {
-            if p.0[0] > 0.0 {
-                p.0[0].sqrt() as f32 - 0.5
+/// A mask's connected components (8-connected) with each fluid pixel's distance D to the
+/// silhouette's edge and each component's largest distance R: what silhouette inflation and
+/// the learned reconstruction's features are made of.
+pub struct Silhouette {
+    /// Component label per pixel (0 = background, else 1-based), row-major.
+    pub labels: Vec<u32>,
+    /// D in pixels, row-major: the distance between pixel centres to the nearest background
+    /// pixel, less half a pixel (the edge lies half a pixel beyond the last fluid pixel's
+    /// centre); 0 off the mask.
+    pub distance: Vec<f32>,
+    /// R per component (index label − 1).
+    pub radius: Vec<f32>,
+}
+
+impl Silhouette {
+    pub fn of(mask: &GrayImage) -> Silhouette {
+        let (w, h) = mask.dimensions();
+        let inv = GrayImage::from_fn(w, h, |x, y| {
+            Luma([if mask.get_pixel(x, y).0[0] > 0 {
+                0
             } else {
-                0.0
+                255
+            }])
+        });
+        let d2 = euclidean_squared_distance_transform(&inv);
+        let distance: Vec<f32> = d2
+            .pixels()
+            .map(|p| {
+                if p.0[0] > 0.0 {
+                    p.0[0].sqrt() as f32 - 0.5
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let labels: Vec<u32> = connected_components(mask, Connectivity::Eight, Luma([0u8]))
+            .pixels()
+            .map(|l| l.0[0])
+            .collect();
+        let mut radius: Vec<f32> = Vec::new();
+        for (i, &l) in labels.iter().enumerate() {
+            let l = l as usize;
+            if l > 0 {
+                if radius.len() < l {
+                    radius.resize(l, 0.0);
+                }
+                radius[l - 1] = radius[l - 1].max(distance[i]);
             }
-        })
-        .collect();
-    let labels = connected_components(mask, Connectivity::Eight, Luma([0u8]));
-    let mut rmax: Vec<f32> = Vec::new();
-    for (i, l) in labels.pixels().enumerate() {
-        let l = l.0[0] as usize;
-        if l > 0 {
-            if rmax.len() < l {
-                rmax.resize(l, 0.0);
-            }
-            rmax[l - 1] = rmax[l - 1].max(d[i]);
+        }
+        Silhouette {
+            labels,
+            distance,
+            radius,
         }
     }
-    labels
-        .pixels()
-        .enumerate()
-        .map(|(i, l)| {
-            let l = l.0[0] as usize;
-            if l == 0 {
-                0.0
-            } else {
-                let r = rmax[l - 1];
-                (d[i] * (2.0 * r - d[i])).max(0.0).sqrt().max(0.5)
-            }
-        })
-        .collect()
+
+    /// The half-thickness field h (pixels): √(D(2R − D)) per connected component, at least
+    /// half a pixel on the mask, 0 off it.
+    pub fn half_thickness(&self) -> Vec<f32> {
+        self.labels
+            .iter()
+            .zip(&self.distance)
+            .map(|(&l, &d)| {
+                if l == 0 {
+                    0.0
+                } else {
+                    let r = self.radius[l as usize - 1];
+                    (d * (2.0 * r - d)).max(0.0).sqrt().max(0.5)
+                }
+            })
+            .collect()
+    }
+}
+
+/// The half-thickness field h (pixels) of a mask: √(D(2R − D)) per connected component.
+pub fn inflation_field(mask: &GrayImage) -> Vec<f32> {
+    Silhouette::of(mask).half_thickness()
 }
 
 /// What fixes how deep a silhouette lies (see the module doc). Maps must match the mask's
