@@ -111,8 +111,9 @@ fn frames_without_fluid_at_the_start_and_in_the_middle_are_flagged_not_fatal() {
     std::fs::create_dir_all(&frames).unwrap();
     let plate = src.join("background/background.png");
     for k in 0..6 {
-        // Frames 0 and 3 show only the background, as clear water against a flat wall can.
-        let from = if k == 0 || k == 3 {
+        // Frames 0, 1 and 4 show only the background, as clear water against a flat wall
+        // can.
+        let from = if k == 0 || k == 1 || k == 4 {
             plate.clone()
         } else {
             src.join(format!("frame_{k:05}.png"))
@@ -130,11 +131,16 @@ fn frames_without_fluid_at_the_start_and_in_the_middle_are_flagged_not_fatal() {
     let summary = reconstruct_sequence(&p, &out, |_| {}).unwrap();
     assert_eq!(summary.frames_written, 6);
     let flagged: Vec<usize> = summary.flagged.iter().map(|f| f.frame).collect();
-    assert_eq!(flagged, [0, 3], "{:?}", summary.flagged);
-    assert!(summary.flagged[0]
-        .reason
-        .contains("frame 1, the first that shows fluid"));
-    assert!(summary.flagged[1].reason.contains("previous frame"));
+    assert_eq!(flagged, [0, 1, 4], "{:?}", summary.flagged);
+    // Frame 0 takes frame 2's particles; frame 1 then repeats frame 0's.
+    let reason = |i: usize| summary.flagged[i].reason.as_str();
+    assert!(
+        reason(0).contains("frame 2, the first that shows fluid"),
+        "{}",
+        reason(0)
+    );
+    assert!(reason(1).contains("previous frame"), "{}", reason(1));
+    assert!(reason(2).contains("previous frame"), "{}", reason(2));
     let read = |k: usize| {
         rivulet_particles::read_particles(&out.join(format!("fluid_{k:05}.ply")))
             .unwrap()
@@ -143,6 +149,7 @@ fn frames_without_fluid_at_the_start_and_in_the_middle_are_flagged_not_fatal() {
     for k in 0..6 {
         assert_eq!(read(k).len(), 1056);
     }
-    assert_eq!(read(0), read(1));
-    assert_eq!(read(3), read(2));
+    assert_eq!(read(0), read(2));
+    assert_eq!(read(1), read(2));
+    assert_eq!(read(4), read(3));
 }
