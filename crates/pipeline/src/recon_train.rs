@@ -18,13 +18,59 @@ use crate::{file_error, PipelineError};
 /// Training pixels: every `PIXEL_STRIDE`-th in each direction.
 pub const PIXEL_STRIDE: u32 = 2;
 
+/// The files of a clip folder that training reads, one frame, mask and particle file per
+/// frame (checked).
+struct ClipFiles {
+    camera: PathBuf,
+    scene: PathBuf,
+    plate: PathBuf,
+    frames: Vec<PathBuf>,
+    masks: Vec<PathBuf>,
+    truth: Vec<PathBuf>,
+}
+
+impl ClipFiles {
+    fn of(dir: &Path) -> Result<ClipFiles, PipelineError> {
+        let files = ClipFiles {
+            camera: dir.join("camera.toml"),
+            scene: dir.join("scene.toml"),
+            plate: dir.join("background/background.png"),
+            frames: crate::recon_eval::frame_images(dir)?,
+            masks: images::list_frames(&dir.join("masks"))?,
+            truth: rivulet_particles::frame_files(&dir.join("truth"))?,
+        };
+        let n = files.frames.len();
+        if files.masks.len() != n || files.truth.len() != n {
+            return Err(file_error(
+                dir,
+                format!(
+                    "{n} frames, {} masks and {} true particle frames: one of each per frame is needed",
+                    files.masks.len(),
+                    files.truth.len()
+                ),
+            ));
+        }
+        Ok(files)
+    }
+
+    /// Every file, in a fixed order.
+    fn all(&self) -> impl Iterator<Item = &PathBuf> {
+        [&self.camera, &self.scene, &self.plate]
+            .into_iter()
+            .chain(&self.frames)
+            .chain(&self.masks)
+            .chain(&self.truth)
+    }
+}
+
 /// The training frames of one clip: its camera and its scene's container, the mid-surface of
 /// its true particles (`truth/`) as the target, and each frame three times, with its true
 /// mask and with the masks of both segmentations against the clean plate
 /// (`background/background.png`), so that the network learns from the masks it will see.
 pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
-    let camera = Camera::load(&dir.join("camera.toml"))?;
-    let scene = Scene::load(&dir.join("scene.toml"))?;
+    let files = ClipFiles::of(dir)?;
+    let camera = Camera::load(&files.camera)?;
+    let scene = Scene::load(&files.scene)?;
     let (_, bounds) = scene.meshes()?;
     let view = camera.view();
     let g = Geometry {
@@ -32,27 +78,17 @@ pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
         bounds: Some(bounds),
         reference_depth: view.depth_of(Vec3::from(camera.look_at)),
     };
-    let frames = crate::recon_eval::frame_images(dir)?;
-    let masks = images::list_frames(&dir.join("masks"))?;
-    let truth = rivulet_particles::frame_files(&dir.join("truth"))?;
-    if masks.len() != frames.len() || truth.len() != frames.len() {
-        return Err(file_error(
-            dir,
-            format!(
-                "{} frames, {} masks and {} true particle frames: one of each per frame is needed",
-                frames.len(),
-                masks.len(),
-                truth.len()
-            ),
-        ));
-    }
     let r = scene.solver.particle_radius;
     let spacing = 2.0 * r;
-    let plate = images::read_rgb(&dir.join("background/background.png"))?;
+    let plate = images::read_rgb(&files.plate)?;
     let segmentations =
         [SegmentMethod::Colour, SegmentMethod::Structure].map(SegmentOptions::for_method);
     let mut out = Vec::new();
-    for (f, (m, t)) in frames.iter().zip(masks.iter().zip(&truth)) {
+    for (f, (m, t)) in files
+        .frames
+        .iter()
+        .zip(files.masks.iter().zip(&files.truth))
+    {
         let rgb = images::read_rgb(f)?;
         let mask = images::read_mask(m)?;
         if mask.dimensions() != rgb.dimensions() || plate.dimensions() != rgb.dimensions() {
@@ -92,17 +128,8 @@ pub fn clips_sha256(clips: &[PathBuf]) -> Result<String, PipelineError> {
     use sha2::{Digest, Sha256};
     let mut h = Sha256::new();
     for dir in clips {
-        let mut files = vec![
-            dir.join("camera.toml"),
-            dir.join("scene.toml"),
-            dir.join("background/background.png"),
-        ];
-        files.extend(crate::recon_eval::frame_images(dir)?);
-        files.extend(images::list_frames(&dir.join("masks"))?);
-        files.extend(rivulet_particles::frame_files(&dir.join("truth"))?);
-        for f in files {
-            let bytes =
-                std::fs::read(&f).map_err(|e| file_error(&f, format!("cannot read: {e}")))?;
+        for f in ClipFiles::of(dir)?.all() {
+            let bytes = std::fs::read(f).map_err(|e| file_error(f, format!("cannot read: {e}")))?;
             h.update((bytes.len() as u64).to_le_bytes());
             h.update(&bytes);
         }
