@@ -79,7 +79,8 @@ pub struct EvalRow {
     /// Frames that could not be reconstructed as asked (more inflation, or lattice sites
     /// added; as `reconstruct` flags them), among `frames`.
     pub flagged_frames: usize,
-    /// Frames whose segmentation found no fluid: left out of the means.
+    /// Frames whose segmentation found no fluid, or a silhouette too small to hold any
+    /// lattice site in some row: left out of the CD and EMD means (their IoU counts).
     pub empty_frames: usize,
 }
 
@@ -305,11 +306,7 @@ fn score_footage(p: &EvalReconParams, footage: &Footage) -> Result<Vec<EvalRow>,
         plan.push((5, Refine::default(), DepthSource::Learned));
         plan.push((6, full, DepthSource::Learned));
     }
-    let geometry = Geometry {
-        view,
-        bounds: recon.bounds,
-        reference_depth: recon.mid_depth,
-    };
+    let geometry = Geometry::of_reconstruction(view, &recon);
     let mut cd = [0.0f64; ROWS.len()];
     let mut emd = [0.0f64; ROWS.len()];
     let mut emd_rms = [0.0f64; ROWS.len()];

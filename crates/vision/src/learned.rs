@@ -108,6 +108,17 @@ pub struct Geometry {
     pub reference_depth: f32,
 }
 
+impl Geometry {
+    /// The geometry a reconstruction with `recon` works in: its container and mid-plane.
+    pub fn of_reconstruction(view: View, recon: &crate::reconstruct::ReconstructOptions) -> Self {
+        Geometry {
+            view,
+            bounds: recon.bounds,
+            reference_depth: recon.mid_depth,
+        }
+    }
+}
+
 /// The planar depths [t0, t1] over which a pixel's ray is inside the box, if it meets it.
 fn ray_box(view: &View, u: f32, v: f32, lo: Vec3, hi: Vec3) -> Option<(f32, f32)> {
     // `ray` advances planar depth by 1 per unit step.

@@ -743,11 +743,7 @@ pub fn reconstruct_sequence(
     // The learned reconstruction: a predicted mid-surface per frame, when no depth is given,
     // made when the frame is reconstructed (not kept for the whole video).
     let given_depth = depth.is_some();
-    let geometry = Geometry {
-        view,
-        bounds: params.recon.bounds,
-        reference_depth: params.recon.mid_depth,
-    };
+    let geometry = Geometry::of_reconstruction(view, &params.recon);
     let learned_at = |k: usize| -> Option<DepthMap> {
         match (&depth, &params.learned_depth) {
             (None, Some(net)) => Some(net.depth_map(&frames[k], &masks[k], &geometry)),
