@@ -133,8 +133,8 @@ pub struct Segmentation {
 const STRUCTURE_WINDOW: usize = 3;
 /// The plate's local standard deviation (grey levels) from which it counts as fully
 /// textured, so that a drop of the correlation means distortion rather than noise. Chosen on
-/// the tune split of `bench/pathtraced` (6 → 1.5 raised its mean mask IoU 0.56 → 0.73, with
-/// the threshold floor below).
+/// the tune split of `bench/pathtraced` with the threshold floor below (6 → 1.5 and 20 → 14
+/// raised its mean mask IoU 0.55 → 0.72; `bench/pathtraced/results.md`).
 const TEXTURED_STD: f32 = 1.5;
 /// Weight of the correlation drop (1 − NCC ∈ [0, 2]) on a textured plate, grey levels.
 const CORRELATION_WEIGHT: f32 = 60.0;
