@@ -238,8 +238,29 @@ pub fn sample_gradient(
         .expect("the identity constraint cannot fail")
 }
 
+/// A network step's positions must be finite before a constraint sees them: a diverged
+/// network is [`TrainError::NonFinite`], not the constraint's refusal of its input. The
+/// iteration is filled in by the training loop.
+fn finite_prediction(
+    positions: &[[f32; 3]],
+    step: usize,
+    sample: &Sample,
+) -> Result<(), TrainError> {
+    match positions.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
+        None => Ok(()),
+        Some(i) => Err(TrainError::NonFinite {
+            iteration: 0,
+            what: format!(
+                "the network's step {step} from frame {} of training scene {} put particle {i} at {:?}",
+                sample.frame, sample.scene, positions[i]
+            ),
+        }),
+    }
+}
+
 /// [`sample_gradient`] with each network step followed by `constraint`, the loss taken
-/// after it, and the backward through its VJP.
+/// after it, and the backward through its VJP. A non-finite network step is
+/// [`TrainError::NonFinite`] with iteration 0 (the caller knows the iteration).
 pub fn sample_gradient_with<C: StepConstraint>(
     constraint: &C,
     net: &CConvNet,
@@ -270,11 +291,13 @@ pub fn sample_gradient_with<C: StepConstraint>(
     let nu = Some(record.viscosity.as_slice());
     let s1 = net.step(&x0, &v0, nu, &boundary, true);
     let tape1 = s1.tape.as_ref().expect("recorded");
+    finite_prediction(&s1.positions, 1, &sample)?;
     let (p1, c_tape1) = constraint.forward(&ctx, &x0, s1.positions)?;
     let v1 = velocities(&p1, &x0, dt);
     let (l1, g1) = position_loss(&p1, &x1, &tape1.neighbor_counts(), config, 0.5 * weight);
     let s2 = net.step(&p1, &v1, nu, &boundary, true);
     let tape2 = s2.tape.as_ref().expect("recorded");
+    finite_prediction(&s2.positions, 2, &sample)?;
     let (p2, c_tape2) = constraint.forward(&ctx, &p1, s2.positions)?;
     let (l2, g2) = position_loss(&p2, &x2, &tape2.neighbor_counts(), config, 0.5 * weight);
     let g2 = constraint.backward(&c_tape2, g2);
@@ -648,7 +671,14 @@ pub fn train_with<C: StepConstraint>(
                 config,
                 weight,
                 &mut grad,
-            )?;
+            )
+            .map_err(|e| match e {
+                TrainError::NonFinite { what, .. } => TrainError::NonFinite {
+                    iteration: it,
+                    what,
+                },
+                e => e,
+            })?;
         }
         if !loss.is_finite() {
             return Err(TrainError::NonFinite {

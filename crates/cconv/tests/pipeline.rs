@@ -436,3 +436,60 @@ fn the_two_step_gradient_through_a_constraint_matches_finite_differences() {
         "straight-through: {st_agreed} of {checked}"
     );
 }
+
+/// Refuses non-finite input, as the energy solve does.
+struct Picky;
+
+impl train::StepConstraint for Picky {
+    type Tape = ();
+    fn forward(
+        &self,
+        _: &train::StepContext,
+        _: &[[f32; 3]],
+        p: Vec<[f32; 3]>,
+    ) -> Result<(Vec<[f32; 3]>, ()), TrainError> {
+        if p.iter().flatten().any(|c| !c.is_finite()) {
+            return Err(TrainError::Constraint("non-finite input".into()));
+        }
+        Ok((p, ()))
+    }
+    fn backward(&self, _: &(), g: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
+        g
+    }
+}
+
+/// A network whose step is not finite is a divergence at that iteration, named as the
+/// network's, not the constraint's refusal of its input.
+#[test]
+fn a_non_finite_network_step_is_a_divergence_not_a_constraint_error() {
+    let data = vec![falling_block(8, 0.0)];
+    let c = tiny_config();
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = fresh_state(&c);
+    let bias = s
+        .net
+        .tensors
+        .iter()
+        .rfind(|t| t.name.ends_with(".bias"))
+        .unwrap()
+        .clone();
+    // The output layer's bias: no ReLU after it to swallow the NaN.
+    s.net.params[bias.offset] = f32::NAN;
+    let err = train::train_with(
+        &Picky,
+        |_, _| Ok(()),
+        &mut s,
+        &data,
+        &[],
+        &c,
+        4,
+        &dir.path().join("n.ckpt"),
+        |_| {},
+    )
+    .unwrap_err();
+    let TrainError::NonFinite { iteration, what } = &err else {
+        panic!("{err}")
+    };
+    assert_eq!(*iteration, 0);
+    assert!(what.contains("the network's step 1"), "{what}");
+}

@@ -117,11 +117,13 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let outcome = outcome?;
     if let Some(s) = &outcome.solve {
         eprintln!(
-            "constraint solves: {} ({:.1} iterations each, {} above c_threshold at N_max), {:.1} CG iterations per VJP",
+            "constraint solves: {} ({:.1} iterations each, {} above c_threshold at N_max), {:.1} CG iterations per VJP ({} above CG tolerance, {} non-finite replaced by the straight-through gradient)",
             s.solves,
             s.iterations as f64 / s.solves.max(1) as f64,
             s.unconverged,
-            s.cg_iterations as f64 / s.solves.max(1) as f64
+            s.cg_iterations as f64 / s.solves.max(1) as f64,
+            s.cg_unconverged,
+            s.straight_through
         );
     }
     match &outcome.model {

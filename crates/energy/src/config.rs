@@ -21,10 +21,27 @@ pub enum Method {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum JacobiGradient {
-    /// The spiky gradient, as Macklin & Müller 2013: not the gradient of the poly6 energy.
+    /// The spiky gradient, as Macklin & Müller 2013: not the gradient of the density.
     Spiky,
-    /// The exact gradient of the poly6 density.
+    /// The exact gradient of the density kernel (written `poly6` by models made when poly6
+    /// was the only density kernel).
+    #[serde(alias = "poly6")]
+    Exact,
+}
+
+/// The SPH estimator of the density constraint (eq. 6).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DensityKernel {
+    /// Poly6, as Position Based Fluids: ρ0 calibrated on the rest lattice of spacing 2r and
+    /// the Akinci boundary volumes rescaled so that fluid 2r in front of a flat wall is at
+    /// rest ([`BoundarySet::rest_scale`](crate::BoundarySet::rest_scale)).
     Poly6,
+    /// The reference solver's own estimator (the cubic spline of SPlisHSPlasH's
+    /// `CubicKernel`, fluid volume (2r)³, unscaled Akinci boundary volumes, ρ0 = 1): the
+    /// density that DFSPH holds at rest in the training data, and that the density error
+    /// of `rivulet eval` measures.
+    CubicSpline,
 }
 
 /// Every knob of the solver. Lengths in metres.
@@ -33,8 +50,10 @@ pub enum JacobiGradient {
 pub struct SolverConfig {
     /// Particle radius r; the rest lattice has spacing 2r.
     pub particle_radius: f32,
-    /// Support radius h of the poly6 kernel (PBF uses 4r).
+    /// Support radius h of the density kernel (PBF and SPlisHSPlasH use 4r).
     pub kernel_radius: f32,
+    /// The density estimator.
+    pub density_kernel: DensityKernel,
     /// Stop when the constraint energy c falls below this (the weighted sum over particles
     /// of squared violations, so it grows with the particle count).
     pub c_threshold: f64,
@@ -75,6 +94,7 @@ impl Default for SolverConfig {
         Self {
             particle_radius: r,
             kernel_radius: 4.0 * r,
+            density_kernel: DensityKernel::CubicSpline,
             c_threshold: 1e-4,
             max_iterations: 50,
             epsilon: 1e-6,
@@ -84,7 +104,7 @@ impl Default for SolverConfig {
             boundary_search: 2.0 * r,
             unilateral: true,
             method: Method::Jacobi,
-            jacobi_gradient: JacobiGradient::Spiky,
+            jacobi_gradient: JacobiGradient::Exact,
             max_step: r,
             backtracking: 0,
             skin: 0.5 * r,

@@ -6,8 +6,8 @@ use rayon::prelude::*;
 use rivulet_neighbors::{CellList, NeighborLists};
 use rivulet_sph::{boundary_volumes, kernel::CubicSpline};
 
-use crate::kernel::{Poly6, SpikyGrad};
-use crate::{EnergyError, JacobiGradient, SolverConfig};
+use crate::kernel::{DensityKernelFn, Poly6, SpikyGrad};
+use crate::{DensityKernel, EnergyError, JacobiGradient, SolverConfig};
 
 /// Static boundary particles: positions, unit normals pointing into the fluid, and
 /// Akinci et al. 2012 volumes.
@@ -56,7 +56,13 @@ impl BoundarySet {
             return Ok(Self::empty());
         };
         let cells = CellList::new(positions, search_radius(config));
-        let scale = rest_boundary_scale(config, positions, normals, &akinci, &cells);
+        let scale = match config.density_kernel {
+            DensityKernel::Poly6 => {
+                rest_boundary_scale(config, positions, normals, &akinci, &cells)
+            }
+            // The reference solver's volumes, as they are.
+            DensityKernel::CubicSpline => 1.0,
+        };
         let volumes = akinci.iter().map(|v| v * scale).collect();
         Ok(Self {
             positions: positions.to_vec(),
@@ -101,7 +107,8 @@ impl BoundarySet {
     }
 
     /// The factor on the Akinci volumes that puts a fluid particle 2r in front of a flat
-    /// wall, in a lattice of spacing 2r, at rest density.
+    /// wall, in a lattice of spacing 2r, at rest density (poly6); 1 for the cubic spline,
+    /// which keeps the reference solver's volumes.
     pub fn rest_scale(&self) -> f32 {
         self.scale
     }
@@ -131,31 +138,42 @@ fn search_radius(config: &SolverConfig) -> f32 {
 
 /// The density constraint of eq. 5–6: C_i = ρ_i/ρ0 − 1 with
 /// ρ_i/ρ0 = V_f·Σ_j W(p_i − p_j) + Σ_b V_b·W(p_i − b) (j over fluid, self included; b over
-/// boundary), W = poly6.
+/// boundary), W = poly6 or the cubic spline ([`DensityKernel`]).
 ///
-/// Rest normalisation: V_f = 1/Σ_lattice W, the sum over a cubic lattice of spacing 2r
-/// around a particle (itself included), so that a particle inside a lattice at spacing 2r
-/// has C = 0 exactly, as PBF implementations calibrate ρ0 to the initial sampling. (For
-/// poly6 at h = 4r this V_f is 1.0 % below (2r)³.)
+/// Rest normalisation, poly6: V_f = 1/Σ_lattice W, the sum over a cubic lattice of spacing
+/// 2r around a particle (itself included), so that a particle inside a lattice at spacing
+/// 2r has C = 0 exactly, as PBF implementations calibrate ρ0 to the initial sampling. (For
+/// poly6 at h = 4r this V_f is 1.0 % below (2r)³.) Cubic spline: V_f = (2r)³, as the
+/// reference solver (and SPlisHSPlasH) sets the particle mass to ρ0·(2r)³.
 #[derive(Clone, Copy, Debug)]
 pub struct DensityConstraint {
-    pub(crate) poly6: Poly6,
+    pub(crate) kernel: DensityKernelFn,
     pub(crate) spiky: SpikyGrad,
     pub(crate) fluid_volume: f32,
     pub(crate) unilateral: bool,
 }
 
 impl DensityConstraint {
-    /// The constraint for `config`'s radii and sidedness (the config is validated).
+    /// The constraint for `config`'s kernel, radii and sidedness (the config is validated).
     pub fn new(config: &SolverConfig) -> Result<Self, EnergyError> {
         config.validate()?;
-        let sum = rest_lattice_sum(config.particle_radius, config.kernel_radius);
+        let fluid_volume = match config.density_kernel {
+            DensityKernel::Poly6 => {
+                (1.0 / rest_lattice_sum(config.particle_radius, config.kernel_radius)) as f32
+            }
+            DensityKernel::CubicSpline => (2.0 * config.particle_radius).powi(3),
+        };
         Ok(Self {
-            poly6: Poly6::new(config.kernel_radius),
+            kernel: DensityKernelFn::new(config.density_kernel, config.kernel_radius),
             spiky: SpikyGrad::new(config.kernel_radius),
-            fluid_volume: (1.0 / sum) as f32,
+            fluid_volume,
             unilateral: config.unilateral,
         })
+    }
+
+    /// The density kernel W.
+    pub fn kernel(&self) -> DensityKernelFn {
+        self.kernel
     }
 
     /// V_f, the fluid particle volume that puts the rest lattice at rest density.
@@ -278,10 +296,14 @@ impl Neighborhood {
     /// Lists for fluid starting at `x` with candidate positions `p`.
     ///
     /// The wall pairs of particle i are the boundary particles b within `boundary_search`
-    /// of its path from x_i to p_i (sampled every boundary_search/2, so a particle that
-    /// would cross a wall in one step still sees it), whose tangent plane x_i is not more
-    /// than d_min behind: boundary particles facing away (the far side of an obstacle or
-    /// of a thin wall) belong to another side and are left out.
+    /// of its path, the segment from x_i to p_i (so a particle that would cross a wall in
+    /// one step still sees it), whose tangent plane x_i is not more than d_min behind:
+    /// boundary particles facing away (the far side of an obstacle or of a thin wall)
+    /// belong to another side and are left out.
+    ///
+    /// Every such b lies within |p_i − x_i| + boundary_search of p_i, so for all but the
+    /// fastest particles the pairs are a filter of the density's boundary list (complete
+    /// to h + skin around p_i); a longer path is covered by queries along it.
     pub(crate) fn build(
         config: &SolverConfig,
         boundary: &BoundarySet,
@@ -306,13 +328,30 @@ impl Neighborhood {
                     .into_par_iter()
                     .map(|i| {
                         let seg = p[i] - x[i];
-                        let k = (seg.length() / (0.5 * rs)).ceil().max(1.0) as usize;
-                        let mut out = Vec::new();
-                        for s in 0..=k {
-                            cells.query(x[i] + seg * (s as f32 / k as f32), rs, &mut out);
-                        }
+                        let len = seg.length();
+                        let near_path = |b: &u32| {
+                            let q = boundary.positions[*b as usize];
+                            segment_distance_squared(x[i], seg, q) <= rs * rs
+                        };
+                        let mut out: Vec<u32> = if len + rs <= radius {
+                            bnd.of(i).iter().copied().filter(near_path).collect()
+                        } else {
+                            // Balls of radius q every 2·√(q² − rs²) along the path
+                            // cover its rs-capsule (q > rs: rs ≤ h < h + skin).
+                            let q = (1.25 * rs).min(radius);
+                            let spacing = 2.0 * (q * q - rs * rs).sqrt();
+                            let k = (len / spacing).ceil().max(1.0) as usize;
+                            let mut found = Vec::new();
+                            for s in 0..=k {
+                                let c = x[i] + seg * (s as f32 / k as f32);
+                                cells.query(c, q, &mut found);
+                            }
+                            found.sort_unstable();
+                            found.dedup();
+                            found.retain(near_path);
+                            found
+                        };
                         out.sort_unstable();
-                        out.dedup();
                         out.retain(|&b| {
                             let b = b as usize;
                             boundary.normals[b].dot(x[i] - boundary.positions[b]) >= -dmin
@@ -359,7 +398,7 @@ pub(crate) struct Constraints<'a> {
 impl Constraints<'_> {
     /// ρ_i/ρ0 at positions p (eq. 6, normalised).
     pub fn density_ratios(&self, p: &[Vec3], nb: &Neighborhood) -> Vec<f32> {
-        let w = &self.density.poly6;
+        let w = &self.density.kernel;
         let vf = self.density.fluid_volume;
         let b = self.boundary;
         (0..p.len())
@@ -422,12 +461,12 @@ impl Constraints<'_> {
         self.config.boundary_weight * per.iter().sum::<f64>()
     }
 
-    /// ∇_p of w_ρ·Σ_i C_i² with the exact poly6 gradient:
+    /// ∇_p of w_ρ·Σ_i C_i² with the exact kernel gradient:
     /// g_k = 2w_ρ·[V_f·Σ_j (C_k + C_j)·∇W(p_k − p_j) + C_k·Σ_b V_b·∇W(p_k − b)]
     /// (the self term of ∂C_k/∂p_k and the neighbour terms ∂C_j/∂p_k, with
     /// ∇W(p_j − p_k) = −∇W(p_k − p_j)).
     pub fn density_gradient(&self, p: &[Vec3], nb: &Neighborhood, c: &[f32]) -> Vec<Vec3> {
-        let w = &self.density.poly6;
+        let w = &self.density.kernel;
         let vf = self.density.fluid_volume;
         let b = self.boundary;
         let scale = (2.0 * self.config.density_weight) as f32;
@@ -473,7 +512,7 @@ impl Constraints<'_> {
     /// λ_i = −C_i / (Σ_k w_k‖∇_k C_i‖² + ε), and
     /// Δp_k = w_k·[V_f·Σ_j (λ_k + λ_j)·∇W(p_k − p_j) + λ_k·Σ_b V_b·∇W(p_k − b)],
     /// where ∇W is the spiky gradient (Macklin & Müller 2013; not the exact gradient of the
-    /// poly6 energy) or the exact poly6 one, by config. Corrections longer than
+    /// density) or the density kernel's exact one, by config. Corrections longer than
     /// `max_step` are shortened.
     pub fn jacobi_density(
         &self,
@@ -484,10 +523,10 @@ impl Constraints<'_> {
     ) -> Vec<Vec3> {
         let vf = self.density.fluid_volume;
         let b = self.boundary;
-        let (poly6, spiky) = (self.density.poly6, self.density.spiky);
+        let (kernel, spiky) = (self.density.kernel, self.density.spiky);
         let grad = |x: Vec3| match self.config.jacobi_gradient {
             JacobiGradient::Spiky => spiky.grad(x),
-            JacobiGradient::Poly6 => poly6.grad(x),
+            JacobiGradient::Exact => kernel.grad(x),
         };
         let eps = self.config.epsilon;
         let lambda: Vec<f32> = (0..p.len())
@@ -550,6 +589,18 @@ impl Constraints<'_> {
             }
         });
     }
+}
+
+/// The squared distance from `q` to the segment from `a` to `a + seg`.
+#[inline]
+fn segment_distance_squared(a: Vec3, seg: Vec3, q: Vec3) -> f32 {
+    let l2 = seg.length_squared();
+    let t = if l2 > 0.0 {
+        ((q - a).dot(seg) / l2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (a + seg * t - q).length_squared()
 }
 
 #[inline]

@@ -3,9 +3,47 @@
 //! constraint gradients (eq. 7–9). `h` is the support radius.
 //!
 //! Hand-written (a few lines each) because no maintained crate ships SPH kernels in glam
-//! types; `rivulet-sph` has the cubic spline only.
+//! types; `rivulet-sph` has the cubic spline only, which [`DensityKernelFn`] wraps as the
+//! alternative density estimator.
 
 use glam::Vec3;
+use rivulet_sph::kernel::CubicSpline;
+
+use crate::DensityKernel;
+
+/// The density kernel W of a solve, as [`DensityKernel`] chooses it.
+#[derive(Clone, Copy, Debug)]
+pub enum DensityKernelFn {
+    Poly6(Poly6),
+    CubicSpline(CubicSpline),
+}
+
+impl DensityKernelFn {
+    pub fn new(kind: DensityKernel, h: f32) -> Self {
+        match kind {
+            DensityKernel::Poly6 => Self::Poly6(Poly6::new(h)),
+            DensityKernel::CubicSpline => Self::CubicSpline(CubicSpline::new(h)),
+        }
+    }
+
+    /// W at squared distance `r2`.
+    #[inline]
+    pub fn w(&self, r2: f32) -> f32 {
+        match self {
+            Self::Poly6(k) => k.w(r2),
+            Self::CubicSpline(k) => k.w(r2.sqrt()),
+        }
+    }
+
+    /// The exact ∇W with respect to the first point, at offset `x = x_i − x_j`.
+    #[inline]
+    pub fn grad(&self, x: Vec3) -> Vec3 {
+        match self {
+            Self::Poly6(k) => k.grad(x),
+            Self::CubicSpline(k) => k.grad_w(x),
+        }
+    }
+}
 
 /// The poly6 kernel `W(x) = 315/(64π h⁹)·(h² − |x|²)³` for |x| < h, 0 beyond.
 #[derive(Clone, Copy, Debug)]

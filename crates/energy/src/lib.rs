@@ -4,12 +4,18 @@
 //! This crate owns the numerics, not the network:
 //!
 //! - [`DensityConstraint`]: the PBD density constraint C_i = ρ_i/ρ0 − 1 (eq. 5) with the
-//!   SPH estimator ρ_i = Σ_j W(p_i − p_j, h) (eq. 6, poly6, support h = 4r as Position Based
-//!   Fluids, Macklin & Müller 2013), Akinci boundary particles included, unilateral
-//!   (max(C_i, 0)) for free surfaces by default. ρ0 is calibrated so that a particle inside
-//!   a lattice of spacing 2r is exactly at rest (see [`rest_lattice_sum`]), and the Akinci
-//!   boundary volumes are scaled so that fluid 2r in front of a flat wall is too
-//!   ([`BoundarySet::rest_scale`]).
+//!   SPH estimator ρ_i = Σ_j W(p_i − p_j, h) (eq. 6, support h = 4r), Akinci boundary
+//!   particles included, unilateral (max(C_i, 0)) for free surfaces by default. Two
+//!   estimators ([`DensityKernel`]):
+//!   - the cubic spline with the reference solver's particle volume (2r)³ and its unscaled
+//!     Akinci volumes (the default): the density DFSPH holds at rest in the training data
+//!     and that the evaluation's density error measures, so the ground truth satisfies the
+//!     constraint and the solve moves only what the data would call compressed;
+//!   - poly6, as Position Based Fluids (Macklin & Müller 2013) and the paper's eq. 6: ρ0
+//!     calibrated so that a particle inside a lattice of spacing 2r is exactly at rest (see
+//!     [`rest_lattice_sum`]), and the Akinci volumes scaled so that fluid 2r in front of a
+//!     flat wall is too ([`BoundarySet::rest_scale`]). The reference solver keeps its first
+//!     layer further from the walls than that, so near walls poly6 and the data disagree.
 //! - A boundary non-penetration constraint: each fluid particle keeps a distance d_min
 //!   (default r) in front of the tangent plane of every boundary particle b near its path,
 //!   φ_ib = max(0, d_min − n_b·(p_i − b)) with n_b the inward normal.
@@ -38,7 +44,7 @@ pub mod kernel;
 mod linear;
 mod solve;
 
-pub use config::{JacobiGradient, Method, SolverConfig};
+pub use config::{DensityKernel, JacobiGradient, Method, SolverConfig};
 pub use constraint::{rest_lattice_sum, BoundarySet, DensityConstraint};
 pub use error::EnergyError;
 pub use linear::{CgStats, Linearization};

@@ -67,26 +67,52 @@ fn poly6(h: f64, r2: f64) -> f64 {
     }
 }
 
+/// The cubic spline (Monaghan 1992) in f64 from its textbook form, for the references.
+fn cubic_spline(h: f64, r2: f64) -> f64 {
+    let q = r2.sqrt() / h;
+    let k = 8.0 / (std::f64::consts::PI * h.powi(3));
+    if q <= 0.5 {
+        k * (6.0 * q.powi(3) - 6.0 * q * q + 1.0)
+    } else if q <= 1.0 {
+        k * 2.0 * (1.0 - q).powi(3)
+    } else {
+        0.0
+    }
+}
+
 /// ρ_i/ρ0 by brute force over all fluid and boundary particles, in f64.
 fn reference_ratios(s: &Solver, p: &[DVec3]) -> Vec<f64> {
-    let h = s.config().kernel_radius as f64;
-    let vf = 1.0 / rest_lattice_sum(s.config().particle_radius, s.config().kernel_radius);
+    let cfg = s.config();
+    let h = cfg.kernel_radius as f64;
+    let (w, vf): (fn(f64, f64) -> f64, f64) = match cfg.density_kernel {
+        DensityKernel::Poly6 => (
+            poly6,
+            1.0 / rest_lattice_sum(cfg.particle_radius, cfg.kernel_radius),
+        ),
+        DensityKernel::CubicSpline => (cubic_spline, (2.0 * cfg.particle_radius as f64).powi(3)),
+    };
     let b = s.boundary();
     p.iter()
         .map(|&pi| {
-            let f: f64 = p
-                .iter()
-                .map(|&pj| poly6(h, (pi - pj).length_squared()))
-                .sum();
-            let w: f64 = b
+            let f: f64 = p.iter().map(|&pj| w(h, (pi - pj).length_squared())).sum();
+            let wb: f64 = b
                 .positions()
                 .iter()
                 .zip(b.volumes())
-                .map(|(&q, &v)| v as f64 * poly6(h, (pi - q.as_dvec3()).length_squared()))
+                .map(|(&q, &v)| v as f64 * w(h, (pi - q.as_dvec3()).length_squared()))
                 .sum();
-            vf * f + w
+            vf * f + wb
         })
         .collect()
+}
+
+/// Position Based Fluids' settings: the poly6 density, spiky gradients in the Jacobi step.
+fn pbf() -> SolverConfig {
+    SolverConfig {
+        density_kernel: DensityKernel::Poly6,
+        jacobi_gradient: JacobiGradient::Spiky,
+        ..Default::default()
+    }
 }
 
 fn to_d(v: &[Vec3]) -> Vec<DVec3> {
@@ -99,23 +125,39 @@ fn add(x: &[Vec3], y: &[Vec3]) -> Vec<Vec3> {
 
 #[test]
 fn an_interior_lattice_particle_is_at_rest() {
-    let s = free_solver(SolverConfig::default());
     let x = block(Vec3::ZERO, [9, 9, 9], S);
-    let d = s.density_ratios(&x, &zeros(x.len())).unwrap();
     let centre = 4 + 9 * 4 + 81 * 4;
+    // Poly6 is calibrated on the lattice: exactly at rest.
+    let s = free_solver(pbf());
+    let d = s.density_ratios(&x, &zeros(x.len())).unwrap();
     assert!((d[centre] - 1.0).abs() < 1e-5, "ρ/ρ0 = {}", d[centre]);
     // A corner particle has a fraction of the neighbours: well below rest.
     assert!(d[0] < 0.6, "{}", d[0]);
     // The calibrated particle volume is close to (2r)³ (poly6 integrates to 1).
     let vf = s.density_constraint().fluid_volume() / S.powi(3);
     assert!((vf - 1.0).abs() < 0.02, "V_f/(2r)³ = {vf}");
+    // The cubic spline keeps the reference solver's (2r)³, whose lattice sum at h = 4r is
+    // 0.99997.
+    let s = free_solver(SolverConfig::default());
+    assert_eq!(s.density_constraint().fluid_volume(), S.powi(3));
+    let d = s.density_ratios(&x, &zeros(x.len())).unwrap();
+    assert!((d[centre] - 1.0).abs() < 1e-4, "ρ/ρ0 = {}", d[centre]);
 }
 
 #[test]
 fn densities_match_the_brute_force_reference() {
+    densities_match_the_brute_force_reference_for(SolverConfig::default());
+}
+
+#[test]
+fn poly6_densities_match_the_brute_force_reference() {
+    densities_match_the_brute_force_reference_for(pbf());
+}
+
+fn densities_match_the_brute_force_reference_for(config: SolverConfig) {
     let (lo, hi) = (Vec3::splat(0.0), Vec3::new(0.5, 0.6, 0.4));
     let b = container(lo, hi);
-    let s = solver(SolverConfig::default(), &b);
+    let s = solver(config.clone(), &b);
     // A jittered block touching the floor and a wall, some particles closer than 2r.
     let mut x = block(Vec3::new(0.03, 0.03, 0.03), [7, 6, 5], 0.9 * S);
     jitter(&mut x, 0.3 * R, 1);
@@ -131,7 +173,7 @@ fn densities_match_the_brute_force_reference() {
     assert!(worst < 2e-5, "largest difference {worst}");
     // The test is not vacuous: the boundary contributes and some particles are compressed.
     assert!(want.iter().any(|&v| v > 1.1));
-    let no_wall = reference_ratios(&free_solver(SolverConfig::default()), &to_d(&add(&x, &y)));
+    let no_wall = reference_ratios(&free_solver(config), &to_d(&add(&x, &y)));
     assert!(want.iter().zip(&no_wall).any(|(a, b)| a - b > 0.1));
 }
 
@@ -246,6 +288,11 @@ fn gradients_match_finite_differences_unilateral() {
 }
 
 #[test]
+fn poly6_gradients_match_finite_differences() {
+    check_gradients(pbf());
+}
+
+#[test]
 fn gradients_match_finite_differences_bilateral_and_weighted() {
     check_gradients(SolverConfig {
         unilateral: false,
@@ -276,12 +323,28 @@ fn assert_monotone(history: &[f64], what: &str) {
 #[test]
 fn c_falls_monotonically_on_a_squeezed_block_for_every_method() {
     let x = squeezed();
-    for (method, grad) in [
-        (Method::Global, JacobiGradient::Spiky),
-        (Method::Jacobi, JacobiGradient::Spiky),
-        (Method::Jacobi, JacobiGradient::Poly6),
+    for (kernel, method, grad) in [
+        (DensityKernel::Poly6, Method::Global, JacobiGradient::Spiky),
+        (DensityKernel::Poly6, Method::Jacobi, JacobiGradient::Spiky),
+        (DensityKernel::Poly6, Method::Jacobi, JacobiGradient::Exact),
+        (
+            DensityKernel::CubicSpline,
+            Method::Global,
+            JacobiGradient::Spiky,
+        ),
+        (
+            DensityKernel::CubicSpline,
+            Method::Jacobi,
+            JacobiGradient::Spiky,
+        ),
+        (
+            DensityKernel::CubicSpline,
+            Method::Jacobi,
+            JacobiGradient::Exact,
+        ),
     ] {
         let cfg = SolverConfig {
+            density_kernel: kernel,
             method,
             jacobi_gradient: grad,
             max_iterations: 200,
@@ -289,7 +352,7 @@ fn c_falls_monotonically_on_a_squeezed_block_for_every_method() {
         };
         let s = free_solver(cfg.clone());
         let sol = s.solve_dynamics(&x, &zeros(x.len()), None).unwrap();
-        let what = format!("{method:?}/{grad:?}");
+        let what = format!("{kernel:?}/{method:?}/{grad:?}");
         assert_monotone(&sol.history, &what);
         assert!(sol.converged, "{what}: {:?}", sol.history);
         assert!(
@@ -340,6 +403,46 @@ fn the_printed_algorithm_2_step_climbs_and_the_corrected_one_descends() {
     assert!(sol.terms.constraint() < c);
 }
 
+/// The wall pairs against brute force over every boundary particle: b within
+/// boundary_search of the segment x_i → x_i + Y_i, with x_i at most d_min behind b's
+/// tangent plane. Slow particles take the filtered density list, fast ones (here up to
+/// 0.4 m per step) the queries along the path.
+#[test]
+fn wall_pairs_match_the_brute_force_capsule() {
+    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.5, 0.4, 0.45));
+    let b = container(lo, hi);
+    let cfg = SolverConfig::default();
+    let s = solver(cfg.clone(), &b);
+    let mut x = block(Vec3::splat(0.2 * R), [9, 7, 8], S);
+    jitter(&mut x, 0.5 * R, 21);
+    let mut y = zeros(x.len());
+    jitter(&mut y, 2.0 * R, 22);
+    for (i, yi) in y.iter_mut().enumerate().step_by(7) {
+        *yi *= 1.0 + (i % 9) as f32;
+    }
+    let walls = walls_of(&s, &x, &y);
+    let (rs, dmin) = (cfg.boundary_search as f64, cfg.boundary_distance as f64);
+    let (mut pairs, mut fast) = (0, 0);
+    for i in 0..x.len() {
+        let (a, seg) = (x[i].as_dvec3(), y[i].as_dvec3());
+        fast += usize::from(seg.length() + rs > (cfg.kernel_radius + cfg.skin) as f64);
+        let want: Vec<u32> = (0..b.0.len() as u32)
+            .filter(|&k| {
+                let q = s.boundary().positions()[k as usize].as_dvec3();
+                let n = s.boundary().normals()[k as usize].as_dvec3();
+                let t = ((q - a).dot(seg) / seg.length_squared().max(1e-30)).clamp(0.0, 1.0);
+                (a + seg * t - q).length() <= rs && n.dot(a - q) >= -dmin
+            })
+            .collect();
+        assert_eq!(walls[i], want, "particle {i}, Y = {}", y[i]);
+        pairs += want.len();
+    }
+    assert!(
+        pairs > 100 && fast > 5,
+        "{pairs} pairs, {fast} fast particles"
+    );
+}
+
 #[test]
 fn a_fast_particle_aimed_at_a_wall_ends_on_the_fluid_side() {
     let (lo, hi) = (Vec3::ZERO, Vec3::new(0.6, 0.6, 0.6));
@@ -376,21 +479,36 @@ fn a_free_surface_block_at_rest_is_left_almost_untouched() {
     let (lo, hi) = (Vec3::ZERO, Vec3::new(0.8, 0.8, 0.8));
     let b = container(lo, hi);
     // At spacing 2r, 2r from the floor and the walls (the scene crate's fluid gap).
+    // PBF's poly6, whose boundary volumes are scaled for that gap; the cubic spline reads
+    // the layer next to the walls compressed as the reference solver does, so it is
+    // checked on a block without walls.
     let x = block(Vec3::splat(S), [8, 6, 8], S);
-    for method in [Method::Global, Method::Jacobi] {
+    for (kernel, method) in [
+        (DensityKernel::Poly6, Method::Global),
+        (DensityKernel::Poly6, Method::Jacobi),
+        (DensityKernel::CubicSpline, Method::Global),
+        (DensityKernel::CubicSpline, Method::Jacobi),
+    ] {
         let cfg = SolverConfig {
+            density_kernel: kernel,
             method,
             ..Default::default()
         };
-        let s = solver(cfg.clone(), &b);
+        let s = match kernel {
+            DensityKernel::Poly6 => solver(cfg.clone(), &b),
+            DensityKernel::CubicSpline => free_solver(cfg.clone()),
+        };
         let sol = s.solve_dynamics(&x, &zeros(x.len()), None).unwrap();
         let moved = sol.y.iter().map(|y| y.length()).fold(0.0f32, f32::max);
         eprintln!(
-            "{method:?}: c0 {:.3e}, {} iterations, moved {moved}",
+            "{kernel:?}/{method:?}: c0 {:.3e}, {} iterations, moved {moved}",
             sol.history[0], sol.iterations
         );
         assert!(sol.converged);
-        assert!(moved < 0.05 * R, "{method:?}: a particle moved {moved} m");
+        assert!(
+            moved < 0.05 * R,
+            "{kernel:?}/{method:?}: a particle moved {moved} m"
+        );
     }
     // Bilaterally, the free surface is under-dense and gets pulled in.
     let s = solver(
@@ -417,6 +535,8 @@ fn confident_particles_move_less() {
             max_iterations: 1,
             kernel_radius: 2.5 * R,
             unilateral: false,
+            // No clamp on the step, which would hide the ratio.
+            max_step: 2.5 * R,
             ..Default::default()
         };
         let s = free_solver(cfg);
@@ -576,10 +696,10 @@ fn a_stretched_block_is_not_a_violation_when_unilateral() {
 }
 
 #[test]
-fn fluid_2r_from_a_flat_wall_is_at_rest() {
+fn poly6_fluid_2r_from_a_flat_wall_is_at_rest() {
     let b = container(Vec3::ZERO, Vec3::splat(0.8));
     let x = block(Vec3::splat(S), [8, 6, 8], S);
-    let s = solver(SolverConfig::default(), &b);
+    let s = solver(pbf(), &b);
     let d = s.density_ratios(&x, &zeros(x.len())).unwrap();
     let idx = |i: usize, j: usize, k: usize| i + 8 * j + 48 * k;
     // Away from edges the blue-noise sampling leaves ±1 %; without the volume scale the
@@ -595,6 +715,17 @@ fn fluid_2r_from_a_flat_wall_is_at_rest() {
     assert!((0.55..0.8).contains(&scale), "{scale}");
     // The free surface at the top is under-dense.
     assert!(d[idx(4, 5, 4)] < 0.85);
+    // The cubic spline keeps the reference solver's Akinci volumes: its fluid rests
+    // further from the wall than 2r, and the floor layer here reads compressed.
+    let s = solver(SolverConfig::default(), &b);
+    assert_eq!(s.boundary().rest_scale(), 1.0);
+    let d = s.density_ratios(&x, &zeros(x.len())).unwrap();
+    assert!(d[idx(4, 0, 4)] > 1.03, "floor: ρ/ρ0 = {}", d[idx(4, 0, 4)]);
+    assert!(
+        (d[idx(4, 3, 4)] - 1.0).abs() < 0.01,
+        "interior: {}",
+        d[idx(4, 3, 4)]
+    );
 }
 
 #[test]
@@ -628,10 +759,19 @@ fn backtracking_keeps_c_falling_for_a_block_pressed_on_a_floor() {
 
 #[test]
 fn the_exact_jacobi_step_solves_the_linearised_constraint_and_spiky_does_not() {
-    // A particle with six neighbours at 0.03 m on the axes: only it is compressed
-    // (ρ/ρ0 ≈ 1.07; the arms ≈ 0.82), so one λ is active and eq. 7–9 predict
-    // C(p + tΔp) ≈ (1 − t)·C for small t when ∇W is the exact gradient of the density.
-    let d = 0.03;
+    // A particle with six neighbours at distance d on the axes: only it is compressed
+    // (poly6 at 0.03 m: ρ/ρ0 ≈ 1.07, the arms ≈ 0.82; cubic spline at 0.04 m: ≈ 1.13 and
+    // 0.67), so one λ is active and eq. 7–9 predict C(p + tΔp) ≈ (1 − t)·C for small t
+    // when ∇W is the exact gradient of the density.
+    for (kernel, d) in [
+        (DensityKernel::Poly6, 0.03),
+        (DensityKernel::CubicSpline, 0.04),
+    ] {
+        exact_jacobi_rate(kernel, d);
+    }
+}
+
+fn exact_jacobi_rate(kernel: DensityKernel, d: f32) {
     let mut x = vec![Vec3::ZERO];
     for a in [Vec3::X, Vec3::Y, Vec3::Z] {
         x.push(a * d);
@@ -641,6 +781,7 @@ fn the_exact_jacobi_step_solves_the_linearised_constraint_and_spiky_does_not() {
     let w: Vec<f32> = a.iter().map(|a| 1.0 / a).collect();
     let rate = |gradient| {
         let s = free_solver(SolverConfig {
+            density_kernel: kernel,
             method: Method::Jacobi,
             jacobi_gradient: gradient,
             ..Default::default()
@@ -663,11 +804,14 @@ fn the_exact_jacobi_step_solves_the_linearised_constraint_and_spiky_does_not() {
         assert!((ratio - w[6] / w[1]).abs() < 1e-3 * ratio, "{ratio}");
         (c1 - c0) / (t * c0)
     };
-    let exact = rate(JacobiGradient::Poly6);
-    assert!((exact + 1.0).abs() < 2e-3, "poly6: dC/dt = {exact}·C");
+    let exact = rate(JacobiGradient::Exact);
+    assert!((exact + 1.0).abs() < 2e-3, "{kernel:?}: dC/dt = {exact}·C");
     let spiky = rate(JacobiGradient::Spiky);
-    assert!((spiky + 1.0).abs() > 0.05, "spiky: dC/dt = {spiky}·C");
-    eprintln!("linearised rate: poly6 {exact}, spiky {spiky}");
+    assert!(
+        (spiky + 1.0).abs() > 0.05,
+        "{kernel:?}, spiky: dC/dt = {spiky}·C"
+    );
+    eprintln!("linearised rate, {kernel:?}: exact {exact}, spiky {spiky}");
 }
 
 #[test]

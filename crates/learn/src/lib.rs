@@ -34,5 +34,5 @@ pub use error::LearnError;
 pub use predictor::{
     method_name, Boundary, Constrained, Inertial, Predictor, Projected, SolveStats, Step,
 };
-pub use rivulet_energy::{Method, SolverConfig};
+pub use rivulet_energy::{DensityKernel, JacobiGradient, Method, SolverConfig};
 pub use rollout::{rollout, Frame, Rollout, RolloutSummary, Stop};

@@ -2,7 +2,9 @@
 //! the predictor its metadata declares. A `method = "energy"` file is the CConv network
 //! followed by the constraint solve of Algorithm 2 ([`Constrained`]), with the
 //! [`SolverConfig`] its `solver` entry holds: the file is the single source of every solver
-//! knob of an energy model (fields it leaves out take `SolverConfig`'s defaults).
+//! knob of an energy model (fields it leaves out take `SolverConfig`'s defaults, except
+//! `density_kernel`: model files written before it existed were made with poly6, so an
+//! entry without it reads as poly6).
 
 use std::path::{Path, PathBuf};
 
@@ -150,6 +152,10 @@ pub fn from_model(m: Model, spec: &str, path: &Path) -> Result<LoadedModel, Lear
     })
 }
 
+/// What an energy model's `solver` entry without `density_kernel` was made with: the only
+/// kernel before the cubic spline was added.
+const LEGACY_DENSITY_KERNEL: &str = "poly6";
+
 /// The checked solver configuration of an energy model (`None` for a CConv model).
 pub fn solver_config(info: &ModelInfo, path: &Path) -> Result<Option<SolverConfig>, LearnError> {
     match info.method.as_str() {
@@ -163,12 +169,17 @@ pub fn solver_config(info: &ModelInfo, path: &Path) -> Result<Option<SolverConfi
             Ok(None)
         }
         ENERGY_METHOD => {
-            let value = info.solver.clone().ok_or_else(|| {
+            let mut value = info.solver.clone().ok_or_else(|| {
                 file_error(
                     path,
                     "method \"energy\" but no `solver` configuration in the model's metadata",
                 )
             })?;
+            if let Some(entry) = value.as_object_mut() {
+                entry
+                    .entry("density_kernel")
+                    .or_insert_with(|| LEGACY_DENSITY_KERNEL.into());
+            }
             let config: SolverConfig = serde_json::from_value(value)
                 .map_err(|e| file_error(path, format!("solver config: {e}")))?;
             // The error names the field, its value and its range.

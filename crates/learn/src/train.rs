@@ -16,7 +16,7 @@ use rivulet_cconv::train::{
     TrainLog, TrainState, Unconstrained,
 };
 use rivulet_energy::{CgStats, EnergyError, Linearization, Solver, SolverConfig};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// The model metadata's method of an end-to-end trained model.
 pub const ENERGY_METHOD: &str = "energy";
@@ -72,6 +72,8 @@ fn file_error(path: &Path, message: impl std::fmt::Display) -> TrainRunError {
 /// (its boundary volumes and cell list) is built once.
 pub struct EnergyConstraint {
     pub config: SolverConfig,
+    /// The VJP of the solve used in training.
+    pub gradient: SolveGradient,
     /// Conjugate-gradient limits of the VJP.
     pub cg_iterations: u32,
     pub cg_tolerance: f64,
@@ -88,6 +90,10 @@ pub struct SolveTotals {
     pub iterations: u64,
     pub unconverged: u64,
     pub cg_iterations: u64,
+    /// VJPs whose CG stopped above its tolerance (their gradient is less accurate).
+    pub cg_unconverged: u64,
+    /// VJPs whose product was not finite, replaced by the straight-through gradient.
+    pub straight_through: u64,
 }
 
 /// The forward's record for the VJP.
@@ -101,6 +107,7 @@ impl EnergyConstraint {
         config.validate()?;
         Ok(Self {
             config,
+            gradient: SolveGradient::Implicit,
             cg_iterations: 100,
             cg_tolerance: 1e-4,
             solvers: Mutex::new(HashMap::new()),
@@ -171,26 +178,62 @@ impl StepConstraint for EnergyConstraint {
     }
 
     fn backward(&self, tape: &EnergyTape, grad: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
+        if self.gradient == SolveGradient::StraightThrough {
+            return grad;
+        }
         let back = tape.rotation.transpose();
         let g: Vec<Vec3> = grad.iter().map(|g| back * Vec3::from(*g)).collect();
         let (u, cg): (Vec<Vec3>, CgStats) =
             tape.linearization
                 .vjp(&g, self.cg_iterations, self.cg_tolerance);
-        self.stats
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .cg_iterations += cg.iterations as u64;
+        {
+            let mut t = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+            t.cg_iterations += cg.iterations as u64;
+            t.cg_unconverged += u64::from(cg.unconverged);
+            t.straight_through += u64::from(cg.straight_through);
+        }
         u.iter().map(|u| (tape.rotation * *u).into()).collect()
     }
 }
 
+/// The gradient of the loss through the constraint solve in `--method energy` training.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SolveGradient {
+    /// Implicit differentiation of the projection onto the active constraints
+    /// ([`Linearization::vjp`]).
+    #[default]
+    Implicit,
+    /// The identity: the network is trained as if its prediction were the solved state,
+    /// while the rollout's second step still starts from the solved state.
+    StraightThrough,
+}
+
+impl SolveGradient {
+    pub fn name(self) -> &'static str {
+        match self {
+            SolveGradient::Implicit => "implicit",
+            SolveGradient::StraightThrough => "straight_through",
+        }
+    }
+}
+
+/// The energy training of one run: the solve and the gradient taken through it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EnergyTraining {
+    pub solver: SolverConfig,
+    pub gradient: SolveGradient,
+}
+
 /// A training configuration file: [`TrainConfig`]'s keys plus, for `--method energy`, a
 /// `[solver]` table with rivulet-energy's [`SolverConfig`] fields (missing ones take their
-/// defaults).
+/// defaults) and a top-level `solve_gradient = "implicit" | "straight_through"` (default
+/// implicit).
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrainFile {
     pub train: TrainConfig,
     pub solver: Option<SolverConfig>,
+    pub solve_gradient: SolveGradient,
 }
 
 impl TrainFile {
@@ -210,9 +253,17 @@ impl TrainFile {
                 Some(c)
             }
         };
+        let solve_gradient = match table.remove("solve_gradient") {
+            None => SolveGradient::default(),
+            Some(v) => v.try_into().map_err(|e| format!("solve_gradient: {e}"))?,
+        };
         let train: TrainConfig = table.try_into().map_err(|e| e.to_string())?;
         train.validate().map_err(|e| e.to_string())?;
-        Ok(Self { train, solver })
+        Ok(Self {
+            train,
+            solver,
+            solve_gradient,
+        })
     }
 }
 
@@ -274,15 +325,23 @@ fn init_weights(
     Ok((m.net, m.info))
 }
 
+/// The `notes` key of the gradient an energy model was trained with (absent: implicit,
+/// the only one before the straight-through option).
+pub const SOLVE_GRADIENT_NOTE: &str = "solve_gradient";
+
 fn energy_info(
     info: &mut ModelInfo,
     method: TrainMethod,
-    solver: &Option<SolverConfig>,
+    energy: &Option<EnergyTraining>,
     init: &Option<String>,
 ) {
-    if method == TrainMethod::Energy {
+    if let (TrainMethod::Energy, Some(e)) = (method, energy) {
         info.method = ENERGY_METHOD.into();
-        info.solver = solver.as_ref().and_then(|c| serde_json::to_value(c).ok());
+        info.solver = serde_json::to_value(&e.solver).ok();
+        if e.gradient != SolveGradient::Implicit {
+            info.notes
+                .insert(SOLVE_GRADIENT_NOTE.into(), e.gradient.name().into());
+        }
     }
     if let Some(note) = init {
         info.notes.insert("init".into(), note.clone());
@@ -299,15 +358,19 @@ pub fn run_training(
         None => TrainFile {
             train: TrainConfig::default(),
             solver: None,
+            solve_gradient: SolveGradient::default(),
         },
     };
     let config = file.train;
-    let solver = match job.method {
+    let energy_training = match job.method {
         // The same file serves both methods of an ablation: plain CConv ignores [solver].
         TrainMethod::Cconv => None,
-        TrainMethod::Energy => Some(file.solver.unwrap_or_default()),
+        TrainMethod::Energy => Some(EnergyTraining {
+            solver: file.solver.unwrap_or_default(),
+            gradient: file.solve_gradient,
+        }),
     };
-    if let Some(s) = &solver {
+    if let Some(s) = energy_training.as_ref().map(|e| &e.solver) {
         if (s.particle_radius - config.architecture.particle_radius).abs() > 1e-6 {
             return Err(TrainRunError::Invalid(format!(
                 "[solver] particle_radius {} m differs from the architecture's {} m",
@@ -371,17 +434,29 @@ pub fn run_training(
         let bytes = std::fs::read(&ckpt).map_err(|e| file_error(&ckpt, e))?;
         let (m, _) = model::decode(&bytes, &ckpt, &["adam_m", "adam_v"])?;
         let mut expected = ModelInfo::default();
-        energy_info(&mut expected, job.method, &solver, &None);
-        if m.info.method != expected.method || m.info.solver != expected.solver {
+        energy_info(&mut expected, job.method, &energy_training, &None);
+        if m.info.method != expected.method
+            || m.info.solver != expected.solver
+            || m.info.notes.get(SOLVE_GRADIENT_NOTE) != expected.notes.get(SOLVE_GRADIENT_NOTE)
+        {
             return Err(file_error(
                 &ckpt,
                 format!(
-                    "the checkpoint was trained with method `{}` and solver {}, this run asks \
-                     for `{}` and {}; rerun with the same --method and --config",
+                    "the checkpoint was trained with method `{}`, solver {} and solve \
+                     gradient {}, this run asks for `{}`, {} and {}; rerun with the same \
+                     --method and --config",
                     m.info.method,
                     m.info.solver.map_or("none".into(), |s| s.to_string()),
+                    m.info
+                        .notes
+                        .get(SOLVE_GRADIENT_NOTE)
+                        .map_or("implicit", |s| s),
                     expected.method,
-                    expected.solver.map_or("none".into(), |s| s.to_string())
+                    expected.solver.map_or("none".into(), |s| s.to_string()),
+                    expected
+                        .notes
+                        .get(SOLVE_GRADIENT_NOTE)
+                        .map_or("implicit", |s| s)
                 ),
             ));
         }
@@ -428,7 +503,13 @@ pub fn run_training(
     let mut last_val = None;
     let save = |state: &TrainState, _: usize| -> Result<(), TrainError> {
         save_checkpoint(
-            &ckpt, state, &config, &hash, job.method, &solver, &init_note,
+            &ckpt,
+            state,
+            &config,
+            &hash,
+            job.method,
+            &energy_training,
+            &init_note,
         )
     };
     let on_iteration = |p: &Progress| {
@@ -437,11 +518,13 @@ pub fn run_training(
         }
         events(TrainEvent::Iteration(p));
     };
-    let energy = match &solver {
-        Some(c) => Some(
-            EnergyConstraint::new(c.clone())
-                .map_err(|e| TrainRunError::Invalid(format!("[solver]: {e}")))?,
-        ),
+    let energy = match &energy_training {
+        Some(e) => {
+            let mut c = EnergyConstraint::new(e.solver.clone())
+                .map_err(|e| TrainRunError::Invalid(format!("[solver]: {e}")))?;
+            c.gradient = e.gradient;
+            Some(c)
+        }
         None => None,
     };
     match &energy {
@@ -489,7 +572,7 @@ pub fn run_training(
     }
     let log = TrainLog::load(&TrainLog::path(&ckpt))?;
     let mut info = train::final_model_info(&config, &hash, &state, &log);
-    energy_info(&mut info, job.method, &solver, &init_note);
+    energy_info(&mut info, job.method, &energy_training, &init_note);
     if let Some((a, b)) = last_val {
         info.notes
             .insert("validation_err_n1".into(), format!("{a:.6e}"));
@@ -509,7 +592,7 @@ pub fn save_checkpoint(
     config: &TrainConfig,
     dataset_hash: &str,
     method: TrainMethod,
-    solver: &Option<SolverConfig>,
+    energy: &Option<EnergyTraining>,
     init: &Option<String>,
 ) -> Result<(), TrainError> {
     if method == TrainMethod::Cconv && init.is_none() {
@@ -519,7 +602,7 @@ pub fn save_checkpoint(
     let mut info = train::model_info(config, dataset_hash, state.iteration, &state.net);
     info.notes
         .insert("adam_step".into(), state.adam.step.to_string());
-    energy_info(&mut info, method, solver, init);
+    energy_info(&mut info, method, energy, init);
     Ok(model::save(
         path,
         &state.net,

@@ -11,7 +11,7 @@ use rivulet_learn::models::{
     self, energy_default_solver, energy_model_info, untrained_energy_default, LearnedPredictor,
     DEFAULT_CCONV, DEFAULT_ENERGY, DEFAULT_WINNER, ENERGY_DEFAULT_MODEL, UNTRAINED_NOTE,
 };
-use rivulet_learn::{Constrained, Inertial, SolverConfig};
+use rivulet_learn::{Constrained, DensityKernel, Inertial, JacobiGradient, SolverConfig};
 
 fn fixtures() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../cconv/tests/fixtures/dlf/flat")
@@ -150,7 +150,8 @@ fn a_missing_or_bad_solver_configuration_names_the_file_and_the_field() {
             "{what}: {e}"
         );
     }
-    // Fields left out take the defaults.
+    // Fields left out take the defaults, but the density kernel: a model file without it
+    // was written when poly6 was the only one.
     let path = dir.path().join("partial.safetensors");
     let net = model::load("default").unwrap().net;
     model::save(
@@ -165,8 +166,17 @@ fn a_missing_or_bad_solver_configuration_names_the_file_and_the_field() {
         m.solver(),
         Some(&SolverConfig {
             max_iterations: 7,
+            density_kernel: DensityKernel::Poly6,
             ..Default::default()
         })
+    );
+    // So the committed end-to-end model of that time reads as what it was trained with.
+    let dir = env!("CARGO_MANIFEST_DIR");
+    let old = models::load(&format!("{dir}/../../models/energy_next.safetensors")).unwrap();
+    let c = old.solver().unwrap();
+    assert_eq!(
+        (c.density_kernel, c.jacobi_gradient),
+        (DensityKernel::Poly6, JacobiGradient::Spiky)
     );
     let e = models::load("no-such-model").err().unwrap().to_string();
     assert!(e.contains("no-such-model"), "{e}");

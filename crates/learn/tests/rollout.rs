@@ -9,8 +9,8 @@ use rivulet_cconv::{model, Architecture, BoundaryParticles, CConvNet};
 use rivulet_dataset::SceneRecord;
 use rivulet_learn::eval::{evaluate, step_errors};
 use rivulet_learn::{
-    constraint_config, rollout, Boundary, Constrained, Inertial, LearnError, Method, Predictor,
-    Projected, Rollout, SolverConfig, Step, Stop,
+    constraint_config, rollout, Boundary, Constrained, DensityKernel, Inertial, LearnError, Method,
+    Predictor, Projected, Rollout, SolverConfig, Step, Stop,
 };
 use rivulet_scene::Scene;
 
@@ -207,8 +207,17 @@ fn the_constraint_keeps_a_block_thrown_at_the_floor_out_of_it() {
     );
     let floor_crossers = plain[n].iter().filter(|p| p[1] < 0.0).count();
     assert!(floor_crossers > 0);
-    for method in [Method::Jacobi, Method::Global] {
+    // Not the cubic spline with the global step: its one λ for the whole state is
+    // dominated by the density of the layer the reference solver's Akinci volumes read as
+    // compressed, and after N_max = 50 (or 400) steps 11–16 of these particles are still
+    // below the floor (the README's solver ablation).
+    for (kernel, method) in [
+        (DensityKernel::CubicSpline, Method::Jacobi),
+        (DensityKernel::Poly6, Method::Jacobi),
+        (DensityKernel::Poly6, Method::Global),
+    ] {
         let config = SolverConfig {
+            density_kernel: kernel,
             method,
             ..Default::default()
         };
@@ -218,7 +227,7 @@ fn the_constraint_keeps_a_block_thrown_at_the_floor_out_of_it() {
         for (k, f) in got.iter().enumerate() {
             assert!(
                 f.iter().flatten().all(|c| c.is_finite()),
-                "{method:?} frame {k}"
+                "{kernel:?}/{method:?} frame {k}"
             );
             let pts: Vec<glam::Vec3> = f.iter().map(|p| glam::Vec3::from(*p)).collect();
             let inside = match &s.solids {
@@ -227,7 +236,7 @@ fn the_constraint_keeps_a_block_thrown_at_the_floor_out_of_it() {
             };
             assert_eq!(
                 inside, 0,
-                "{method:?}: {inside} particles in a solid at frame {k}"
+                "{kernel:?}/{method:?}: {inside} particles in a solid at frame {k}"
             );
         }
     }
@@ -367,4 +376,50 @@ fn a_speed_limit_that_is_not_a_positive_number_is_refused() {
         .expect_err("refused");
         assert!(err.to_string().contains("speed limit"), "{err}");
     }
+}
+
+/// The cubic-spline density constraint is the evaluation's density (the reference solver's
+/// estimator), so a solve that meets it leaves no density error to report; poly6 is not.
+#[test]
+fn the_cubic_spline_constraint_measures_the_density_the_evaluation_reports() {
+    let arch = Architecture::default();
+    let scene = tank(0.0);
+    let s = setup(&scene, &arch);
+    let b = scene.build_boundary().unwrap();
+    let bp: Vec<[f32; 3]> = b.boundary.positions.iter().map(|p| (*p).into()).collect();
+    let probe = metrics::DensityProbe::new(&bp, arch.particle_radius);
+    // The block squeezed to 0.92 of its spacing and set on the floor: compressed, and
+    // touching the boundary.
+    let x: Vec<[f32; 3]> =
+        s.x.iter()
+            .map(|p| {
+                [
+                    0.3 + 0.92 * (p[0] - 0.3),
+                    0.92 * (p[1] - 0.1) + 0.05,
+                    0.3 + 0.92 * (p[2] - 0.3),
+                ]
+            })
+            .collect();
+    let want = probe.ratios(&x);
+    let v3: Vec<glam::Vec3> = x.iter().map(|p| glam::Vec3::from(*p)).collect();
+    let zero = vec![glam::Vec3::ZERO; x.len()];
+    let ratios = |kernel| {
+        let config = SolverConfig {
+            density_kernel: kernel,
+            ..Default::default()
+        };
+        let solver = s.boundary.energy_solver(&config).unwrap();
+        solver.density_ratios(&v3, &zero).unwrap()
+    };
+    let worst = |got: &[f32]| {
+        got.iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max)
+    };
+    assert!(want.iter().any(|&d| d > 1.1), "the block is compressed");
+    let cubic = worst(&ratios(DensityKernel::CubicSpline));
+    assert!(cubic < 1e-5, "cubic spline: largest difference {cubic}");
+    let poly6 = worst(&ratios(DensityKernel::Poly6));
+    assert!(poly6 > 0.02, "poly6: largest difference {poly6}");
 }

@@ -7,7 +7,9 @@ use rivulet_cconv::model;
 use rivulet_cconv::train::{self, TrainConfig, TrainState};
 use rivulet_cconv::CConvNet;
 use rivulet_dataset::SceneRecord;
-use rivulet_learn::train::{save_checkpoint, EnergyConstraint, TrainFile, TrainMethod};
+use rivulet_learn::train::{
+    save_checkpoint, EnergyConstraint, EnergyTraining, SolveGradient, TrainFile, TrainMethod,
+};
 use rivulet_learn::SolverConfig;
 
 /// A 4×4×4 block at 0.9 of the rest spacing falling onto a floor of boundary particles
@@ -87,11 +89,14 @@ fn run(
     to: usize,
     ckpt: &std::path::Path,
 ) -> EnergyConstraint {
-    let solver = Some(SolverConfig::default());
+    let energy = Some(EnergyTraining {
+        solver: SolverConfig::default(),
+        gradient: SolveGradient::Implicit,
+    });
     let e = EnergyConstraint::new(SolverConfig::default()).unwrap();
     train::train_with(
         &e,
-        |s, _| save_checkpoint(ckpt, s, c, "h", TrainMethod::Energy, &solver, &None),
+        |s, _| save_checkpoint(ckpt, s, c, "h", TrainMethod::Energy, &energy, &None),
         state,
         data,
         &[],
@@ -163,16 +168,18 @@ fn the_solver_table_is_read_and_checked() {
         (s.max_iterations, s.epsilon),
         (9, SolverConfig::default().epsilon)
     );
-    assert!(TrainFile::parse("iterations = 7\n")
-        .unwrap()
-        .solver
-        .is_none());
+    let plain = TrainFile::parse("iterations = 7\n").unwrap();
+    assert!(plain.solver.is_none());
+    assert_eq!(plain.solve_gradient, SolveGradient::Implicit);
+    let st = TrainFile::parse("solve_gradient = \"straight_through\"\n[solver]\n").unwrap();
+    assert_eq!(st.solve_gradient, SolveGradient::StraightThrough);
     for (text, names) in [
         ("[solver]\nmax_step = 0.0\n", "max_step"),
         ("[solver]\nkernel_radius = 1.0\n", "kernel_radius"),
         ("[solver]\nmax_iteration = 3\n", "max_iteration"),
         ("iterations = 0\n", "iterations"),
         ("learning_rat = 1.0\n", "learning_rat"),
+        ("solve_gradient = \"unrolled\"\n", "solve_gradient"),
     ] {
         let e = TrainFile::parse(text).unwrap_err();
         assert!(e.contains(names), "{text}: {e}");

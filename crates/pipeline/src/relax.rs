@@ -9,7 +9,7 @@
 //! from a zero update, so each particle moves as little as the constraints allow.
 
 use glam::Vec3;
-use rivulet_energy::{EnergyError, Solver, SolverConfig};
+use rivulet_energy::{DensityKernel, EnergyError, JacobiGradient, Solver, SolverConfig};
 
 /// The projection for one scene's solids and particle radius.
 pub struct Relaxation {
@@ -28,6 +28,11 @@ impl Relaxation {
             kernel_radius: 4.0 * particle_radius,
             // A reconstruction is further from the constraints than a network step.
             max_iterations: 100,
+            // The viscosity fit's starts were measured with PBF's poly6 and spiky
+            // directions (README, viscosity from video); the prediction's solve uses the
+            // reference solver's cubic spline instead.
+            density_kernel: DensityKernel::Poly6,
+            jacobi_gradient: JacobiGradient::Spiky,
             ..Default::default()
         };
         Ok(Self {
