@@ -104,7 +104,7 @@ impl Default for SolverConfig {
             boundary_search: 2.0 * r,
             unilateral: true,
             method: Method::Jacobi,
-            jacobi_gradient: JacobiGradient::Exact,
+            jacobi_gradient: JacobiGradient::Spiky,
             max_step: r,
             backtracking: 0,
             skin: 0.5 * r,

@@ -176,7 +176,8 @@ impl DensityConstraint {
         self.kernel
     }
 
-    /// V_f, the fluid particle volume that puts the rest lattice at rest density.
+    /// V_f, the fluid particle volume: the one that puts the rest lattice at rest density
+    /// (poly6), or (2r)³ (cubic spline, whose rest-lattice sum is then 0.99997).
     pub fn fluid_volume(&self) -> f32 {
         self.fluid_volume
     }

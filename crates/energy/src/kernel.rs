@@ -15,14 +15,16 @@ use crate::DensityKernel;
 #[derive(Clone, Copy, Debug)]
 pub enum DensityKernelFn {
     Poly6(Poly6),
-    CubicSpline(CubicSpline),
+    /// With h² kept: the neighbour lists reach h + skin, and the pairs beyond h need no
+    /// square root.
+    CubicSpline(CubicSpline, f32),
 }
 
 impl DensityKernelFn {
     pub fn new(kind: DensityKernel, h: f32) -> Self {
         match kind {
             DensityKernel::Poly6 => Self::Poly6(Poly6::new(h)),
-            DensityKernel::CubicSpline => Self::CubicSpline(CubicSpline::new(h)),
+            DensityKernel::CubicSpline => Self::CubicSpline(CubicSpline::new(h), h * h),
         }
     }
 
@@ -31,7 +33,13 @@ impl DensityKernelFn {
     pub fn w(&self, r2: f32) -> f32 {
         match self {
             Self::Poly6(k) => k.w(r2),
-            Self::CubicSpline(k) => k.w(r2.sqrt()),
+            Self::CubicSpline(k, h2) => {
+                if r2 >= *h2 {
+                    0.0
+                } else {
+                    k.w(r2.sqrt())
+                }
+            }
         }
     }
 
@@ -40,7 +48,7 @@ impl DensityKernelFn {
     pub fn grad(&self, x: Vec3) -> Vec3 {
         match self {
             Self::Poly6(k) => k.grad(x),
-            Self::CubicSpline(k) => k.grad_w(x),
+            Self::CubicSpline(k, _) => k.grad_w(x),
         }
     }
 }
@@ -105,8 +113,13 @@ impl SpikyGrad {
     /// ∇W at offset `x = x_i − x_j`; zero beyond the support and at |x| = 0 (no direction).
     #[inline]
     pub fn grad(&self, x: Vec3) -> Vec3 {
-        let r = x.length();
-        if r >= self.h || r <= 1e-9 * self.h {
+        let r2 = x.length_squared();
+        // Beyond h (a third of the pairs in lists of radius h + skin): no square root.
+        if r2 >= self.h * self.h {
+            return Vec3::ZERO;
+        }
+        let r = r2.sqrt();
+        if r <= 1e-9 * self.h {
             Vec3::ZERO
         } else {
             let d = self.h - r;
