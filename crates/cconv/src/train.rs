@@ -186,6 +186,13 @@ pub trait StepConstraint: Sync {
     ) -> Result<(Vec<[f32; 3]>, Self::Tape), TrainError>;
     /// ∂L/∂x' from ∂L/∂x* (the tape of the matching forward).
     fn backward(&self, tape: &Self::Tape, grad: Vec<[f32; 3]>) -> Vec<[f32; 3]>;
+    /// β ≥ 0: the gradient also takes β × the position loss of the network's own
+    /// prediction x' (before the constraint), so that the directions a projection removes
+    /// from ∂L/∂x* still pull x' towards the truth. 0, the default: the loss after the
+    /// constraint alone (the paper's).
+    fn prediction_loss_weight(&self) -> f32 {
+        0.0
+    }
 }
 
 /// The identity: plain CConv training, DLF's.
@@ -259,8 +266,10 @@ fn finite_prediction(
 }
 
 /// [`sample_gradient`] with each network step followed by `constraint`, the loss taken
-/// after it, and the backward through its VJP. A non-finite network step is
-/// [`TrainError::NonFinite`] with iteration 0 (the caller knows the iteration).
+/// after it, and the backward through its VJP (plus, with
+/// [`StepConstraint::prediction_loss_weight`] β > 0, β × the loss of each step's prediction
+/// before the constraint, in the returned loss and its gradient). A non-finite network
+/// step is [`TrainError::NonFinite`] with iteration 0 (the caller knows the iteration).
 pub fn sample_gradient_with<C: StepConstraint>(
     constraint: &C,
     net: &CConvNet,
@@ -292,15 +301,30 @@ pub fn sample_gradient_with<C: StepConstraint>(
     let s1 = net.step(&x0, &v0, nu, &boundary, true);
     let tape1 = s1.tape.as_ref().expect("recorded");
     finite_prediction(&s1.positions, 1, &sample)?;
+    let beta = constraint.prediction_loss_weight();
+    let predicted1 = (beta > 0.0).then(|| s1.positions.clone());
     let (p1, c_tape1) = constraint.forward(&ctx, &x0, s1.positions)?;
     let v1 = velocities(&p1, &x0, dt);
     let (l1, g1) = position_loss(&p1, &x1, &tape1.neighbor_counts(), config, 0.5 * weight);
     let s2 = net.step(&p1, &v1, nu, &boundary, true);
     let tape2 = s2.tape.as_ref().expect("recorded");
     finite_prediction(&s2.positions, 2, &sample)?;
+    let predicted2 = (beta > 0.0).then(|| s2.positions.clone());
     let (p2, c_tape2) = constraint.forward(&ctx, &p1, s2.positions)?;
     let (l2, g2) = position_loss(&p2, &x2, &tape2.neighbor_counts(), config, 0.5 * weight);
-    let g2 = constraint.backward(&c_tape2, g2);
+    let mut g2 = constraint.backward(&c_tape2, g2);
+    let mut before = 0.0;
+    if let Some(p) = &predicted2 {
+        let (l, g) = position_loss(
+            p,
+            &x2,
+            &tape2.neighbor_counts(),
+            config,
+            0.5 * weight * beta,
+        );
+        add_into(&mut g2, &g);
+        before += l;
+    }
     let back2 = net.backward(tape2, &boundary, &g2, grad, config.position_gradients);
     // Step 2 starts from (x1*, v1*): x*₂ = x1* + dt·v1* + dt²g/2, v*₂ = v1* + dt·g,
     // x2' = x*₂ + Δx; and v1* = (x1* − x0)/dt (eq. 10).
@@ -317,9 +341,28 @@ pub fn sample_gradient_with<C: StepConstraint>(
             g_x1[i][a] += d_xstar[a] + d_v1 / dt;
         }
     }
-    let g_x1 = constraint.backward(&c_tape1, g_x1);
+    let mut g_x1 = constraint.backward(&c_tape1, g_x1);
+    if let Some(p) = &predicted1 {
+        let (l, g) = position_loss(
+            p,
+            &x1,
+            &tape1.neighbor_counts(),
+            config,
+            0.5 * weight * beta,
+        );
+        add_into(&mut g_x1, &g);
+        before += l;
+    }
     net.backward_parameters(tape1, &boundary, &g_x1, grad);
-    Ok(l1 + l2)
+    Ok(l1 + l2 + before)
+}
+
+fn add_into(a: &mut [[f32; 3]], b: &[[f32; 3]]) {
+    for (a, b) in a.iter_mut().zip(b) {
+        for k in 0..3 {
+            a[k] += b[k];
+        }
+    }
 }
 
 /// Adam (Kingma & Ba; torch's update with bias correction).

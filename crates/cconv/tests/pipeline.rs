@@ -337,9 +337,11 @@ fn plain_cconv_training_writes_the_pinned_checkpoints() {
 }
 
 /// x* = (x'_x, 0.5·x'_y + 0.1, x'_z): an affine stand-in for a constraint solve whose VJP
-/// is known exactly (or, with `straight_through`, ignored).
+/// is known exactly (or, with `straight_through`, ignored), with the prediction loss
+/// weight β.
 struct Squash {
     straight_through: bool,
+    beta: f32,
 }
 
 impl train::StepConstraint for Squash {
@@ -361,6 +363,9 @@ impl train::StepConstraint for Squash {
         }
         g.iter().map(|g| [g[0], 0.5 * g[1], g[2]]).collect()
     }
+    fn prediction_loss_weight(&self) -> f32 {
+        self.beta
+    }
 }
 
 /// The two-step parameter gradient through a step constraint, against central
@@ -368,6 +373,13 @@ impl train::StepConstraint for Squash {
 /// start step 2 from (x1*, (x1* − x0)/dt).
 #[test]
 fn the_two_step_gradient_through_a_constraint_matches_finite_differences() {
+    // β = 0: the loss after the constraint; β = 0.7: plus 0.7 × the loss before it.
+    for beta in [0.0, 0.7] {
+        two_step_gradient_through_a_constraint(beta);
+    }
+}
+
+fn two_step_gradient_through_a_constraint(beta: f32) {
     use rand::{RngExt, SeedableRng};
     let record = falling_block(6, 0.0);
     let c = TrainConfig {
@@ -391,6 +403,7 @@ fn the_two_step_gradient_through_a_constraint_matches_finite_differences() {
     };
     let exact = Squash {
         straight_through: false,
+        beta,
     };
     let gradient = |k: &Squash| {
         let mut g = vec![0.0f32; net.parameter_count()];
@@ -401,6 +414,7 @@ fn the_two_step_gradient_through_a_constraint_matches_finite_differences() {
         gradient(&exact),
         gradient(&Squash {
             straight_through: true,
+            beta,
         }),
     );
     let loss = |n: &CConvNet| {
@@ -428,12 +442,12 @@ fn the_two_step_gradient_through_a_constraint_matches_finite_differences() {
     assert!(checked >= 20, "{checked}");
     assert!(
         agreed as f64 >= 0.9 * checked as f64,
-        "{agreed} of {checked}"
+        "β = {beta}: {agreed} of {checked}"
     );
     // Leaving the VJP out is visibly wrong.
     assert!(
         st_agreed as f64 <= 0.5 * checked as f64,
-        "straight-through: {st_agreed} of {checked}"
+        "β = {beta}, straight-through: {st_agreed} of {checked}"
     );
 }
 

@@ -1,10 +1,10 @@
-//! Writes `models/energy_default.safetensors`, the shipped energy model (`--model
-//! default-energy`): the shipped CConv network followed by the constraint solve with the
-//! configuration of `rivulet_learn::models::energy_default_solver`, not trained end to end.
-//! With a constraint configuration (TOML, `SolverConfig` fields, the rest default), it
-//! writes the same model with that configuration instead, for ablations of the knobs.
+//! Writes an untrained energy model: the shipped CConv network (`--model default-cconv`)
+//! followed by the constraint solve with `rivulet_learn::models::energy_default_solver` (or
+//! the configuration of SOLVE.toml, `SolverConfig` fields, the rest default), not trained
+//! end to end, for ablations of the solver's knobs. The shipped `default-energy` is trained
+//! end to end (models/energy_default.toml), so OUT is required.
 //!
-//! `cargo run --release -p rivulet-learn --example energy_default [-- OUT.safetensors [SOLVE.toml]]`
+//! `cargo run --release -p rivulet-learn --example energy_default -- OUT.safetensors [SOLVE.toml]`
 
 use std::path::{Path, PathBuf};
 
@@ -19,10 +19,10 @@ fn bytes(config: Option<&Path>) -> Result<Vec<u8>, LearnError> {
 
 fn main() {
     let mut args = std::env::args().skip(1);
-    let out = args.next().map_or_else(
-        || PathBuf::from("models/energy_default.safetensors"),
-        PathBuf::from,
-    );
+    let Some(out) = args.next().map(PathBuf::from) else {
+        eprintln!("usage: energy_default OUT.safetensors [SOLVE.toml]");
+        std::process::exit(2);
+    };
     let config = args.next().map(PathBuf::from);
     let bytes = match bytes(config.as_deref()) {
         Ok(b) => b,

@@ -214,10 +214,10 @@ pub fn energy_model_info(base: &ModelInfo, config: &SolverConfig) -> Result<Mode
 }
 
 /// The solver configuration of the shipped energy model: `SolverConfig`'s defaults (the
-/// Jacobi step of eq. 9, h = 4r, c_threshold 1e-4, N_max 50, ε 1e-6, unit weights), the
-/// setting that measured best on `data/default`'s validation scenes and `bench/unseen/`
-/// (README, "Table 3": the global step, c_threshold 1e-3, N_max 10 and h = 3r lost; 1e-3
-/// lets particles a few mm deep into the solids stay there).
+/// Jacobi step of eq. 9 on the cubic-spline density, h = 4r, c_threshold 1e-4, N_max 50,
+/// ε 1e-6, unit weights), the setting that measured best on `data/default`'s validation
+/// scenes and `bench/unseen/` (README, "Table 3": poly6, the global step, c_threshold 1e-3,
+/// N_max 10 and h = 3r lost; 1e-3 lets particles a few mm deep into the solids stay there).
 pub fn energy_default_solver() -> SolverConfig {
     SolverConfig::default()
 }
@@ -226,9 +226,10 @@ pub fn energy_default_solver() -> SolverConfig {
 /// in the loop.
 pub const UNTRAINED_NOTE: &str = "end_to_end";
 
-/// The bytes of `models/energy_default.safetensors` as the example `energy_default` writes
-/// them: the shipped CConv model's network and metadata, `method = "energy"`, the solver
-/// configuration [`energy_default_solver`], and a note that it is not trained end to end.
+/// An untrained energy model as the example `energy_default` writes it: the shipped CConv
+/// model's network and metadata, `method = "energy"`, the solver configuration
+/// [`energy_default_solver`], and a note that it is not trained end to end (the shipped
+/// `default-energy` was this until a model trained end to end replaced it).
 pub fn untrained_energy_default() -> Result<Vec<u8>, LearnError> {
     untrained_energy_model(&energy_default_solver())
 }

@@ -74,6 +74,8 @@ pub struct EnergyConstraint {
     pub config: SolverConfig,
     /// The VJP of the solve used in training.
     pub gradient: SolveGradient,
+    /// β of [`StepConstraint::prediction_loss_weight`].
+    pub prediction_loss_weight: f32,
     /// Conjugate-gradient limits of the VJP.
     pub cg_iterations: u32,
     pub cg_tolerance: f64,
@@ -108,6 +110,7 @@ impl EnergyConstraint {
         Ok(Self {
             config,
             gradient: SolveGradient::Implicit,
+            prediction_loss_weight: 0.0,
             cg_iterations: 100,
             cg_tolerance: 1e-4,
             solvers: Mutex::new(HashMap::new()),
@@ -194,6 +197,10 @@ impl StepConstraint for EnergyConstraint {
         }
         u.iter().map(|u| (tape.rotation * *u).into()).collect()
     }
+
+    fn prediction_loss_weight(&self) -> f32 {
+        self.prediction_loss_weight
+    }
 }
 
 /// The gradient of the loss through the constraint solve in `--method energy` training.
@@ -218,22 +225,26 @@ impl SolveGradient {
     }
 }
 
-/// The energy training of one run: the solve and the gradient taken through it.
+/// The energy training of one run: the solve, the gradient taken through it, and the
+/// weight β of the loss of the network's prediction before the solve.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EnergyTraining {
     pub solver: SolverConfig,
     pub gradient: SolveGradient,
+    pub prediction_loss_weight: f32,
 }
 
 /// A training configuration file: [`TrainConfig`]'s keys plus, for `--method energy`, a
 /// `[solver]` table with rivulet-energy's [`SolverConfig`] fields (missing ones take their
-/// defaults) and a top-level `solve_gradient = "implicit" | "straight_through"` (default
-/// implicit).
+/// defaults), a top-level `solve_gradient = "implicit" | "straight_through"` (default
+/// implicit) and `prediction_loss_weight = β` (0 to 100, default 0: the loss after the
+/// solve alone).
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrainFile {
     pub train: TrainConfig,
     pub solver: Option<SolverConfig>,
     pub solve_gradient: SolveGradient,
+    pub prediction_loss_weight: f32,
 }
 
 impl TrainFile {
@@ -257,12 +268,26 @@ impl TrainFile {
             None => SolveGradient::default(),
             Some(v) => v.try_into().map_err(|e| format!("solve_gradient: {e}"))?,
         };
+        let prediction_loss_weight = match table.remove("prediction_loss_weight") {
+            None => 0.0,
+            Some(v) => {
+                let b = v
+                    .as_float()
+                    .or_else(|| v.as_integer().map(|i| i as f64))
+                    .ok_or_else(|| format!("prediction_loss_weight: {v} is not a number"))?;
+                if !(0.0..=100.0).contains(&b) {
+                    return Err(format!("prediction_loss_weight: {b} is not in 0 to 100"));
+                }
+                b as f32
+            }
+        };
         let train: TrainConfig = table.try_into().map_err(|e| e.to_string())?;
         train.validate().map_err(|e| e.to_string())?;
         Ok(Self {
             train,
             solver,
             solve_gradient,
+            prediction_loss_weight,
         })
     }
 }
@@ -329,6 +354,9 @@ fn init_weights(
 /// the only one before the straight-through option).
 pub const SOLVE_GRADIENT_NOTE: &str = "solve_gradient";
 
+/// The `notes` key of β, when not 0.
+pub const PREDICTION_LOSS_NOTE: &str = "prediction_loss_weight";
+
 fn energy_info(
     info: &mut ModelInfo,
     method: TrainMethod,
@@ -342,10 +370,32 @@ fn energy_info(
             info.notes
                 .insert(SOLVE_GRADIENT_NOTE.into(), e.gradient.name().into());
         }
+        if e.prediction_loss_weight != 0.0 {
+            info.notes.insert(
+                PREDICTION_LOSS_NOTE.into(),
+                e.prediction_loss_weight.to_string(),
+            );
+        }
     }
     if let Some(note) = init {
         info.notes.insert("init".into(), note.clone());
     }
+}
+
+/// The method, solver, solve gradient and prediction loss weight of a model's metadata, as
+/// one description (a resumed run must match its checkpoint's).
+fn energy_settings(info: &ModelInfo) -> String {
+    format!(
+        "method `{}`, solver {}, solve gradient {}, prediction loss weight {}",
+        info.method,
+        info.solver
+            .as_ref()
+            .map_or("none".into(), |s| s.to_string()),
+        info.notes
+            .get(SOLVE_GRADIENT_NOTE)
+            .map_or("implicit", |s| s),
+        info.notes.get(PREDICTION_LOSS_NOTE).map_or("0", |s| s)
+    )
 }
 
 /// Runs `rivulet train`.
@@ -359,6 +409,7 @@ pub fn run_training(
             train: TrainConfig::default(),
             solver: None,
             solve_gradient: SolveGradient::default(),
+            prediction_loss_weight: 0.0,
         },
     };
     let config = file.train;
@@ -368,6 +419,7 @@ pub fn run_training(
         TrainMethod::Energy => Some(EnergyTraining {
             solver: file.solver.unwrap_or_default(),
             gradient: file.solve_gradient,
+            prediction_loss_weight: file.prediction_loss_weight,
         }),
     };
     if let Some(s) = energy_training.as_ref().map(|e| &e.solver) {
@@ -435,28 +487,14 @@ pub fn run_training(
         let (m, _) = model::decode(&bytes, &ckpt, &["adam_m", "adam_v"])?;
         let mut expected = ModelInfo::default();
         energy_info(&mut expected, job.method, &energy_training, &None);
-        if m.info.method != expected.method
-            || m.info.solver != expected.solver
-            || m.info.notes.get(SOLVE_GRADIENT_NOTE) != expected.notes.get(SOLVE_GRADIENT_NOTE)
-        {
+        if energy_settings(&m.info) != energy_settings(&expected) {
             return Err(file_error(
                 &ckpt,
                 format!(
-                    "the checkpoint was trained with method `{}`, solver {} and solve \
-                     gradient {}, this run asks for `{}`, {} and {}; rerun with the same \
-                     --method and --config",
-                    m.info.method,
-                    m.info.solver.map_or("none".into(), |s| s.to_string()),
-                    m.info
-                        .notes
-                        .get(SOLVE_GRADIENT_NOTE)
-                        .map_or("implicit", |s| s),
-                    expected.method,
-                    expected.solver.map_or("none".into(), |s| s.to_string()),
-                    expected
-                        .notes
-                        .get(SOLVE_GRADIENT_NOTE)
-                        .map_or("implicit", |s| s)
+                    "the checkpoint was trained with {}, this run asks for {}; rerun with \
+                     the same --method and --config",
+                    energy_settings(&m.info),
+                    energy_settings(&expected)
                 ),
             ));
         }
@@ -523,6 +561,7 @@ pub fn run_training(
             let mut c = EnergyConstraint::new(e.solver.clone())
                 .map_err(|e| TrainRunError::Invalid(format!("[solver]: {e}")))?;
             c.gradient = e.gradient;
+            c.prediction_loss_weight = e.prediction_loss_weight;
             Some(c)
         }
         None => None,

@@ -25,8 +25,20 @@ fn shipped_models_load_by_name_as_their_method() {
     let e = models::load(DEFAULT_ENERGY).unwrap();
     assert_eq!(e.solver(), Some(&energy_default_solver()));
     assert_eq!(e.info.method, "energy");
-    // The same network: the energy model is not trained end to end yet.
-    assert_eq!(c.net().params, e.net().params);
+    // Trained end to end: its own network, not the CConv model's (an untrained energy
+    // model, marked by the note, is the CConv network with the solve after it).
+    if e.info.notes.contains_key(UNTRAINED_NOTE) {
+        assert_eq!(c.net().params, e.net().params);
+    } else {
+        assert_ne!(c.net().params, e.net().params);
+        assert_eq!(
+            e.info
+                .notes
+                .get("prediction_loss_weight")
+                .map(String::as_str),
+            Some("1")
+        );
+    }
     let d = models::load("default").unwrap();
     assert_eq!(d.solver(), models::load(DEFAULT_WINNER).unwrap().solver());
     assert_eq!(d.spec, "default");

@@ -92,6 +92,7 @@ fn run(
     let energy = Some(EnergyTraining {
         solver: SolverConfig::default(),
         gradient: SolveGradient::Implicit,
+        prediction_loss_weight: 0.0,
     });
     let e = EnergyConstraint::new(SolverConfig::default()).unwrap();
     train::train_with(
@@ -173,6 +174,9 @@ fn the_solver_table_is_read_and_checked() {
     assert_eq!(plain.solve_gradient, SolveGradient::Implicit);
     let st = TrainFile::parse("solve_gradient = \"straight_through\"\n[solver]\n").unwrap();
     assert_eq!(st.solve_gradient, SolveGradient::StraightThrough);
+    assert_eq!(plain.prediction_loss_weight, 0.0);
+    let beta = TrainFile::parse("prediction_loss_weight = 0.5\n").unwrap();
+    assert_eq!(beta.prediction_loss_weight, 0.5);
     for (text, names) in [
         ("[solver]\nmax_step = 0.0\n", "max_step"),
         ("[solver]\nkernel_radius = 1.0\n", "kernel_radius"),
@@ -180,6 +184,8 @@ fn the_solver_table_is_read_and_checked() {
         ("iterations = 0\n", "iterations"),
         ("learning_rat = 1.0\n", "learning_rat"),
         ("solve_gradient = \"unrolled\"\n", "solve_gradient"),
+        ("prediction_loss_weight = -1\n", "prediction_loss_weight"),
+        ("prediction_loss_weight = \"a\"\n", "prediction_loss_weight"),
     ] {
         let e = TrainFile::parse(text).unwrap_err();
         assert!(e.contains(names), "{text}: {e}");

@@ -894,8 +894,15 @@ fn finetune_stage(
     // constraint solve (as `rivulet train --method energy`); a CConv model without one.
     match model.solver() {
         Some(solver) => {
-            let constraint = rivulet_learn::train::EnergyConstraint::new(solver.clone())
+            let mut constraint = rivulet_learn::train::EnergyConstraint::new(solver.clone())
                 .map_err(|e| PipelineError::Train(e.to_string()))?;
+            // With the prediction loss weight it was trained with.
+            constraint.prediction_loss_weight = model
+                .info
+                .notes
+                .get(rivulet_learn::train::PREDICTION_LOSS_NOTE)
+                .and_then(|b| b.parse().ok())
+                .unwrap_or(0.0);
             rivulet_cconv::train::train_with(
                 &constraint,
                 save,

@@ -479,12 +479,25 @@ fn predict_accepts_a_solids_only_scene() {
     std::fs::create_dir(&out).unwrap();
     let s = pred.run(&out, FrameFormat::Ply, |_, _| {}).unwrap();
     assert_eq!((s.frames, s.particles), (2, n));
-    // The network alone: the energy model without its solve is the CConv model of the
-    // same weights, frame for frame.
+    // The network alone: an energy model without its solve is the CConv model of the
+    // same weights, frame for frame (an untrained energy model of the shipped CConv
+    // network; the shipped default-energy has weights of its own).
+    let untrained = tmp.path().join("untrained.safetensors");
+    std::fs::write(
+        &untrained,
+        rivulet_learn::models::untrained_energy_default().unwrap(),
+    )
+    .unwrap();
+    let untrained = untrained.to_str().unwrap().to_string();
     let frame2 = |model: &str, network_only: bool| {
         let pred =
             Prediction::prepare(options(model, Some(init.clone()), network_only), &scene).unwrap();
-        let out = tmp.path().join(format!("{model}_{network_only}"));
+        let tag = if model == untrained {
+            "untrained"
+        } else {
+            model
+        };
+        let out = tmp.path().join(format!("{tag}_{network_only}"));
         std::fs::create_dir(&out).unwrap();
         let s = pred.run(&out, FrameFormat::Ply, |_, _| {}).unwrap();
         let x = rivulet_particles::read_particles(&out.join("fluid_00002.ply"))
@@ -492,10 +505,10 @@ fn predict_accepts_a_solids_only_scene() {
             .positions;
         (x, s.constrain)
     };
-    let (alone, solve) = frame2("default-energy", true);
+    let (alone, solve) = frame2(&untrained, true);
     assert_eq!(solve, None, "the network alone reports no solve");
     assert_eq!(alone, frame2("default-cconv", false).0);
-    let (solved, solve) = frame2("default-energy", false);
+    let (solved, solve) = frame2(&untrained, false);
     assert_eq!(solve.as_deref(), Some("jacobi"));
     assert_ne!(alone, solved, "the solve moved the compressed block");
     // Without --init there is no fluid to predict: a clear error.
