@@ -313,18 +313,14 @@ pub fn sample_gradient_with<C: StepConstraint>(
     let (p2, c_tape2) = constraint.forward(&ctx, &p1, s2.positions)?;
     let (l2, g2) = position_loss(&p2, &x2, &tape2.neighbor_counts(), config, 0.5 * weight);
     let mut g2 = constraint.backward(&c_tape2, g2);
-    let mut before = 0.0;
-    if let Some(p) = &predicted2 {
-        let (l, g) = position_loss(
-            p,
-            &x2,
-            &tape2.neighbor_counts(),
-            config,
-            0.5 * weight * beta,
-        );
-        add_into(&mut g2, &g);
-        before += l;
-    }
+    let mut before = add_prediction_loss(
+        &predicted2,
+        &x2,
+        || tape2.neighbor_counts(),
+        config,
+        weight * beta,
+        &mut g2,
+    );
     let back2 = net.backward(tape2, &boundary, &g2, grad, config.position_gradients);
     // Step 2 starts from (x1*, v1*): x*₂ = x1* + dt·v1* + dt²g/2, v*₂ = v1* + dt·g,
     // x2' = x*₂ + Δx; and v1* = (x1* − x0)/dt (eq. 10).
@@ -342,27 +338,38 @@ pub fn sample_gradient_with<C: StepConstraint>(
         }
     }
     let mut g_x1 = constraint.backward(&c_tape1, g_x1);
-    if let Some(p) = &predicted1 {
-        let (l, g) = position_loss(
-            p,
-            &x1,
-            &tape1.neighbor_counts(),
-            config,
-            0.5 * weight * beta,
-        );
-        add_into(&mut g_x1, &g);
-        before += l;
-    }
+    before += add_prediction_loss(
+        &predicted1,
+        &x1,
+        || tape1.neighbor_counts(),
+        config,
+        weight * beta,
+        &mut g_x1,
+    );
     net.backward_parameters(tape1, &boundary, &g_x1, grad);
     Ok(l1 + l2 + before)
 }
 
-fn add_into(a: &mut [[f32; 3]], b: &[[f32; 3]]) {
-    for (a, b) in a.iter_mut().zip(b) {
+/// The loss of a step's prediction before the constraint (weighted as each step's loss,
+/// × β in `weight`), its gradient added to `grad` (∂L/∂x'); 0 without a prediction kept.
+fn add_prediction_loss(
+    predicted: &Option<Vec<[f32; 3]>>,
+    target: &[[f32; 3]],
+    neighbor_counts: impl FnOnce() -> Vec<usize>,
+    config: &TrainConfig,
+    weight: f32,
+    grad: &mut [[f32; 3]],
+) -> f64 {
+    let Some(p) = predicted else {
+        return 0.0;
+    };
+    let (loss, g) = position_loss(p, target, &neighbor_counts(), config, 0.5 * weight);
+    for (a, b) in grad.iter_mut().zip(&g) {
         for k in 0..3 {
             a[k] += b[k];
         }
     }
+    loss
 }
 
 /// Adam (Kingma & Ba; torch's update with bias correction).
