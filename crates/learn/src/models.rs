@@ -25,8 +25,9 @@ pub const DEFAULT_WINNER: &str = DEFAULT_ENERGY;
 /// The `method` of an energy model file.
 pub const ENERGY_METHOD: &str = "energy";
 
-/// The shipped energy model: the shipped CConv weights with `method = "energy"` and the
-/// solver configuration that measured best (written by the example `energy_default`).
+/// The shipped energy model: a CConv network trained end to end through the constraint
+/// solve of its `solver` configuration (`method = "energy"`; trained by
+/// `models/energy_default.toml`).
 pub static ENERGY_DEFAULT_MODEL: &[u8] =
     include_bytes!("../../../models/energy_default.safetensors");
 
