@@ -179,42 +179,34 @@ fn reconstruct_bad_input_names_the_file() {
     // A learned-reconstruction model of the wrong kind: refused, naming the file.
     let junk = dir.join("junk.safetensors");
     std::fs::write(&junk, b"not a model").unwrap();
-    let (ok, text) = run(&[
-        "reconstruct",
-        "--frames",
-        s(&mixed),
-        "--camera",
-        s(&cam),
-        "--recon",
-        "learned",
-        "--recon-model",
-        s(&junk),
-        "--out",
-        s(&out("o4c")),
-    ]);
-    fails_with((ok, text), &["junk.safetensors", "not a safetensors"]);
     let cconv_model =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv_default.safetensors");
-    let (ok, text) = run(&[
-        "reconstruct",
-        "--frames",
-        s(&mixed),
-        "--camera",
-        s(&cam),
-        "--recon",
-        "learned",
-        "--recon-model",
-        s(&cconv_model),
-        "--out",
-        s(&out("o4d")),
-    ]);
-    fails_with(
-        (ok, text),
-        &[
-            "cconv_default.safetensors",
-            "not a reconstruction depth model",
-        ],
-    );
+    for (model, out_dir, expected) in [
+        (&junk, "o4c", ["junk.safetensors", "not a safetensors"]),
+        (
+            &cconv_model,
+            "o4d",
+            [
+                "cconv_default.safetensors",
+                "not a reconstruction depth model",
+            ],
+        ),
+    ] {
+        let (ok, text) = run(&[
+            "reconstruct",
+            "--frames",
+            s(&mixed),
+            "--camera",
+            s(&cam),
+            "--recon",
+            "learned",
+            "--recon-model",
+            s(model),
+            "--out",
+            s(&out(out_dir)),
+        ]);
+        fails_with((ok, text), &expected);
+    }
 
     // A frame without fluid: stop, or skip when asked.
     let plain = dir.join("plain");

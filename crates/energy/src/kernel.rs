@@ -15,16 +15,14 @@ use crate::DensityKernel;
 #[derive(Clone, Copy, Debug)]
 pub enum DensityKernelFn {
     Poly6(Poly6),
-    /// With h² kept: the neighbour lists reach h + skin, and the pairs beyond h need no
-    /// square root.
-    CubicSpline(CubicSpline, f32),
+    CubicSpline(CubicSpline),
 }
 
 impl DensityKernelFn {
     pub fn new(kind: DensityKernel, h: f32) -> Self {
         match kind {
             DensityKernel::Poly6 => Self::Poly6(Poly6::new(h)),
-            DensityKernel::CubicSpline => Self::CubicSpline(CubicSpline::new(h), h * h),
+            DensityKernel::CubicSpline => Self::CubicSpline(CubicSpline::new(h)),
         }
     }
 
@@ -33,8 +31,10 @@ impl DensityKernelFn {
     pub fn w(&self, r2: f32) -> f32 {
         match self {
             Self::Poly6(k) => k.w(r2),
-            Self::CubicSpline(k, h2) => {
-                if r2 >= *h2 {
+            // The neighbour lists reach h + skin: the pairs beyond h need no square root.
+            Self::CubicSpline(k) => {
+                let h = k.support_radius();
+                if r2 >= h * h {
                     0.0
                 } else {
                     k.w(r2.sqrt())
@@ -48,7 +48,7 @@ impl DensityKernelFn {
     pub fn grad(&self, x: Vec3) -> Vec3 {
         match self {
             Self::Poly6(k) => k.grad(x),
-            Self::CubicSpline(k, _) => k.grad_w(x),
+            Self::CubicSpline(k) => k.grad_w(x),
         }
     }
 }

@@ -357,6 +357,15 @@ pub const SOLVE_GRADIENT_NOTE: &str = "solve_gradient";
 /// The `notes` key of β, when not 0.
 pub const PREDICTION_LOSS_NOTE: &str = "prediction_loss_weight";
 
+/// The β an energy model was trained with (its [`PREDICTION_LOSS_NOTE`]; 0 without one), so
+/// that a fine-tune continues with the loss it was trained on.
+pub fn trained_prediction_loss_weight(info: &ModelInfo) -> f32 {
+    info.notes
+        .get(PREDICTION_LOSS_NOTE)
+        .and_then(|b| b.parse().ok())
+        .unwrap_or(0.0)
+}
+
 fn energy_info(
     info: &mut ModelInfo,
     method: TrainMethod,

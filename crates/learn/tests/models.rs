@@ -11,6 +11,7 @@ use rivulet_learn::models::{
     self, energy_default_solver, energy_model_info, untrained_energy_default, LearnedPredictor,
     DEFAULT_CCONV, DEFAULT_ENERGY, DEFAULT_WINNER, ENERGY_DEFAULT_MODEL, UNTRAINED_NOTE,
 };
+use rivulet_learn::train::trained_prediction_loss_weight;
 use rivulet_learn::{Constrained, DensityKernel, Inertial, JacobiGradient, SolverConfig};
 
 fn fixtures() -> std::path::PathBuf {
@@ -31,13 +32,7 @@ fn shipped_models_load_by_name_as_their_method() {
         assert_eq!(c.net().params, e.net().params);
     } else {
         assert_ne!(c.net().params, e.net().params);
-        assert_eq!(
-            e.info
-                .notes
-                .get("prediction_loss_weight")
-                .map(String::as_str),
-            Some("1")
-        );
+        assert_eq!(trained_prediction_loss_weight(&e.info), 1.0);
     }
     let d = models::load("default").unwrap();
     assert_eq!(d.solver(), models::load(DEFAULT_WINNER).unwrap().solver());

@@ -385,7 +385,10 @@ fn the_cubic_spline_constraint_measures_the_density_the_evaluation_reports() {
     let arch = Architecture::default();
     let scene = tank(0.0);
     let s = setup(&scene, &arch);
-    let b = scene.build_boundary().unwrap();
+    // The boundary particles the solver gets (setup's), for the evaluation's probe too.
+    let Solids::Scene(b) = &s.solids else {
+        unreachable!()
+    };
     let bp: Vec<[f32; 3]> = b.boundary.positions.iter().map(|p| (*p).into()).collect();
     let probe = metrics::DensityProbe::new(&bp, arch.particle_radius);
     // The block squeezed to 0.92 of its spacing and set on the floor: compressed, and

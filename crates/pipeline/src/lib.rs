@@ -896,13 +896,8 @@ fn finetune_stage(
         Some(solver) => {
             let mut constraint = rivulet_learn::train::EnergyConstraint::new(solver.clone())
                 .map_err(|e| PipelineError::Train(e.to_string()))?;
-            // With the prediction loss weight it was trained with.
-            constraint.prediction_loss_weight = model
-                .info
-                .notes
-                .get(rivulet_learn::train::PREDICTION_LOSS_NOTE)
-                .and_then(|b| b.parse().ok())
-                .unwrap_or(0.0);
+            constraint.prediction_loss_weight =
+                rivulet_learn::train::trained_prediction_loss_weight(&model.info);
             rivulet_cconv::train::train_with(
                 &constraint,
                 save,
