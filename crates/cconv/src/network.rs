@@ -36,9 +36,10 @@ pub enum NetworkError {
 /// Scale of the viscosity input channel.
 pub const VISCOSITY_FEATURE_SCALE: f32 = 100.0;
 
-/// The architecture's settings (stored in every model file).
+/// The architecture's settings (stored in every model file; a training configuration's
+/// `[architecture]` table may give only the keys that differ from the default).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct Architecture {
     /// Particle radius r the model was trained for (spacing 2r).
     pub particle_radius: f32,
@@ -54,7 +55,21 @@ pub struct Architecture {
     pub widths: [usize; 3],
     /// Δx = out · output_scale (DLF: 1/128).
     pub output_scale: f32,
+    /// A fourth output channel s_i: the confidence a_i = exp(s_i) of the particle's
+    /// correction, the metric Σ_i a_i‖Y_i − Ŷ_i‖² of the energy solver's projection (the
+    /// paper's learned energy term; DLF has none). Off: the reference's three outputs.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub confidence_output: bool,
 }
+
+fn is_false(b: &bool) -> bool {
+    !*b
+}
+
+/// |s_i| is clamped here before a_i = exp(s_i): confidences stay within e^±8 (a ratio of
+/// 9·10⁶ between the stiffest and the softest particle), so the projection's inverse
+/// masses stay finite.
+pub const LOG_CONFIDENCE_LIMIT: f32 = 8.0;
 
 impl Default for Architecture {
     fn default() -> Self {
@@ -67,6 +82,7 @@ impl Default for Architecture {
             layer0_width: 32,
             widths: [64, 64, 3],
             output_scale: 1.0 / 128.0,
+            confidence_output: false,
         }
     }
 }
@@ -95,6 +111,11 @@ impl Architecture {
                 (xs, w)
             })
             .unzip()
+    }
+
+    /// The channels of the last layer: the position correction, plus the log-confidence.
+    pub fn output_channels(&self) -> usize {
+        3 + usize::from(self.confidence_output)
     }
 
     fn fluid_channels(&self) -> usize {
@@ -242,6 +263,9 @@ pub struct StepTape {
     features0: Vec<f32>,
     /// relu(h0), relu(h1), relu(h2).
     activations: [Vec<f32>; 3],
+    /// a_i = exp(s_i) and whether s_i was inside ±[`LOG_CONFIDENCE_LIMIT`] (else its
+    /// gradient is 0), with a confidence output.
+    confidence: Option<Vec<(f32, bool)>>,
 }
 
 impl StepTape {
@@ -259,6 +283,8 @@ pub struct StepOutput {
     pub velocities: Vec<[f32; 3]>,
     /// x*, the positions the network saw.
     pub integrated: Vec<[f32; 3]>,
+    /// The confidences a_i > 0 of the correction (see [`Architecture::confidence_output`]).
+    pub confidence: Option<Vec<f32>>,
     pub tape: Option<StepTape>,
 }
 
@@ -358,6 +384,7 @@ impl CConvNet {
         let mut convs = Vec::new();
         let mut denses = Vec::new();
         for (k, &w) in a.widths.iter().enumerate() {
+            let w = if k == 2 { a.output_channels() } else { w };
             convs.push(conv(&format!("conv{}", k + 1), cin, w, &mut add));
             denses.push(dense(&format!("dense{}", k + 1), cin, w, &mut add));
             cin = w;
@@ -373,6 +400,34 @@ impl CConvNet {
             convs: [convs[0], convs[1], convs[2]],
             denses: [denses[0], denses[1], denses[2]],
         }
+    }
+
+    /// This network with a confidence output added (see
+    /// [`Architecture::confidence_output`]): every trained weight kept, the new channel's
+    /// weights and bias zero, so every a_i = 1 and the positions are unchanged. A network
+    /// that already has one is returned as it is.
+    pub fn with_confidence_output(&self) -> CConvNet {
+        if self.architecture.confidence_output {
+            return self.clone();
+        }
+        let mut wide = CConvNet::zeros(Architecture {
+            confidence_output: true,
+            ..self.architecture.clone()
+        });
+        for (old, new) in self.tensors.iter().zip(&wide.tensors) {
+            debug_assert_eq!(old.name, new.name);
+            let (cold, cnew) = (
+                old.shape[old.shape.len() - 1],
+                new.shape[new.shape.len() - 1],
+            );
+            // Row-major with the output channel last: copy each row into the wider one.
+            let src = &self.params[old.offset..old.offset + old.len];
+            let dst = &mut wide.params[new.offset..new.offset + new.len];
+            for (s, d) in src.chunks(cold).zip(dst.chunks_mut(cnew)) {
+                d[..cold].copy_from_slice(s);
+            }
+        }
+        wide
     }
 
     pub fn parameter_count(&self) -> usize {
@@ -464,13 +519,14 @@ impl CConvNet {
         }
         let scale = a.output_scale;
         let inv_dt = 1.0 / a.dt;
+        let c = a.output_channels();
         let mut positions = Vec::with_capacity(n);
         let mut velocities = Vec::with_capacity(n);
         for i in 0..n {
             let p = [
-                x_star[i][0] + scale * h[3 * i],
-                x_star[i][1] + scale * h[3 * i + 1],
-                x_star[i][2] + scale * h[3 * i + 2],
+                x_star[i][0] + scale * h[c * i],
+                x_star[i][1] + scale * h[c * i + 1],
+                x_star[i][2] + scale * h[c * i + 2],
             ];
             velocities.push([
                 (p[0] - x[i][0]) * inv_dt,
@@ -479,16 +535,32 @@ impl CConvNet {
             ]);
             positions.push(p);
         }
+        let confidence: Option<Vec<(f32, bool)>> = a.confidence_output.then(|| {
+            h.chunks(c)
+                .map(|row| {
+                    let s = row[3];
+                    let inside = s.abs() < LOG_CONFIDENCE_LIMIT;
+                    let s = s.clamp(-LOG_CONFIDENCE_LIMIT, LOG_CONFIDENCE_LIMIT);
+                    // NaN stays NaN (clamp keeps it), for the callers' finiteness checks.
+                    (s.exp(), inside)
+                })
+                .collect()
+        });
+        let out_confidence = confidence
+            .as_ref()
+            .map(|c| c.iter().map(|&(a, _)| a).collect());
         let tape = record.then_some(StepTape {
             fluid_pairs,
             boundary_pairs,
             features0,
             activations,
+            confidence,
         });
         StepOutput {
             positions,
             velocities,
             integrated: x_star,
+            confidence: out_confidence,
             tape,
         }
     }
@@ -505,7 +577,29 @@ impl CConvNet {
         grad: &mut [f32],
         want_positions: bool,
     ) -> StepInputGradients {
-        self.backward_impl(tape, boundary, grad_x_new, grad, want_positions, true)
+        self.backward_impl(tape, boundary, grad_x_new, None, grad, want_positions, true)
+    }
+
+    /// [`Self::backward`] with ∂L/∂a_i of the step's confidences as well (ignored by a
+    /// network without a confidence output).
+    pub fn backward_with_confidence(
+        &self,
+        tape: &StepTape,
+        boundary: &BoundaryParticles,
+        grad_x_new: &[[f32; 3]],
+        grad_confidence: Option<&[f32]>,
+        grad: &mut [f32],
+        want_positions: bool,
+    ) -> StepInputGradients {
+        self.backward_impl(
+            tape,
+            boundary,
+            grad_x_new,
+            grad_confidence,
+            grad,
+            want_positions,
+            true,
+        )
     }
 
     /// [`Self::backward`] for the parameter gradients only (the first step of a rollout,
@@ -515,16 +609,27 @@ impl CConvNet {
         tape: &StepTape,
         boundary: &BoundaryParticles,
         grad_x_new: &[[f32; 3]],
+        grad_confidence: Option<&[f32]>,
         grad: &mut [f32],
     ) {
-        self.backward_impl(tape, boundary, grad_x_new, grad, false, false);
+        self.backward_impl(
+            tape,
+            boundary,
+            grad_x_new,
+            grad_confidence,
+            grad,
+            false,
+            false,
+        );
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn backward_impl(
         &self,
         tape: &StepTape,
         boundary: &BoundaryParticles,
         grad_x_new: &[[f32; 3]],
+        grad_confidence: Option<&[f32]>,
         grad: &mut [f32],
         want_positions: bool,
         want_inputs: bool,
@@ -532,10 +637,17 @@ impl CConvNet {
         let a = &self.architecture;
         let n = grad_x_new.len();
         let scale = a.output_scale;
-        let mut dh: Vec<f32> = grad_x_new
-            .iter()
-            .flat_map(|g| [g[0] * scale, g[1] * scale, g[2] * scale])
-            .collect();
+        let c = a.output_channels();
+        let mut dh: Vec<f32> = Vec::with_capacity(n * c);
+        for (i, g) in grad_x_new.iter().enumerate() {
+            dh.extend_from_slice(&[g[0] * scale, g[1] * scale, g[2] * scale]);
+            if let Some(conf) = &tape.confidence {
+                // a = exp(s): ∂L/∂s = a·∂L/∂a, 0 where s was clamped.
+                let (a_i, inside) = conf[i];
+                let d = grad_confidence.map_or(0.0, |g| g[i]);
+                dh.push(if inside { a_i * d } else { 0.0 });
+            }
+        }
         let mut pos_grad = want_positions.then(|| vec![[0.0f32; 3]; n]);
         let add_pos = |acc: &mut Option<Vec<[f32; 3]>>, g: &crate::conv::ConvInputGradients| {
             if let Some(acc) = acc.as_mut() {

@@ -494,7 +494,7 @@ fn parameter_backward_matches_the_full_backward() {
     let mut full = vec![0.0f32; net.parameter_count()];
     net.backward(tape, &boundary, &g, &mut full, false);
     let mut params_only = vec![0.0f32; net.parameter_count()];
-    net.backward_parameters(tape, &boundary, &g, &mut params_only);
+    net.backward_parameters(tape, &boundary, &g, None, &mut params_only);
     let scale = full.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     assert!(scale > 0.0);
     for (a, b) in full.iter().zip(&params_only) {
@@ -556,4 +556,37 @@ fn boundary_projection_pushes_crossed_particles_out_and_leaves_others() {
     assert_eq!(x[1], [0.25, 0.2, 0.25]);
     assert!((x[2][1] - 0.0125).abs() < 1e-6);
     assert_eq!(x[3], [3.0, -1.0, 3.0], "far away: nothing to project onto");
+}
+
+/// Widening a trained network with a confidence output keeps its prediction (every a_i =
+/// 1), and the wider model survives a save and load.
+#[test]
+fn a_confidence_output_added_to_a_network_changes_nothing_until_trained() {
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let net = CConvNet::new(Architecture::default(), 3).unwrap();
+    let (x, v, boundary) = toy_scene(&mut rng);
+    let wide = net.with_confidence_output();
+    assert!(wide.architecture.confidence_output);
+    assert_eq!(
+        wide.parameter_count(),
+        net.parameter_count() + 64 * 64 + 1 + 64 + 1
+    );
+    let (a, b) = (
+        net.step(&x, &v, None, &boundary, false),
+        wide.step(&x, &v, None, &boundary, false),
+    );
+    assert_eq!(a.positions, b.positions);
+    assert!(a.confidence.is_none());
+    assert_eq!(b.confidence.as_deref(), Some(&vec![1.0; x.len()][..]));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("wide.safetensors");
+    let config = crate::train::TrainConfig {
+        architecture: wide.architecture.clone(),
+        ..Default::default()
+    };
+    let info = crate::train::model_info(&config, "h", 0, &wide);
+    crate::model::save(&path, &wide, &info, &[]).unwrap();
+    let back = crate::model::load(path.to_str().unwrap()).unwrap();
+    assert_eq!(back.net.params, wide.params);
+    assert!(back.net.architecture.confidence_output);
 }

@@ -175,7 +175,9 @@ pub struct StepContext<'a> {
 /// to end training, the loss taken after the constraint solve, as the paper's §3.3): a
 /// forward map x' ↦ x* (given the state x the step started from) with a tape, and its
 /// vector-Jacobian product ∂L/∂x* ↦ ∂L/∂x'. The next step starts from (x*, (x* − x)/dt),
-/// eq. 10. [`Unconstrained`] is plain CConv; the energy solve lives in `rivulet-learn`.
+/// eq. 10. A network with a confidence output also passes its confidences a_i (the
+/// metric of a projection), and the backward may return ∂L/∂a. [`Unconstrained`] is plain
+/// CConv; the energy solve lives in `rivulet-learn`.
 pub trait StepConstraint: Sync {
     type Tape;
     fn forward(
@@ -183,15 +185,34 @@ pub trait StepConstraint: Sync {
         ctx: &StepContext,
         x: &[[f32; 3]],
         predicted: Vec<[f32; 3]>,
+        confidence: Option<&[f32]>,
     ) -> Result<(Vec<[f32; 3]>, Self::Tape), TrainError>;
-    /// ∂L/∂x' from ∂L/∂x* (the tape of the matching forward).
-    fn backward(&self, tape: &Self::Tape, grad: Vec<[f32; 3]>) -> Vec<[f32; 3]>;
+    /// ∂L/∂x' (and ∂L/∂a) from ∂L/∂x* (the tape of the matching forward).
+    fn backward(&self, tape: &Self::Tape, grad: Vec<[f32; 3]>) -> ConstraintGradients;
     /// β ≥ 0: the gradient also takes β × the position loss of the network's own
     /// prediction x' (before the constraint), so that the directions a projection removes
     /// from ∂L/∂x* still pull x' towards the truth. 0, the default: the loss after the
     /// constraint alone (the paper's).
     fn prediction_loss_weight(&self) -> f32 {
         0.0
+    }
+}
+
+/// What [`StepConstraint::backward`] returns.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ConstraintGradients {
+    /// ∂L/∂x', the network's predicted positions.
+    pub positions: Vec<[f32; 3]>,
+    /// ∂L/∂a_i of the confidences it was given (`None`: they do not matter).
+    pub confidence: Option<Vec<f32>>,
+}
+
+impl From<Vec<[f32; 3]>> for ConstraintGradients {
+    fn from(positions: Vec<[f32; 3]>) -> Self {
+        Self {
+            positions,
+            confidence: None,
+        }
     }
 }
 
@@ -206,11 +227,12 @@ impl StepConstraint for Unconstrained {
         _: &StepContext,
         _: &[[f32; 3]],
         predicted: Vec<[f32; 3]>,
+        _: Option<&[f32]>,
     ) -> Result<(Vec<[f32; 3]>, ()), TrainError> {
         Ok((predicted, ()))
     }
-    fn backward(&self, _: &(), grad: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
-        grad
+    fn backward(&self, _: &(), grad: Vec<[f32; 3]>) -> ConstraintGradients {
+        grad.into()
     }
 }
 
@@ -303,16 +325,19 @@ pub fn sample_gradient_with<C: StepConstraint>(
     finite_prediction(&s1.positions, 1, &sample)?;
     let beta = constraint.prediction_loss_weight();
     let predicted1 = (beta > 0.0).then(|| s1.positions.clone());
-    let (p1, c_tape1) = constraint.forward(&ctx, &x0, s1.positions)?;
+    let (p1, c_tape1) = constraint.forward(&ctx, &x0, s1.positions, s1.confidence.as_deref())?;
     let v1 = velocities(&p1, &x0, dt);
     let (l1, g1) = position_loss(&p1, &x1, &tape1.neighbor_counts(), config, 0.5 * weight);
     let s2 = net.step(&p1, &v1, nu, &boundary, true);
     let tape2 = s2.tape.as_ref().expect("recorded");
     finite_prediction(&s2.positions, 2, &sample)?;
     let predicted2 = (beta > 0.0).then(|| s2.positions.clone());
-    let (p2, c_tape2) = constraint.forward(&ctx, &p1, s2.positions)?;
+    let (p2, c_tape2) = constraint.forward(&ctx, &p1, s2.positions, s2.confidence.as_deref())?;
     let (l2, g2) = position_loss(&p2, &x2, &tape2.neighbor_counts(), config, 0.5 * weight);
-    let mut g2 = constraint.backward(&c_tape2, g2);
+    let ConstraintGradients {
+        positions: mut g2,
+        confidence: ga2,
+    } = constraint.backward(&c_tape2, g2);
     let mut before = add_prediction_loss(
         &predicted2,
         &x2,
@@ -321,7 +346,14 @@ pub fn sample_gradient_with<C: StepConstraint>(
         weight * beta,
         &mut g2,
     );
-    let back2 = net.backward(tape2, &boundary, &g2, grad, config.position_gradients);
+    let back2 = net.backward_with_confidence(
+        tape2,
+        &boundary,
+        &g2,
+        ga2.as_deref(),
+        grad,
+        config.position_gradients,
+    );
     // Step 2 starts from (x1*, v1*): x*₂ = x1* + dt·v1* + dt²g/2, v*₂ = v1* + dt·g,
     // x2' = x*₂ + Δx; and v1* = (x1* − x0)/dt (eq. 10).
     let mut g_x1 = g1;
@@ -337,7 +369,10 @@ pub fn sample_gradient_with<C: StepConstraint>(
             g_x1[i][a] += d_xstar[a] + d_v1 / dt;
         }
     }
-    let mut g_x1 = constraint.backward(&c_tape1, g_x1);
+    let ConstraintGradients {
+        positions: mut g_x1,
+        confidence: ga1,
+    } = constraint.backward(&c_tape1, g_x1);
     before += add_prediction_loss(
         &predicted1,
         &x1,
@@ -346,7 +381,7 @@ pub fn sample_gradient_with<C: StepConstraint>(
         weight * beta,
         &mut g_x1,
     );
-    net.backward_parameters(tape1, &boundary, &g_x1, grad);
+    net.backward_parameters(tape1, &boundary, &g_x1, ga1.as_deref(), grad);
     Ok(l1 + l2 + before)
 }
 

@@ -339,29 +339,39 @@ fn plain_cconv_training_writes_the_pinned_checkpoints() {
 /// x* = (x'_x, 0.5·x'_y + 0.1, x'_z): an affine stand-in for a constraint solve whose VJP
 /// is known exactly (or, with `straight_through`, ignored), with the prediction loss
 /// weight β.
+/// With confidences a_i (a network with a confidence output), x*_y also takes
+/// 0.02·a_i, so that ∂L/∂a_i = 0.02·∂L/∂x*_y.
 struct Squash {
     straight_through: bool,
     beta: f32,
 }
 
 impl train::StepConstraint for Squash {
-    type Tape = ();
+    type Tape = bool;
     fn forward(
         &self,
         _: &train::StepContext,
         _: &[[f32; 3]],
         p: Vec<[f32; 3]>,
-    ) -> Result<(Vec<[f32; 3]>, ()), TrainError> {
+        confidence: Option<&[f32]>,
+    ) -> Result<(Vec<[f32; 3]>, bool), TrainError> {
+        let a = |i: usize| confidence.map_or(0.0, |a| a[i]);
         Ok((
-            p.iter().map(|p| [p[0], 0.5 * p[1] + 0.1, p[2]]).collect(),
-            (),
+            p.iter()
+                .enumerate()
+                .map(|(i, p)| [p[0], 0.5 * p[1] + 0.1 + 0.02 * a(i), p[2]])
+                .collect(),
+            confidence.is_some(),
         ))
     }
-    fn backward(&self, _: &(), g: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
+    fn backward(&self, with_confidence: &bool, g: Vec<[f32; 3]>) -> train::ConstraintGradients {
         if self.straight_through {
-            return g;
+            return g.into();
         }
-        g.iter().map(|g| [g[0], 0.5 * g[1], g[2]]).collect()
+        train::ConstraintGradients {
+            confidence: with_confidence.then(|| g.iter().map(|g| 0.02 * g[1]).collect()),
+            positions: g.iter().map(|g| [g[0], 0.5 * g[1], g[2]]).collect(),
+        }
     }
     fn prediction_loss_weight(&self) -> f32 {
         self.beta
@@ -373,20 +383,22 @@ impl train::StepConstraint for Squash {
 /// start step 2 from (x1*, (x1* − x0)/dt).
 #[test]
 fn the_two_step_gradient_through_a_constraint_matches_finite_differences() {
-    // β = 0: the loss after the constraint; β = 0.7: plus 0.7 × the loss before it.
-    for beta in [0.0, 0.7] {
-        two_step_gradient_through_a_constraint(beta);
+    // β = 0: the loss after the constraint; β = 0.7: plus 0.7 × the loss before it; and a
+    // network with a confidence output, whose confidences the constraint uses.
+    for (beta, confidence) in [(0.0, false), (0.7, false), (0.0, true)] {
+        two_step_gradient_through_a_constraint(beta, confidence);
     }
 }
 
-fn two_step_gradient_through_a_constraint(beta: f32) {
+fn two_step_gradient_through_a_constraint(beta: f32, confidence_output: bool) {
     use rand::{RngExt, SeedableRng};
     let record = falling_block(6, 0.0);
-    let c = TrainConfig {
+    let mut c = TrainConfig {
         position_gradients: true,
         random_rotation: false,
         ..tiny_config()
     };
+    c.architecture.confidence_output = confidence_output;
     let mut net = CConvNet::new(c.architecture.clone(), 5).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
     for spec in net.tensors.clone() {
@@ -422,8 +434,10 @@ fn two_step_gradient_through_a_constraint(beta: f32) {
         train::sample_gradient_with(&exact, n, &record, sample, &c, 1.0, &mut g).unwrap()
     };
     let (mut checked, mut agreed, mut st_agreed) = (0, 0, 0);
+    let mut confidence_checked = 0;
     for spec in &net.tensors {
-        for k in [0, spec.len / 3, spec.len - 1] {
+        // The last entry of each tensor of the last layer is the confidence channel's.
+        for k in [0, spec.len / 3, spec.len - 2, spec.len - 1] {
             let idx = spec.offset + k;
             let h = 4e-3f32;
             let (mut p, mut m) = (net.clone(), net.clone());
@@ -434,12 +448,26 @@ fn two_step_gradient_through_a_constraint(beta: f32) {
                 continue;
             }
             let close = |g: f32| (fd - g as f64).abs() < 2e-2 * fd.abs() + 1e-5;
+            let last_layer = spec.name.starts_with("conv3.") || spec.name.starts_with("dense3.");
+            if confidence_output && k == spec.len - 1 && last_layer {
+                assert!(
+                    close(g_exact[idx]),
+                    "{}: {} against {fd}",
+                    spec.name,
+                    g_exact[idx]
+                );
+                confidence_checked += 1;
+            }
             checked += 1;
             agreed += usize::from(close(g_exact[idx]));
             st_agreed += usize::from(close(g_st[idx]));
         }
     }
     assert!(checked >= 20, "{checked}");
+    if confidence_output {
+        // The four tensors of the last layer, each through its confidence entry.
+        assert_eq!(confidence_checked, 4);
+    }
     assert!(
         agreed as f64 >= 0.9 * checked as f64,
         "β = {beta}: {agreed} of {checked}"
@@ -461,14 +489,15 @@ impl train::StepConstraint for Picky {
         _: &train::StepContext,
         _: &[[f32; 3]],
         p: Vec<[f32; 3]>,
+        _: Option<&[f32]>,
     ) -> Result<(Vec<[f32; 3]>, ()), TrainError> {
         if p.iter().flatten().any(|c| !c.is_finite()) {
             return Err(TrainError::Constraint("non-finite input".into()));
         }
         Ok((p, ()))
     }
-    fn backward(&self, _: &(), g: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
-        g
+    fn backward(&self, _: &(), g: Vec<[f32; 3]>) -> train::ConstraintGradients {
+        g.into()
     }
 }
 

@@ -38,6 +38,10 @@ pub struct Linearization {
     density_rows: Vec<u32>,
     /// Active wall constraints: the particle and the boundary normal (∇φ = −n).
     walls: Vec<(u32, Vec3)>,
+    /// x' − x*: how far the solve moved each particle (for ∂L/∂a).
+    shift: Vec<Vec3>,
+    /// The solver's floor on confidences (w_i = 1/max(a_i, this)).
+    min_confidence: f32,
 }
 
 /// How the conjugate-gradient solve of the VJP went.
@@ -152,6 +156,8 @@ impl Solver {
             density_row,
             density_rows,
             walls,
+            shift: p_start.iter().zip(p_end).map(|(a, b)| *a - *b).collect(),
+            min_confidence: cfg.min_confidence,
         })
     }
 }
@@ -253,30 +259,117 @@ impl Linearization {
     /// most `max_iterations`, to relative residual `tolerance`; δ = 1e-8·mean diagonal
     /// keeps a rank-deficient J Jᵀ, e.g. two walls with one normal, solvable).
     pub fn vjp(&self, g: &[Vec3], max_iterations: u32, tolerance: f64) -> (Vec<Vec3>, CgStats) {
-        let m = self.rows();
-        if m == 0 {
+        self.vjp_in_metric(g, None, max_iterations, tolerance)
+    }
+
+    /// The VJP of a solve run with confidences a_i (inverse masses w_i = 1/a_i): the
+    /// projection in the metric Σ a_i‖·‖² moves x* by P_W·dx' with the oblique projector
+    /// P_W = I − W Jᵀ(J W Jᵀ)⁻¹J, so ∂L/∂x' = u = g − Jᵀμ with (J W Jᵀ + δI)μ = J W g.
+    ///
+    /// Also returns ∂L/∂a. At the projection x* = x' − W Jᵀν the multipliers ν respond to
+    /// dW by dx* = −P_W·dW·(Jᵀν), so ∂L/∂w_i = −u_i·(Jᵀν)_i and, with w = 1/a,
+    /// ∂L/∂a_i = u_i·(Jᵀν)_i/a_i² (0 where a_i is below the solver's floor). The solve's
+    /// shift x' − x* is not exactly in the range of W Jᵀ (the constraints bend along the
+    /// way, and the Jacobi steps are not J's rows), so ν is its least-squares fit,
+    /// (J W Jᵀ + δI)ν = J(x' − x*), a second CG solve; this keeps Σ a_i ∂L/∂a_i = 0 (only
+    /// the ratios of the confidences matter), which reading Jᵀν off A(x' − x*) breaks.
+    /// The CG statistics are those of the worse of the two solves.
+    pub fn vjp_with_confidence(
+        &self,
+        g: &[Vec3],
+        confidence: &[f32],
+        max_iterations: u32,
+        tolerance: f64,
+    ) -> (Vec<Vec3>, Vec<f32>, CgStats) {
+        let floor = self.min_confidence;
+        let w: Vec<f32> = confidence.iter().map(|&a| 1.0 / a.max(floor)).collect();
+        let (u, mut stats) = self.vjp_in_metric(g, Some(&w), max_iterations, tolerance);
+        if self.rows() == 0 || stats.straight_through {
+            return (u, vec![0.0; confidence.len()], stats);
+        }
+        let (nu, nu_stats) =
+            self.solve_normal(self.jv(&self.shift), Some(&w), max_iterations, tolerance);
+        let q = self.jt(&nu);
+        let grad_a: Vec<f32> = u
+            .iter()
+            .zip(&q)
+            .zip(confidence)
+            .map(|((u, q), &a)| if a >= floor { u.dot(*q) / (a * a) } else { 0.0 })
+            .collect();
+        stats.iterations += nu_stats.iterations;
+        stats.relative_residual = stats.relative_residual.max(nu_stats.relative_residual);
+        stats.unconverged |= nu_stats.unconverged;
+        if grad_a.iter().any(|d| !d.is_finite()) {
+            stats.straight_through = true;
+            return (u, vec![0.0; confidence.len()], stats);
+        }
+        (u, grad_a, stats)
+    }
+
+    fn weigh(v: Vec<Vec3>, inv_mass: Option<&[f32]>) -> Vec<Vec3> {
+        match inv_mass {
+            None => v,
+            Some(w) => v.iter().zip(w).map(|(v, &w)| *v * w).collect(),
+        }
+    }
+
+    fn vjp_in_metric(
+        &self,
+        g: &[Vec3],
+        inv_mass: Option<&[f32]>,
+        max_iterations: u32,
+        tolerance: f64,
+    ) -> (Vec<Vec3>, CgStats) {
+        if self.rows() == 0 {
             return (g.to_vec(), CgStats::default());
         }
-        let b = self.jv(g);
+        let b = self.jv(&Self::weigh(g.to_vec(), inv_mass));
+        let (mu, mut stats) = self.solve_normal(b, inv_mass, max_iterations, tolerance);
+        let jt = self.jt(&mu);
+        let u: Vec<Vec3> = g.iter().zip(&jt).map(|(g, j)| *g - *j).collect();
+        // Guard: a non-finite product falls back to the straight-through gradient (counted
+        // by the caller through `straight_through`).
+        if u.iter().any(|v| !v.is_finite()) {
+            stats.straight_through = true;
+            return (g.to_vec(), stats);
+        }
+        (u, stats)
+    }
+
+    /// (J W Jᵀ + δI)x = b by conjugate gradients (at most `max_iterations`, to relative
+    /// residual `tolerance`; δ = 1e-8·mean diagonal keeps a rank-deficient J W Jᵀ, e.g. two
+    /// walls with one normal, solvable). W = I without inverse masses.
+    fn solve_normal(
+        &self,
+        b: Vec<f64>,
+        inv_mass: Option<&[f32]>,
+        max_iterations: u32,
+        tolerance: f64,
+    ) -> (Vec<f64>, CgStats) {
+        let m = self.rows();
         let diag: f64 = {
-            // mean ‖J_r‖², from J Jᵀ applied to unit rows would be costly; the mean of
-            // ‖Jᵀe_r‖² over a few rows is enough for a regulariser's scale.
+            // mean ‖J_r‖²_W, from J W Jᵀ applied to unit rows would be costly; the mean of
+            // ‖Jᵀe_r‖²_W over a few rows is enough for a regulariser's scale.
             let probe = m.min(16);
             let mut s = 0.0;
             for r in 0..probe {
                 let mut e = vec![0.0; m];
                 e[r * m / probe] = 1.0;
-                s += self
-                    .jt(&e)
-                    .iter()
-                    .map(|v| v.length_squared() as f64)
-                    .sum::<f64>();
+                let jt = self.jt(&e);
+                s += match inv_mass {
+                    None => jt.iter().map(|v| v.length_squared() as f64).sum::<f64>(),
+                    Some(w) => jt
+                        .iter()
+                        .zip(w)
+                        .map(|(v, &w)| w as f64 * v.length_squared() as f64)
+                        .sum::<f64>(),
+                };
             }
             s / probe as f64
         };
         let delta = 1e-8 * diag.max(f64::MIN_POSITIVE);
         let apply = |p: &[f64]| -> Vec<f64> {
-            let mut q = self.jv(&self.jt(p));
+            let mut q = self.jv(&Self::weigh(self.jt(p), inv_mass));
             for (q, p) in q.iter_mut().zip(p) {
                 *q += delta * p;
             }
@@ -284,10 +377,10 @@ impl Linearization {
         };
         let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(a, b)| a * b).sum::<f64>();
         let bnorm = dot(&b, &b).sqrt();
-        let mut mu = vec![0.0; m];
+        let mut x = vec![0.0; m];
         let mut stats = CgStats::default();
         if bnorm > 0.0 && bnorm.is_finite() {
-            let mut r = b.clone();
+            let mut r = b;
             let mut p = r.clone();
             let mut rr = dot(&r, &r);
             while stats.iterations < max_iterations && rr.sqrt() > tolerance * bnorm {
@@ -299,7 +392,7 @@ impl Linearization {
                 }
                 let alpha = rr / pq;
                 for i in 0..m {
-                    mu[i] += alpha * p[i];
+                    x[i] += alpha * p[i];
                     r[i] -= alpha * q[i];
                 }
                 let rr1 = dot(&r, &r);
@@ -314,15 +407,7 @@ impl Linearization {
             stats.unconverged =
                 stats.relative_residual.is_nan() || stats.relative_residual > tolerance;
         }
-        let jt = self.jt(&mu);
-        let u: Vec<Vec3> = g.iter().zip(&jt).map(|(g, j)| *g - *j).collect();
-        // Guard: a non-finite product falls back to the straight-through gradient (counted
-        // by the caller through `straight_through`).
-        if u.iter().any(|v| !v.is_finite()) {
-            stats.straight_through = true;
-            return (g.to_vec(), stats);
-        }
-        (u, stats)
+        (x, stats)
     }
 }
 
@@ -377,9 +462,105 @@ mod tests {
     }
 
     fn solve(s: &Solver, x: &[Vec3], p_start: &[Vec3]) -> Vec<Vec3> {
+        solve_weighted(s, x, p_start, None)
+    }
+
+    fn solve_weighted(
+        s: &Solver,
+        x: &[Vec3],
+        p_start: &[Vec3],
+        confidence: Option<&[f32]>,
+    ) -> Vec<Vec3> {
         let y0: Vec<Vec3> = p_start.iter().zip(x).map(|(p, x)| *p - *x).collect();
-        let sol = s.solve_dynamics(x, &y0, None).unwrap();
+        let sol = s.solve_dynamics(x, &y0, confidence).unwrap();
         x.iter().zip(&sol.y).map(|(x, y)| *x + *y).collect()
+    }
+
+    /// With confidences a_i in [1/3, 3]: the weighted VJP's ∂L/∂x' and ∂L/∂a against central
+    /// differences of the actual weighted solve (along random directions of x' and of
+    /// log a), against the straight-through baseline (g for x', 0 for a), and
+    /// Σ a_i ∂L/∂a_i = 0 (only the ratios of the confidences matter).
+    #[test]
+    fn the_confidence_weighted_vjp_matches_finite_differences_of_the_solve() {
+        let (x, b, nrm) = pressed_block();
+        let p0: Vec<Vec3> = x.iter().map(|p| *p - Vec3::Y * (0.2 * R)).collect();
+        let g = noise(11, x.len());
+        let conf: Vec<f32> = noise(21, x.len()).iter().map(|v| 3f32.powf(v.x)).collect();
+        for (method, c_threshold) in [(Method::Global, 1e-9), (Method::Jacobi, 1e-4)] {
+            let cfg = SolverConfig {
+                density_kernel: DensityKernel::Poly6,
+                jacobi_gradient: JacobiGradient::Spiky,
+                method,
+                c_threshold,
+                max_iterations: 500,
+                ..Default::default()
+            };
+            let s = Solver::new(cfg, &b, &nrm).unwrap();
+            let p1 = solve_weighted(&s, &x, &p0, Some(&conf));
+            let lin = s.linearize(&x, &p0, &p1).unwrap();
+            let (u, ga, cg) = lin.vjp_with_confidence(&g, &conf, 500, 1e-8);
+            assert!(!cg.unconverged && !cg.straight_through, "{cg:?}");
+            let scale_sum: f64 = conf.iter().zip(&ga).map(|(a, d)| (a * d) as f64).sum();
+            let scale_abs: f64 = conf
+                .iter()
+                .zip(&ga)
+                .map(|(a, d)| (a * d).abs() as f64)
+                .sum();
+            assert!(
+                scale_abs > 0.0 && scale_sum.abs() < 1e-3 * scale_abs,
+                "{method:?}: Σ a ∂L/∂a = {scale_sum} of Σ|·| {scale_abs}"
+            );
+            let loss =
+                |p: &[Vec3]| -> f64 { p.iter().zip(&g).map(|(a, b)| a.dot(*b) as f64).sum() };
+            let (hx, ha) = (2e-3, 0.05);
+            let (mut ex, mut ex_st, mut nx) = (0.0, 0.0, 0.0);
+            let (mut ea, mut na) = (0.0, 0.0);
+            for d in 0..6 {
+                let dir = noise(100 + d, x.len());
+                let fx = |sign: f32| {
+                    let p: Vec<Vec3> = p0
+                        .iter()
+                        .zip(&dir)
+                        .map(|(p, d)| *p + *d * (sign * hx))
+                        .collect();
+                    loss(&solve_weighted(&s, &x, &p, Some(&conf)))
+                };
+                let fd = (fx(1.0) - fx(-1.0)) / (2.0 * hx as f64);
+                let imp: f64 = u.iter().zip(&dir).map(|(a, b)| a.dot(*b) as f64).sum();
+                let st: f64 = g.iter().zip(&dir).map(|(a, b)| a.dot(*b) as f64).sum();
+                ex += (imp - fd).powi(2);
+                ex_st += (st - fd).powi(2);
+                nx += fd * fd;
+                let fa = |sign: f32| {
+                    let c: Vec<f32> = conf
+                        .iter()
+                        .zip(&dir)
+                        .map(|(a, d)| a * (sign * ha * d.y).exp())
+                        .collect();
+                    loss(&solve_weighted(&s, &x, &p0, Some(&c)))
+                };
+                let fd = (fa(1.0) - fa(-1.0)) / (2.0 * ha as f64);
+                let imp: f64 = conf
+                    .iter()
+                    .zip(&ga)
+                    .zip(&dir)
+                    .map(|((a, g), d)| (a * g * d.y) as f64)
+                    .sum();
+                ea += (imp - fd).powi(2);
+                na += fd * fd;
+            }
+            let (rx, rx_st, ra) = ((ex / nx).sqrt(), (ex_st / nx).sqrt(), (ea / na).sqrt());
+            eprintln!(
+                "{method:?} with confidences: relative VJP error in x' {rx:.4} (straight-through {rx_st:.4}), in log a {ra:.4} (zero: 1)"
+            );
+            // Measured: Global x' 0.666 against 0.665, log a 0.90; Jacobi x' 0.594 against
+            // 0.587, log a 0.67. In x' the weighted product is as good as the identity here
+            // and no better (the unweighted one gains 0.76 against 0.90 on Jacobi, see
+            // above); ∂L/∂a carries real signal where the straight-through alternative
+            // has none (error 1).
+            assert!(rx < 1.1 * rx_st, "{method:?}: x' {rx} against {rx_st}");
+            assert!(ra < 0.95, "{method:?}: log a {ra}");
+        }
     }
 
     #[test]

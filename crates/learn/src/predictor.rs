@@ -161,7 +161,10 @@ impl Predictor for CConvNet {
         b: &Boundary,
     ) -> Result<Step, LearnError> {
         let out = CConvNet::step(self, x, v, Some(nu), &b.particles, false);
-        Ok(Step::plain(out.positions, out.velocities))
+        Ok(Step {
+            confidence: out.confidence,
+            ..Step::plain(out.positions, out.velocities)
+        })
     }
 }
 

@@ -12,8 +12,8 @@ use glam::{Mat3, Vec3};
 use rivulet_cconv::data::{load_split, DataError, Split};
 use rivulet_cconv::model::{self, ModelError, ModelInfo};
 use rivulet_cconv::train::{
-    self, checkpoint_path, Progress, StepConstraint, StepContext, TrainConfig, TrainError,
-    TrainLog, TrainState, Unconstrained,
+    self, checkpoint_path, ConstraintGradients, Progress, StepConstraint, StepContext, TrainConfig,
+    TrainError, TrainLog, TrainState, Unconstrained,
 };
 use rivulet_energy::{CgStats, EnergyError, Linearization, Solver, SolverConfig};
 use serde::{Deserialize, Serialize};
@@ -67,7 +67,10 @@ fn file_error(path: &Path, message: impl std::fmt::Display) -> TrainRunError {
 /// floor): 0.76 relative for the Jacobi solve, 0.41 for the global step, against 0.90 and
 /// 0.46 for the straight-through identity; so it is a better, not an exact, gradient.
 ///
-/// Confidences are uniform (a_i = 1). The solve runs in the record's own frame (the
+/// A network with a confidence output gives the solve its confidences a_i (the metric
+/// of the projection), and the backward returns ∂L/∂a as well
+/// ([`Linearization::vjp_with_confidence`]); otherwise they are uniform (a_i = 1), and the
+/// straight-through gradient has none. The solve runs in the record's own frame (the
 /// constraints do not depend on the sample's rotation about y), so each scene's solver
 /// (its boundary volumes and cell list) is built once.
 pub struct EnergyConstraint {
@@ -102,6 +105,7 @@ pub struct SolveTotals {
 pub struct EnergyTape {
     linearization: Linearization,
     rotation: Mat3,
+    confidence: Option<Vec<f32>>,
 }
 
 impl EnergyConstraint {
@@ -150,6 +154,7 @@ impl StepConstraint for EnergyConstraint {
         ctx: &StepContext,
         x: &[[f32; 3]],
         predicted: Vec<[f32; 3]>,
+        confidence: Option<&[f32]>,
     ) -> Result<(Vec<[f32; 3]>, EnergyTape), TrainError> {
         let solver = self.solver(ctx).map_err(constraint_error)?;
         let back = ctx.rotation.transpose();
@@ -158,7 +163,7 @@ impl StepConstraint for EnergyConstraint {
         // Ŷ = x' − x, SolveDynamics from Ŷ, x* = x + Y* (eq. 10).
         let y_hat: Vec<Vec3> = start.iter().zip(&xs).map(|(p, x)| *p - *x).collect();
         let sol = solver
-            .solve_dynamics(&xs, &y_hat, None)
+            .solve_dynamics(&xs, &y_hat, confidence)
             .map_err(constraint_error)?;
         let end: Vec<Vec3> = xs.iter().zip(&sol.y).map(|(x, y)| *x + *y).collect();
         let linearization = solver
@@ -176,26 +181,45 @@ impl StepConstraint for EnergyConstraint {
             EnergyTape {
                 linearization,
                 rotation: ctx.rotation,
+                confidence: confidence.map(<[f32]>::to_vec),
             },
         ))
     }
 
-    fn backward(&self, tape: &EnergyTape, grad: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
+    fn backward(&self, tape: &EnergyTape, grad: Vec<[f32; 3]>) -> ConstraintGradients {
         if self.gradient == SolveGradient::StraightThrough {
-            return grad;
+            return grad.into();
         }
         let back = tape.rotation.transpose();
         let g: Vec<Vec3> = grad.iter().map(|g| back * Vec3::from(*g)).collect();
-        let (u, cg): (Vec<Vec3>, CgStats) =
-            tape.linearization
-                .vjp(&g, self.cg_iterations, self.cg_tolerance);
+        let (u, grad_confidence, cg): (Vec<Vec3>, Option<Vec<f32>>, CgStats) =
+            match &tape.confidence {
+                None => {
+                    let (u, cg) = tape
+                        .linearization
+                        .vjp(&g, self.cg_iterations, self.cg_tolerance);
+                    (u, None, cg)
+                }
+                Some(a) => {
+                    let (u, ga, cg) = tape.linearization.vjp_with_confidence(
+                        &g,
+                        a,
+                        self.cg_iterations,
+                        self.cg_tolerance,
+                    );
+                    (u, Some(ga), cg)
+                }
+            };
         {
             let mut t = self.stats.lock().unwrap_or_else(|e| e.into_inner());
             t.cg_iterations += cg.iterations as u64;
             t.cg_unconverged += u64::from(cg.unconverged);
             t.straight_through += u64::from(cg.straight_through);
         }
-        u.iter().map(|u| (tape.rotation * *u).into()).collect()
+        ConstraintGradients {
+            positions: u.iter().map(|u| (tape.rotation * *u).into()).collect(),
+            confidence: grad_confidence,
+        }
     }
 
     fn prediction_loss_weight(&self) -> f32 {
@@ -337,7 +361,15 @@ fn init_weights(
     // A checkpoint carries the Adam moments as extra tensors; a model file does not.
     let (m, _) = model::decode(&bytes, path, &["adam_m", "adam_v"])
         .or_else(|_| model::decode(&bytes, path, &[]))?;
-    if m.info.architecture != config.architecture {
+    // A network without a confidence output starts a run that learns one: the new
+    // channel begins at a_i = 1, so the start is the given model's prediction.
+    let widen = config.architecture.confidence_output && !m.info.architecture.confidence_output;
+    let net = if widen {
+        m.net.with_confidence_output()
+    } else {
+        m.net
+    };
+    if net.architecture != config.architecture {
         return Err(file_error(
             path,
             format!(
@@ -347,7 +379,7 @@ fn init_weights(
             ),
         ));
     }
-    Ok((m.net, m.info))
+    Ok((net, m.info))
 }
 
 /// The `notes` key of the gradient an energy model was trained with (absent: implicit,

@@ -196,3 +196,53 @@ fn the_solver_table_is_read_and_checked() {
     let e = TrainFile::load(&p).unwrap_err().to_string();
     assert!(e.contains("t.toml") && e.contains("epsilon"), "{e}");
 }
+
+/// A network widened with a confidence output trains end to end: its confidences start
+/// at 1 and the solve's ∂L/∂a reaches the new channel's weights, which leave zero.
+#[test]
+fn energy_training_learns_the_confidences_of_a_widened_network() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = vec![falling_block(8, 0.0), falling_block(8, 0.1)];
+    let mut c = tiny_config();
+    c.architecture.confidence_output = true;
+    let ckpt = dir.path().join("w.ckpt");
+    let start = CConvNet::new(TrainConfig::default().architecture, c.seed)
+        .unwrap()
+        .with_confidence_output();
+    let channel = |net: &CConvNet| -> Vec<f32> {
+        let spec = net
+            .tensors
+            .iter()
+            .find(|t| t.name == "conv3.kernel")
+            .unwrap();
+        net.params[spec.offset..spec.offset + spec.len]
+            .chunks(4)
+            .map(|w| w[3])
+            .collect()
+    };
+    assert!(channel(&start).iter().all(|&w| w == 0.0));
+    let mut state = TrainState::start(start);
+    let totals = one_thread(|| run(&mut state, &c, &data, 4, &ckpt).totals());
+    assert_eq!(totals.straight_through, 0, "{totals:?}");
+    let moved = channel(&state.net).iter().filter(|&&w| w != 0.0).count();
+    assert!(moved > 1000, "{moved} confidence weights moved");
+    let r = &data[0];
+    let b = rivulet_cconv::BoundaryParticles::new(
+        r.boundary_positions.clone(),
+        r.boundary_normals.clone(),
+        c.architecture.conv_radius,
+    );
+    let out = state.net.step(
+        r.frame_positions(1),
+        r.frame_velocities(1),
+        Some(&r.viscosity),
+        &b,
+        false,
+    );
+    let a = out.confidence.unwrap();
+    assert!(a.iter().all(|a| a.is_finite() && *a > 0.0));
+    assert!(
+        a.iter().any(|&a| (a - 1.0).abs() > 1e-4),
+        "confidences still 1"
+    );
+}
