@@ -36,10 +36,10 @@ pub enum NetworkError {
 /// Scale of the viscosity input channel.
 pub const VISCOSITY_FEATURE_SCALE: f32 = 100.0;
 
-/// The architecture's settings (stored in every model file; a training configuration's
-/// `[architecture]` table may give only the keys that differ from the default).
+/// The architecture's settings (stored in every model file; every key but
+/// `confidence_output` is required, so that a truncated file is refused).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct Architecture {
     /// Particle radius r the model was trained for (spacing 2r).
     pub particle_radius: f32,

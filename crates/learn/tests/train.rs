@@ -246,3 +246,18 @@ fn energy_training_learns_the_confidences_of_a_widened_network() {
         "confidences still 1"
     );
 }
+
+/// The shipped confidence run's configuration is the default architecture with the
+/// confidence output (so `--init` from a default three-output model widens it).
+#[test]
+fn the_confidence_configuration_is_the_default_architecture_widened() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models/energy_confidence.toml");
+    let f = TrainFile::load(&path).unwrap();
+    let expected = rivulet_cconv::Architecture {
+        confidence_output: true,
+        ..Default::default()
+    };
+    assert_eq!(f.train.architecture, expected);
+    assert_eq!(f.prediction_loss_weight, 1.0);
+}
