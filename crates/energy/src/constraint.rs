@@ -420,6 +420,47 @@ impl Constraints<'_> {
             .collect()
     }
 
+    /// [`Self::density_ratios`] at `p` given the ratios `previous` at `p_previous` with the
+    /// same neighbour lists: only particles that moved (any bit of their position changed)
+    /// or have a fluid neighbour that moved are summed again, so the result has the bits of
+    /// the full sum. A Jacobi iteration moves only the particles near violated
+    /// constraints, so most of the fluid is skipped.
+    pub fn density_ratios_update(
+        &self,
+        p: &[Vec3],
+        p_previous: &[Vec3],
+        previous: &[f32],
+        nb: &Neighborhood,
+    ) -> Vec<f32> {
+        let moved: Vec<bool> = p.par_iter().zip(p_previous).map(|(a, b)| a != b).collect();
+        if !moved.contains(&true) {
+            return previous.to_vec();
+        }
+        let w = &self.density.kernel;
+        let vf = self.density.fluid_volume;
+        let b = self.boundary;
+        (0..p.len())
+            .into_par_iter()
+            .map(|i| {
+                let fluid = nb.fluid.of(i);
+                if !moved[i] && !fluid.iter().any(|&j| moved[j as usize]) {
+                    return previous[i];
+                }
+                let pi = p[i];
+                let mut s = w.w(0.0);
+                for &j in fluid {
+                    s += w.w((pi - p[j as usize]).length_squared());
+                }
+                let mut sb = 0.0;
+                for &k in nb.boundary.of(i) {
+                    let k = k as usize;
+                    sb += b.volumes[k] * w.w((pi - b.positions[k]).length_squared());
+                }
+                vf * s + sb
+            })
+            .collect()
+    }
+
     pub fn violations(&self, ratios: &[f32]) -> Vec<f32> {
         ratios.iter().map(|&d| self.density.violation(d)).collect()
     }

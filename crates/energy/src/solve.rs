@@ -261,22 +261,33 @@ impl Solver {
         let cfg = &self.config;
         let mut y = y0.to_vec();
         let mut nb = self.neighborhood(x, &add(x, &y));
-        // c and the density violations at Y, refreshing the neighbour lists when stale.
+        // c, the density ratios and violations at Y, refreshing the neighbour lists when
+        // stale. `previous` (positions and ratios with the current lists) lets the density
+        // be summed again only around the particles that moved.
         let rebuilds = std::cell::Cell::new(0u32);
-        let eval = |y: &[Vec3], nb: &mut Neighborhood| -> Result<_, EnergyError> {
+        let eval = |y: &[Vec3],
+                    nb: &mut Neighborhood,
+                    previous: Option<(&[Vec3], &[f32])>|
+         -> Result<_, EnergyError> {
             let p = add(x, y);
-            if nb.stale(&p) {
+            let ratios = if nb.stale(&p) {
                 *nb = self.neighborhood(x, &p);
                 rebuilds.set(rebuilds.get() + 1);
-            }
-            let cv = k.violations(&k.density_ratios(&p, nb));
+                k.density_ratios(&p, nb)
+            } else {
+                match previous {
+                    Some((pp, rp)) => k.density_ratios_update(&p, pp, rp, nb),
+                    None => k.density_ratios(&p, nb),
+                }
+            };
+            let cv = k.violations(&ratios);
             let parts = (k.density_energy(&cv), k.boundary_energy(&p, nb));
             if !(parts.0 + parts.1).is_finite() {
                 return Err(EnergyError::Overflow("energy"));
             }
-            Ok((parts, cv, p))
+            Ok((parts, cv, p, ratios))
         };
-        let (mut parts, mut cv, mut p) = eval(&y, &mut nb)?;
+        let (mut parts, mut cv, mut p, mut ratios) = eval(&y, &mut nb, None)?;
         // (c, its parts, Y) of the lowest c so far.
         let mut best: Option<(f64, (f64, f64), Vec<Vec3>)> = None;
         let mut history = Vec::new();
@@ -336,16 +347,22 @@ impl Solver {
             // Backtracking: halve a step that does not lower c (the λ step overshoots
             // where the constraints are ill-conditioned, e.g. a block pressed on a floor).
             let mut halvings = 0;
-            let (parts1, cv1, p1, y1) = loop {
+            let (parts1, cv1, p1, ratios1, y1) = loop {
                 let y1: Vec<Vec3> = y.iter().zip(&step).map(|(y, d)| *y + *d).collect();
-                let (parts1, cv1, p1) = eval(&y1, &mut nb)?;
+                // The lists may have been rebuilt by an earlier halving: `ratios` and `p`
+                // then belong to other lists, and the sum starts over.
+                let lists = rebuilds.get();
+                let (parts1, cv1, p1, ratios1) = eval(&y1, &mut nb, Some((&p, &ratios)))?;
                 if parts1.0 + parts1.1 < c || halvings >= cfg.backtracking {
-                    break (parts1, cv1, p1, y1);
+                    break (parts1, cv1, p1, ratios1, y1);
+                }
+                if rebuilds.get() != lists {
+                    ratios = k.density_ratios(&p, &nb);
                 }
                 step.iter_mut().for_each(|d| *d *= 0.5);
                 halvings += 1;
             };
-            (parts, cv, p, y) = (parts1, cv1, p1, y1);
+            (parts, cv, p, ratios, y) = (parts1, cv1, p1, ratios1, y1);
             iterations += 1;
         }
         // Converged: the last iterate is also the best (every earlier c ≥ c_threshold).

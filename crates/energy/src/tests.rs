@@ -177,6 +177,39 @@ fn densities_match_the_brute_force_reference_for(config: SolverConfig) {
     assert!(want.iter().zip(&no_wall).any(|(a, b)| a - b > 0.1));
 }
 
+/// Summing the density again only around the particles that moved gives the bits of the
+/// full sum (what lets a Jacobi iteration skip the untouched fluid).
+#[test]
+fn the_partial_density_update_has_the_bits_of_the_full_sum() {
+    let (lo, hi) = (Vec3::splat(0.0), Vec3::new(0.5, 0.6, 0.4));
+    let b = container(lo, hi);
+    let s = solver(SolverConfig::default(), &b);
+    let mut x = block(Vec3::new(0.03, 0.03, 0.03), [7, 6, 5], 0.9 * S);
+    jitter(&mut x, 0.3 * R, 1);
+    let nb = s.neighborhood(&x, &x);
+    let k = s.constraints();
+    let before = k.density_ratios(&x, &nb);
+    // Move a corner of the block a little (within the lists' skin), leave the rest.
+    let mut moved = x.clone();
+    let mut d = zeros(x.len());
+    jitter(&mut d, 0.05 * R, 3);
+    let mut count = 0;
+    for (p, d) in moved.iter_mut().zip(&d) {
+        if p.x < 0.1 && p.y < 0.1 {
+            *p += *d;
+            count += 1;
+        }
+    }
+    assert!(count > 5 && count < x.len() / 3, "{count}");
+    let full = k.density_ratios(&moved, &nb);
+    let partial = k.density_ratios_update(&moved, &x, &before, &nb);
+    assert_eq!(full, partial);
+    // Not vacuous: the move changed some densities and left others.
+    let changed = full.iter().zip(&before).filter(|(a, b)| a != b).count();
+    assert!(changed > count && changed < x.len(), "{changed}");
+    assert_eq!(k.density_ratios_update(&x, &x, &before, &nb), before);
+}
+
 /// The total energy c + metric in f64 at positions p, with the wall pairs `walls` (the
 /// boundary constraint's pair set is fixed for a solve; it is part of the energy's
 /// definition, not of its numerics).
