@@ -31,7 +31,9 @@
 //! - [`update`]: UPDATE (eq. 10), x' = x + Y, v' = Y/dt.
 //! - [`Solver::linearize`]: the active constraints at a solve's end state as matrix-free
 //!   J·v and Jᵀ·λ, and the solve's vector-Jacobian product by implicit differentiation
-//!   ([`Linearization::vjp`]), for training with the loss taken after the solve.
+//!   ([`Linearization::vjp`]), for training with the loss taken after the solve; with
+//!   confidences, in their metric and with ∂L/∂a as well
+//!   ([`Linearization::vjp_with_confidence`]).
 //!
 //! All knobs are in [`SolverConfig`] (validated, serde). Positions are f32, as the learned
 //! parts; energies are summed in f64 in index order, so results do not depend on the number

@@ -7,7 +7,9 @@
 //! perturbation dx' moves x* within the tangent space of the active constraints: to first
 //! order dx* = P·dx' with the orthogonal projector P = I − Jᵀ(J Jᵀ)⁻¹J (uniform
 //! confidences, so the metric is the identity). P is symmetric, so the VJP is
-//! u = g − Jᵀ μ with (J Jᵀ) μ = J g, solved by conjugate gradients.
+//! u = g − Jᵀ μ with (J Jᵀ) μ = J g, solved by conjugate gradients. With confidences a_i
+//! the projector is oblique, P_W = I − W Jᵀ(J W Jᵀ)⁻¹J with W = diag(1/a_i)
+//! ([`Linearization::vjp_with_confidence`]).
 //!
 //! What it neglects: (1) curvature × multiplier (the Hessians of C_i weighted by the
 //! Lagrange multipliers of the projection; small when the corrections are small);
