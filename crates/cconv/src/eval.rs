@@ -81,7 +81,7 @@ pub struct StepErrors {
     pub samples: usize,
 }
 
-fn boundary_of(record: &SceneRecord, a: &Architecture) -> BoundaryParticles {
+pub(crate) fn boundary_of(record: &SceneRecord, a: &Architecture) -> BoundaryParticles {
     BoundaryParticles::new(
         record.boundary_positions.clone(),
         record.boundary_normals.clone(),

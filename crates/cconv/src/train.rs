@@ -407,6 +407,52 @@ fn add_prediction_loss(
     loss
 }
 
+/// A [`TrainError::NonFinite`] from a sample (iteration 0) at iteration `it`.
+fn with_iteration(e: TrainError, it: usize) -> TrainError {
+    match e {
+        TrainError::NonFinite { what, .. } => TrainError::NonFinite {
+            iteration: it,
+            what,
+        },
+        e => e,
+    }
+}
+
+/// err_n1, err_n2 of the network followed by `constraint` (the validation of training:
+/// what the trained model predicts, the solve included; with [`Unconstrained`] the bits of
+/// [`eval::step_errors`]). The validation scenes' [`StepContext::scene`] indices follow the
+/// `train_scenes` training scenes'.
+pub fn validation_errors<C: StepConstraint>(
+    constraint: &C,
+    net: &CConvNet,
+    train_scenes: usize,
+    records: &[SceneRecord],
+    stride: usize,
+) -> Result<eval::StepErrors, TrainError> {
+    let dt = net.architecture.dt;
+    let mut sums = eval::StepErrorSums::default();
+    for (i, r) in records.iter().enumerate() {
+        let boundary = eval::boundary_of(r, &net.architecture);
+        let ctx = StepContext {
+            record: r,
+            scene: train_scenes + i,
+            rotation: Mat3::IDENTITY,
+            boundary: &boundary,
+        };
+        let step = |x: &[[f32; 3]], v: &[[f32; 3]], nu: &[f32]| -> Result<_, TrainError> {
+            let out = net.step(x, v, Some(nu), &boundary, false);
+            if out.positions.iter().flatten().any(|c| !c.is_finite()) {
+                return Ok((out.positions, out.velocities));
+            }
+            let (p, _) = constraint.forward(&ctx, x, out.positions, out.confidence.as_deref())?;
+            let v = velocities(&p, x, dt);
+            Ok((p, v))
+        };
+        sums = sums + eval::record_step_errors(r, stride, step)?;
+    }
+    Ok(sums.mean())
+}
+
 /// Adam (Kingma & Ba; torch's update with bias correction).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Adam {
@@ -757,13 +803,7 @@ pub fn train_with<C: StepConstraint>(
                 weight,
                 &mut grad,
             )
-            .map_err(|e| match e {
-                TrainError::NonFinite { what, .. } => TrainError::NonFinite {
-                    iteration: it,
-                    what,
-                },
-                e => e,
-            })?;
+            .map_err(|e| with_iteration(e, it))?;
         }
         if !loss.is_finite() {
             return Err(TrainError::NonFinite {
@@ -804,11 +844,21 @@ pub fn train_with<C: StepConstraint>(
         let validation_due = config.validate_every > 0
             && !validation.is_empty()
             && (state.iteration.is_multiple_of(config.validate_every) || done);
-        let val = validation_due.then(|| {
-            let subset = &validation[..config.validation_scenes.clamp(1, validation.len())];
-            let e = eval::step_errors(&state.net, subset, config.validation_frame_stride);
-            (e.err_n1, e.err_n2)
-        });
+        let val = match validation_due {
+            false => None,
+            true => {
+                let subset = &validation[..config.validation_scenes.clamp(1, validation.len())];
+                let e = validation_errors(
+                    constraint,
+                    &state.net,
+                    train.len(),
+                    subset,
+                    config.validation_frame_stride,
+                )
+                .map_err(|e| with_iteration(e, state.iteration))?;
+                Some((e.err_n1, e.err_n2))
+            }
+        };
         on_iteration(&Progress {
             iteration: state.iteration,
             loss: loss / config.loss_scale as f64,

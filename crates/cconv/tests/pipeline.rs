@@ -536,3 +536,30 @@ fn a_non_finite_network_step_is_a_divergence_not_a_constraint_error() {
     assert_eq!(*iteration, 0);
     assert!(what.contains("the network's step 1"), "{what}");
 }
+
+/// Validation during training reports what the trained model predicts: with the identity
+/// constraint the network's own step errors (the same bits), with a constraint the errors
+/// after it.
+#[test]
+fn validation_is_taken_after_the_step_constraint() {
+    let data = vec![falling_block(8, 0.0), falling_block(8, 0.1)];
+    let c = tiny_config();
+    let net = CConvNet::new(c.architecture.clone(), 3).unwrap();
+    let plain = rivulet_cconv::eval::step_errors(&net, &data, 2);
+    let identity = train::validation_errors(&train::Unconstrained, &net, 5, &data, 2).unwrap();
+    assert_eq!(
+        (plain.err_n1, plain.err_n2),
+        (identity.err_n1, identity.err_n2)
+    );
+    let squash = Squash {
+        straight_through: false,
+        beta: 0.0,
+    };
+    let after = train::validation_errors(&squash, &net, 5, &data, 2).unwrap();
+    assert!(
+        (after.err_n1 - plain.err_n1).abs() > 1e-3 * plain.err_n1,
+        "{} against {}",
+        after.err_n1,
+        plain.err_n1
+    );
+}

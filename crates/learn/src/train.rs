@@ -646,8 +646,11 @@ pub fn run_training(
     // no iteration (killed between the checkpoint and the model), so it validates here.
     if last_val.is_none() && config.validate_every > 0 && !val_set.is_empty() {
         let subset = &val_set[..config.validation_scenes.clamp(1, val_set.len())];
-        let e =
-            rivulet_cconv::eval::step_errors(&state.net, subset, config.validation_frame_stride);
+        let (n, stride) = (train_set.records.len(), config.validation_frame_stride);
+        let e = match &energy {
+            None => train::validation_errors(&Unconstrained, &state.net, n, subset, stride)?,
+            Some(c) => train::validation_errors(c, &state.net, n, subset, stride)?,
+        };
         last_val = Some((e.err_n1, e.err_n2));
     }
     let log = TrainLog::load(&TrainLog::path(&ckpt))?;
