@@ -68,6 +68,10 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let t0 = Instant::now();
     let pb = bar(0, "{bar:30} {pos}/{len} it  {per_sec}  ETA {eta}  {msg}");
     let mut smoothed: Option<f64> = None;
+    let validated = match job.method {
+        TrainMethod::Cconv => "network",
+        TrainMethod::Energy => "after the solve",
+    };
     let say = |pb: &indicatif::ProgressBar, line: String| {
         if pb.is_hidden() {
             eprintln!("{line}");
@@ -87,7 +91,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 say(
                     &pb,
                     format!(
-                        "iteration {}: loss {:.5}, validation err_n1 {:.3e} m, err_n2 {:.3e} m (network alone)",
+                        "iteration {}: loss {:.5}, validation err_n1 {:.3e} m, err_n2 {:.3e} m ({validated})",
                         p.iteration, p.loss, v.0, v.1
                     ),
                 );
