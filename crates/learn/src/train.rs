@@ -88,7 +88,7 @@ pub struct EnergyConstraint {
     stats: Mutex<SolveTotals>,
 }
 
-/// Sums over a training run's constraint solves.
+/// Sums over a training run's constraint solves (the validation's included).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct SolveTotals {
     pub solves: u64,
