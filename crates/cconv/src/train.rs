@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::eval;
 use crate::model::{self, ModelInfo, CCONV_METHOD, MODEL_FORMAT};
-use crate::network::{Architecture, BoundaryParticles, CConvNet, NetworkError};
+use crate::network::{Architecture, BoundaryParticles, CConvNet, NetworkError, StepOutput};
 
 /// The training configuration (`--config train.toml`; every key optional).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -270,21 +270,31 @@ pub fn sample_gradient(
 /// A network step's positions must be finite before a constraint sees them: a diverged
 /// network is [`TrainError::NonFinite`], not the constraint's refusal of its input. The
 /// iteration is filled in by the training loop.
-fn finite_prediction(
-    positions: &[[f32; 3]],
-    step: usize,
-    sample: &Sample,
-) -> Result<(), TrainError> {
-    match positions.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
-        None => Ok(()),
-        Some(i) => Err(TrainError::NonFinite {
-            iteration: 0,
-            what: format!(
-                "the network's step {step} from frame {} of training scene {} put particle {i} at {:?}",
-                sample.frame, sample.scene, positions[i]
-            ),
-        }),
-    }
+fn finite_prediction(out: &StepOutput, step: usize, sample: &Sample) -> Result<(), TrainError> {
+    let what = if let Some(i) = out
+        .positions
+        .iter()
+        .position(|p| !p.iter().all(|c| c.is_finite()))
+    {
+        format!("put particle {i} at {:?}", out.positions[i])
+    } else if let Some((i, a)) = out
+        .confidence
+        .iter()
+        .flatten()
+        .enumerate()
+        .find(|(_, a)| !a.is_finite())
+    {
+        format!("gave particle {i} the confidence {a}")
+    } else {
+        return Ok(());
+    };
+    Err(TrainError::NonFinite {
+        iteration: 0,
+        what: format!(
+            "the network's step {step} from frame {} of training scene {} {what}",
+            sample.frame, sample.scene
+        ),
+    })
 }
 
 /// [`sample_gradient`] with each network step followed by `constraint`, the loss taken
@@ -322,7 +332,7 @@ pub fn sample_gradient_with<C: StepConstraint>(
     let nu = Some(record.viscosity.as_slice());
     let s1 = net.step(&x0, &v0, nu, &boundary, true);
     let tape1 = s1.tape.as_ref().expect("recorded");
-    finite_prediction(&s1.positions, 1, &sample)?;
+    finite_prediction(&s1, 1, &sample)?;
     let beta = constraint.prediction_loss_weight();
     let predicted1 = (beta > 0.0).then(|| s1.positions.clone());
     let (p1, c_tape1) = constraint.forward(&ctx, &x0, s1.positions, s1.confidence.as_deref())?;
@@ -330,7 +340,7 @@ pub fn sample_gradient_with<C: StepConstraint>(
     let (l1, g1) = position_loss(&p1, &x1, &tape1.neighbor_counts(), config, 0.5 * weight);
     let s2 = net.step(&p1, &v1, nu, &boundary, true);
     let tape2 = s2.tape.as_ref().expect("recorded");
-    finite_prediction(&s2.positions, 2, &sample)?;
+    finite_prediction(&s2, 2, &sample)?;
     let predicted2 = (beta > 0.0).then(|| s2.positions.clone());
     let (p2, c_tape2) = constraint.forward(&ctx, &p1, s2.positions, s2.confidence.as_deref())?;
     let (l2, g2) = position_loss(&p2, &x2, &tape2.neighbor_counts(), config, 0.5 * weight);
