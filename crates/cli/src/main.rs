@@ -164,6 +164,8 @@ enum Command {
     /// Trains the learned monocular reconstruction (eq. 12–14) on clip folders with true
     /// masks and depth.
     TrainRecon(vision_commands::TrainReconArgs),
+    /// Trains the learned segmenter on clip folders with true masks and a clean plate.
+    TrainSegment(vision_commands::TrainSegmentArgs),
     /// Infers particle velocities from two frames (or a folder of frames) by matching (§3.1).
     Velocity(matching_commands::VelocityArgs),
     /// Writes the optimal one-to-one assignment between two clouds, with its certificate.
@@ -252,6 +254,7 @@ fn main() {
         Command::Reconstruct(a) => vision_commands::reconstruct(&a),
         Command::EvalRecon(a) => vision_commands::eval_recon(&a).map(|_| ()),
         Command::TrainRecon(a) => vision_commands::train_recon(&a),
+        Command::TrainSegment(a) => vision_commands::train_segment(&a),
         Command::Velocity(args) => matching_commands::velocity(&args),
         Command::Match(args) => matching_commands::match_clouds(&args),
         Command::EvalVelocity(args) => matching_commands::eval_velocity(&args),

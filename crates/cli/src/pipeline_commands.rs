@@ -58,10 +58,13 @@ pub struct RunArgs {
     /// A clean plate (the scene without fluid); default: the median of the frames.
     #[arg(long)]
     pub background: Option<PathBuf>,
-    /// Segmentation: `colour` (opaque liquid) or `structure` (clear or tinted water), as
-    /// `reconstruct --segment`.
+    /// Segmentation: `colour` (opaque liquid), `structure` or `learned` (clear or tinted
+    /// water), as `reconstruct --segment`.
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
+    /// The learned segmenter: `default` (shipped) or a file from `train-segment`.
+    #[arg(long, default_value = "default")]
+    pub segment_model: String,
     /// Without --depth: `inflation` or `learned`, as `reconstruct --recon`.
     #[arg(long, default_value = "inflation")]
     pub recon: crate::vision_commands::ReconMethod,
@@ -175,6 +178,7 @@ impl RunArgs {
             outlier_k: outlier.mean_k,
             outlier_std: outlier.std_mul,
             segment: self.segment,
+            segment_model: self.segment_model.clone(),
             recon: self.recon,
             recon_model: self.recon_model.clone(),
             close_radius: None,

@@ -14,6 +14,7 @@ use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::pipeline::Refine;
 use rivulet_vision::render::{render_frames, Backdrop, RenderJob};
 use rivulet_vision::segment::{SegmentMethod, SegmentOptions};
+use rivulet_vision::segment_net::{self, SegmentNet};
 use rivulet_vision::sequence::{
     ffmpeg_available, reconstruct_sequence, EmptyFrames, Event, FrameSource, SequenceParams,
 };
@@ -40,6 +41,20 @@ pub fn load_depth_net(name: &str) -> Result<DepthNet> {
         return Ok(DepthNet::shipped());
     }
     Ok(DepthNet::load(Path::new(name))?)
+}
+
+/// The settings of segmentation `method`; `--segment learned` takes `model`: `default` (the
+/// segmenter shipped in the binary) or a file from `train-segment`.
+pub fn segment_options(method: SegmentMethod, model: &str) -> Result<SegmentOptions> {
+    let mut opts = SegmentOptions::for_method(method);
+    if model == "default" && !Path::new(model).exists() {
+        return Ok(opts);
+    }
+    if method != SegmentMethod::Learned {
+        bail!("--segment-model {model} is the learned segmenter's: it needs --segment learned");
+    }
+    opts.learned = Some(std::sync::Arc::new(SegmentNet::load(Path::new(model))?));
+    Ok(opts)
 }
 
 fn radius_of(scene: Option<&Scene>, radius: Option<f32>) -> f32 {
@@ -244,11 +259,15 @@ pub struct ReconstructArgs {
     /// Outlier removal: standard deviations above the mean (PCL's StddevMulThresh).
     #[arg(long, default_value_t = OutlierOptions::default().std_mul)]
     pub outlier_std: f32,
-    /// Segmentation: `colour` (the colour difference to the background; opaque liquid) or
+    /// Segmentation: `colour` (the colour difference to the background; opaque liquid),
     /// `structure` (also the change of local structure that refraction causes, shadows
-    /// excepted, holes and fragment hulls filled; clear or tinted water).
+    /// excepted, holes and fragment hulls filled; clear or tinted water) or `learned` (a
+    /// per-pixel network trained on path-traced footage; see --segment-model).
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
+    /// The learned segmenter: `default` (shipped) or a file from `train-segment`.
+    #[arg(long, default_value = "default")]
+    pub segment_model: String,
     /// Without --depth: `inflation` (silhouette inflation about the mid-plane) or `learned`
     /// (the learned reconstruction predicts each frame's depth; see --recon-model).
     #[arg(long, default_value = "inflation")]
@@ -323,7 +342,7 @@ impl ReconstructArgs {
         p.depth = self.depth.clone();
         p.masks = self.masks.clone();
         p.background = self.background.clone();
-        let defaults = SegmentOptions::for_method(self.segment);
+        let defaults = segment_options(self.segment, &self.segment_model)?;
         p.segment = SegmentOptions {
             open_radius: self.open_radius,
             close_radius: self.close_radius.unwrap_or(defaults.close_radius),
@@ -418,9 +437,13 @@ pub struct EvalReconArgs {
     /// `depth/`, `truth/`, `camera.toml` and `scene.toml` (e.g. `bench/pathtraced/clips/*`).
     #[arg(long, num_args = 1..)]
     pub clips: Vec<PathBuf>,
-    /// Segmentation: `colour` or `structure` (see `rivulet reconstruct --segment`).
+    /// Segmentation: `colour`, `structure` or `learned` (see `rivulet reconstruct
+    /// --segment`).
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
+    /// The learned segmenter: `default` (shipped) or a file from `train-segment`.
+    #[arg(long, default_value = "default")]
+    pub segment_model: String,
     /// The learned reconstruction's model for the `learned` rows: `default` (shipped) or a
     /// file.
     #[arg(long, default_value = "default")]
@@ -508,7 +531,7 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
         },
         emd: !args.no_emd,
         clips: args.clips.clone(),
-        segment: SegmentOptions::for_method(args.segment),
+        segment: segment_options(args.segment, &args.segment_model)?,
         learned: (!args.no_learned)
             .then(|| load_depth_net(&args.recon_model))
             .transpose()?,
@@ -576,6 +599,70 @@ pub fn train_recon(args: &TrainReconArgs) -> Result<()> {
         net.metadata.get("wall_s").map_or("?", String::as_str),
         last.chamfer,
         last.orth,
+        args.out.display()
+    );
+    Ok(())
+}
+
+// ─────────────────────────── train-segment ───────────────────────────
+
+#[derive(clap::Args)]
+pub struct TrainSegmentArgs {
+    /// Clip folders with true masks and a clean plate (e.g. `bench/pathtraced/clips/*`).
+    #[arg(long, num_args = 1.., required = true)]
+    pub clips: Vec<PathBuf>,
+    /// The model file to write (safetensors).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = segment_net::TrainOptions::default().iterations)]
+    pub iterations: usize,
+    #[arg(long, default_value_t = segment_net::TrainOptions::default().learning_rate)]
+    pub lr: f32,
+    /// Pixels per step.
+    #[arg(long, default_value_t = segment_net::TrainOptions::default().batch)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Replace an existing model file.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// `rivulet train-segment`: the learned segmenter trained on clip folders.
+pub fn train_segment(args: &TrainSegmentArgs) -> Result<()> {
+    if args.out.exists() && !args.force {
+        bail!("{}: exists; pass --force to replace it", args.out.display());
+    }
+    if args.iterations == 0 || args.batch == 0 {
+        bail!("--iterations and --batch must be positive");
+    }
+    let opts = segment_net::TrainOptions {
+        iterations: args.iterations,
+        learning_rate: args.lr,
+        batch: args.batch,
+        seed: args.seed,
+    };
+    let pb = crate::commands::bar(
+        opts.iterations as u64,
+        "{bar:40} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
+    );
+    let (net, log) =
+        rivulet_pipeline::recon_train::train_segmenter(&args.clips, &opts, |it, line| {
+            pb.set_position(it as u64);
+            if let Some(l) = line {
+                pb.set_message(format!("cross-entropy {:.4}", l.loss));
+            }
+        })?;
+    pb.finish_and_clear();
+    net.save(&args.out)?;
+    let last = log.last().expect("iterations");
+    println!(
+        "{} iterations on {} pixels of {} frames in {} s: cross-entropy {:.4} → {}",
+        opts.iterations,
+        net.metadata.get("pixels").map_or("?", String::as_str),
+        net.metadata.get("frames").map_or("?", String::as_str),
+        net.metadata.get("wall_s").map_or("?", String::as_str),
+        last.loss,
         args.out.display()
     );
     Ok(())

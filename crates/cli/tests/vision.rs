@@ -207,6 +207,26 @@ fn reconstruct_bad_input_names_the_file() {
         ]);
         fails_with((ok, text), &expected);
     }
+    // A segmentation model of the wrong kind (the shipped depth model): refused, naming it.
+    let depth_model =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/recon_depth.safetensors");
+    let (ok, text) = run(&[
+        "reconstruct",
+        "--frames",
+        s(&mixed),
+        "--camera",
+        s(&cam),
+        "--segment",
+        "learned",
+        "--segment-model",
+        s(&depth_model),
+        "--out",
+        s(&out("o4e")),
+    ]);
+    fails_with(
+        (ok, text),
+        &["recon_depth.safetensors", "not a segmentation model"],
+    );
 
     // A frame without fluid: stop, or skip when asked.
     let plain = dir.join("plain");

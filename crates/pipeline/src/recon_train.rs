@@ -1,5 +1,6 @@
-//! `rivulet train-recon`: trains the learned monocular reconstruction
-//! ([`rivulet_vision::learned`]) on clip folders (the layout of `rivulet render --depth
+//! `rivulet train-recon` and `rivulet train-segment`: train the learned monocular
+//! reconstruction ([`rivulet_vision::learned`]) and the learned segmenter
+//! ([`rivulet_vision::segment_net`]) on clip folders (the layout of `rivulet render --depth
 //! --masks` plus `camera.toml` and `scene.toml`, as `bench/pathtraced/make_clips.py`
 //! writes), and records what it cost in the model's metadata.
 
@@ -11,6 +12,7 @@ use rivulet_scene::Scene;
 use rivulet_vision::images;
 use rivulet_vision::learned::{self, DepthNet, Geometry, TrainLog, TrainOptions, TrainingFrame};
 use rivulet_vision::segment::{segment, SegmentMethod, SegmentOptions};
+use rivulet_vision::segment_net::{self, SegmentNet};
 use rivulet_vision::Camera;
 
 use crate::{file_error, PipelineError};
@@ -18,11 +20,21 @@ use crate::{file_error, PipelineError};
 /// Training pixels: every `PIXEL_STRIDE`-th in each direction.
 pub const PIXEL_STRIDE: u32 = 2;
 
-/// The files of a clip folder that training reads, one frame, mask and particle file per
+/// What a training reads of a clip folder.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum ClipNeeds {
+    /// The camera, the scene and one true particle file per frame too (the learned
+    /// reconstruction).
+    Truth,
+    /// Frames, masks and the clean plate only (the learned segmenter).
+    Masks,
+}
+
+/// The files of a clip folder that training reads, one frame, mask (and particle file) per
 /// frame (checked).
 struct ClipFiles {
-    camera: PathBuf,
-    scene: PathBuf,
+    /// The camera and scene files, when the truth is needed.
+    setup: Vec<PathBuf>,
     plate: PathBuf,
     frames: Vec<PathBuf>,
     masks: Vec<PathBuf>,
@@ -30,23 +42,35 @@ struct ClipFiles {
 }
 
 impl ClipFiles {
-    fn of(dir: &Path) -> Result<ClipFiles, PipelineError> {
+    fn of(dir: &Path, needs: ClipNeeds) -> Result<ClipFiles, PipelineError> {
+        let with_truth = needs == ClipNeeds::Truth;
         let files = ClipFiles {
-            camera: dir.join("camera.toml"),
-            scene: dir.join("scene.toml"),
+            setup: if with_truth {
+                vec![dir.join("camera.toml"), dir.join("scene.toml")]
+            } else {
+                Vec::new()
+            },
             plate: dir.join("background/background.png"),
             frames: crate::recon_eval::frame_images(dir)?,
             masks: images::list_frames(&dir.join("masks"))?,
-            truth: rivulet_particles::frame_files(&dir.join("truth"))?,
+            truth: if with_truth {
+                rivulet_particles::frame_files(&dir.join("truth"))?
+            } else {
+                Vec::new()
+            },
         };
         let n = files.frames.len();
-        if files.masks.len() != n || files.truth.len() != n {
+        if files.masks.len() != n || (with_truth && files.truth.len() != n) {
+            let truth = if with_truth {
+                format!(" and {} true particle frames", files.truth.len())
+            } else {
+                String::new()
+            };
             return Err(file_error(
                 dir,
                 format!(
-                    "{n} frames, {} masks and {} true particle frames: one of each per frame is needed",
+                    "{n} frames, {} masks{truth}: one of each per frame is needed",
                     files.masks.len(),
-                    files.truth.len()
                 ),
             ));
         }
@@ -55,8 +79,9 @@ impl ClipFiles {
 
     /// Every file, in a fixed order.
     fn all(&self) -> impl Iterator<Item = &PathBuf> {
-        [&self.camera, &self.scene, &self.plate]
-            .into_iter()
+        self.setup
+            .iter()
+            .chain([&self.plate])
             .chain(&self.frames)
             .chain(&self.masks)
             .chain(&self.truth)
@@ -68,9 +93,9 @@ impl ClipFiles {
 /// mask and with the masks of both segmentations against the clean plate
 /// (`background/background.png`), so that the network learns from the masks it will see.
 pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
-    let files = ClipFiles::of(dir)?;
-    let camera = Camera::load(&files.camera)?;
-    let scene = Scene::load(&files.scene)?;
+    let files = ClipFiles::of(dir, ClipNeeds::Truth)?;
+    let camera = Camera::load(&dir.join("camera.toml"))?;
+    let scene = Scene::load(&dir.join("scene.toml"))?;
     let (_, bounds) = scene.meshes()?;
     let view = camera.view();
     let g = Geometry {
@@ -123,12 +148,17 @@ pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
 }
 
 /// The SHA-256 (hex) over every file [`clip_frames`] reads from `clips`, in order: the
-/// model's record of its training data.
+/// learned reconstruction's record of its training data.
 pub fn clips_sha256(clips: &[PathBuf]) -> Result<String, PipelineError> {
+    files_sha256(clips, ClipNeeds::Truth)
+}
+
+/// The SHA-256 (hex) over every file of `clips` that a training with `needs` reads.
+fn files_sha256(clips: &[PathBuf], needs: ClipNeeds) -> Result<String, PipelineError> {
     use sha2::{Digest, Sha256};
     let mut h = Sha256::new();
     for dir in clips {
-        for f in ClipFiles::of(dir)?.all() {
+        for f in ClipFiles::of(dir, needs)?.all() {
             let bytes = std::fs::read(f).map_err(|e| file_error(f, format!("cannot read: {e}")))?;
             h.update((bytes.len() as u64).to_le_bytes());
             h.update(&bytes);
@@ -151,15 +181,7 @@ pub fn train_recon(
         frames.extend(clip_frames(c)?);
     }
     let (mut net, log) = learned::train(&frames, opts, tick)?;
-    let names: Vec<String> = clips
-        .iter()
-        .map(|c| {
-            c.file_name().map_or_else(
-                || c.display().to_string(),
-                |n| n.to_string_lossy().into_owned(),
-            )
-        })
-        .collect();
+    let names = clip_names(clips);
     let last = log.last().expect("at least one iteration");
     for (k, v) in [
         ("data_sha256", clips_sha256(clips)?),
@@ -177,4 +199,72 @@ pub fn train_recon(
         net.metadata.insert(k.into(), v);
     }
     Ok((net, log))
+}
+
+/// Training pixels of the learned segmenter drawn from each frame: this many of the liquid
+/// (by the true mask) and as many of the rest.
+pub const SEGMENT_PIXELS_PER_CLASS: usize = 1000;
+
+/// Trains the learned segmenter ([`rivulet_vision::segment_net`]) on every frame of `clips`
+/// (frames, `masks/` and `background/background.png`; nothing else is read) against their
+/// true masks and clean plates, and returns the model, with its provenance
+/// (clips and the SHA-256 of their files, frames, pixels, iterations, seed, wall time, final
+/// loss) in its metadata, and the log. Deterministic for a seed.
+pub fn train_segmenter(
+    clips: &[PathBuf],
+    opts: &segment_net::TrainOptions,
+    tick: impl FnMut(usize, Option<&segment_net::TrainLog>),
+) -> Result<(SegmentNet, Vec<segment_net::TrainLog>), PipelineError> {
+    use rand::SeedableRng;
+    let started = Instant::now();
+    let mut samples = segment_net::Samples::default();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
+    let mut frames = 0usize;
+    for dir in clips {
+        let files = ClipFiles::of(dir, ClipNeeds::Masks)?;
+        let plate = images::read_rgb(&files.plate)?;
+        for (f, m) in files.frames.iter().zip(&files.masks) {
+            let rgb = images::read_rgb(f)?;
+            let mask = images::read_mask(m)?;
+            if mask.dimensions() != rgb.dimensions() || plate.dimensions() != rgb.dimensions() {
+                return Err(file_error(
+                    f,
+                    "the frame, its mask and the clean plate differ in size".to_string(),
+                ));
+            }
+            samples.add_frame(&rgb, &plate, &mask, SEGMENT_PIXELS_PER_CLASS, &mut rng);
+            frames += 1;
+        }
+    }
+    let (mut net, log) = segment_net::train(&samples, opts, tick)?;
+    let last = log.last().expect("at least one iteration");
+    for (k, v) in [
+        ("data_sha256", files_sha256(clips, ClipNeeds::Masks)?),
+        ("clips", clip_names(clips).join(",")),
+        ("frames", frames.to_string()),
+        ("pixels", samples.len().to_string()),
+        ("iterations", opts.iterations.to_string()),
+        ("batch", opts.batch.to_string()),
+        ("learning_rate", opts.learning_rate.to_string()),
+        ("seed", opts.seed.to_string()),
+        ("wall_s", format!("{:.1}", started.elapsed().as_secs_f64())),
+        ("threads", rayon::current_num_threads().to_string()),
+        ("final_cross_entropy", format!("{:.4}", last.loss)),
+    ] {
+        net.metadata.insert(k.into(), v);
+    }
+    Ok((net, log))
+}
+
+/// The folder names of `clips`, for a model's metadata.
+fn clip_names(clips: &[PathBuf]) -> Vec<String> {
+    clips
+        .iter()
+        .map(|c| {
+            c.file_name().map_or_else(
+                || c.display().to_string(),
+                |n| n.to_string_lossy().into_owned(),
+            )
+        })
+        .collect()
 }

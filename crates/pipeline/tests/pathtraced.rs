@@ -153,3 +153,46 @@ fn frames_without_fluid_at_the_start_and_in_the_middle_are_flagged_not_fatal() {
     assert_eq!(read(1), read(2));
     assert_eq!(read(4), read(3));
 }
+
+#[test]
+fn the_segmenter_trains_deterministically_records_its_data_and_refuses_a_clip_without_masks() {
+    use rivulet_pipeline::recon_train::train_segmenter;
+    use rivulet_vision::segment_net::TrainOptions;
+    let opts = TrainOptions {
+        iterations: 60,
+        batch: 256,
+        ..Default::default()
+    };
+    let clips = vec![clip("opaque_wedge")];
+    let (a, log) = train_segmenter(&clips, &opts, |_, _| {}).unwrap();
+    let (b, _) = train_segmenter(&clips, &opts, |_, _| {}).unwrap();
+    assert!(
+        a.w == b.w && a.b == b.b && a.mean == b.mean && a.scale == b.scale,
+        "the same seed gives the same weights"
+    );
+    assert_eq!(log.last().unwrap().iteration, 60);
+    assert_eq!(a.metadata["frames"], "20");
+    assert_eq!(a.metadata["pixels"], "40000");
+    assert_eq!(a.metadata["clips"], "opaque_wedge");
+    assert_eq!(a.metadata["data_sha256"].len(), 64);
+    // A clip with one mask too few is refused, naming it.
+    let work = tempfile::tempdir().unwrap();
+    let broken = work.path().join("no_masks");
+    for sub in ["", "background", "masks", "truth"] {
+        std::fs::create_dir_all(broken.join(sub)).unwrap();
+        for e in std::fs::read_dir(clip("opaque_wedge").join(sub)).unwrap() {
+            let e = e.unwrap();
+            if e.file_type().unwrap().is_file() {
+                std::fs::copy(e.path(), broken.join(sub).join(e.file_name())).unwrap();
+            }
+        }
+    }
+    std::fs::remove_file(broken.join("masks/mask_00007.png")).unwrap();
+    let err = train_segmenter(&[broken], &opts, |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("no_masks") && err.contains("19 masks"),
+        "{err}"
+    );
+}

@@ -35,18 +35,16 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use crate::camera::View;
+use crate::images::DepthMap;
+use crate::metrics::KdTree;
+use crate::mlp::{dense, dense_backward, read_model, write_model, Adam, ModelKind};
+use crate::reconstruct::Silhouette;
+use crate::VisionError;
 use glam::Vec3;
 use image::{GrayImage, RgbImage};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use safetensors::tensor::{Dtype, TensorView};
-use safetensors::SafeTensors;
-
-use crate::camera::View;
-use crate::images::DepthMap;
-use crate::metrics::KdTree;
-use crate::reconstruct::Silhouette;
-use crate::VisionError;
 
 /// Inputs per pixel.
 pub const FEATURES: usize = 10;
@@ -58,6 +56,10 @@ pub const ORTH_WEIGHT: f32 = 100.0;
 pub static DEFAULT_MODEL: &[u8] = include_bytes!("../../../models/recon_depth.safetensors");
 /// The file's `format` metadata; a file without it, or with another, is refused.
 pub const MODEL_FORMAT: &str = "rivulet-recon-mid-1";
+const DEPTH_MODEL: ModelKind = ModelKind {
+    format: MODEL_FORMAT,
+    what: "a reconstruction depth model",
+};
 
 /// The per-pixel depth network: FEATURES → HIDDEN → HIDDEN → 1, tanh, sigmoid output.
 #[derive(Clone, PartialEq)]
@@ -73,12 +75,7 @@ pub struct DepthNet {
 /// weights (FNV-1a over their bits) stands for them.
 impl std::fmt::Debug for DepthNet {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let mut h: u64 = 0xcbf29ce484222325;
-        for v in self.w.iter().chain(&self.b).flatten() {
-            for byte in v.to_bits().to_le_bytes() {
-                h = (h ^ byte as u64).wrapping_mul(0x100000001b3);
-            }
-        }
+        let h = crate::mlp::digest(self.w.iter().chain(&self.b));
         write!(f, "DepthNet({h:016x})")
     }
 }
@@ -221,18 +218,6 @@ struct Pass {
     s: Vec<f32>,
 }
 
-fn dense(input: &[f32], n: usize, w: &[f32], b: &[f32], (o, i): (usize, usize)) -> Vec<f32> {
-    let mut out = vec![0.0f32; n * o];
-    for r in 0..n {
-        let x = &input[r * i..(r + 1) * i];
-        for c in 0..o {
-            let row = &w[c * i..(c + 1) * i];
-            out[r * o + c] = b[c] + row.iter().zip(x).map(|(a, b)| a * b).sum::<f32>();
-        }
-    }
-    out
-}
-
 impl DepthNet {
     /// Glorot-uniform weights, zero biases.
     pub fn new(seed: u64) -> DepthNet {
@@ -300,53 +285,16 @@ impl DepthNet {
 
     /// [`DepthNet::load`] on bytes in memory; `path` names them in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<DepthNet, VisionError> {
-        let bad = |m: String| VisionError::invalid(path, m);
-        let (_, meta) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| bad(format!("not a safetensors model file: {e}")))?;
-        let metadata: BTreeMap<String, String> = meta
-            .metadata()
-            .clone()
-            .map(|m| m.into_iter().collect())
-            .unwrap_or_default();
-        match metadata.get("format") {
-            Some(f) if f == MODEL_FORMAT => {}
-            Some(f) => {
-                return Err(bad(format!(
-                    "a `{f}` model, not a reconstruction depth model ({MODEL_FORMAT})"
-                )))
-            }
-            None => {
-                return Err(bad(format!(
-                    "no `format` metadata: not a reconstruction depth model ({MODEL_FORMAT}); a CConv or energy model goes to --model"
-                )))
-            }
-        }
-        let st = SafeTensors::deserialize(bytes).map_err(|e| bad(format!("{e}")))?;
+        let names: Vec<(String, usize)> = SHAPES
+            .iter()
+            .enumerate()
+            .flat_map(|(k, (o, i))| [(format!("w{k}"), o * i), (format!("b{k}"), *o)])
+            .collect();
+        let (mut tensors, metadata) = read_model(bytes, path, &DEPTH_MODEL, &names)?;
         let mut net = DepthNet::new(0);
-        for (k, (o, i)) in SHAPES.iter().enumerate() {
-            for (name, len, dst) in [
-                (format!("w{k}"), o * i, &mut net.w[k]),
-                (format!("b{k}"), *o, &mut net.b[k]),
-            ] {
-                let t = st
-                    .tensor(&name)
-                    .map_err(|_| bad(format!("tensor `{name}` is missing")))?;
-                if t.dtype() != Dtype::F32 || t.shape().iter().product::<usize>() != len {
-                    return Err(bad(format!(
-                        "tensor `{name}`: {:?} {:?}, expected F32 with {len} values (another architecture)",
-                        t.dtype(),
-                        t.shape()
-                    )));
-                }
-                *dst = t
-                    .data()
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect();
-                if dst.iter().any(|v| !v.is_finite()) {
-                    return Err(bad(format!("tensor `{name}` has non-finite values")));
-                }
-            }
+        for k in (0..3).rev() {
+            net.b[k] = tensors.pop().expect("one tensor per name");
+            net.w[k] = tensors.pop().expect("one tensor per name");
         }
         net.metadata = metadata;
         Ok(net)
@@ -360,32 +308,16 @@ impl DepthNet {
 
     /// Writes the model (with its metadata) atomically.
     pub fn save(&self, path: &Path) -> Result<(), VisionError> {
-        let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = (0..3)
+        let tensors: Vec<(String, &[f32], Vec<usize>)> = (0..3)
             .flat_map(|k| {
                 let (o, i) = SHAPES[k];
                 [
-                    (format!("w{k}"), &self.w[k], vec![o, i]),
-                    (format!("b{k}"), &self.b[k], vec![o]),
+                    (format!("w{k}"), &self.w[k][..], vec![o, i]),
+                    (format!("b{k}"), &self.b[k][..], vec![o]),
                 ]
             })
-            .map(|(n, v, s)| (n, v.iter().flat_map(|x| x.to_le_bytes()).collect(), s))
             .collect();
-        let views: Vec<(String, TensorView)> = bytes
-            .iter()
-            .map(|(n, d, s)| {
-                (
-                    n.clone(),
-                    TensorView::new(Dtype::F32, s.clone(), d).expect("shape matches"),
-                )
-            })
-            .collect();
-        let mut meta: std::collections::HashMap<String, String> =
-            self.metadata.clone().into_iter().collect();
-        meta.insert("format".into(), MODEL_FORMAT.into());
-        let data = safetensors::serialize(views, Some(meta))
-            .map_err(|e| VisionError::invalid(path, format!("cannot serialise: {e}")))?;
-        rivulet_particles::atomic_write(path, |w| w.write_all(&data))
-            .map_err(|e| VisionError::io(path, e))
+        write_model(path, &DEPTH_MODEL, &self.metadata, &tensors)
     }
 }
 
@@ -526,35 +458,6 @@ fn orthogonality(h: &[f32], n: usize, c: usize) -> (f64, Vec<f32>) {
     (loss, dh)
 }
 
-/// Backpropagates dL/d(dense output) through a dense layer: adds weight and bias gradients
-/// and returns dL/d(input).
-fn dense_backward(
-    input: &[f32],
-    d_out: &[f32],
-    n: usize,
-    w: &[f32],
-    (o, i): (usize, usize),
-    gw: &mut [f32],
-    gb: &mut [f32],
-) -> Vec<f32> {
-    let mut d_in = vec![0.0f32; n * i];
-    for r in 0..n {
-        let x = &input[r * i..(r + 1) * i];
-        for c in 0..o {
-            let g = d_out[r * o + c];
-            if g == 0.0 {
-                continue;
-            }
-            gb[c] += g;
-            for j in 0..i {
-                gw[c * i + j] += g * x[j];
-                d_in[r * i + j] += g * w[c * i + j];
-            }
-        }
-    }
-    d_in
-}
-
 impl DepthNet {
     /// eq. 14 on `frame` and its gradient (see [`LossAndGradient`]).
     pub fn loss_and_gradient(&self, frame: &TrainingFrame, orth_weight: f32) -> LossAndGradient {
@@ -687,12 +590,10 @@ pub fn train(
     }
     let mut net = DepthNet::new(opts.seed);
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed);
-    let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
-    let mut m: Vec<Vec<f32>> = SHAPES
-        .iter()
-        .flat_map(|(o, i)| [vec![0.0; o * i], vec![0.0; *o]])
-        .collect();
-    let mut v = m.clone();
+    let mut adam = Adam::new(
+        opts.learning_rate,
+        SHAPES.iter().flat_map(|(o, i)| [o * i, *o]),
+    );
     let mut log = Vec::new();
     let (mut sum_cd, mut sum_orth, mut count) = (0.0f64, 0.0f64, 0usize);
     for it in 1..=opts.iterations {
@@ -707,20 +608,12 @@ pub fn train(
         sum_cd += g.chamfer;
         sum_orth += g.orth;
         count += 1;
-        let grads = [&g.gw[0], &g.gb[0], &g.gw[1], &g.gb[1], &g.gw[2], &g.gb[2]];
-        let (c1, c2) = (1.0 - b1.powi(it as i32), 1.0 - b2.powi(it as i32));
-        for (k, grad) in grads.iter().enumerate() {
-            let param = if k % 2 == 0 {
-                &mut net.w[k / 2]
-            } else {
-                &mut net.b[k / 2]
-            };
-            for j in 0..grad.len() {
-                m[k][j] = b1 * m[k][j] + (1.0 - b1) * grad[j];
-                v[k][j] = b2 * v[k][j] + (1.0 - b2) * grad[j] * grad[j];
-                param[j] -= opts.learning_rate * (m[k][j] / c1) / ((v[k][j] / c2).sqrt() + eps);
-            }
-        }
+        let [w0, w1, w2] = &mut net.w;
+        let [b0, b1, b2] = &mut net.b;
+        adam.update(
+            &mut [w0, b0, w1, b1, w2, b2],
+            &[&g.gw[0], &g.gb[0], &g.gw[1], &g.gb[1], &g.gw[2], &g.gb[2]],
+        );
         let line = (it % 100 == 0 || it == opts.iterations).then(|| {
             let l = TrainLog {
                 iteration: it,
@@ -743,6 +636,7 @@ mod tests {
     use super::*;
     use crate::camera::test_camera;
     use image::Luma;
+    use safetensors::tensor::{Dtype, TensorView};
 
     /// A frame with a disc of fluid whose true depth varies across it.
     fn toy_frame() -> TrainingFrame {

@@ -8,7 +8,9 @@
 //!   16-bit depth (millimetres, planar camera z) and fluid masks.
 //! * [`segment`]: frames → fluid masks without downloaded weights: background model (median
 //!   of frames or a clean plate), the colour difference or (for clear water) the change of
-//!   local structure, Otsu, morphology, connected components.
+//!   local structure, Otsu, morphology, connected components; or the learned segmenter
+//!   ([`segment_net`]), a per-pixel network trained on path-traced footage, shipped in the
+//!   binary.
 //! * [`reconstruct`]: masks (and optional depth or a learned mid-surface) → a volumetric
 //!   particle cloud at spacing 2r, with the same particle count in every frame.
 //! * [`learned`]: the learned monocular reconstruction (eq. 12–14): a per-pixel network
@@ -30,12 +32,14 @@ pub mod camera;
 pub mod images;
 pub mod learned;
 pub mod metrics;
+mod mlp;
 pub mod mls;
 pub mod outlier;
 pub mod pipeline;
 pub mod reconstruct;
 pub mod render;
 pub mod segment;
+pub mod segment_net;
 pub mod sequence;
 
 pub use camera::Camera;

@@ -11,8 +11,13 @@
 //!   highlights where it is flat. Shadows (darker, same chromaticity, same structure) are
 //!   not fluid. The mask's enclosed holes are filled, and each cluster of fragments by its
 //!   convex hull: a transparent body is often seen only by its outline.
+//! * [`SegmentMethod::Learned`]: the probability of liquid from
+//!   [`crate::segment_net::SegmentNet`], a per-pixel network over the same kind of cues at
+//!   several scales, trained on path-traced footage; pixels above ½ are liquid, the mask's
+//!   holes are filled.
 
 use std::str::FromStr;
+use std::sync::Arc;
 
 use image::{GrayImage, Luma, RgbImage};
 use imageproc::contrast::otsu_level;
@@ -23,12 +28,15 @@ use imageproc::morphology::{close, dilate, open};
 use imageproc::point::Point;
 use imageproc::region_labelling::{connected_components, Connectivity};
 
+use crate::segment_net::SegmentNet;
+
 /// What makes a pixel differ from the background (see the module doc).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum SegmentMethod {
     #[default]
     Colour,
     Structure,
+    Learned,
 }
 
 impl FromStr for SegmentMethod {
@@ -37,8 +45,9 @@ impl FromStr for SegmentMethod {
         match s {
             "colour" | "color" => Ok(Self::Colour),
             "structure" => Ok(Self::Structure),
+            "learned" => Ok(Self::Learned),
             _ => Err(format!(
-                "unknown segmentation method `{s}` (expected colour or structure)"
+                "unknown segmentation method `{s}` (expected colour, structure or learned)"
             )),
         }
     }
@@ -59,16 +68,20 @@ pub struct SegmentOptions {
     pub min_component_fraction: f32,
     /// Components smaller than this many pixels are dropped.
     pub min_component_pixels: u32,
+    /// [`SegmentMethod::Learned`]'s network; `None` is the one shipped in the binary.
+    pub learned: Option<Arc<SegmentNet>>,
 }
 
 impl SegmentOptions {
     /// The settings for `method`: [`SegmentMethod::Structure`] closes over 11×11, since a
     /// transparent body's outline comes in fragments, and counts differences from 14 of 255
-    /// (its faint edges are the evidence).
+    /// (its faint edges are the evidence); [`SegmentMethod::Learned`] closes over 5×5 (its
+    /// masks have few gaps) and does not use `min_difference`.
     pub fn for_method(method: SegmentMethod) -> Self {
         let (close_radius, min_difference) = match method {
             SegmentMethod::Colour => (3, 20),
             SegmentMethod::Structure => (5, 14),
+            SegmentMethod::Learned => (2, 20),
         };
         Self {
             method,
@@ -88,6 +101,7 @@ impl Default for SegmentOptions {
             min_difference: 20,
             min_component_fraction: 0.05,
             min_component_pixels: 30,
+            learned: None,
         }
     }
 }
@@ -123,7 +137,8 @@ pub fn difference(frame: &RgbImage, background: &RgbImage) -> GrayImage {
 pub struct Segmentation {
     /// 255 = fluid.
     pub mask: GrayImage,
-    /// The threshold used (Otsu's, raised to `min_difference`).
+    /// The threshold used (Otsu's, raised to `min_difference`; 127, a probability of ½,
+    /// for the learned segmenter).
     pub threshold: u8,
     /// Connected components kept.
     pub components: usize,
@@ -154,7 +169,7 @@ const HULL_GAP: u8 = 4;
 /// Means over (2k+1)² windows (clamped at the borders) of several images at once, from
 /// summed-area tables. By hand: imageproc's box filter takes 8-bit images and rounds, and
 /// the correlation needs sums of products in floating point.
-fn box_means(planes: &[Vec<f32>], w: usize, h: usize, k: usize) -> Vec<Vec<f32>> {
+pub(crate) fn box_means(planes: &[Vec<f32>], w: usize, h: usize, k: usize) -> Vec<Vec<f32>> {
     planes
         .iter()
         .map(|p| {
@@ -297,8 +312,16 @@ pub fn segment(frame: &RgbImage, background: &RgbImage, opts: &SegmentOptions) -
     let diff = match opts.method {
         SegmentMethod::Colour => difference(frame, background),
         SegmentMethod::Structure => structure_difference(frame, background),
+        SegmentMethod::Learned => opts
+            .learned
+            .as_deref()
+            .unwrap_or_else(|| SegmentNet::shipped())
+            .probability_map(frame, background),
     };
-    let threshold = otsu_level(&diff).max(opts.min_difference);
+    let threshold = match opts.method {
+        SegmentMethod::Learned => 127,
+        _ => otsu_level(&diff).max(opts.min_difference),
+    };
     let mut mask = GrayImage::from_fn(diff.width(), diff.height(), |x, y| {
         Luma([if diff.get_pixel(x, y).0[0] > threshold {
             255
@@ -312,8 +335,10 @@ pub fn segment(frame: &RgbImage, background: &RgbImage, opts: &SegmentOptions) -
     if opts.close_radius > 0 {
         mask = close(&mask, Norm::LInf, opts.close_radius);
     }
-    if opts.method == SegmentMethod::Structure {
-        mask = fill_cluster_hulls(&fill_holes(&mask), HULL_GAP);
+    match opts.method {
+        SegmentMethod::Structure => mask = fill_cluster_hulls(&fill_holes(&mask), HULL_GAP),
+        SegmentMethod::Learned => mask = fill_holes(&mask),
+        SegmentMethod::Colour => {}
     }
     let (mask, components) = keep_large_components(&mask, opts);
     Segmentation {
@@ -512,6 +537,7 @@ mod tests {
         assert_eq!("structure".parse(), Ok(SegmentMethod::Structure));
         assert_eq!("colour".parse(), Ok(SegmentMethod::Colour));
         assert_eq!("color".parse(), Ok(SegmentMethod::Colour));
+        assert_eq!("learned".parse(), Ok(SegmentMethod::Learned));
         assert!("edges"
             .parse::<SegmentMethod>()
             .unwrap_err()

@@ -1,6 +1,7 @@
-//! Segmentation on a path-traced clip of tinted, refractive water (Blender Cycles;
-//! `bench/pathtraced/make_clips.py`), against its true masks. The clip is of the "tune"
-//! split: it may be used to choose methods, unlike the held-out clips.
+//! Segmentation on path-traced clips of refractive water and opaque liquid (Blender Cycles;
+//! `bench/pathtraced/make_clips.py`), against their true masks. The clips are of the "tune"
+//! split: they may be used to choose methods (and the shipped learned segmenter was trained
+//! on them), unlike the held-out clips.
 
 use std::path::{Path, PathBuf};
 
@@ -47,4 +48,20 @@ fn both_methods_segment_opaque_liquid() {
         // Measured when written: colour 0.92, structure 0.79 (it merges the spray).
         assert!(iou >= 0.75, "{m:?}: {iou:.3}");
     }
+}
+
+#[test]
+fn the_shipped_learned_segmenter_sees_clear_water_that_the_hand_made_cues_miss() {
+    // In-sample: the shipped segmenter was trained on this clip (the held-out figures are
+    // in bench/pathtraced/results.md).
+    let dir = clip("clear_hemisphere");
+    let structure = mean_iou(&dir, SegmentMethod::Structure);
+    let learned = mean_iou(&dir, SegmentMethod::Learned);
+    // Measured when written: structure 0.69, learned 0.75.
+    assert!(
+        learned >= structure + 0.03,
+        "learned {learned:.3}, structure {structure:.3}"
+    );
+    let opaque = mean_iou(&clip("opaque_wedge"), SegmentMethod::Learned);
+    assert!(opaque >= 0.8, "opaque_wedge {opaque:.3}");
 }
