@@ -38,7 +38,9 @@ use std::path::{Path, PathBuf};
 use crate::camera::View;
 use crate::images::DepthMap;
 use crate::metrics::KdTree;
-use crate::mlp::{dense, dense_backward, read_model, write_model, Adam, ModelKind};
+use crate::mlp::{
+    backward, dense, forward, glorot, read_model, write_model, Activations, Adam, ModelKind, Shapes,
+};
 use crate::reconstruct::Silhouette;
 use crate::VisionError;
 use glam::Vec3;
@@ -80,7 +82,7 @@ impl std::fmt::Debug for DepthNet {
     }
 }
 
-const SHAPES: [(usize, usize); 3] = [(HIDDEN, FEATURES), (HIDDEN, HIDDEN), (1, HIDDEN)];
+const SHAPES: Shapes = [(HIDDEN, FEATURES), (HIDDEN, HIDDEN), (1, HIDDEN)];
 
 /// One fluid pixel's inputs and the depth range its ray spends inside the container.
 #[derive(Clone, Debug)]
@@ -210,10 +212,9 @@ pub fn pixel_inputs(frame: &RgbImage, mask: &GrayImage, g: &Geometry) -> Vec<Pix
     out
 }
 
-/// Activations of one forward pass over n pixels (row-major n × channels).
+/// One forward pass over n pixels.
 struct Pass {
-    h1: Vec<f32>,
-    h2: Vec<f32>,
+    a: Activations,
     /// The output fraction σ per pixel.
     s: Vec<f32>,
 }
@@ -221,30 +222,23 @@ struct Pass {
 impl DepthNet {
     /// Glorot-uniform weights, zero biases.
     pub fn new(seed: u64) -> DepthNet {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let w = SHAPES.map(|(o, i)| {
-            let a = (6.0 / (o + i) as f32).sqrt();
-            (0..o * i).map(|_| rng.random_range(-a..a)).collect()
-        });
+        let (w, b) = glorot(&SHAPES, seed);
         DepthNet {
             w,
-            b: SHAPES.map(|(o, _)| vec![0.0; o]),
+            b,
             metadata: BTreeMap::new(),
         }
     }
 
     fn forward(&self, x: &[f32], prior: &[f32], n: usize) -> Pass {
-        let mut h1 = dense(x, n, &self.w[0], &self.b[0], SHAPES[0]);
-        h1.iter_mut().for_each(|v| *v = v.tanh());
-        let mut h2 = dense(&h1, n, &self.w[1], &self.b[1], SHAPES[1]);
-        h2.iter_mut().for_each(|v| *v = v.tanh());
-        let o = dense(&h2, n, &self.w[2], &self.b[2], SHAPES[2]);
-        let s = o
+        let a = forward(x, n, (&self.w, &self.b), &SHAPES, dense);
+        let s = a
+            .out
             .iter()
             .zip(prior)
             .map(|(v, p)| 1.0 / (1.0 + (-(v + p)).exp()))
             .collect();
-        Pass { h1, h2, s }
+        Pass { a, s }
     }
 
     /// The predicted planar depth of each pixel's fluid middle.
@@ -518,21 +512,20 @@ impl DepthNet {
                 grad_p[i].dot(ray) * (px.z_out - px.z_in) * s * (1.0 - s)
             })
             .collect();
-        let mut gw = SHAPES.map(|(o, i)| vec![0.0f32; o * i]);
-        let mut gb = SHAPES.map(|(o, _)| vec![0.0f32; o]);
-        let [gw0, gw1, gw2] = &mut gw;
-        let [gb0, gb1, gb2] = &mut gb;
-        let mut d_h2 = dense_backward(&pass.h2, &d_o, n, &self.w[2], SHAPES[2], gw2, gb2);
-        let (orth2, o2) = orthogonality(&pass.h2, n, HIDDEN);
-        let (orth1, o1) = orthogonality(&pass.h1, n, HIDDEN);
-        for (d, (o, h)) in d_h2.iter_mut().zip(o2.iter().zip(&pass.h2)) {
-            *d = (*d + orth_weight * o) * (1.0 - h * h);
-        }
-        let mut d_h1 = dense_backward(&pass.h1, &d_h2, n, &self.w[1], SHAPES[1], gw1, gb1);
-        for (d, (o, h)) in d_h1.iter_mut().zip(o1.iter().zip(&pass.h1)) {
-            *d = (*d + orth_weight * o) * (1.0 - h * h);
-        }
-        dense_backward(&x, &d_h1, n, &self.w[0], SHAPES[0], gw0, gb0);
+        // eq. 12 on both hidden feature maps, added to their gradients.
+        let (orth1, o1) = orthogonality(&pass.a.h1, n, HIDDEN);
+        let (orth2, o2) = orthogonality(&pass.a.h2, n, HIDDEN);
+        let scaled = |o: Vec<f32>| -> Vec<f32> { o.iter().map(|v| orth_weight * v).collect() };
+        let (e1, e2) = (scaled(o1), scaled(o2));
+        let (gw, gb) = backward(
+            &x,
+            &pass.a,
+            &d_o,
+            n,
+            &self.w,
+            &SHAPES,
+            [Some(&e1), Some(&e2)],
+        );
         (
             LossAndGradient {
                 chamfer,

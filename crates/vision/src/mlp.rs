@@ -31,6 +31,83 @@ pub(crate) fn dense(
     out
 }
 
+/// The layer shapes (out, in) of both networks: three dense layers, tanh after the first two.
+pub(crate) type Shapes = [(usize, usize); 3];
+
+/// Glorot-uniform weights and zero biases for `shapes`, from `seed`.
+pub(crate) fn glorot(shapes: &Shapes, seed: u64) -> ([Vec<f32>; 3], [Vec<f32>; 3]) {
+    use rand::{RngExt, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let w = shapes.map(|(o, i)| {
+        let a = (6.0 / (o + i) as f32).sqrt();
+        (0..o * i).map(|_| rng.random_range(-a..a)).collect()
+    });
+    (w, shapes.map(|(o, _)| vec![0.0; o]))
+}
+
+/// A dense layer's product: [`dense`] or [`dense_gemm`].
+pub(crate) type Product = fn(&[f32], usize, &[f32], &[f32], (usize, usize)) -> Vec<f32>;
+
+/// The activations of a forward pass over n rows (row-major n × channels).
+pub(crate) struct Activations {
+    pub h1: Vec<f32>,
+    pub h2: Vec<f32>,
+    /// The last layer's output, before any output function.
+    pub out: Vec<f32>,
+}
+
+/// `n` rows of `x` through the three layers, tanh after the first two.
+pub(crate) fn forward(
+    x: &[f32],
+    n: usize,
+    (w, b): (&[Vec<f32>; 3], &[Vec<f32>; 3]),
+    shapes: &Shapes,
+    product: Product,
+) -> Activations {
+    let mut h1 = product(x, n, &w[0], &b[0], shapes[0]);
+    h1.iter_mut().for_each(|v| *v = v.tanh());
+    let mut h2 = product(&h1, n, &w[1], &b[1], shapes[1]);
+    h2.iter_mut().for_each(|v| *v = v.tanh());
+    let out = product(&h2, n, &w[2], &b[2], shapes[2]);
+    Activations { h1, h2, out }
+}
+
+/// The gradients of the weights and biases from dL/d(out) `d_out`, with `extra[k]` added
+/// to dL/d(h_{k+1}) (a loss on the hidden features themselves, as eq. 12's).
+pub(crate) fn backward(
+    x: &[f32],
+    a: &Activations,
+    d_out: &[f32],
+    n: usize,
+    w: &[Vec<f32>; 3],
+    shapes: &Shapes,
+    extra: [Option<&[f32]>; 2],
+) -> ([Vec<f32>; 3], [Vec<f32>; 3]) {
+    let mut gw = shapes.map(|(o, i)| vec![0.0f32; o * i]);
+    let mut gb = shapes.map(|(o, _)| vec![0.0f32; o]);
+    let [gw0, gw1, gw2] = &mut gw;
+    let [gb0, gb1, gb2] = &mut gb;
+    // Through tanh: d/dz = (dL/dh + extra)·(1 − h²).
+    let through_tanh = |d: &mut [f32], h: &[f32], extra: Option<&[f32]>| match extra {
+        Some(e) => {
+            for (d, (e, h)) in d.iter_mut().zip(e.iter().zip(h)) {
+                *d = (*d + e) * (1.0 - h * h);
+            }
+        }
+        None => {
+            for (d, h) in d.iter_mut().zip(h) {
+                *d *= 1.0 - h * h;
+            }
+        }
+    };
+    let mut d_h2 = dense_backward(&a.h2, d_out, n, &w[2], shapes[2], gw2, gb2);
+    through_tanh(&mut d_h2, &a.h2, extra[1]);
+    let mut d_h1 = dense_backward(&a.h1, &d_h2, n, &w[1], shapes[1], gw1, gb1);
+    through_tanh(&mut d_h1, &a.h1, extra[0]);
+    dense_backward(x, &d_h1, n, &w[0], shapes[0], gw0, gb0);
+    (gw, gb)
+}
+
 /// [`dense`] as one matrix product by nalgebra's GEMM (blocked and vectorised by the
 /// `matrixmultiply` crate): the learned segmenter runs its network on every pixel of every
 /// frame, where the row-by-row dot products of [`dense`] cost several times more. The sums

@@ -29,7 +29,10 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::mlp::{dense_backward, dense_gemm, read_model, write_model, Adam, ModelKind};
+use crate::mlp::{
+    backward, dense_gemm, forward, glorot, read_model, write_model, Activations, Adam, ModelKind,
+    Shapes,
+};
 use crate::segment::box_means;
 use crate::VisionError;
 
@@ -45,7 +48,7 @@ const SEGMENT_MODEL: ModelKind = ModelKind {
     format: MODEL_FORMAT,
     what: "a segmentation model",
 };
-const SHAPES: [(usize, usize); 3] = [(HIDDEN, FEATURES), (HIDDEN, HIDDEN), (1, HIDDEN)];
+const SHAPES: Shapes = [(HIDDEN, FEATURES), (HIDDEN, HIDDEN), (1, HIDDEN)];
 /// Half-widths of the windows of the local statistics.
 const SCALES: [usize; 3] = [1, 3, 7];
 /// Half-width of the widest mean of the colour distance.
@@ -178,11 +181,11 @@ fn sobel(g: &[f32], w: usize, h: usize) -> (Vec<f32>, Vec<f32>) {
     (dx, dy)
 }
 
-/// Activations of one forward pass over n pixels (row-major n × channels).
+/// One forward pass over n pixels.
 struct Pass {
+    /// The standardised inputs.
     x: Vec<f32>,
-    h1: Vec<f32>,
-    h2: Vec<f32>,
+    a: Activations,
     /// The probability of liquid per pixel.
     p: Vec<f32>,
 }
@@ -190,16 +193,12 @@ struct Pass {
 impl SegmentNet {
     /// Glorot-uniform weights, zero biases, inputs taken as they are.
     pub fn new(seed: u64) -> SegmentNet {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let w = SHAPES.map(|(o, i)| {
-            let a = (6.0 / (o + i) as f32).sqrt();
-            (0..o * i).map(|_| rng.random_range(-a..a)).collect()
-        });
+        let (w, b) = glorot(&SHAPES, seed);
         SegmentNet {
             mean: vec![0.0; FEATURES],
             scale: vec![1.0; FEATURES],
             w,
-            b: SHAPES.map(|(o, _)| vec![0.0; o]),
+            b,
             metadata: BTreeMap::new(),
         }
     }
@@ -214,13 +213,9 @@ impl SegmentNet {
                     .map(|(v, (m, s))| (v - m) / s)
             })
             .collect();
-        let mut h1 = dense_gemm(&x, n, &self.w[0], &self.b[0], SHAPES[0]);
-        h1.iter_mut().for_each(|v| *v = v.tanh());
-        let mut h2 = dense_gemm(&h1, n, &self.w[1], &self.b[1], SHAPES[1]);
-        h2.iter_mut().for_each(|v| *v = v.tanh());
-        let o = dense_gemm(&h2, n, &self.w[2], &self.b[2], SHAPES[2]);
-        let p = o.iter().map(|v| 1.0 / (1.0 + (-v).exp())).collect();
-        Pass { x, h1, h2, p }
+        let a = forward(&x, n, (&self.w, &self.b), &SHAPES, dense_gemm);
+        let p = a.out.iter().map(|v| 1.0 / (1.0 + (-v).exp())).collect();
+        Pass { x, a, p }
     }
 
     /// The probability of liquid of each row of `features` ([`FEATURES`] per row).
@@ -259,19 +254,7 @@ impl SegmentNet {
                 (p - y) / n as f32
             })
             .collect();
-        let mut gw = SHAPES.map(|(o, i)| vec![0.0f32; o * i]);
-        let mut gb = SHAPES.map(|(o, _)| vec![0.0f32; o]);
-        let [gw0, gw1, gw2] = &mut gw;
-        let [gb0, gb1, gb2] = &mut gb;
-        let mut d_h2 = dense_backward(&pass.h2, &d_o, n, &self.w[2], SHAPES[2], gw2, gb2);
-        for (d, h) in d_h2.iter_mut().zip(&pass.h2) {
-            *d *= 1.0 - h * h;
-        }
-        let mut d_h1 = dense_backward(&pass.h1, &d_h2, n, &self.w[1], SHAPES[1], gw1, gb1);
-        for (d, h) in d_h1.iter_mut().zip(&pass.h1) {
-            *d *= 1.0 - h * h;
-        }
-        dense_backward(&pass.x, &d_h1, n, &self.w[0], SHAPES[0], gw0, gb0);
+        let (gw, gb) = backward(&pass.x, &pass.a, &d_o, n, &self.w, &SHAPES, [None, None]);
         LossAndGradient { loss, gw, gb }
     }
 
