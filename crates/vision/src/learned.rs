@@ -666,30 +666,20 @@ mod tests {
             l.chamfer + ORTH_WEIGHT as f64 * l.orth
         };
         // Central differences on a spread of weights of every layer.
-        for (layer, idx) in [(0, 3), (0, 100), (1, 17), (1, 900), (2, 5), (2, 31)] {
-            let h = 1e-3f32;
-            let (mut up, mut down) = (net.clone(), net.clone());
-            up.w[layer][idx] += h;
-            down.w[layer][idx] -= h;
-            let fd = (loss(&up) - loss(&down)) / (2.0 * h as f64);
-            let an = g.gw[layer][idx] as f64;
-            assert!(
-                (fd - an).abs() <= 2e-2 * an.abs().max(fd.abs()) + 1e-4,
-                "w{layer}[{idx}]: finite difference {fd}, analytic {an}"
-            );
-        }
-        for (layer, idx) in [(0, 7), (1, 2), (2, 0)] {
-            let h = 1e-3f32;
-            let (mut up, mut down) = (net.clone(), net.clone());
-            up.b[layer][idx] += h;
-            down.b[layer][idx] -= h;
-            let fd = (loss(&up) - loss(&down)) / (2.0 * h as f64);
-            let an = g.gb[layer][idx] as f64;
-            assert!(
-                (fd - an).abs() <= 2e-2 * an.abs().max(fd.abs()) + 1e-4,
-                "b{layer}[{idx}]: finite difference {fd}, analytic {an}"
-            );
-        }
+        crate::mlp::gradient_check::assert_matches(
+            (&net.w, &net.b),
+            (&g.gw, &g.gb),
+            |w, b| {
+                loss(&DepthNet {
+                    w: w.clone(),
+                    b: b.clone(),
+                    metadata: BTreeMap::new(),
+                })
+            },
+            &[(0, 3), (0, 100), (1, 17), (1, 900), (2, 5), (2, 31)],
+            &[(0, 7), (1, 2), (2, 0)],
+            1e-4,
+        );
     }
 
     #[test]

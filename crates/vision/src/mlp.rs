@@ -310,6 +310,53 @@ pub(crate) fn digest<'a>(values: impl IntoIterator<Item = &'a Vec<f32>>) -> u64 
     h
 }
 
+/// The finite-difference check of both networks' hand-written gradients.
+#[cfg(test)]
+pub(crate) mod gradient_check {
+    /// Central differences (step 1e-3) of `loss` over the weights (`weights`: layer, index)
+    /// and biases (`biases`) of the network whose parameters `params` gives, against the
+    /// analytic gradients `(gw, gb)`: within 2 % or `absolute`. `loss` takes the parameters
+    /// perturbed.
+    pub(crate) fn assert_matches(
+        params: (&[Vec<f32>; 3], &[Vec<f32>; 3]),
+        (gw, gb): (&[Vec<f32>; 3], &[Vec<f32>; 3]),
+        loss: impl Fn(&[Vec<f32>; 3], &[Vec<f32>; 3]) -> f64,
+        weights: &[(usize, usize)],
+        biases: &[(usize, usize)],
+        absolute: f64,
+    ) {
+        let h = 1e-3f32;
+        let picks = weights
+            .iter()
+            .map(|p| (true, *p))
+            .chain(biases.iter().map(|p| (false, *p)));
+        for (is_weight, (layer, idx)) in picks {
+            let (mut up, mut down) = (
+                (params.0.clone(), params.1.clone()),
+                (params.0.clone(), params.1.clone()),
+            );
+            let (u, d) = if is_weight {
+                (&mut up.0[layer][idx], &mut down.0[layer][idx])
+            } else {
+                (&mut up.1[layer][idx], &mut down.1[layer][idx])
+            };
+            *u += h;
+            *d -= h;
+            let fd = (loss(&up.0, &up.1) - loss(&down.0, &down.1)) / (2.0 * h as f64);
+            let an = if is_weight {
+                gw[layer][idx]
+            } else {
+                gb[layer][idx]
+            } as f64;
+            let name = if is_weight { "w" } else { "b" };
+            assert!(
+                (fd - an).abs() <= 2e-2 * an.abs().max(fd.abs()) + absolute,
+                "{name}{layer}[{idx}]: finite difference {fd}, analytic {an}"
+            );
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

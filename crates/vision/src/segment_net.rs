@@ -516,30 +516,19 @@ mod tests {
             .enumerate()
             .for_each(|(j, v)| *v = 0.5 + 0.05 * j as f32);
         let g = net.loss_and_gradient(&s.features, &s.labels);
-        let loss = |n: &SegmentNet| n.loss_and_gradient(&s.features, &s.labels).loss;
-        let h = 1e-3f32;
-        for (layer, idx) in [(0, 0), (0, 200), (0, 735), (1, 33), (1, 1000), (2, 7)] {
-            let (mut up, mut down) = (net.clone(), net.clone());
-            up.w[layer][idx] += h;
-            down.w[layer][idx] -= h;
-            let fd = (loss(&up) - loss(&down)) / (2.0 * h as f64);
-            let an = g.gw[layer][idx] as f64;
-            assert!(
-                (fd - an).abs() <= 2e-2 * an.abs().max(fd.abs()) + 1e-5,
-                "w{layer}[{idx}]: finite difference {fd}, analytic {an}"
-            );
-        }
-        for (layer, idx) in [(0, 4), (1, 30), (2, 0)] {
-            let (mut up, mut down) = (net.clone(), net.clone());
-            up.b[layer][idx] += h;
-            down.b[layer][idx] -= h;
-            let fd = (loss(&up) - loss(&down)) / (2.0 * h as f64);
-            let an = g.gb[layer][idx] as f64;
-            assert!(
-                (fd - an).abs() <= 2e-2 * an.abs().max(fd.abs()) + 1e-5,
-                "b{layer}[{idx}]: finite difference {fd}, analytic {an}"
-            );
-        }
+        let loss = |w: &[Vec<f32>; 3], b: &[Vec<f32>; 3]| {
+            let mut n = net.clone();
+            (n.w, n.b) = (w.clone(), b.clone());
+            n.loss_and_gradient(&s.features, &s.labels).loss
+        };
+        crate::mlp::gradient_check::assert_matches(
+            (&net.w, &net.b),
+            (&g.gw, &g.gb),
+            loss,
+            &[(0, 0), (0, 200), (0, 735), (1, 33), (1, 1000), (2, 7)],
+            &[(0, 4), (1, 30), (2, 0)],
+            1e-5,
+        );
     }
 
     #[test]
