@@ -336,8 +336,10 @@ pub struct Samples {
 }
 
 impl Samples {
-    /// Adds up to `per_class` pixels of the liquid of `truth` (255 = liquid) and as many of
-    /// the rest, drawn uniformly with replacement by `rng`.
+    /// Adds `per_class` pixels of the liquid of `truth` (255 = liquid) and as many of the
+    /// rest (none of a class the frame lacks), drawn uniformly with replacement by `rng`.
+    /// `frame`, `plate` and `truth` must have one size (the callers check it and name the
+    /// file).
     pub fn add_frame(
         &mut self,
         frame: &RgbImage,
@@ -346,6 +348,10 @@ impl Samples {
         per_class: usize,
         rng: &mut ChaCha8Rng,
     ) {
+        assert!(
+            frame.dimensions() == plate.dimensions() && frame.dimensions() == truth.dimensions(),
+            "frame, plate and mask of different sizes"
+        );
         let features = pixel_features(frame, plate);
         let (liquid, rest): (Vec<usize>, Vec<usize>) =
             (0..truth.len()).partition(|&i| truth.as_raw()[i] > 127);
