@@ -27,6 +27,7 @@ use imageproc::geometry::convex_hull;
 use imageproc::morphology::{close, dilate, open};
 use imageproc::point::Point;
 use imageproc::region_labelling::{connected_components, Connectivity};
+use rayon::prelude::*;
 
 use crate::segment_net::SegmentNet;
 
@@ -171,7 +172,7 @@ const HULL_GAP: u8 = 4;
 /// the correlation needs sums of products in floating point.
 pub(crate) fn box_means(planes: &[Vec<f32>], w: usize, h: usize, k: usize) -> Vec<Vec<f32>> {
     planes
-        .iter()
+        .par_iter()
         .map(|p| {
             let mut sat = vec![0.0f64; (w + 1) * (h + 1)];
             for y in 0..h {
