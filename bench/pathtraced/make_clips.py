@@ -596,14 +596,18 @@ def make_clip(clip, out_root, work):
 
 
 def main():
+    global WIDTH, HEIGHT
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=os.path.join(HERE, "clips"))
     ap.add_argument("--work", default="/tmp/rivulet_pathtraced")
     ap.add_argument("--only", nargs="*")
+    ap.add_argument("--size", default=f"{WIDTH}x{HEIGHT}",
+                    help="frame size WxH (the committed clips are 320x240)")
     ap.add_argument("--renderer", choices=["cycles", "rivulet"], default="cycles",
                     help="cycles: the path-traced clips (Blender); rivulet: the training "
                          "clips filmed by `rivulet render`")
     args = ap.parse_args()
+    WIDTH, HEIGHT = (int(v) for v in args.size.lower().split("x"))
     os.makedirs(args.work, exist_ok=True)
     if args.renderer == "rivulet":
         for clip in OWN_CLIPS:
