@@ -577,7 +577,7 @@ impl CConvNet {
         grad: &mut [f32],
         want_positions: bool,
     ) -> StepInputGradients {
-        self.backward_impl(tape, boundary, grad_x_new, None, grad, want_positions, true)
+        self.backward_with_confidence(tape, boundary, grad_x_new, None, grad, want_positions)
     }
 
     /// [`Self::backward`] with ∂L/∂a_i of the step's confidences as well (ignored by a

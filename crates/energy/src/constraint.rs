@@ -399,25 +399,28 @@ pub(crate) struct Constraints<'a> {
 impl Constraints<'_> {
     /// ρ_i/ρ0 at positions p (eq. 6, normalised).
     pub fn density_ratios(&self, p: &[Vec3], nb: &Neighborhood) -> Vec<f32> {
-        let w = &self.density.kernel;
-        let vf = self.density.fluid_volume;
-        let b = self.boundary;
         (0..p.len())
             .into_par_iter()
-            .map(|i| {
-                let pi = p[i];
-                let mut s = w.w(0.0);
-                for &j in nb.fluid.of(i) {
-                    s += w.w((pi - p[j as usize]).length_squared());
-                }
-                let mut sb = 0.0;
-                for &k in nb.boundary.of(i) {
-                    let k = k as usize;
-                    sb += b.volumes[k] * w.w((pi - b.positions[k]).length_squared());
-                }
-                vf * s + sb
-            })
+            .map(|i| self.density_ratio_of(i, p, nb))
             .collect()
+    }
+
+    /// Particle `i`'s density ratio at `p`: its own kernel value and its fluid and boundary
+    /// neighbours'.
+    fn density_ratio_of(&self, i: usize, p: &[Vec3], nb: &Neighborhood) -> f32 {
+        let w = &self.density.kernel;
+        let b = self.boundary;
+        let pi = p[i];
+        let mut s = w.w(0.0);
+        for &j in nb.fluid.of(i) {
+            s += w.w((pi - p[j as usize]).length_squared());
+        }
+        let mut sb = 0.0;
+        for &k in nb.boundary.of(i) {
+            let k = k as usize;
+            sb += b.volumes[k] * w.w((pi - b.positions[k]).length_squared());
+        }
+        self.density.fluid_volume * s + sb
     }
 
     /// [`Self::density_ratios`] at `p` given the ratios `previous` at `p_previous` with the
@@ -436,27 +439,13 @@ impl Constraints<'_> {
         if !moved.contains(&true) {
             return previous.to_vec();
         }
-        let w = &self.density.kernel;
-        let vf = self.density.fluid_volume;
-        let b = self.boundary;
         (0..p.len())
             .into_par_iter()
             .map(|i| {
-                let fluid = nb.fluid.of(i);
-                if !moved[i] && !fluid.iter().any(|&j| moved[j as usize]) {
+                if !moved[i] && !nb.fluid.of(i).iter().any(|&j| moved[j as usize]) {
                     return previous[i];
                 }
-                let pi = p[i];
-                let mut s = w.w(0.0);
-                for &j in fluid {
-                    s += w.w((pi - p[j as usize]).length_squared());
-                }
-                let mut sb = 0.0;
-                for &k in nb.boundary.of(i) {
-                    let k = k as usize;
-                    sb += b.volumes[k] * w.w((pi - b.positions[k]).length_squared());
-                }
-                vf * s + sb
+                self.density_ratio_of(i, p, nb)
             })
             .collect()
     }

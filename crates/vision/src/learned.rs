@@ -601,12 +601,7 @@ pub fn train(
         sum_cd += g.chamfer;
         sum_orth += g.orth;
         count += 1;
-        let [w0, w1, w2] = &mut net.w;
-        let [b0, b1, b2] = &mut net.b;
-        adam.update(
-            &mut [w0, b0, w1, b1, w2, b2],
-            &[&g.gw[0], &g.gb[0], &g.gw[1], &g.gb[1], &g.gw[2], &g.gb[2]],
-        );
+        adam.update_layers((&mut net.w, &mut net.b), (&g.gw, &g.gb));
         let line = (it % 100 == 0 || it == opts.iterations).then(|| {
             let l = TrainLog {
                 iteration: it,

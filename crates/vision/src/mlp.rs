@@ -202,6 +202,23 @@ impl Adam {
 /// A model file's tensors, in the order asked for, and its metadata.
 pub(crate) type ModelContents = (Vec<Vec<f32>>, BTreeMap<String, String>);
 
+impl Adam {
+    /// One update of the three layers' weights and biases (the order of
+    /// [`Adam::new`] over `w0, b0, w1, b1, w2, b2`).
+    pub(crate) fn update_layers(
+        &mut self,
+        (w, b): (&mut [Vec<f32>; 3], &mut [Vec<f32>; 3]),
+        (gw, gb): (&[Vec<f32>; 3], &[Vec<f32>; 3]),
+    ) {
+        let [w0, w1, w2] = w;
+        let [b0, b1, b2] = b;
+        self.update(
+            &mut [w0, b0, w1, b1, w2, b2],
+            &[&gw[0], &gb[0], &gw[1], &gb[1], &gw[2], &gb[2]],
+        );
+    }
+}
+
 /// What a model file of one kind is: its `format` key and how errors call it.
 pub(crate) struct ModelKind {
     pub format: &'static str,
