@@ -152,6 +152,52 @@ pub fn run(repeats: usize) -> BenchReport {
     }
 }
 
+impl BenchReport {
+    /// The figures as the Markdown table `rivulet bench cconv` prints.
+    pub fn markdown(&self) -> String {
+        let r = self;
+        format!(
+            "| measurement | ms (median of {}) |\n\
+             |---|---|\n\
+             | 96→64 layer forward, {} points, {:.1} neighbours | {:.1} |\n\
+             | 96→64 layer forward + backward (filter and feature gradients) | {:.1} |\n\
+             | 4→32 layer forward | {:.1} |\n\
+             | neighbour search and filter taps of the 10k cloud | {:.1} |\n\
+             | network forward, {} fluid + {} box particles, with neighbour search | {:.1} |\n\
+             ({} threads)\n",
+            r.repeats,
+            r.points,
+            r.mean_neighbors,
+            r.layer_96_64_forward_ms,
+            r.layer_96_64_forward_backward_ms,
+            r.layer_4_32_forward_ms,
+            r.pair_search_ms,
+            r.network_fluid_particles,
+            r.network_boundary_particles,
+            r.network_forward_ms,
+            r.threads
+        )
+    }
+}
+
+/// [`scale`]'s points as a Markdown table: time per step and per particle, peak memory.
+pub fn scale_markdown(points: &[ScalePoint]) -> String {
+    let mut s = String::from(
+        "| fluid particles | boundary particles | ms per step | µs per particle | peak RSS (MiB) |\n|---|---|---|---|---|\n",
+    );
+    for p in points {
+        s.push_str(&format!(
+            "| {} | {} | {:.1} | {:.1} | {} |\n",
+            p.fluid_particles,
+            p.boundary_particles,
+            p.step_ms,
+            1e3 * p.step_ms / p.fluid_particles as f64,
+            p.peak_rss_mib.map_or("–".into(), |m| format!("{m:.0}"))
+        ));
+    }
+    s
+}
+
 /// One point of the scale series: a network step on a fluid block in a box.
 #[derive(Clone, Debug, Serialize)]
 pub struct ScalePoint {

@@ -177,42 +177,12 @@ pub fn bench(what: BenchWhat) -> Result<()> {
     match what {
         BenchWhat::Cconv(args) => {
             let r = rivulet_cconv::bench::run(args.repeats.max(1));
-            println!("| measurement | ms (median of {}) |", r.repeats);
-            println!("|---|---|");
-            println!(
-                "| 96→64 layer forward, {} points, {:.1} neighbours | {:.1} |",
-                r.points, r.mean_neighbors, r.layer_96_64_forward_ms
-            );
-            println!(
-                "| 96→64 layer forward + backward (filter and feature gradients) | {:.1} |",
-                r.layer_96_64_forward_backward_ms
-            );
-            println!("| 4→32 layer forward | {:.1} |", r.layer_4_32_forward_ms);
-            println!(
-                "| neighbour search and filter taps of the 10k cloud | {:.1} |",
-                r.pair_search_ms
-            );
-            println!(
-                "| network forward, {} fluid + {} box particles, with neighbour search | {:.1} |",
-                r.network_fluid_particles, r.network_boundary_particles, r.network_forward_ms
-            );
-            println!("({} threads)", r.threads);
+            print!("{}", r.markdown());
             let scale = args
                 .scale
                 .then(|| rivulet_cconv::bench::scale(args.repeats.max(1)));
             if let Some(points) = &scale {
-                println!("\n| fluid particles | boundary particles | ms per step | µs per particle | peak RSS (MiB) |");
-                println!("|---|---|---|---|---|");
-                for p in points {
-                    println!(
-                        "| {} | {} | {:.1} | {:.1} | {} |",
-                        p.fluid_particles,
-                        p.boundary_particles,
-                        p.step_ms,
-                        1e3 * p.step_ms / p.fluid_particles as f64,
-                        p.peak_rss_mib.map_or("–".into(), |m| format!("{m:.0}"))
-                    );
-                }
+                print!("\n{}", rivulet_cconv::bench::scale_markdown(points));
             }
             if let Some(p) = &args.json {
                 let text = serde_json::to_string_pretty(&BenchJson { report: r, scale })?;
@@ -364,7 +334,7 @@ pub struct PredictArgs {
 
 pub fn predict(args: PredictArgs) -> Result<()> {
     let format: FrameFormat = args.format.parse().map_err(anyhow::Error::msg)?;
-    let scene = crate::commands::load_scene(&args.scene)?;
+    let scene = rivulet_scene::Scene::load_or_builtin(&args.scene)?;
     let prediction = Prediction::prepare(
         PredictOptions {
             model: args.model,

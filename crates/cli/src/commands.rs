@@ -6,35 +6,11 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rivulet_dataset::{
-    generate, simulate_frames, DatasetOptions, FramesJob, ImportOptions, SimulationSummary,
+    generate, run_simulation, DatasetOptions, ImportOptions, SimulationEvent, SimulationJob,
+    SimulationSummary,
 };
 use rivulet_particles::FrameFormat;
 use rivulet_scene::Scene;
-
-use crate::builtin;
-use rivulet_particles::output::prepare_output_dir;
-
-/// Loads a scene from a file, or a built-in scene by name.
-pub fn load_scene(name: &str) -> Result<Scene> {
-    let path = Path::new(name);
-    if path.exists() {
-        return Ok(Scene::load(path)?);
-    }
-    if let Some(text) = builtin::find(name) {
-        return Ok(Scene::from_toml(
-            text,
-            Path::new(&format!("builtin:{name}")),
-        )?);
-    }
-    if name.ends_with(".toml") || name.contains('/') {
-        bail!("{name}: scene file not found");
-    }
-    let names: Vec<&str> = builtin::SCENES.iter().map(|(n, _)| *n).collect();
-    bail!(
-        "{name}: no such scene file, and not a built-in scene ({})",
-        names.join(", ")
-    )
-}
 
 pub fn bar(len: u64, template: &str) -> ProgressBar {
     let pb = ProgressBar::new(len);
@@ -62,109 +38,63 @@ pub struct SimulateOptions {
 
 /// `rivulet simulate`.
 pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<SimulationSummary> {
-    let started = Instant::now();
-    let SimulateOptions {
-        seconds,
-        fps,
-        ref format,
-        force,
-        resume,
-        max_particles,
-        checkpoint_every_s,
-    } = *opts;
-    if !(checkpoint_every_s.is_finite() && checkpoint_every_s >= 0.0) {
-        bail!("--checkpoint-every must be a number of seconds ≥ 0, got {checkpoint_every_s}");
-    }
-    let checkpoint_every = Duration::from_secs_f64(checkpoint_every_s);
-    let format: FrameFormat = format
+    let format: FrameFormat = opts
+        .format
         .parse()
         .map_err(|e| anyhow::anyhow!("--format: {e}"))?;
-    let mut scene = load_scene(scene_name)?;
-    if let Some(s) = seconds {
-        if !(s.is_finite() && s > 0.0) {
-            bail!("--seconds must be positive, got {s}");
-        }
-        scene.duration = Some(s);
-    }
-    if let Some(f) = fps {
-        if !(f.is_finite() && f > 0.0) {
-            bail!("--fps must be positive, got {f}");
-        }
-        scene.fps = f;
-    }
-    scene.particle_limit = max_particles;
-    // The overrides go through the same range checks as the file's values.
-    scene.validate()?;
-    scene.validate_simulation()?;
-    let duration = scene.duration()?;
-    let built = scene.build()?;
-    // Held until the run ends: a second job into the same folder is refused.
-    let lock;
-    let checkpoint = if resume {
-        let cp = rivulet_dataset::resume_checkpoint(
-            out,
-            &scene,
-            format,
-            rivulet_particles::output::started_here(out),
-        )?;
-        if cp.is_none() {
+    let job = SimulationJob {
+        scene: Scene::load_or_builtin(scene_name)?,
+        out,
+        seconds: opts.seconds,
+        fps: opts.fps,
+        format,
+        force: opts.force,
+        resume: opts.resume,
+        max_particles: opts.max_particles,
+        checkpoint_every_s: opts.checkpoint_every_s,
+    };
+    let mut pb: Option<ProgressBar> = None;
+    let mut last_msg = Instant::now();
+    let summary = run_simulation(job, |event| match event {
+        SimulationEvent::Started {
+            scene,
+            built,
+            duration,
+        } => {
             eprintln!(
-                "{}: no checkpoint yet (the earlier run stopped before its first); starting from frame 0",
+                "{}: {} fluid and {} boundary particles, {} s at {} fps → {}",
+                scene.name,
+                built.fluid.positions.len(),
+                built.boundary.positions.len(),
+                duration,
+                scene.fps,
                 out.display()
             );
+            pb = Some(bar(
+                (duration * 1000.0).round() as u64,
+                "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} ms simulated ({eta} left) {msg}",
+            ));
         }
-        // Taken once the checkpoint is known good (a mistyped --out gets no folder); a job
-        // still running here is refused. Resuming is deterministic, so a checkpoint that a
-        // job finishing meanwhile replaced gives the same frames.
-        lock = rivulet_particles::OutputLock::acquire(out)?;
-        cp
-    } else {
-        lock = prepare_output_dir(out, force, false)?;
-        None
-    };
-    let _lock = lock;
-    eprintln!(
-        "{}: {} fluid and {} boundary particles, {} s at {} fps → {}",
-        scene.name,
-        built.fluid.positions.len(),
-        built.boundary.positions.len(),
-        duration,
-        scene.fps,
-        out.display()
-    );
-    if built.dropped_in_obstacles + built.dropped_too_close > 0 {
-        eprintln!(
-            "note: {} fluid particles started inside obstacles and {} within {}r of a wall or another body; they were left out",
-            built.dropped_in_obstacles,
-            built.dropped_too_close,
-            rivulet_scene::FLUID_BOUNDARY_GAP
-        );
-    }
-    let pb = bar(
-        (duration * 1000.0).round() as u64,
-        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} ms simulated ({eta} left) {msg}",
-    );
-    let mut last_msg = Instant::now();
-    let summary = simulate_frames(
-        FramesJob {
-            scene: &scene,
-            built: &built,
-            out,
-            format,
-            checkpoint_every,
-            checkpoint,
-            started,
+        SimulationEvent::Note(line) => match &pb {
+            Some(p) => p.suspend(|| eprintln!("note: {line}")),
+            None => eprintln!("note: {line}"),
         },
-        |line| pb.suspend(|| eprintln!("{line}")),
-        |t, wall| {
-            pb.set_position((t * 1000.0) as u64);
-            if last_msg.elapsed() > Duration::from_millis(500) {
-                last_msg = Instant::now();
-                pb.set_message(format!("{wall:.1} s wall"));
+        SimulationEvent::Progress {
+            simulated_s,
+            wall_s,
+        } => {
+            if let Some(p) = &pb {
+                p.set_position((simulated_s * 1000.0) as u64);
+                if last_msg.elapsed() > Duration::from_millis(500) {
+                    last_msg = Instant::now();
+                    p.set_message(format!("{wall_s:.1} s wall"));
+                }
             }
-        },
-    );
-    pb.finish_and_clear();
+        }
+    });
+    if let Some(p) = pb {
+        p.finish_and_clear();
+    }
     let summary = summary?;
     eprintln!(
         "{} steps in {:.2} s ({:.2} ms/step, {:.3} µs per particle-step), density error avg {:.4} % max {:.3} %, {} escaped",
@@ -182,19 +112,19 @@ pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<
 /// `rivulet scenes`.
 pub fn scenes(name: Option<&str>, obj: Option<&Path>) -> Result<()> {
     if let (Some(n), Some(dir)) = (name, obj) {
-        for path in rivulet_dataset::write_solid_meshes(&load_scene(n)?, dir)? {
+        for path in rivulet_dataset::write_solid_meshes(&Scene::load_or_builtin(n)?, dir)? {
             println!("{}", path.display());
         }
         return Ok(());
     }
     match name {
         None => {
-            for (n, text) in builtin::SCENES {
+            for (n, text) in rivulet_scene::BUILTIN_SCENES {
                 let first = text.lines().next().unwrap_or("").trim_start_matches("# ");
                 println!("{n:20} {first}");
             }
         }
-        Some(n) => match builtin::find(n) {
+        Some(n) => match rivulet_scene::builtin::builtin_text(n) {
             Some(t) => print!("{t}"),
             None => bail!("{n}: not a built-in scene"),
         },
@@ -334,28 +264,11 @@ pub fn import_splishsplash(
 
 /// `rivulet convert`.
 pub fn convert(input: &Path, output: &Path, force: bool) -> Result<()> {
-    use rivulet_particles::formats::{bgeo, ply, vtk_legacy, vtu};
     if output.exists() && !force {
         bail!("{}: exists; pass --force to replace it", output.display());
     }
     let set = rivulet_particles::read_particles(input)?;
-    let name = output.to_string_lossy().to_lowercase();
-    if name.ends_with(".ply") {
-        ply::write(output, &set)?;
-    } else if name.ends_with(".vtu") {
-        vtu::write(output, &set)?;
-    } else if name.ends_with(".vtk") {
-        vtk_legacy::write(output, &set)?;
-    } else if name.ends_with(".bgeo.gz") {
-        bgeo::write(output, &set, true)?;
-    } else if name.ends_with(".bgeo") {
-        bgeo::write(output, &set, false)?;
-    } else {
-        bail!(
-            "{}: unknown output format (expected .ply, .vtu, .vtk, .bgeo or .bgeo.gz)",
-            output.display()
-        );
-    }
+    rivulet_particles::write_particles(output, &set)?;
     eprintln!(
         "{} → {}: {} particles",
         input.display(),

@@ -1,6 +1,5 @@
 //! The `rivulet` command line: a thin layer over the library crates.
 
-mod builtin;
 mod cconv_commands;
 mod commands;
 mod matching_commands;
@@ -260,7 +259,37 @@ fn main() {
         Command::EvalVelocity(args) => matching_commands::eval_velocity(&args),
     };
     if let Err(e) = result {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", error_chain(&e));
         std::process::exit(1);
+    }
+}
+
+/// The error and its causes, as `{e:#}` joins them, except that a cause already spelled out
+/// in the message before it is left out: the libraries' errors name the file and put their
+/// source in their own message (`{path}: {source}`), and anyhow would print it twice.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let cause = cause.to_string();
+        if !text.contains(&cause) {
+            text.push_str(": ");
+            text.push_str(&cause);
+        }
+    }
+    text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_chain;
+
+    #[test]
+    fn a_source_in_the_message_is_printed_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "No such file or directory");
+        let e = anyhow::Error::from(rivulet_particles::FormatError::io("/nowhere/a.ply", io));
+        assert_eq!(error_chain(&e), "/nowhere/a.ply: No such file or directory");
+        // A cause that the message does not spell out is still shown.
+        let e = anyhow::anyhow!("disk full").context("writing /tmp/x.ply");
+        assert_eq!(error_chain(&e), "writing /tmp/x.ply: disk full");
     }
 }

@@ -1,17 +1,19 @@
 //! `rivulet velocity`, `rivulet match` and `rivulet eval-velocity` (§3.1, Table 2).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
-use rivulet_matching::velocity::{infer_velocities, Method, VelocityOptions};
-use rivulet_matching::{optimal_assignment, Assignment, AssignmentOptions};
+use anyhow::{bail, Result};
+use rivulet_matching::velocity::{Method, VelocityOptions};
+use rivulet_matching::AssignmentOptions;
 use rivulet_particles::write_json;
-use rivulet_particles::{read_particles, FrameFormat, FrameWriter, ParticleSet};
 use rivulet_pipeline::velocity_eval::{self, EvalVelocityParams};
-use serde::Serialize;
+use rivulet_pipeline::velocity_files::{
+    match_files, refuse_existing, velocity_between_files, velocity_folder,
+};
+use rivulet_scene::Scene;
 
-use crate::commands::{bar, load_scene};
+use crate::commands::bar;
 
 /// Options of the optimal assignment shared by the commands.
 #[derive(clap::Args, Clone, Debug)]
@@ -109,83 +111,6 @@ pub struct EvalVelocityArgs {
     pub force: bool,
 }
 
-fn refuse_existing(path: &Path, force: bool) -> Result<()> {
-    if path.exists() && !force {
-        bail!(
-            "{}: exists; choose another path or pass --force to replace it",
-            path.display()
-        );
-    }
-    Ok(())
-}
-
-fn read_cloud(path: &Path) -> Result<ParticleSet> {
-    let set = read_particles(path)?;
-    if set.is_empty() {
-        bail!("{}: the file holds no particles", path.display());
-    }
-    Ok(set)
-}
-
-/// Reads both clouds and infers the velocities of `from`'s particles.
-fn velocity_pair(
-    from: &Path,
-    to: &Path,
-    opts: &VelocityOptions,
-) -> Result<(ParticleSet, Option<Assignment>)> {
-    let (a, b) = (read_cloud(from)?, read_cloud(to)?);
-    let field = infer_velocities(&a.positions, &b.positions, opts)
-        .with_context(|| format!("{} → {}", from.display(), to.display()))?;
-    let set = ParticleSet {
-        positions: a.positions,
-        velocities: Some(field.velocities),
-        ..Default::default()
-    };
-    Ok((set, field.assignment))
-}
-
-/// The particle frames of a folder, sorted by frame number.
-fn list_frames(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
-    let mut frames = Vec::new();
-    for entry in
-        std::fs::read_dir(dir).with_context(|| format!("{}: cannot list", dir.display()))?
-    {
-        let path = entry
-            .with_context(|| format!("{}: cannot list", dir.display()))?
-            .path();
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().to_ascii_lowercase())
-            .unwrap_or_default();
-        let particle = [".ply", ".vtu", ".vtk", ".bgeo", ".bgeo.gz"]
-            .iter()
-            .any(|e| name.ends_with(e));
-        if particle && !name.starts_with('.') && name != "boundary.ply" {
-            if let Some(k) = rivulet_dataset::frame_number(&path) {
-                frames.push((k, path));
-            }
-        }
-    }
-    frames.sort();
-    if let Some(w) = frames.windows(2).find(|w| w[0].0 == w[1].0) {
-        bail!(
-            "{}: two frames numbered {} ({} and {})",
-            dir.display(),
-            w[0].0,
-            w[0].1.display(),
-            w[1].1.display()
-        );
-    }
-    if frames.len() < 2 {
-        bail!(
-            "{}: needs at least two numbered particle frames, found {}",
-            dir.display(),
-            frames.len()
-        );
-    }
-    Ok(frames)
-}
-
 /// `rivulet velocity`.
 pub fn velocity(args: &VelocityArgs) -> Result<()> {
     let opts = VelocityOptions {
@@ -210,28 +135,21 @@ pub fn velocity(args: &VelocityArgs) -> Result<()> {
         if let Some(to) = &args.to {
             bail!("{}: --to is not used when --from is a folder", to.display());
         }
-        let frames = list_frames(&args.from)?;
-        let mut writer = FrameWriter::new(&args.out, FrameFormat::Ply, "velocity")?;
-        let out_path = |k: u64| args.out.join(format!("velocity_{k:05}.ply"));
-        for (k, _) in &frames[..frames.len() - 1] {
-            refuse_existing(&out_path(*k), args.force)?;
-        }
         let pb = bar(
-            frames.len() as u64 - 1,
+            0,
             "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frame pairs ({eta} left)",
         );
         let started = Instant::now();
-        for w in frames.windows(2) {
-            let ((k, a), (_, b)) = (&w[0], &w[1]);
-            let (set, _) = velocity_pair(a, b, &opts)?;
-            writer.write_frame(*k as usize, *k as f64 * args.dt, &set)?;
-            pb.inc(1);
-        }
+        let pairs = velocity_folder(&args.from, &args.out, &opts, args.force, |done, total| {
+            pb.set_length(total as u64);
+            pb.set_position(done as u64);
+        });
         pb.finish_and_clear();
+        let pairs = pairs?;
         eprintln!(
             "{}: {} velocity frames ({label}) in {:.2} s",
             args.out.display(),
-            frames.len() - 1,
+            pairs,
             started.elapsed().as_secs_f64()
         );
         return Ok(());
@@ -244,7 +162,7 @@ pub fn velocity(args: &VelocityArgs) -> Result<()> {
     };
     refuse_existing(&args.out, args.force)?;
     let started = Instant::now();
-    let (set, assignment) = velocity_pair(&args.from, to, &opts)?;
+    let (set, assignment) = velocity_between_files(&args.from, to, &opts)?;
     rivulet_particles::formats::ply::write(&args.out, &set)?;
     let cert = assignment
         .map(|a| {
@@ -263,86 +181,42 @@ pub fn velocity(args: &VelocityArgs) -> Result<()> {
     Ok(())
 }
 
-/// The `--json` record of `rivulet match`.
-#[derive(Serialize)]
-struct MatchRecord {
-    n: usize,
-    cost: f64,
-    gap_bound: f64,
-    /// Wall time of the assignment (file reading and writing excluded).
-    seconds: f64,
-    lower_bound: f64,
-    /// The EMD as the mean matched distance, metres.
-    mean_distance: f64,
-    candidate_edges: usize,
-    added_edges: usize,
-    phases: usize,
-    rounds: usize,
-    bids: u64,
-    epsilon: f64,
-}
-
 /// `rivulet match`.
 pub fn match_clouds(args: &MatchArgs) -> Result<()> {
     refuse_existing(&args.out, args.force)?;
     if let Some(j) = &args.json {
         refuse_existing(j, args.force)?;
     }
-    let (a, b) = (read_cloud(&args.from)?, read_cloud(&args.to)?);
-    let t0 = Instant::now();
-    let r = optimal_assignment(&a.positions, &b.positions, &args.assignment.options())
-        .with_context(|| format!("{} → {}", args.from.display(), args.to.display()))?;
-    let seconds = t0.elapsed().as_secs_f64();
-    let n = r.target_of.len();
-    let mut text = String::with_capacity(16 * n + 100);
-    text.push_str(&format!(
-        "# n {n} cost {:e} gap_bound {:e} seconds {seconds:.6}\n",
-        r.cost, r.gap_bound
-    ));
-    for (i, j) in r.target_of.iter().enumerate() {
-        text.push_str(&format!("{i} {j}\n"));
-    }
-    rivulet_particles::atomic_write(&args.out, |w| w.write_all(text.as_bytes()))
-        .with_context(|| format!("{}: cannot write", args.out.display()))?;
-    let record = MatchRecord {
-        n,
-        cost: r.cost,
-        gap_bound: r.gap_bound,
-        seconds,
-        lower_bound: r.lower_bound,
-        mean_distance: r.mean_distance(&a.positions, &b.positions),
-        candidate_edges: r.stats.candidate_edges,
-        added_edges: r.stats.added_edges,
-        phases: r.stats.phases,
-        rounds: r.stats.rounds,
-        bids: r.stats.bids,
-        epsilon: r.stats.epsilon,
-    };
+    let record = match_files(&args.from, &args.to, &args.out, &args.assignment.options())?;
     if let Some(j) = &args.json {
         write_json(j, &record)?;
     }
     println!(
-        "n {n}  cost {:.9e}  gap_bound {:.2e} ({:.1e} relative)  {seconds:.3} s",
-        r.cost,
-        r.gap_bound,
-        r.gap_bound / r.cost.max(f64::MIN_POSITIVE)
+        "n {}  cost {:.9e}  gap_bound {:.2e} ({:.1e} relative)  {:.3} s",
+        record.n,
+        record.cost,
+        record.gap_bound,
+        record.gap_bound / record.cost.max(f64::MIN_POSITIVE),
+        record.seconds
     );
     Ok(())
 }
 
-/// The methods of Table 2, plus the smoothed field.
 /// `rivulet eval-velocity`: Table 2 on scenes simulated by the reference solver.
 pub fn eval_velocity(args: &EvalVelocityArgs) -> Result<()> {
     if let Some(j) = &args.json {
         refuse_existing(j, args.force)?;
     }
     let names: Vec<String> = if args.scenes.is_empty() {
-        crate::builtin::FALLING_SHAPES.map(String::from).to_vec()
+        rivulet_scene::FALLING_SHAPES.map(String::from).to_vec()
     } else {
         args.scenes.clone()
     };
     let params = EvalVelocityParams {
-        scenes: names.iter().map(|n| load_scene(n)).collect::<Result<_>>()?,
+        scenes: names
+            .iter()
+            .map(|n| Scene::load_or_builtin(n))
+            .collect::<Result<_, _>>()?,
         seconds: args.seconds,
         sigma: args.sigma,
         smooth: args.smooth,

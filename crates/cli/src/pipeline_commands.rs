@@ -3,21 +3,24 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use indicatif::ProgressBar;
+use rivulet_particles::output::{prepare_output_dir, resume_output_dir};
 use rivulet_particles::FrameFormat;
 use rivulet_pipeline::demo::{run_demo, DemoParams};
 use rivulet_pipeline::{
     run_pipeline, FinetuneParams, Parameters, PredictParams, Progress, ReportParams, RunSummary,
     VelocityParams, ViscosityFitMethod,
 };
+use rivulet_scene::Scene;
 use rivulet_vision::outlier::OutlierOptions;
-use rivulet_vision::segment::{SegmentMethod, SegmentOptions};
+use rivulet_vision::request::{MlsOverrides, ReconstructRequest};
+use rivulet_vision::segment::SegmentMethod;
+use rivulet_vision::sequence::FrameSource;
 use rivulet_vision::Camera;
 
-use crate::commands::{bar, load_scene};
-use crate::vision_commands::ReconstructArgs;
-use rivulet_particles::output::{prepare_output_dir, resume_output_dir};
+use crate::commands::bar;
+use crate::vision_commands::ReconMethod;
 
 #[derive(clap::Args, Clone)]
 pub struct RunArgs {
@@ -67,7 +70,7 @@ pub struct RunArgs {
     pub segment_model: String,
     /// Without --depth: `inflation` or `learned`, as `reconstruct --recon`.
     #[arg(long, default_value = "inflation")]
-    pub recon: crate::vision_commands::ReconMethod,
+    pub recon: ReconMethod,
     /// The learned reconstruction's model: `default` (shipped) or a file.
     #[arg(long, default_value = "default")]
     pub recon_model: String,
@@ -154,39 +157,28 @@ pub struct RunArgs {
 
 impl RunArgs {
     fn parameters(&self) -> Result<Parameters> {
-        let scene = load_scene(&self.scene)?;
+        let scene = Scene::load_or_builtin(&self.scene)?;
+        let frames = match (&self.frames, &self.video) {
+            (Some(d), _) => FrameSource::Dir(d.clone()),
+            (None, Some(v)) => FrameSource::Video(v.clone()),
+            (None, None) => bail!("give --frames DIR or --video FILE"),
+        };
         // `reconstruct`'s defaults for what `run` has no flag for.
-        let (outlier, segment) = (OutlierOptions::default(), SegmentOptions::default());
-        let recon = ReconstructArgs {
-            frames: self.frames.clone(),
-            video: self.video.clone(),
-            camera: self.camera.clone(),
+        let recon = ReconstructRequest {
             scene: Some(self.scene.clone()),
             depth: self.depth.clone(),
             masks: self.masks.clone(),
             background: self.background.clone(),
-            out: self.out.join("reconstruction"),
-            radius: None,
             count: self.count,
             mid_depth: self.mid_depth,
             max_inflation: self.max_inflation,
-            no_mls: self.no_mls,
-            mls_radius: None,
-            mls_sqr_gauss: None,
-            mls_surface_only: None,
-            no_outlier: self.no_outlier,
-            outlier_k: outlier.mean_k,
-            outlier_std: outlier.std_mul,
+            mls: (!self.no_mls).then_some(MlsOverrides::default()),
+            outlier: (!self.no_outlier).then_some(OutlierOptions::default()),
             segment: self.segment,
             segment_model: self.segment_model.clone(),
-            recon: self.recon,
-            recon_model: self.recon_model.clone(),
-            close_radius: None,
-            open_radius: segment.open_radius,
-            min_difference: None,
-            skip_empty: false,
-            force: false,
+            learned_depth: (self.recon == ReconMethod::Learned).then(|| self.recon_model.clone()),
             resume: self.resume,
+            ..ReconstructRequest::new(frames, self.camera.clone())
         };
         let format: FrameFormat = self.format.parse().map_err(anyhow::Error::msg)?;
         let mut p = Parameters::new(self.out.clone(), scene, recon.params()?);
@@ -314,9 +306,6 @@ pub fn run(args: &RunArgs) -> Result<RunSummary> {
     Ok(summary)
 }
 
-/// The demo's camera (`cameras/cube_obstacles.toml`).
-pub const DEMO_CAMERA: &str = include_str!("../../../cameras/cube_obstacles.toml");
-
 /// The demo's sizes.
 pub struct DemoOptions {
     /// Observed seconds (the video).
@@ -331,8 +320,8 @@ pub fn demo(out: &Path, opts: &DemoOptions) -> Result<()> {
     let started = Instant::now();
     let params = DemoParams {
         out: out.to_path_buf(),
-        scene: load_scene("cube_obstacles")?,
-        camera: Camera::from_toml(DEMO_CAMERA, Path::new("cameras/cube_obstacles.toml"))?,
+        scene: Scene::builtin("cube_obstacles").expect("the demo's scene is built in")?,
+        camera: Camera::builtin("cube_obstacles").expect("the demo's camera is built in")?,
         observed_s: opts.observed_s,
         predicted_s: opts.predicted_s,
         finetune_iterations: opts.finetune_iterations,

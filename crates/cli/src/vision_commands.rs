@@ -2,66 +2,22 @@
 //! (the paper's §3.1 and Table 1), over the `rivulet-vision` crate.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::{bail, Result};
+use rivulet_particles::output::{prepare_output_dir, resume_output_dir};
 use rivulet_particles::write_json;
 use rivulet_pipeline::recon_eval::{EvalReconParams, EvalRow};
 use rivulet_scene::Scene;
 use rivulet_vision::learned::{DepthNet, TrainOptions};
-use rivulet_vision::mls::MlsOptions;
 use rivulet_vision::outlier::OutlierOptions;
-use rivulet_vision::pipeline::Refine;
-use rivulet_vision::render::{render_frames, Backdrop, RenderJob};
+use rivulet_vision::render::{render_simulation, SimulationRender};
+use rivulet_vision::request::{MlsOverrides, ReconstructRequest};
 use rivulet_vision::segment::{SegmentMethod, SegmentOptions};
-use rivulet_vision::segment_net::{self, SegmentNet};
-use rivulet_vision::sequence::{
-    ffmpeg_available, reconstruct_sequence, EmptyFrames, Event, FrameSource, SequenceParams,
-};
+use rivulet_vision::segment_net;
+use rivulet_vision::sequence::{reconstruct_sequence, Event, FrameSource};
 use rivulet_vision::Camera;
-use serde::Serialize;
 
-use crate::commands::{bar, load_scene};
-use rivulet_particles::output::{prepare_output_dir, resume_output_dir};
-
-/// The built-in frontal camera (`cameras/front.toml`), used when `--camera front`.
-pub const FRONT_CAMERA: &str = include_str!("../../../cameras/front.toml");
-
-/// Loads a camera file, or the built-in `front`.
-pub fn load_camera(name: &str) -> Result<Camera> {
-    if name == "front" && !Path::new(name).exists() {
-        return Ok(Camera::from_toml(FRONT_CAMERA, Path::new("builtin:front"))?);
-    }
-    Ok(Camera::load(Path::new(name))?)
-}
-
-/// The learned reconstruction's model: `default` (shipped in the binary) or a file.
-pub fn load_depth_net(name: &str) -> Result<DepthNet> {
-    if name == "default" && !Path::new(name).exists() {
-        return Ok(DepthNet::shipped());
-    }
-    Ok(DepthNet::load(Path::new(name))?)
-}
-
-/// The settings of segmentation `method`; `--segment learned` takes `model`: `default` (the
-/// segmenter shipped in the binary) or a file from `train-segment`.
-pub fn segment_options(method: SegmentMethod, model: &str) -> Result<SegmentOptions> {
-    let mut opts = SegmentOptions::for_method(method);
-    if model == "default" && !Path::new(model).exists() {
-        return Ok(opts);
-    }
-    if method != SegmentMethod::Learned {
-        bail!("--segment-model {model} is the learned segmenter's: it needs --segment learned");
-    }
-    opts.learned = Some(std::sync::Arc::new(SegmentNet::load(Path::new(model))?));
-    Ok(opts)
-}
-
-fn radius_of(scene: Option<&Scene>, radius: Option<f32>) -> f32 {
-    radius
-        .or(scene.map(|s| s.solver.particle_radius))
-        .unwrap_or(0.025)
-}
+use crate::commands::bar;
 
 // ───────────────────────────── render ─────────────────────────────
 
@@ -100,95 +56,49 @@ pub struct RenderArgs {
     pub force: bool,
 }
 
-/// The particle frames of a simulation folder, sorted by name; none is an error.
-fn particle_frames(dir: &Path) -> Result<Vec<PathBuf>> {
-    let v = rivulet_particles::frame_files(dir)?;
-    if v.is_empty() {
-        bail!("{}: no fluid_*.ply/.vtu/.bgeo frames", dir.display());
-    }
-    Ok(v)
-}
-
-/// The scene's static backdrop seen from `camera`.
-pub fn backdrop(camera: &Camera, scene: Option<&Scene>) -> Result<Backdrop> {
-    let view = camera.view();
-    match scene {
-        Some(s) => Ok(Backdrop::of_scene(view, s)?),
-        None => Ok(Backdrop::new(view, &[], 0.0)),
-    }
-}
-
-#[derive(Serialize)]
-struct RenderSummary {
-    frames: usize,
-    camera: Camera,
-    splat_radius: f32,
-    wall_s: f64,
-    ms_per_frame: f64,
-    video: Option<String>,
-}
-
 /// `rivulet render`.
 pub fn render(args: &RenderArgs) -> Result<()> {
-    let started = Instant::now();
-    let camera = load_camera(&args.camera)?;
+    let camera = Camera::load_or_builtin(&args.camera)?;
     let scene_name = args.scene.clone().or_else(|| {
         let p = args.simdir.join("scene.toml");
         p.exists().then(|| p.to_string_lossy().into_owned())
     });
-    let scene = scene_name.as_deref().map(load_scene).transpose()?;
-    let frames = particle_frames(&args.simdir)?;
-    if let Some(v) = &args.video {
-        if v.exists() && !args.force {
-            bail!("{}: exists; pass --force to replace it", v.display());
-        }
-    }
-    let _lock = prepare_output_dir(&args.out, args.force, false)?;
-    let r = radius_of(scene.as_ref(), args.radius);
-    let splat = r * args.splat_scale;
-    let bd = backdrop(&camera, scene.as_ref())?;
+    let scene = scene_name
+        .as_deref()
+        .map(Scene::load_or_builtin)
+        .transpose()?;
     let pb = bar(
-        frames.len() as u64,
+        0,
         "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames rendered ({eta} left)",
     );
-    render_frames(
-        &RenderJob {
-            frames: &frames,
-            backdrop: &bd,
-            splat_radius: splat,
+    let summary = render_simulation(
+        &SimulationRender {
+            simdir: &args.simdir,
+            camera,
+            scene: scene.as_ref(),
             out: &args.out,
+            radius: args.radius,
+            splat_scale: args.splat_scale,
             depth: args.depth,
             masks: args.masks,
+            video: args.video.as_deref().map(|v| (v, args.fps)),
+            force: args.force,
         },
+        |frames| pb.set_length(frames as u64),
         &|| pb.inc(1),
-    )?;
+    );
     pb.finish_and_clear();
-    let mut video = None;
-    if let Some(v) = &args.video {
-        if ffmpeg_available() {
-            rivulet_vision::sequence::encode_video(&args.out, args.fps, v)?;
-            video = Some(v.display().to_string());
-        } else {
-            eprintln!(
-                "note: ffmpeg is not installed, so no {} was written; the PNG frames are in {} (install ffmpeg, e.g. `apt-get install ffmpeg`, and rerun for an MP4)",
-                v.display(),
-                args.out.display()
-            );
-        }
+    let summary = summary?;
+    if summary.ffmpeg_missing {
+        eprintln!(
+            "note: ffmpeg is not installed, so no {} was written; the PNG frames are in {} (install ffmpeg, e.g. `apt-get install ffmpeg`, and rerun for an MP4)",
+            args.video.as_deref().unwrap_or(Path::new("video")).display(),
+            args.out.display()
+        );
     }
-    let wall = started.elapsed().as_secs_f64();
-    let summary = RenderSummary {
-        frames: frames.len(),
-        camera,
-        splat_radius: splat,
-        wall_s: wall,
-        ms_per_frame: wall * 1e3 / frames.len() as f64,
-        video,
-    };
-    write_json(&args.out.join("summary.json"), &summary)?;
     eprintln!(
         "{} frames → {} ({:.1} ms per frame)",
-        frames.len(),
+        summary.frames,
         args.out.display(),
         summary.ms_per_frame
     );
@@ -299,80 +209,48 @@ pub struct ReconstructArgs {
 }
 
 impl ReconstructArgs {
-    /// The library's parameters; the scene's fluid count (when it has fluid bodies) is the
-    /// default particle count.
-    pub fn params(&self) -> Result<SequenceParams> {
-        let camera = load_camera(&self.camera)?;
-        let scene = self.scene.as_deref().map(load_scene).transpose()?;
+    /// The request these arguments make.
+    pub fn request(&self) -> Result<ReconstructRequest> {
         let frames = match (&self.frames, &self.video) {
             (Some(d), _) => FrameSource::Dir(d.clone()),
             (None, Some(v)) => FrameSource::Video(v.clone()),
             (None, None) => bail!("give --frames DIR or --video FILE"),
         };
-        let mut p = SequenceParams::new(frames, camera, scene)?;
-        if let Some((lo, hi)) = p.recon.bounds {
-            if !p.camera.view().sees_box(lo, hi) {
-                bail!(
-                    "{}: the camera's view does not contain the scene's container ({lo} to {hi}); check its position, look_at and fov_y_deg",
-                    self.camera
-                );
-            }
-        }
-        let r = self.radius.unwrap_or(p.recon.radius);
-        if !(r.is_finite() && r > 0.0) {
-            bail!("--radius must be positive, got {r}");
-        }
-        p.recon.radius = r;
-        if let Some(d) = self.mid_depth {
-            p.recon.mid_depth = d;
-        }
-        p.recon.max_inflation = self.max_inflation;
-        // The count: as given, else the scene's fluid bodies', if it has any.
-        p.count = match (self.count, &p.scene) {
-            (Some(n), _) => Some(n),
-            (None, Some(s)) if !s.fluids.is_empty() => Some(s.build()?.fluid.positions.len()),
-            _ => None,
-        };
-        let mut mls = MlsOptions::for_radius(r);
-        if let Some(m) = self.mls_radius {
-            mls.search_radius = m;
-        }
-        mls.sqr_gauss_param = self.mls_sqr_gauss;
-        mls.surface_only = self.mls_surface_only;
-        p.depth = self.depth.clone();
-        p.masks = self.masks.clone();
-        p.background = self.background.clone();
-        let defaults = segment_options(self.segment, &self.segment_model)?;
-        p.segment = SegmentOptions {
-            open_radius: self.open_radius,
-            close_radius: self.close_radius.unwrap_or(defaults.close_radius),
-            min_difference: self.min_difference.unwrap_or(defaults.min_difference),
-            ..defaults
-        };
-        p.refine = Refine {
-            mls: (!self.no_mls).then_some(mls),
+        Ok(ReconstructRequest {
+            frames,
+            camera: self.camera.clone(),
+            scene: self.scene.clone(),
+            depth: self.depth.clone(),
+            masks: self.masks.clone(),
+            background: self.background.clone(),
+            radius: self.radius,
+            count: self.count,
+            mid_depth: self.mid_depth,
+            max_inflation: self.max_inflation,
+            mls: (!self.no_mls).then_some(MlsOverrides {
+                search_radius: self.mls_radius,
+                sqr_gauss_param: self.mls_sqr_gauss,
+                surface_only: self.mls_surface_only,
+            }),
             outlier: (!self.no_outlier).then_some(OutlierOptions {
                 mean_k: self.outlier_k,
                 std_mul: self.outlier_std,
             }),
-        };
-        // A frame without fluid is flagged, not the end of the run (unless skipped).
-        p.empty = if self.skip_empty {
-            EmptyFrames::Skip
-        } else {
-            EmptyFrames::Repeat
-        };
-        if self.recon == ReconMethod::Learned {
-            p.learned_depth = Some(load_depth_net(&self.recon_model)?);
-        }
-        p.resume = self.resume;
-        Ok(p)
+            segment: self.segment,
+            segment_model: self.segment_model.clone(),
+            close_radius: self.close_radius,
+            open_radius: self.open_radius,
+            min_difference: self.min_difference,
+            learned_depth: (self.recon == ReconMethod::Learned).then(|| self.recon_model.clone()),
+            skip_empty: self.skip_empty,
+            resume: self.resume,
+        })
     }
 }
 
 /// `rivulet reconstruct`.
 pub fn reconstruct(args: &ReconstructArgs) -> Result<()> {
-    let params = args.params()?;
+    let params = args.request()?.params()?;
     let _lock = if args.resume {
         resume_output_dir(&args.out)?
     } else {
@@ -493,14 +371,14 @@ pub struct EvalReconArgs {
 /// `rivulet eval-recon`: Table 1 for our data.
 pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
     let names: Vec<String> = if args.shapes.is_empty() && args.clips.is_empty() {
-        crate::builtin::FALLING_SHAPES.map(String::from).to_vec()
+        rivulet_scene::FALLING_SHAPES.map(String::from).to_vec()
     } else {
         args.shapes.clone()
     };
     let scenes = names
         .iter()
-        .map(|n| load_scene(n))
-        .collect::<Result<Vec<_>>>()?;
+        .map(|n| Scene::load_or_builtin(n))
+        .collect::<Result<Vec<_>, _>>()?;
     let clip_names = args
         .clips
         .iter()
@@ -520,7 +398,7 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
         scenes,
         seconds: args.seconds,
         fps: args.fps,
-        camera: load_camera(&args.camera)?,
+        camera: Camera::load_or_builtin(&args.camera)?,
         work: args.work.clone(),
         pictures: args.pictures.clone(),
         mls_radius: args.mls_radius,
@@ -531,9 +409,9 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
         },
         emd: !args.no_emd,
         clips: args.clips.clone(),
-        segment: segment_options(args.segment, &args.segment_model)?,
+        segment: SegmentOptions::for_method_with_model(args.segment, &args.segment_model)?,
         learned: (!args.no_learned)
-            .then(|| load_depth_net(&args.recon_model))
+            .then(|| DepthNet::by_name(&args.recon_model))
             .transpose()?,
     })?;
     println!("{}", rivulet_pipeline::recon_eval::markdown(&rows));
@@ -579,7 +457,7 @@ pub fn train_recon(args: &TrainReconArgs) -> Result<()> {
         seed: args.seed,
         orth_weight: args.orth_weight,
     };
-    let pb = crate::commands::bar(
+    let pb = bar(
         opts.iterations as u64,
         "{bar:40} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
     );
@@ -642,7 +520,7 @@ pub fn train_segment(args: &TrainSegmentArgs) -> Result<()> {
         batch: args.batch,
         seed: args.seed,
     };
-    let pb = crate::commands::bar(
+    let pb = bar(
         opts.iterations as u64,
         "{bar:40} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
     );

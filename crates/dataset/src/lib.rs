@@ -9,9 +9,9 @@
 //!   velocities at 50 fps, boundary particles and normals, per-particle density and
 //!   viscosity, the scene's parameters as metadata) that Python reads with
 //!   `safetensors.numpy.load_file` and no rivulet code;
-//! - [`simulate_frames`]: a scene simulated into particle frames with checkpoints, the
-//!   `rivulet simulate` job (frames for users and ground truth, where records are for
-//!   training);
+//! - [`run_simulation`] over [`simulate_frames`]: a scene simulated into particle frames
+//!   with checkpoints, the `rivulet simulate` job (frames for users and ground truth, where
+//!   records are for training);
 //! - [`generate`]: the `rivulet dataset` job, with a manifest of content hashes, resume
 //!   after an interruption, scenes simulated in parallel, and `--shard K/N` for job arrays;
 //! - [`merge`]: a sharded job's folders checked (hashes, coverage) and joined;
@@ -35,8 +35,8 @@ pub use import::{frame_number, import_splishsplash, ImportOptions};
 pub use merge::{merge, MergeReport};
 pub use record::{simulate_record, DatasetError, SceneRecord, METADATA_KEY, RECORD_FORMAT};
 pub use simulate::{
-    resume_checkpoint, simulate_frames, write_solid_meshes, Checkpoint, FramesJob,
-    SimulationSummary, CHECKPOINT_EVERY,
+    resume_checkpoint, run_simulation, simulate_frames, write_solid_meshes, Checkpoint, FramesJob,
+    SimulationEvent, SimulationJob, SimulationSummary, CHECKPOINT_EVERY,
 };
 pub use stats::{
     dataset_stats, scene_stats, stats_table, summarize, write_stats_json, SceneStats, StatsRow,

@@ -344,3 +344,142 @@ fn make_summary<E: std::fmt::Display>(
         phase_times_s: solver.phase_times(),
     }
 }
+
+/// What `rivulet simulate` runs: a scene with its command-line overrides, into a folder.
+pub struct SimulationJob<'a> {
+    pub scene: Scene,
+    pub out: &'a Path,
+    /// Simulated seconds (default: the scene's duration).
+    pub seconds: Option<f64>,
+    /// Frames per second (default: the scene's).
+    pub fps: Option<f64>,
+    pub format: FrameFormat,
+    /// Replace an earlier rivulet output in `out`.
+    pub force: bool,
+    /// Continue from `out`'s checkpoint.
+    pub resume: bool,
+    /// The particle limit (default: the scene crate's).
+    pub max_particles: Option<u64>,
+    /// Wall seconds between checkpoints (one is always written after the last frame).
+    pub checkpoint_every_s: f64,
+}
+
+/// What [`run_simulation`] reports while it runs.
+pub enum SimulationEvent<'a> {
+    /// The scene is built and the folder taken: particle counts and the simulated span.
+    Started {
+        scene: &'a Scene,
+        built: &'a SceneParticles,
+        duration: f64,
+    },
+    /// A line to show the user.
+    Note(String),
+    /// Simulated seconds so far, wall seconds so far.
+    Progress { simulated_s: f64, wall_s: f64 },
+}
+
+/// `rivulet simulate`: applies the overrides (checked as the file's own values are),
+/// builds the scene, takes `out` (one job per folder; an earlier output only with `force`,
+/// or continued with `resume`) and simulates it with [`simulate_frames`].
+pub fn run_simulation(
+    job: SimulationJob,
+    mut event: impl FnMut(SimulationEvent),
+) -> Result<SimulationSummary, DatasetError> {
+    let started = Instant::now();
+    let SimulationJob {
+        mut scene,
+        out,
+        seconds,
+        fps,
+        format,
+        force,
+        resume,
+        max_particles,
+        checkpoint_every_s,
+    } = job;
+    let invalid = |message: String| DatasetError::invalid(out, message);
+    if !(checkpoint_every_s.is_finite() && checkpoint_every_s >= 0.0) {
+        return Err(invalid(format!(
+            "the checkpoint interval (--checkpoint-every) must be a number of seconds ≥ 0, got {checkpoint_every_s}"
+        )));
+    }
+    if let Some(s) = seconds {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(invalid(format!(
+                "the simulated seconds (--seconds) must be positive, got {s}"
+            )));
+        }
+        scene.duration = Some(s);
+    }
+    if let Some(f) = fps {
+        if !(f.is_finite() && f > 0.0) {
+            return Err(invalid(format!(
+                "the frame rate (--fps) must be positive, got {f}"
+            )));
+        }
+        scene.fps = f;
+    }
+    scene.particle_limit = max_particles;
+    // The overrides go through the same range checks as the file's values.
+    scene.validate()?;
+    scene.validate_simulation()?;
+    let duration = scene.duration()?;
+    let built = scene.build()?;
+    // Held until the run ends: a second job into the same folder is refused.
+    let (_lock, checkpoint) = if resume {
+        let cp = resume_checkpoint(
+            out,
+            &scene,
+            format,
+            rivulet_particles::output::started_here(out),
+        )?;
+        if cp.is_none() {
+            event(SimulationEvent::Note(format!(
+                "{}: no checkpoint yet (the earlier run stopped before its first); starting from frame 0",
+                out.display()
+            )));
+        }
+        // Taken once the checkpoint is known good (a mistyped folder gets no folder); a job
+        // still running here is refused. Resuming is deterministic, so a checkpoint that a
+        // job finishing meanwhile replaced gives the same frames.
+        (rivulet_particles::OutputLock::acquire(out)?, cp)
+    } else {
+        (
+            rivulet_particles::output::prepare_output_dir(out, force, false)?,
+            None,
+        )
+    };
+    event(SimulationEvent::Started {
+        scene: &scene,
+        built: &built,
+        duration,
+    });
+    if built.dropped_in_obstacles + built.dropped_too_close > 0 {
+        event(SimulationEvent::Note(format!(
+            "{} fluid particles started inside obstacles and {} within {}r of a wall or another body; they were left out",
+            built.dropped_in_obstacles,
+            built.dropped_too_close,
+            rivulet_scene::FLUID_BOUNDARY_GAP
+        )));
+    }
+    // Both callbacks report through `event`; a cell lets the two closures share it.
+    let event = std::cell::RefCell::new(event);
+    simulate_frames(
+        FramesJob {
+            scene: &scene,
+            built: &built,
+            out,
+            format,
+            checkpoint_every: Duration::from_secs_f64(checkpoint_every_s),
+            checkpoint,
+            started,
+        },
+        |line| (event.borrow_mut())(SimulationEvent::Note(line.to_string())),
+        |simulated_s, wall_s| {
+            (event.borrow_mut())(SimulationEvent::Progress {
+                simulated_s,
+                wall_s,
+            })
+        },
+    )
+}

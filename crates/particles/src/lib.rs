@@ -28,6 +28,6 @@ mod set;
 
 pub use atomic::{atomic_write, write_json};
 pub use error::FormatError;
-pub use formats::{frame_files, read_particles, FrameFormat, FrameWriter};
+pub use formats::{frame_files, read_particles, write_particles, FrameFormat, FrameWriter};
 pub use lock::{LockError, OutputLock};
 pub use set::ParticleSet;

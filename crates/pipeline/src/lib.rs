@@ -22,7 +22,8 @@
 //! reconstructed particles onto the liquid's density; [`demo`] is `rivulet demo`, a
 //! simulated, filmed scene with a known future run through all of it; [`recon_eval`] is
 //! `rivulet eval-recon`, the paper's Table 1 for simulated, filmed scenes;
-//! [`velocity_eval`] is `rivulet eval-velocity`, its Table 2.
+//! [`velocity_eval`] is `rivulet eval-velocity`, its Table 2; [`velocity_files`] is
+//! `rivulet velocity` and `rivulet match` on particle files.
 //!
 //! # Layout of the output folder
 //! ```text
@@ -48,6 +49,7 @@ pub mod recon_train;
 pub mod relax;
 mod report;
 pub mod velocity_eval;
+pub mod velocity_files;
 pub mod viscosity;
 
 use std::path::{Path, PathBuf};

@@ -11,6 +11,7 @@
 
 mod budget;
 mod build;
+pub mod builtin;
 mod spec;
 
 pub use budget::{ParticleEstimate, DEFAULT_PARTICLE_LIMIT, MAX_FRAMES};
@@ -18,6 +19,7 @@ pub use build::{
     Boundary, Fluid, NamedMesh, SceneBoundary, SceneParticles, SolidRef, FLUID_BOUNDARY_GAP,
     FLUID_FLUID_GAP,
 };
+pub use builtin::{FALLING_SHAPES, SCENES as BUILTIN_SCENES};
 pub use spec::{
     BoundarySpec, ContainerSpec, FluidSpec, ObstacleSpec, Scene, SceneError, ShapeSpec,
     TransformSpec,

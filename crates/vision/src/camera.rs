@@ -48,7 +48,34 @@ pub struct View {
     pub height: u32,
 }
 
+/// The cameras that ship inside the binary (the repository's `cameras/`): `front`, the
+/// frontal view of the falling shapes, and `cube_obstacles`, the demo's.
+pub const BUILTIN_CAMERAS: &[(&str, &str)] = &[
+    ("front", include_str!("../../../cameras/front.toml")),
+    (
+        "cube_obstacles",
+        include_str!("../../../cameras/cube_obstacles.toml"),
+    ),
+];
+
 impl Camera {
+    /// The built-in camera `name`; its source reads `builtin:NAME` in messages.
+    pub fn builtin(name: &str) -> Option<Result<Camera, VisionError>> {
+        let (_, text) = BUILTIN_CAMERAS.iter().find(|(n, _)| *n == name)?;
+        Some(Self::from_toml(text, Path::new(&format!("builtin:{name}"))))
+    }
+
+    /// A camera file, or a built-in camera's name where no such file exists.
+    pub fn load_or_builtin(name: &str) -> Result<Camera, VisionError> {
+        let path = Path::new(name);
+        if !path.exists() {
+            if let Some(camera) = Self::builtin(name) {
+                return camera;
+            }
+        }
+        Self::load(path)
+    }
+
     /// Reads and validates a camera file; errors name the file and the missing or bad key.
     pub fn load(path: &Path) -> Result<Camera, VisionError> {
         let text = std::fs::read_to_string(path).map_err(|e| VisionError::io(path, e))?;
@@ -207,6 +234,24 @@ pub(crate) fn test_camera(width: u32, height: u32) -> Camera {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn builtin_cameras_parse_and_files_win_over_names() {
+        for (name, _) in BUILTIN_CAMERAS {
+            Camera::load_or_builtin(name).unwrap();
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("front");
+        std::fs::write(
+            &path,
+            "position = [0.0, 0.0, 5.0]\nlook_at = [0.0, 0.0, 0.0]\nup = [0.0, 1.0, 0.0]\nfov_y_deg = 40.0\nwidth = 64\nheight = 48\n",
+        )
+        .unwrap();
+        let from_file = Camera::load_or_builtin(path.to_str().unwrap()).unwrap();
+        assert_eq!(from_file.width, 64);
+        let e = Camera::load_or_builtin("no_such_camera.toml").unwrap_err();
+        assert!(e.to_string().starts_with("no_such_camera.toml: "), "{e}");
+    }
 
     #[test]
     fn sees_box_matches_projected_points() {

@@ -294,6 +294,15 @@ impl DepthNet {
         Ok(net)
     }
 
+    /// The model named `name`: `default` (the one shipped in the binary, unless a file of
+    /// that name exists) or a file written by `train-recon`.
+    pub fn by_name(name: &str) -> Result<DepthNet, VisionError> {
+        if name == "default" && !Path::new(name).exists() {
+            return Ok(Self::shipped());
+        }
+        Self::load(Path::new(name))
+    }
+
     /// The model shipped in the binary.
     pub fn shipped() -> DepthNet {
         Self::from_bytes(DEFAULT_MODEL, Path::new("builtin:recon_depth"))

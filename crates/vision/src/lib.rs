@@ -19,6 +19,8 @@
 //! * [`mls`]: moving-least-squares refinement with PCL's `MovingLeastSquares` semantics.
 //! * [`outlier`]: statistical outlier removal with PCL's `StatisticalOutlierRemoval` semantics.
 //! * [`pipeline`]: one frame through carving, MLS and outlier removal at a fixed count.
+//! * [`request`]: a reconstruction as a user asks for it (file and model names, overrides),
+//!   resolved into [`sequence::SequenceParams`].
 //! * [`sequence`]: a whole frame sequence (a folder or a video) through segmentation,
 //!   reconstruction and refinement into particle files, with frames that cannot be
 //!   reconstructed as asked reconstructed as well as they can be and flagged
@@ -38,6 +40,7 @@ pub mod outlier;
 pub mod pipeline;
 pub mod reconstruct;
 pub mod render;
+pub mod request;
 pub mod segment;
 pub mod segment_net;
 pub mod sequence;

@@ -426,3 +426,104 @@ mod tests {
         assert!(m.iter().any(|&b| b) && !m.iter().all(|&b| b));
     }
 }
+
+/// What `rivulet render` films: a simulation folder's frames from one camera.
+pub struct SimulationRender<'a> {
+    /// A folder of particle frames (`fluid_NNNNN.ply/.vtu/.bgeo`, as `rivulet simulate`
+    /// writes them).
+    pub simdir: &'a Path,
+    pub camera: crate::Camera,
+    /// The scene whose container and obstacles are drawn.
+    pub scene: Option<&'a Scene>,
+    pub out: &'a Path,
+    /// Particle radius (default: the scene's, else 0.025 m).
+    pub radius: Option<f32>,
+    /// Particles are drawn as spheres of this many radii ([`SPLAT_SCALE`]).
+    pub splat_scale: f32,
+    pub depth: bool,
+    pub masks: bool,
+    /// Also encode the frames to this MP4 at this frame rate, when ffmpeg is installed.
+    pub video: Option<(&'a Path, f64)>,
+    /// Replace an earlier rivulet output in `out` and an existing video file.
+    pub force: bool,
+}
+
+/// `summary.json` of a render.
+#[derive(serde::Serialize)]
+pub struct RenderSummary {
+    pub frames: usize,
+    pub camera: crate::Camera,
+    pub splat_radius: f32,
+    pub wall_s: f64,
+    pub ms_per_frame: f64,
+    /// The MP4 written, if any.
+    pub video: Option<String>,
+    /// A video was asked for, but ffmpeg is not installed: the PNG frames are all there is.
+    #[serde(skip)]
+    pub ffmpeg_missing: bool,
+}
+
+/// Renders `job.simdir`'s frames into `job.out` ([`render_frames`]), encodes the video
+/// when asked and ffmpeg is there, and writes `summary.json`. The inputs are checked before
+/// `out` is taken (one job per folder; an earlier output or video only with `force`).
+/// `started` gets the number of frames, `tick` is called once per frame rendered.
+pub fn render_simulation(
+    job: &SimulationRender,
+    started: impl FnOnce(usize),
+    tick: &(dyn Fn() + Sync),
+) -> Result<RenderSummary, crate::sequence::SequenceError> {
+    let t0 = std::time::Instant::now();
+    let frames = rivulet_particles::frame_files(job.simdir)?;
+    if frames.is_empty() {
+        return Err(VisionError::invalid(job.simdir, "no fluid_*.ply/.vtu/.bgeo frames").into());
+    }
+    if let Some((video, _)) = job.video {
+        if video.exists() && !job.force {
+            return Err(VisionError::invalid(video, "exists; pass --force to replace it").into());
+        }
+    }
+    let _lock = rivulet_particles::output::prepare_output_dir(job.out, job.force, false)?;
+    started(frames.len());
+    let radius = job
+        .radius
+        .or(job.scene.map(|s| s.solver.particle_radius))
+        .unwrap_or(0.025);
+    let splat_radius = radius * job.splat_scale;
+    let view = job.camera.view();
+    let backdrop = match job.scene {
+        Some(s) => Backdrop::of_scene(view, s)?,
+        None => Backdrop::new(view, &[], 0.0),
+    };
+    render_frames(
+        &RenderJob {
+            frames: &frames,
+            backdrop: &backdrop,
+            splat_radius,
+            out: job.out,
+            depth: job.depth,
+            masks: job.masks,
+        },
+        tick,
+    )?;
+    let (mut video, mut ffmpeg_missing) = (None, false);
+    if let Some((path, fps)) = job.video {
+        if crate::sequence::ffmpeg_available() {
+            crate::sequence::encode_video(job.out, fps, path)?;
+            video = Some(path.display().to_string());
+        } else {
+            ffmpeg_missing = true;
+        }
+    }
+    let wall_s = t0.elapsed().as_secs_f64();
+    let summary = RenderSummary {
+        frames: frames.len(),
+        camera: job.camera.clone(),
+        splat_radius,
+        wall_s,
+        ms_per_frame: wall_s * 1e3 / frames.len() as f64,
+        video,
+        ffmpeg_missing,
+    };
+    rivulet_particles::write_json(&job.out.join("summary.json"), &summary)?;
+    Ok(summary)
+}

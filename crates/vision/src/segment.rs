@@ -93,6 +93,31 @@ impl SegmentOptions {
     }
 }
 
+impl SegmentOptions {
+    /// [`SegmentOptions::for_method`] with the learned segmenter named by `model`: `default`
+    /// (the one shipped in the binary, unless a file of that name exists) or a file written
+    /// by `train-segment`. A model file with another method is refused, naming the file: it
+    /// would be ignored.
+    pub fn for_method_with_model(
+        method: SegmentMethod,
+        model: &str,
+    ) -> Result<SegmentOptions, crate::VisionError> {
+        let mut opts = Self::for_method(method);
+        let path = std::path::Path::new(model);
+        if model == "default" && !path.exists() {
+            return Ok(opts);
+        }
+        if method != SegmentMethod::Learned {
+            return Err(crate::VisionError::invalid(
+                path,
+                "a learned segmenter's model: it needs the `learned` segmentation method (--segment learned)",
+            ));
+        }
+        opts.learned = Some(Arc::new(SegmentNet::load(path)?));
+        Ok(opts)
+    }
+}
+
 impl Default for SegmentOptions {
     fn default() -> Self {
         Self {

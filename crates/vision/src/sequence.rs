@@ -48,6 +48,8 @@ pub enum SequenceError {
     Format(#[from] FormatError),
     #[error(transparent)]
     Scene(#[from] SceneError),
+    #[error(transparent)]
+    Lock(#[from] rivulet_particles::LockError),
     #[error("{path}: {message}")]
     Input { path: PathBuf, message: String },
     #[error("{0}")]

@@ -112,6 +112,31 @@ pub fn read_particles(path: &Path) -> Result<ParticleSet, FormatError> {
     Ok(set)
 }
 
+/// Writes a particle file, choosing the writer by extension as [`read_particles`] chooses
+/// the reader: `.ply`, `.vtu`, `.vtk` (SPlisHSPlasH's legacy binary layout), `.bgeo` or
+/// `.bgeo.gz` (gzipped).
+pub fn write_particles(path: &Path, set: &ParticleSet) -> Result<(), FormatError> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
+    if name.ends_with(".ply") {
+        ply::write(path, set)
+    } else if name.ends_with(".vtu") {
+        vtu::write(path, set)
+    } else if name.ends_with(".vtk") {
+        vtk_legacy::write(path, set)
+    } else if name.ends_with(".bgeo.gz") {
+        bgeo::write(path, set, true)
+    } else if name.ends_with(".bgeo") {
+        bgeo::write(path, set, false)
+    } else {
+        Err(FormatError::UnknownFormat {
+            path: path.to_path_buf(),
+        })
+    }
+}
+
 /// Writes numbered frames `{prefix}_{index:05}.{ext}` into a folder. For [`FrameFormat::Vtu`]
 /// it also rewrites `{prefix}.pvd` after every frame, so an interrupted run still leaves a
 /// ParaView series of the frames written so far.
@@ -282,6 +307,28 @@ mod tests {
         let e = read_particles(Path::new("/nowhere/frame.xyz")).unwrap_err();
         assert!(matches!(e, FormatError::UnknownFormat { .. }));
         assert!(e.to_string().contains("/nowhere/frame.xyz"));
+    }
+
+    #[test]
+    fn write_particles_chooses_the_writer_by_extension() {
+        let dir = tempfile::tempdir().unwrap();
+        let set = ParticleSet {
+            positions: vec![[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]],
+            velocities: Some(vec![[0.5; 3], [-0.5; 3]]),
+            ..Default::default()
+        };
+        for name in ["a.ply", "a.vtu", "a.vtk", "a.bgeo", "a.BGEO.GZ"] {
+            let path = dir.path().join(name);
+            write_particles(&path, &set).unwrap();
+            let back = read_particles(&path).unwrap();
+            assert_eq!(back.positions, set.positions, "{name}");
+            assert_eq!(back.velocities, set.velocities, "{name}");
+        }
+        let gz = std::fs::read(dir.path().join("a.BGEO.GZ")).unwrap();
+        assert_eq!(&gz[..2], &[0x1f, 0x8b], "gzipped");
+        let e = write_particles(&dir.path().join("a.xyz"), &set).unwrap_err();
+        assert!(matches!(e, FormatError::UnknownFormat { .. }));
+        assert!(!dir.path().join("a.xyz").exists());
     }
 
     #[test]
