@@ -23,35 +23,56 @@ pub fn bar(len: u64, template: &str) -> ProgressBar {
     pb
 }
 
-/// The options of `rivulet simulate`.
-pub struct SimulateOptions {
+/// `rivulet simulate`'s arguments.
+#[derive(clap::Args)]
+pub struct SimulateArgs {
+    /// A scene TOML file, or the name of a built-in scene (see `rivulet scenes`).
+    pub scene: String,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Simulated seconds (default: the scene's duration).
+    #[arg(long)]
     pub seconds: Option<f64>,
+    /// Frames per second (default: the scene's fps).
+    #[arg(long)]
     pub fps: Option<f64>,
+    /// Frame format: ply, vtu (with a .pvd series) or bgeo.
+    #[arg(long, default_value = "ply")]
     pub format: String,
+    /// Replace the contents of an existing output folder.
+    #[arg(long)]
     pub force: bool,
+    /// Continue an interrupted run in --out from its checkpoint.json (or extend a
+    /// finished one with a larger --seconds).
+    #[arg(long, conflicts_with = "force")]
     pub resume: bool,
-    /// The particle limit (default: the scene crate's).
+    /// Refuse scenes estimated above this many particles, fluid and boundary together
+    /// (default 20,000,000).
+    #[arg(long)]
     pub max_particles: Option<u64>,
-    /// Wall seconds between checkpoints (one is always written after the last frame).
-    pub checkpoint_every_s: f64,
+    /// Write checkpoint.json after the first frame that ends this many seconds of wall
+    /// time after the last one (and always after the last frame).
+    #[arg(long, default_value_t = rivulet_dataset::CHECKPOINT_EVERY.as_secs_f64())]
+    pub checkpoint_every: f64,
 }
 
 /// `rivulet simulate`.
-pub fn simulate(scene_name: &str, out: &Path, opts: &SimulateOptions) -> Result<SimulationSummary> {
-    let format: FrameFormat = opts
+pub fn simulate(args: &SimulateArgs) -> Result<SimulationSummary> {
+    let out = args.out.as_path();
+    let format: FrameFormat = args
         .format
         .parse()
         .map_err(|e| anyhow::anyhow!("--format: {e}"))?;
     let job = SimulationJob {
-        scene: Scene::load_or_builtin(scene_name)?,
+        scene: Scene::load_or_builtin(&args.scene)?,
         out,
-        seconds: opts.seconds,
-        fps: opts.fps,
+        seconds: args.seconds,
+        fps: args.fps,
         format,
-        force: opts.force,
-        resume: opts.resume,
-        max_particles: opts.max_particles,
-        checkpoint_every_s: opts.checkpoint_every_s,
+        force: args.force,
+        resume: args.resume,
+        max_particles: args.max_particles,
+        checkpoint_every_s: args.checkpoint_every,
     };
     let mut pb: Option<ProgressBar> = None;
     let mut last_msg = Instant::now();
@@ -224,31 +245,46 @@ pub fn dataset_stats(dir: &Path, json: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
+/// `rivulet import-splishsplash`'s arguments.
+#[derive(clap::Args)]
+pub struct ImportArgs {
+    /// Folder with ParticleData_Fluid_N.bgeo / .vtk frames.
+    pub frames: PathBuf,
+    /// Boundary OBJ in world coordinates, normals into the fluid (repeatable).
+    #[arg(long = "boundary")]
+    pub boundaries: Vec<PathBuf>,
+    /// The frames' export rate (SPlisHSPlasH's dataExportFPS).
+    #[arg(long)]
+    pub fps: f64,
+    #[arg(long, default_value_t = 0.025)]
+    pub radius: f32,
+    #[arg(long, default_value_t = 1000.0)]
+    pub density: f32,
+    #[arg(long, default_value_t = 0.01)]
+    pub viscosity: f32,
+    /// The output scene file (.safetensors).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub force: bool,
+}
+
 /// `rivulet import-splishsplash`.
-#[allow(clippy::too_many_arguments)]
-pub fn import_splishsplash(
-    frames: PathBuf,
-    boundaries: Vec<PathBuf>,
-    fps: f64,
-    radius: f32,
-    density: f32,
-    viscosity: f32,
-    out: &Path,
-    force: bool,
-) -> Result<()> {
-    if out.exists() && !force {
+pub fn import_splishsplash(args: &ImportArgs) -> Result<()> {
+    let out = &args.out;
+    if out.exists() && !args.force {
         bail!(
             "{}: exists; choose another --out or pass --force to replace it",
             out.display()
         );
     }
     let record = rivulet_dataset::import_splishsplash(&ImportOptions {
-        frames,
-        boundaries,
-        fps,
-        particle_radius: radius,
-        density,
-        viscosity,
+        frames: args.frames.clone(),
+        boundaries: args.boundaries.clone(),
+        fps: args.fps,
+        particle_radius: args.radius,
+        density: args.density,
+        viscosity: args.viscosity,
         seed: 0,
     })?;
     record.write(out)?;

@@ -51,36 +51,7 @@ enum Command {
     /// velocities, fine-tuning, a prediction, report.html and summary.json.
     Run(Box<pipeline_commands::RunArgs>),
     /// Simulates a scene with the reference DFSPH solver and writes its frames.
-    Simulate {
-        /// A scene TOML file, or the name of a built-in scene (see `rivulet scenes`).
-        scene: String,
-        #[arg(long)]
-        out: PathBuf,
-        /// Simulated seconds (default: the scene's duration).
-        #[arg(long)]
-        seconds: Option<f64>,
-        /// Frames per second (default: the scene's fps).
-        #[arg(long)]
-        fps: Option<f64>,
-        /// Frame format: ply, vtu (with a .pvd series) or bgeo.
-        #[arg(long, default_value = "ply")]
-        format: String,
-        /// Replace the contents of an existing output folder.
-        #[arg(long)]
-        force: bool,
-        /// Continue an interrupted run in --out from its checkpoint.json (or extend a
-        /// finished one with a larger --seconds).
-        #[arg(long, conflicts_with = "force")]
-        resume: bool,
-        /// Refuse scenes estimated above this many particles, fluid and boundary together
-        /// (default 20,000,000).
-        #[arg(long)]
-        max_particles: Option<u64>,
-        /// Write checkpoint.json after the first frame that ends this many seconds of wall
-        /// time after the last one (and always after the last frame).
-        #[arg(long, default_value_t = rivulet_dataset::CHECKPOINT_EVERY.as_secs_f64())]
-        checkpoint_every: f64,
-    },
+    Simulate(commands::SimulateArgs),
     /// Lists the built-in scenes, or prints one (`rivulet scenes dam_break`); with `--obj DIR`,
     /// writes the scene's solids (a built-in scene or a scene file) as OBJ meshes.
     Scenes {
@@ -133,27 +104,7 @@ enum Command {
     /// Trains the CConv network on a dataset (checkpoints; --resume continues bit for bit).
     Train(cconv_commands::TrainArgs),
     /// Turns a SPlisHSPlasH output folder (BGEO or VTK frames) into a dataset scene file.
-    ImportSplishsplash {
-        /// Folder with ParticleData_Fluid_N.bgeo / .vtk frames.
-        frames: PathBuf,
-        /// Boundary OBJ in world coordinates, normals into the fluid (repeatable).
-        #[arg(long = "boundary")]
-        boundaries: Vec<PathBuf>,
-        /// The frames' export rate (SPlisHSPlasH's dataExportFPS).
-        #[arg(long)]
-        fps: f64,
-        #[arg(long, default_value_t = 0.025)]
-        radius: f32,
-        #[arg(long, default_value_t = 1000.0)]
-        density: f32,
-        #[arg(long, default_value_t = 0.01)]
-        viscosity: f32,
-        /// The output scene file (.safetensors).
-        #[arg(long)]
-        out: PathBuf,
-        #[arg(long)]
-        force: bool,
-    },
+    ImportSplishsplash(commands::ImportArgs),
     /// Renders particle frames to PNG (and depth, masks, MP4) from a pinhole camera.
     Render(vision_commands::RenderArgs),
     /// Frames or a video → fluid masks and a particle cloud per frame (§3.1).
@@ -199,30 +150,7 @@ fn main() {
             },
         ),
         Command::Run(args) => pipeline_commands::run(&args).map(|_| ()),
-        Command::Simulate {
-            scene,
-            out,
-            seconds,
-            fps,
-            format,
-            force,
-            resume,
-            max_particles,
-            checkpoint_every,
-        } => commands::simulate(
-            &scene,
-            &out,
-            &commands::SimulateOptions {
-                seconds,
-                fps,
-                format,
-                force,
-                resume,
-                max_particles,
-                checkpoint_every_s: checkpoint_every,
-            },
-        )
-        .map(|_| ()),
+        Command::Simulate(args) => commands::simulate(&args).map(|_| ()),
         Command::Scenes { name, obj } => commands::scenes(name.as_deref(), obj.as_deref()),
         Command::Convert {
             input,
@@ -237,18 +165,7 @@ fn main() {
         Command::Eval(args) => cconv_commands::eval(args),
         Command::Predict(args) => cconv_commands::predict(args),
         Command::Compare(args) => cconv_commands::compare(args),
-        Command::ImportSplishsplash {
-            frames,
-            boundaries,
-            fps,
-            radius,
-            density,
-            viscosity,
-            out,
-            force,
-        } => commands::import_splishsplash(
-            frames, boundaries, fps, radius, density, viscosity, &out, force,
-        ),
+        Command::ImportSplishsplash(args) => commands::import_splishsplash(&args),
         Command::Render(a) => vision_commands::render(&a),
         Command::Reconstruct(a) => vision_commands::reconstruct(&a),
         Command::EvalRecon(a) => vision_commands::eval_recon(&a).map(|_| ()),
