@@ -106,8 +106,12 @@ pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
     let r = scene.solver.particle_radius;
     let spacing = 2.0 * r;
     let plate = images::read_rgb(&files.plate)?;
-    let segmentations =
-        [SegmentMethod::Colour, SegmentMethod::Structure].map(SegmentOptions::for_method);
+    let segmentations = [
+        SegmentMethod::Colour,
+        SegmentMethod::Structure,
+        SegmentMethod::Learned,
+    ]
+    .map(SegmentOptions::for_method);
     let mut out = Vec::new();
     for (f, (m, t)) in files
         .frames
