@@ -1,0 +1,39 @@
+#!/usr/bin/env python3
+"""Copies of an energy model that differ only in the Verlet skin of their solver.
+
+The skin changes how often the solve's neighbour lists are rebuilt and the order in which
+pairs are summed, not the physics (the lists stay exact), so the copies' rollouts differ
+only by floating-point rounding. `rivulet compare` over them measures how far rounding alone
+moves each metric: the floor below which a ratio in Table 3 means nothing.
+
+    python3 bench/chaos_floor.py models/energy_default.safetensors OUT_DIR
+    rivulet --threads 1 compare --models OUT_DIR/skin50.safetensors \
+        OUT_DIR/skin20.safetensors OUT_DIR/skin10.safetensors --data data/default
+"""
+import json
+import os
+import struct
+import sys
+
+
+def main():
+    src, out = sys.argv[1], sys.argv[2]
+    data = open(src, "rb").read()
+    n = struct.unpack("<Q", data[:8])[0]
+    header = json.loads(data[8 : 8 + n])
+    body = data[8 + n :]
+    meta = json.loads(header["__metadata__"]["rivulet"])
+    r = meta["solver"]["particle_radius"]
+    os.makedirs(out, exist_ok=True)
+    for name, skin in [("skin50", 0.5 * r), ("skin20", 0.2 * r), ("skin10", 0.1 * r)]:
+        meta["solver"]["skin"] = round(skin, 6)
+        h = dict(header)
+        h["__metadata__"] = dict(header["__metadata__"], rivulet=json.dumps(meta))
+        hb = json.dumps(h).encode()
+        hb += b" " * ((8 - len(hb) % 8) % 8)
+        with open(os.path.join(out, name + ".safetensors"), "wb") as f:
+            f.write(struct.pack("<Q", len(hb)) + hb + body)
+
+
+if __name__ == "__main__":
+    main()
