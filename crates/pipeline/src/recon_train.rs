@@ -89,9 +89,10 @@ impl ClipFiles {
 }
 
 /// The training frames of one clip: its camera and its scene's container, the mid-surface of
-/// its true particles (`truth/`) as the target, and each frame three times, with its true
-/// mask and with the masks of both segmentations against the clean plate
-/// (`background/background.png`), so that the network learns from the masks it will see.
+/// its true particles (`truth/`) as the target, and each frame four times, with its true
+/// mask and with the masks of the colour, structure and learned (shipped) segmentations
+/// against the clean plate (`background/background.png`), so that the network learns from
+/// the masks it will see.
 pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
     let files = ClipFiles::of(dir, ClipNeeds::Truth)?;
     let camera = Camera::load(&dir.join("camera.toml"))?;
