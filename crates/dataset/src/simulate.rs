@@ -16,7 +16,7 @@ use serde::Serialize;
 use crate::DatasetError;
 
 /// `summary.json` of a simulation.
-#[derive(Serialize)]
+#[derive(Debug, Serialize)]
 pub struct SimulationSummary {
     pub scene: String,
     pub status: String,
