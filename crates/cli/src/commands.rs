@@ -9,6 +9,7 @@ use rivulet_dataset::{
     generate, run_simulation, DatasetOptions, ImportOptions, SimulationEvent, SimulationJob,
     SimulationSummary,
 };
+use rivulet_particles::output::refuse_existing_file;
 use rivulet_particles::FrameFormat;
 use rivulet_scene::Scene;
 
@@ -272,12 +273,7 @@ pub struct ImportArgs {
 /// `rivulet import-splishsplash`.
 pub fn import_splishsplash(args: &ImportArgs) -> Result<()> {
     let out = &args.out;
-    if out.exists() && !args.force {
-        bail!(
-            "{}: exists; choose another --out or pass --force to replace it",
-            out.display()
-        );
-    }
+    refuse_existing_file(out, args.force)?;
     let record = rivulet_dataset::import_splishsplash(&ImportOptions {
         frames: args.frames.clone(),
         boundaries: args.boundaries.clone(),
@@ -300,9 +296,7 @@ pub fn import_splishsplash(args: &ImportArgs) -> Result<()> {
 
 /// `rivulet convert`.
 pub fn convert(input: &Path, output: &Path, force: bool) -> Result<()> {
-    if output.exists() && !force {
-        bail!("{}: exists; pass --force to replace it", output.display());
-    }
+    refuse_existing_file(output, force)?;
     let set = rivulet_particles::read_particles(input)?;
     rivulet_particles::write_particles(output, &set)?;
     eprintln!(

@@ -6,11 +6,10 @@ use std::time::Instant;
 use anyhow::{bail, Result};
 use rivulet_matching::velocity::{Method, VelocityOptions};
 use rivulet_matching::AssignmentOptions;
+use rivulet_particles::output::refuse_existing_file;
 use rivulet_particles::write_json;
 use rivulet_pipeline::velocity_eval::{self, EvalVelocityParams};
-use rivulet_pipeline::velocity_files::{
-    match_files, refuse_existing, velocity_between_files, velocity_folder,
-};
+use rivulet_pipeline::velocity_files::{match_files, velocity_between_files, velocity_folder};
 use rivulet_scene::Scene;
 
 use crate::commands::bar;
@@ -160,7 +159,7 @@ pub fn velocity(args: &VelocityArgs) -> Result<()> {
             args.from.display()
         );
     };
-    refuse_existing(&args.out, args.force)?;
+    refuse_existing_file(&args.out, args.force)?;
     let started = Instant::now();
     let (set, assignment) = velocity_between_files(&args.from, to, &opts)?;
     rivulet_particles::formats::ply::write(&args.out, &set)?;
@@ -183,9 +182,9 @@ pub fn velocity(args: &VelocityArgs) -> Result<()> {
 
 /// `rivulet match`.
 pub fn match_clouds(args: &MatchArgs) -> Result<()> {
-    refuse_existing(&args.out, args.force)?;
+    refuse_existing_file(&args.out, args.force)?;
     if let Some(j) = &args.json {
-        refuse_existing(j, args.force)?;
+        refuse_existing_file(j, args.force)?;
     }
     let record = match_files(&args.from, &args.to, &args.out, &args.assignment.options())?;
     if let Some(j) = &args.json {
@@ -205,7 +204,7 @@ pub fn match_clouds(args: &MatchArgs) -> Result<()> {
 /// `rivulet eval-velocity`: Table 2 on scenes simulated by the reference solver.
 pub fn eval_velocity(args: &EvalVelocityArgs) -> Result<()> {
     if let Some(j) = &args.json {
-        refuse_existing(j, args.force)?;
+        refuse_existing_file(j, args.force)?;
     }
     let names: Vec<String> = if args.scenes.is_empty() {
         rivulet_scene::FALLING_SHAPES.map(String::from).to_vec()

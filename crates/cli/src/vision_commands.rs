@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
-use rivulet_particles::output::{prepare_output_dir, resume_output_dir};
+use rivulet_particles::output::{prepare_output_dir, refuse_existing_file, resume_output_dir};
 use rivulet_particles::write_json;
 use rivulet_pipeline::recon_eval::{EvalReconParams, EvalRow};
 use rivulet_scene::Scene;
@@ -389,9 +389,7 @@ pub fn eval_recon(args: &EvalReconArgs) -> Result<Vec<EvalRow>> {
         .chain(clip_names)
         .filter_map(|n| Some(args.pictures.as_ref()?.join(format!("{}.png", n?))));
     for p in args.json.iter().cloned().chain(pictures) {
-        if p.exists() && !args.force {
-            bail!("{}: exists; pass --force to replace it", p.display());
-        }
+        refuse_existing_file(&p, args.force)?;
     }
     let _lock = prepare_output_dir(&args.work, args.force, false)?;
     let rows = rivulet_pipeline::recon_eval::eval_recon(&EvalReconParams {
@@ -448,9 +446,7 @@ pub struct TrainReconArgs {
 
 /// `rivulet train-recon`: the learned reconstruction trained on clip folders.
 pub fn train_recon(args: &TrainReconArgs) -> Result<()> {
-    if args.out.exists() && !args.force {
-        bail!("{}: exists; pass --force to replace it", args.out.display());
-    }
+    refuse_existing_file(&args.out, args.force)?;
     let opts = TrainOptions {
         iterations: args.iterations,
         learning_rate: args.lr,
@@ -508,9 +504,7 @@ pub struct TrainSegmentArgs {
 
 /// `rivulet train-segment`: the learned segmenter trained on clip folders.
 pub fn train_segment(args: &TrainSegmentArgs) -> Result<()> {
-    if args.out.exists() && !args.force {
-        bail!("{}: exists; pass --force to replace it", args.out.display());
-    }
+    refuse_existing_file(&args.out, args.force)?;
     if args.iterations == 0 || args.batch == 0 {
         bail!("--iterations and --batch must be positive");
     }

@@ -19,6 +19,15 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LockError + '_ {
     }
 }
 
+/// Refuses to replace the file `path` unless `force`: what every command that writes one
+/// file (a model, a converted frame, a JSON table, a video) checks before any work.
+pub fn refuse_existing_file(path: &Path, force: bool) -> Result<(), LockError> {
+    if path.exists() && !force {
+        return Err(refused(path, "exists; pass --force to replace it"));
+    }
+    Ok(())
+}
+
 /// The marker a folder written by `rivulet demo` carries, so a rerun may replace it.
 pub const DEMO_MARKER: &str = ".rivulet-demo";
 
@@ -101,4 +110,28 @@ pub fn resume_output_dir(dir: &Path) -> Result<OutputLock, LockError> {
 /// outlives the job (`kill -9` included), and nothing else creates it.
 pub fn started_here(dir: &Path) -> bool {
     dir.join(LOCK_FILE).is_file()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_existing_file_is_refused_by_name_unless_forced() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.safetensors");
+        refuse_existing_file(&path, false).unwrap();
+        std::fs::write(&path, b"x").unwrap();
+        let e = refuse_existing_file(&path, false).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            format!("{}: exists; pass --force to replace it", path.display())
+        );
+        refuse_existing_file(&path, true).unwrap();
+        assert_eq!(
+            std::fs::read(&path).unwrap(),
+            b"x",
+            "checking never touches it"
+        );
+    }
 }

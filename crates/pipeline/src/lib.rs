@@ -77,6 +77,8 @@ pub enum PipelineError {
     #[error(transparent)]
     Format(#[from] rivulet_particles::FormatError),
     #[error(transparent)]
+    Lock(#[from] rivulet_particles::LockError),
+    #[error(transparent)]
     Scene(#[from] rivulet_scene::SceneError),
     #[error(transparent)]
     Model(#[from] rivulet_cconv::model::ModelError),

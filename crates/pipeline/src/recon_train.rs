@@ -119,14 +119,7 @@ pub fn clip_frames(dir: &Path) -> Result<Vec<TrainingFrame>, PipelineError> {
         .iter()
         .zip(files.masks.iter().zip(&files.truth))
     {
-        let rgb = images::read_rgb(f)?;
-        let mask = images::read_mask(m)?;
-        if mask.dimensions() != rgb.dimensions() || plate.dimensions() != rgb.dimensions() {
-            return Err(file_error(
-                f,
-                "the frame, its mask and the clean plate differ in size".to_string(),
-            ));
-        }
+        let (rgb, mask) = read_frame_and_mask(f, m, &plate)?;
         let particles = crate::recon_eval::read_positions(std::slice::from_ref(t))?.remove(0);
         let z = learned::mid_depth_map(&view, &particles, r, rgb.dimensions());
         out.push(TrainingFrame::new(
@@ -229,14 +222,7 @@ pub fn train_segmenter(
         let files = ClipFiles::of(dir, ClipNeeds::Masks)?;
         let plate = images::read_rgb(&files.plate)?;
         for (f, m) in files.frames.iter().zip(&files.masks) {
-            let rgb = images::read_rgb(f)?;
-            let mask = images::read_mask(m)?;
-            if mask.dimensions() != rgb.dimensions() || plate.dimensions() != rgb.dimensions() {
-                return Err(file_error(
-                    f,
-                    "the frame, its mask and the clean plate differ in size".to_string(),
-                ));
-            }
+            let (rgb, mask) = read_frame_and_mask(f, m, &plate)?;
             samples.add_frame(&rgb, &plate, &mask, SEGMENT_PIXELS_PER_CLASS, &mut rng);
             frames += 1;
         }
@@ -259,6 +245,23 @@ pub fn train_segmenter(
         net.metadata.insert(k.into(), v);
     }
     Ok((net, log))
+}
+
+/// A clip's frame and its true mask, both the size of the clean plate `plate` (checked).
+fn read_frame_and_mask(
+    frame: &Path,
+    mask: &Path,
+    plate: &image::RgbImage,
+) -> Result<(image::RgbImage, image::GrayImage), PipelineError> {
+    let rgb = images::read_rgb(frame)?;
+    let mask = images::read_mask(mask)?;
+    if mask.dimensions() != rgb.dimensions() || plate.dimensions() != rgb.dimensions() {
+        return Err(file_error(
+            frame,
+            "the frame, its mask and the clean plate differ in size",
+        ));
+    }
+    Ok((rgb, mask))
 }
 
 /// The folder names of `clips`, for a model's metadata.

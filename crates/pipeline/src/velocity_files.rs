@@ -7,21 +7,11 @@ use std::time::Instant;
 
 use rivulet_matching::velocity::{infer_velocities, VelocityOptions};
 use rivulet_matching::{optimal_assignment, Assignment, AssignmentOptions};
+use rivulet_particles::output::refuse_existing_file;
 use rivulet_particles::{read_particles, FrameFormat, FrameWriter, ParticleSet};
 use serde::Serialize;
 
 use crate::{file_error, PipelineError};
-
-/// Refuses to replace `path` unless `force`.
-pub fn refuse_existing(path: &Path, force: bool) -> Result<(), PipelineError> {
-    if path.exists() && !force {
-        return Err(file_error(
-            path,
-            "exists; choose another path or pass --force to replace it",
-        ));
-    }
-    Ok(())
-}
 
 /// A particle file that must hold particles.
 fn read_cloud(path: &Path) -> Result<ParticleSet, PipelineError> {
@@ -111,7 +101,7 @@ pub fn velocity_folder(
 ) -> Result<usize, PipelineError> {
     let frames = numbered_frames(dir)?;
     for (k, _) in &frames[..frames.len() - 1] {
-        refuse_existing(&out.join(format!("velocity_{k:05}.ply")), force)?;
+        refuse_existing_file(&out.join(format!("velocity_{k:05}.ply")), force)?;
     }
     let mut writer = FrameWriter::new(out, FrameFormat::Ply, "velocity")?;
     let pairs = frames.len() - 1;

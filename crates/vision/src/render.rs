@@ -478,9 +478,7 @@ pub fn render_simulation(
         return Err(VisionError::invalid(job.simdir, "no fluid_*.ply/.vtu/.bgeo frames").into());
     }
     if let Some((video, _)) = job.video {
-        if video.exists() && !job.force {
-            return Err(VisionError::invalid(video, "exists; pass --force to replace it").into());
-        }
+        rivulet_particles::output::refuse_existing_file(video, job.force)?;
     }
     let _lock = rivulet_particles::output::prepare_output_dir(job.out, job.force, false)?;
     started(frames.len());
