@@ -1,7 +1,7 @@
 //! `rivulet render`, `rivulet reconstruct` and `rivulet eval-recon`: particles ↔ frames
 //! (the paper's §3.1 and Table 1), over the `rivulet-vision` crate.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use rivulet_particles::output::{prepare_output_dir, refuse_existing_file, resume_output_dir};
@@ -89,10 +89,10 @@ pub fn render(args: &RenderArgs) -> Result<()> {
     );
     pb.finish_and_clear();
     let summary = summary?;
-    if summary.ffmpeg_missing {
+    if let (Some(asked), None) = (&args.video, &summary.video) {
         eprintln!(
             "note: ffmpeg is not installed, so no {} was written; the PNG frames are in {} (install ffmpeg, e.g. `apt-get install ffmpeg`, and rerun for an MP4)",
-            args.video.as_deref().unwrap_or(Path::new("video")).display(),
+            asked.display(),
             args.out.display()
         );
     }

@@ -456,11 +456,8 @@ pub struct RenderSummary {
     pub splat_radius: f32,
     pub wall_s: f64,
     pub ms_per_frame: f64,
-    /// The MP4 written, if any.
+    /// The MP4 written; `None` also when one was asked for but ffmpeg is not installed.
     pub video: Option<String>,
-    /// A video was asked for, but ffmpeg is not installed: the PNG frames are all there is.
-    #[serde(skip)]
-    pub ffmpeg_missing: bool,
 }
 
 /// Renders `job.simdir`'s frames into `job.out` ([`render_frames`]), encodes the video
@@ -503,13 +500,11 @@ pub fn render_simulation(
         },
         tick,
     )?;
-    let (mut video, mut ffmpeg_missing) = (None, false);
+    let mut video = None;
     if let Some((path, fps)) = job.video {
         if crate::sequence::ffmpeg_available() {
             crate::sequence::encode_video(job.out, fps, path)?;
             video = Some(path.display().to_string());
-        } else {
-            ffmpeg_missing = true;
         }
     }
     let wall_s = t0.elapsed().as_secs_f64();
@@ -520,7 +515,6 @@ pub fn render_simulation(
         wall_s,
         ms_per_frame: wall_s * 1e3 / frames.len() as f64,
         video,
-        ffmpeg_missing,
     };
     rivulet_particles::write_json(&job.out.join("summary.json"), &summary)?;
     Ok(summary)
