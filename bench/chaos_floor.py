@@ -6,7 +6,7 @@ pairs are summed, not the physics (the lists stay exact), so the copies' rollout
 only by floating-point rounding. `rivulet compare` over them measures how far rounding alone
 moves each metric: the floor below which a ratio in Table 3 means nothing.
 
-    python3 bench/chaos_floor.py models/energy_default.safetensors OUT_DIR
+    python3 bench/chaos_floor.py ENERGY_MODEL.safetensors OUT_DIR   (e.g. models/energy_long.safetensors)
     rivulet --threads 1 compare --models OUT_DIR/skin50.safetensors \
         OUT_DIR/skin20.safetensors OUT_DIR/skin10.safetensors --data data/default
 """

@@ -1,7 +1,7 @@
 #!/bin/bash
 # Prediction against ground truth, with and without fine-tuning, with and without the
-# constraint solve and the boundary projection, and with the end-to-end trained energy
-# model, on the §4.4 scene and on two scenes in no training set.
+# constraint solve and the boundary projection, and with the CConv model and the solve after
+# it (no end-to-end training), on the §4.4 scene and on two scenes in no training set.
 #   bash bench/pipeline/compare.sh RIVULET_BINARY WORK_DIR
 # Each scene: the reference solver simulates 1 s, `render` films it, the solver goes on to
 # 4 s (the truth), then `rivulet run` predicts 150 frames (3 s) in six variants.
@@ -22,7 +22,7 @@ for scene in cube_obstacles "$HERE/sphere_hemisphere.toml" "$HERE/column_torus.t
   for v in "ft20:--finetune-iterations 20" "ft0:--finetune-iterations 0" \
       "ft20_noproj:--finetune-iterations 20 --no-project-boundary" \
       "ft20_cconv:--finetune-iterations 20 --no-constrain --no-project-boundary" \
-      "ft20_e2e:--finetune-iterations 20 --model $HERE/../../models/energy_next.safetensors" \
+      "ft20_cconv_solve:--finetune-iterations 20 --model default-cconv" \
       "ft20_relax:--finetune-iterations 20 --relax"; do
     tag=${v%%:*}; flags=${v#*:}
     rm -rf "$D/run_$tag"

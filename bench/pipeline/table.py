@@ -4,7 +4,7 @@ W = sys.argv[1]
 print("| scene | variant | Chamfer to truth, mean over predicted frames (m²) | at frames 10 / 50 / 150 | fine-tune err_n1 before → after (m) | penetrations | left out in solids | density err avg % | predict s |")
 print("|---|---|---|---|---|---|---|---|---|")
 for scene in sorted(os.listdir(W)):
-    for tag in ["ft0", "ft20", "ft20_noproj", "ft20_cconv", "ft20_e2e", "ft20_relax"]:
+    for tag in ["ft0", "ft20", "ft20_noproj", "ft20_cconv", "ft20_cconv_solve", "ft20_relax"]:
         p = os.path.join(W, scene, "run_" + tag, "summary.json")
         if not os.path.exists(p):
             continue

@@ -18,9 +18,10 @@ use crate::network::{Architecture, CConvNet};
 pub const MODEL_FORMAT: &str = "rivulet-cconv-model-1";
 pub const METADATA_KEY: &str = "rivulet";
 
-/// The shipped default model (trained by `rivulet train` with the default configuration on
-/// the default dataset; see the README).
-pub static DEFAULT_MODEL: &[u8] = include_bytes!("../../../models/cconv_default.safetensors");
+/// The shipped default model: `models/cconv_next.safetensors`, trained by `rivulet train
+/// --config models/cconv_next.toml` (the default configuration, 10,000 iterations) on the
+/// default dataset; its metadata records the cost, and the README the command.
+pub static DEFAULT_MODEL: &[u8] = include_bytes!("../../../models/cconv_next.safetensors");
 
 /// A model error, naming the file.
 #[derive(Debug, thiserror::Error)]

@@ -180,16 +180,13 @@ fn reconstruct_bad_input_names_the_file() {
     let junk = dir.join("junk.safetensors");
     std::fs::write(&junk, b"not a model").unwrap();
     let cconv_model =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv_default.safetensors");
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv_next.safetensors");
     for (model, out_dir, expected) in [
         (&junk, "o4c", ["junk.safetensors", "not a safetensors"]),
         (
             &cconv_model,
             "o4d",
-            [
-                "cconv_default.safetensors",
-                "not a reconstruction depth model",
-            ],
+            ["cconv_next.safetensors", "not a reconstruction depth model"],
         ),
     ] {
         let (ok, text) = run(&[

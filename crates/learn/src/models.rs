@@ -26,10 +26,10 @@ pub const DEFAULT_WINNER: &str = DEFAULT_ENERGY;
 pub const ENERGY_METHOD: &str = "energy";
 
 /// The shipped energy model: a CConv network trained end to end through the constraint
-/// solve of its `solver` configuration (`method = "energy"`; trained by
-/// `models/energy_default.toml`).
-pub static ENERGY_DEFAULT_MODEL: &[u8] =
-    include_bytes!("../../../models/energy_default.safetensors");
+/// solve of its `solver` configuration (`method = "energy"`): `models/energy_long.safetensors`,
+/// the shipped CConv network fine-tuned 200 iterations through the solve by
+/// `models/energy_long.toml`.
+pub static ENERGY_DEFAULT_MODEL: &[u8] = include_bytes!("../../../models/energy_long.safetensors");
 
 /// The learned predictor a model file declares.
 pub enum LearnedPredictor {
@@ -243,7 +243,7 @@ pub fn untrained_energy_model(config: &SolverConfig) -> Result<Vec<u8>, LearnErr
     let mut info = energy_model_info(&base.info, config)?;
     info.notes.insert(
         UNTRAINED_NOTE.into(),
-        "NOT trained end to end: the shipped CConv network (models/cconv_default.safetensors) \
+        "NOT trained end to end: the shipped CConv network (models/cconv_next.safetensors) \
          followed by the constraint solve, with no training through it; a model trained with \
          the solve in the loop will replace this file (same format)"
             .into(),

@@ -46,7 +46,7 @@ fn the_shipped_energy_model_is_what_its_example_writes() {
     if m.info.notes.contains_key(UNTRAINED_NOTE) {
         assert!(
             untrained_energy_default().unwrap() == ENERGY_DEFAULT_MODEL,
-            "models/energy_default.safetensors is stale: rerun `cargo run --release -p rivulet-learn --example energy_default`"
+            "the shipped energy model is stale: rerun `cargo run --release -p rivulet-learn --example energy_default`"
         );
     }
 }
