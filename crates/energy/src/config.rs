@@ -57,6 +57,13 @@ pub struct SolverConfig {
     /// Stop when the constraint energy c falls below this (the weighted sum over particles
     /// of squared violations, so it grows with the particle count).
     pub c_threshold: f64,
+    /// With n fluid particles, also stop when c < n × this while the boundary part of c
+    /// is below `c_threshold`: a mean squared density violation per particle, the way
+    /// DFSPH stops on the average density error, so that a large scene is not held to a
+    /// ten times stricter mean than a small one, while walls keep the absolute bound.
+    /// The default 1e-6 is an RMS violation of 0.1 %; 0 is the paper's Algorithm 2,
+    /// c < c_threshold alone.
+    pub c_threshold_per_particle: f64,
     /// N_max of Algorithm 2; 0 only evaluates.
     pub max_iterations: u32,
     /// ε of eq. 9 and Algorithm 2 line 7 (the relaxation against vanishing gradients).
@@ -96,6 +103,7 @@ impl Default for SolverConfig {
             kernel_radius: 4.0 * r,
             density_kernel: DensityKernel::CubicSpline,
             c_threshold: 1e-4,
+            c_threshold_per_particle: 1e-6,
             max_iterations: 50,
             epsilon: 1e-6,
             density_weight: 1.0,
@@ -141,6 +149,15 @@ impl SolverConfig {
         let c = self.c_threshold;
         if !(c.is_finite() && c >= 0.0) {
             return Err(bad("c_threshold", c, "finite, ≥ 0".into()));
+        }
+        let t = self.c_threshold_per_particle;
+        // 1e-2 is an RMS violation of 10 %: beyond it the solve would stop on any state.
+        if !(t.is_finite() && (0.0..=1e-2).contains(&t)) {
+            return Err(bad(
+                "c_threshold_per_particle",
+                t,
+                "0 ≤ value ≤ 1e-2 (an RMS violation of 10 %)".into(),
+            ));
         }
         if self.max_iterations > 100_000 {
             return Err(bad(
@@ -251,6 +268,20 @@ mod tests {
                 "c_threshold",
                 SolverConfig {
                     c_threshold: -1e-3,
+                    ..Default::default()
+                },
+            ),
+            (
+                "c_threshold_per_particle",
+                SolverConfig {
+                    c_threshold_per_particle: -1e-7,
+                    ..Default::default()
+                },
+            ),
+            (
+                "c_threshold_per_particle",
+                SolverConfig {
+                    c_threshold_per_particle: 0.5,
                     ..Default::default()
                 },
             ),

@@ -248,8 +248,10 @@ impl Solver {
     /// w_i = 1/a_i: the constraints are projected in the metric Σ a_i‖Y_i − Ŷ_i‖², so
     /// confident particles move less (mass-weighted PBD started from Ŷ).
     ///
-    /// Iterates c = f_c(Y) and stops when c < c_threshold or after N_max steps. Returns the
-    /// last iterate when converged, else the one with the lowest c.
+    /// Iterates c = f_c(Y) and stops when c < c_threshold (or, with
+    /// `c_threshold_per_particle` = τ, when c < n·τ with its boundary part below
+    /// c_threshold) or after N_max steps. Returns the last iterate when converged, else the
+    /// one with the lowest c.
     pub fn solve_dynamics(
         &self,
         x: &[Vec3],
@@ -288,6 +290,11 @@ impl Solver {
             Ok((parts, cv, p, ratios))
         };
         let (mut parts, mut cv, mut p, mut ratios) = eval(&y, &mut nb, None)?;
+        let per_particle_bound = cfg.c_threshold_per_particle * x.len() as f64;
+        let met = |(density, boundary): (f64, f64)| {
+            let c = density + boundary;
+            c < cfg.c_threshold || (boundary < cfg.c_threshold && c < per_particle_bound)
+        };
         // (c, its parts, Y) of the lowest c so far.
         let mut best: Option<(f64, (f64, f64), Vec<Vec3>)> = None;
         let mut history = Vec::new();
@@ -299,7 +306,10 @@ impl Solver {
             if best.as_ref().is_none_or(|b| c < b.0) {
                 best = Some((c, parts, y.clone()));
             }
-            if c < cfg.c_threshold {
+            if met(parts) {
+                // The last iterate, even where an earlier one had a lower c with a wall
+                // violated beyond c_threshold.
+                best = Some((c, parts, y.clone()));
                 converged = true;
                 break;
             }
@@ -365,7 +375,6 @@ impl Solver {
             (parts, cv, p, ratios, y) = (parts1, cv1, p1, ratios1, y1);
             iterations += 1;
         }
-        // Converged: the last iterate is also the best (every earlier c ≥ c_threshold).
         let (_, (density, boundary), y) = best.expect("one evaluation");
         check_finite("Y", &y).map_err(|_| EnergyError::Overflow("update"))?;
         // The terms with the wall pairs the solve used (they are chosen when the lists are

@@ -381,6 +381,9 @@ fn c_falls_monotonically_on_a_squeezed_block_for_every_method() {
             method,
             jacobi_gradient: grad,
             max_iterations: 200,
+            // The absolute rule of Algorithm 2, checked below; the per-particle bound has
+            // its own test.
+            c_threshold_per_particle: 0.0,
             ..Default::default()
         };
         let s = free_solver(cfg.clone());
@@ -405,6 +408,60 @@ fn c_falls_monotonically_on_a_squeezed_block_for_every_method() {
             sol.iterations, sol.history[0], c
         );
     }
+}
+
+#[test]
+fn a_per_particle_threshold_stops_on_the_mean_violation_and_keeps_the_walls() {
+    // A squeezed block resting in a box, its bottom layer pushed r/2 into the floor: the
+    // density and the wall constraints are both violated at the start.
+    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.6, 0.6, 0.6));
+    let b = container(lo, hi);
+    let x = block(Vec3::new(0.1, 0.5 * R, 0.1), [8, 8, 8], 0.9 * S);
+    let absolute = SolverConfig {
+        max_iterations: 200,
+        c_threshold_per_particle: 0.0,
+        ..Default::default()
+    };
+    let tau = SolverConfig::default().c_threshold_per_particle;
+    assert!(tau > 0.0);
+    let per_particle = SolverConfig {
+        c_threshold_per_particle: tau,
+        ..absolute.clone()
+    };
+    let a = solver(absolute.clone(), &b)
+        .solve_dynamics(&x, &zeros(x.len()), None)
+        .unwrap();
+    let s = solver(per_particle, &b);
+    let p = s.solve_dynamics(&x, &zeros(x.len()), None).unwrap();
+    let n = x.len() as f64;
+    assert!(
+        a.converged && p.converged,
+        "{:?} / {:?}",
+        a.history,
+        p.history
+    );
+    assert!(p.history[0] > n * tau, "starts violated: {:?}", p.history);
+    // It stops before the absolute rule, on a state above c_threshold that meets the mean
+    // bound with the walls held to the absolute c_threshold.
+    assert!(
+        p.iterations < a.iterations,
+        "{} / {}",
+        p.iterations,
+        a.iterations
+    );
+    assert!(p.terms.constraint() >= absolute.c_threshold);
+    assert!(p.terms.constraint() < n * tau);
+    assert!(p.terms.boundary < absolute.c_threshold);
+    assert_eq!(p.terms.constraint(), *p.history.last().unwrap());
+    // The iterates are the same; only the stop differs.
+    assert_eq!(p.history[..], a.history[..p.history.len()]);
+    eprintln!(
+        "per-particle τ = {tau:e}: {} iterations (c {:.3e}), absolute: {} (c {:.3e})",
+        p.iterations,
+        p.terms.constraint(),
+        a.iterations,
+        a.terms.constraint()
+    );
 }
 
 #[test]

@@ -3,8 +3,9 @@
 //! followed by the constraint solve of Algorithm 2 ([`Constrained`]), with the
 //! [`SolverConfig`] its `solver` entry holds: the file is the single source of every solver
 //! knob of an energy model (fields it leaves out take `SolverConfig`'s defaults, except
-//! `density_kernel`: model files written before it existed were made with poly6, so an
-//! entry without it reads as poly6).
+//! `density_kernel` and `c_threshold_per_particle`: model files written before they existed
+//! were made with poly6 and with the absolute threshold alone, so an entry without them
+//! reads that way).
 
 use std::path::{Path, PathBuf};
 
@@ -156,6 +157,9 @@ pub fn from_model(m: Model, spec: &str, path: &Path) -> Result<LoadedModel, Lear
 /// What an energy model's `solver` entry without `density_kernel` was made with: the only
 /// kernel before the cubic spline was added.
 const LEGACY_DENSITY_KERNEL: &str = "poly6";
+/// What an entry without `c_threshold_per_particle` was made with: the absolute
+/// c_threshold alone (Algorithm 2 as printed), the only stopping rule before it.
+const LEGACY_C_THRESHOLD_PER_PARTICLE: f64 = 0.0;
 
 /// The checked solver configuration of an energy model (`None` for a CConv model).
 pub fn solver_config(info: &ModelInfo, path: &Path) -> Result<Option<SolverConfig>, LearnError> {
@@ -180,6 +184,9 @@ pub fn solver_config(info: &ModelInfo, path: &Path) -> Result<Option<SolverConfi
                 entry
                     .entry("density_kernel")
                     .or_insert_with(|| LEGACY_DENSITY_KERNEL.into());
+                entry
+                    .entry("c_threshold_per_particle")
+                    .or_insert_with(|| LEGACY_C_THRESHOLD_PER_PARTICLE.into());
             }
             let config: SolverConfig = serde_json::from_value(value)
                 .map_err(|e| file_error(path, format!("solver config: {e}")))?;
@@ -215,10 +222,12 @@ pub fn energy_model_info(base: &ModelInfo, config: &SolverConfig) -> Result<Mode
 }
 
 /// The solver configuration of the shipped energy model: `SolverConfig`'s defaults (the
-/// Jacobi step of eq. 9 on the cubic-spline density, h = 4r, c_threshold 1e-4, N_max 50,
-/// ε 1e-6, unit weights), the setting that measured best on `data/default`'s validation
-/// scenes and `bench/unseen/` (README, "Table 3": poly6, the global step, c_threshold 1e-3,
-/// N_max 10 and h = 3r lost; 1e-3 lets particles a few mm deep into the solids stay there).
+/// Jacobi step of eq. 9 on the cubic-spline density, h = 4r, c_threshold 1e-4 with
+/// c_threshold_per_particle 1e-6, N_max 50, ε 1e-6, unit weights), the setting that
+/// measured best on `data/default`'s validation scenes and `bench/unseen/` (README, "Table
+/// 3": poly6, the global step, c_threshold 1e-3, N_max 10 and h = 3r lost; 1e-3 lets
+/// particles a few mm deep into the solids stay there; the per-particle bound halves the
+/// iterations on the larger held-out scenes at the same errors).
 pub fn energy_default_solver() -> SolverConfig {
     SolverConfig::default()
 }

@@ -157,8 +157,9 @@ fn a_missing_or_bad_solver_configuration_names_the_file_and_the_field() {
             "{what}: {e}"
         );
     }
-    // Fields left out take the defaults, but the density kernel: a model file without it
-    // was written when poly6 was the only one.
+    // Fields left out take the defaults, but the density kernel and the per-particle
+    // stopping bound: a model file without them was written when poly6 and the absolute
+    // c_threshold were the only ones.
     let path = dir.path().join("partial.safetensors");
     let net = model::load("default").unwrap().net;
     model::save(
@@ -174,6 +175,7 @@ fn a_missing_or_bad_solver_configuration_names_the_file_and_the_field() {
         Some(&SolverConfig {
             max_iterations: 7,
             density_kernel: DensityKernel::Poly6,
+            c_threshold_per_particle: 0.0,
             ..Default::default()
         })
     );
@@ -182,9 +184,14 @@ fn a_missing_or_bad_solver_configuration_names_the_file_and_the_field() {
     let old = models::load(&format!("{dir}/../../models/energy_next.safetensors")).unwrap();
     let c = old.solver().unwrap();
     assert_eq!(
-        (c.density_kernel, c.jacobi_gradient),
-        (DensityKernel::Poly6, JacobiGradient::Spiky)
+        (
+            c.density_kernel,
+            c.jacobi_gradient,
+            c.c_threshold_per_particle
+        ),
+        (DensityKernel::Poly6, JacobiGradient::Spiky, 0.0)
     );
+    assert_ne!(SolverConfig::default().c_threshold_per_particle, 0.0);
     let e = models::load("no-such-model").err().unwrap().to_string();
     assert!(e.contains("no-such-model"), "{e}");
 }
