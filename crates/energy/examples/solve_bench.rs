@@ -86,8 +86,8 @@ fn main() {
         .unwrap_or(5)
         .max(1);
     // Optional: c_threshold per particle (c_threshold = n × this), instead of the default.
-    // Either way the absolute rule alone decides (c_threshold_per_particle = 0), as when
-    // the README's table was measured.
+    // Either way the absolute rule alone decides (c_threshold_per_particle = 0), with the
+    // skin of r/2, as when the README's table was measured.
     let per_particle: Option<f64> = std::env::args().nth(2).and_then(|s| s.parse().ok());
     println!(
         "threads {}, medians of {repeats}, c_threshold {}; baselines in the same loop: one neighbour search \
@@ -140,6 +140,7 @@ fn main() {
                     method,
                     c_threshold: per_particle.map_or(defaults.c_threshold, |t| t * x.len() as f64),
                     c_threshold_per_particle: 0.0,
+                    skin: 0.5 * defaults.particle_radius,
                     ..defaults
                 };
                 let h = config.kernel_radius;

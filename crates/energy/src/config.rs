@@ -87,6 +87,8 @@ pub struct SolverConfig {
     pub max_step: f32,
     /// Verlet skin: neighbour lists are built at radius h + skin and reused until some
     /// particle has moved skin/2 (exact, since no pair can come closer than h unlisted).
+    /// The default r/4 measured 3–6 % faster per rollout step than r/2 with the
+    /// per-particle bound (a solve moves its particles little in its few iterations).
     pub skin: f32,
     /// How many times a step that does not lower c is halved before it is taken anyway
     /// (0: the plain λ step of Algorithm 2 / eq. 9).
@@ -115,7 +117,7 @@ impl Default for SolverConfig {
             jacobi_gradient: JacobiGradient::Spiky,
             max_step: r,
             backtracking: 0,
-            skin: 0.5 * r,
+            skin: 0.25 * r,
             min_confidence: 1e-6,
         }
     }
