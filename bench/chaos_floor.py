@@ -10,29 +10,18 @@ moves each metric: the floor below which a ratio in Table 3 means nothing.
     rivulet --threads 1 compare --models OUT_DIR/skin50.safetensors \
         OUT_DIR/skin20.safetensors OUT_DIR/skin10.safetensors --data data/default
 """
-import json
 import os
-import struct
 import sys
+
+from solver_variant import solver_config, write_variant
 
 
 def main():
     src, out = sys.argv[1], sys.argv[2]
-    data = open(src, "rb").read()
-    n = struct.unpack("<Q", data[:8])[0]
-    header = json.loads(data[8 : 8 + n])
-    body = data[8 + n :]
-    meta = json.loads(header["__metadata__"]["rivulet"])
-    r = meta["solver"]["particle_radius"]
+    r = solver_config(src)["particle_radius"]
     os.makedirs(out, exist_ok=True)
     for name, skin in [("skin50", 0.5 * r), ("skin20", 0.2 * r), ("skin10", 0.1 * r)]:
-        meta["solver"]["skin"] = round(skin, 6)
-        h = dict(header)
-        h["__metadata__"] = dict(header["__metadata__"], rivulet=json.dumps(meta))
-        hb = json.dumps(h).encode()
-        hb += b" " * ((8 - len(hb) % 8) % 8)
-        with open(os.path.join(out, name + ".safetensors"), "wb") as f:
-            f.write(struct.pack("<Q", len(hb)) + hb + body)
+        write_variant(src, os.path.join(out, name + ".safetensors"), {"skin": round(skin, 6)})
 
 
 if __name__ == "__main__":

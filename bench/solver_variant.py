@@ -11,17 +11,16 @@ over the original and the copy measures that knob alone.
 
 VALUE is read as JSON (numbers, true/false, "strings" in quotes), else kept as a string.
 rivulet validates the result when it loads it (an unknown field or a value out of range is
-refused there, naming the field).
+refused there, naming the field). `write_variant` is the same for other scripts
+(`bench/chaos_floor.py`).
 """
 import json
 import struct
 import sys
 
 
-def main():
-    if len(sys.argv) < 4:
-        sys.exit(__doc__)
-    src, dst, changes = sys.argv[1], sys.argv[2], sys.argv[3:]
+def write_variant(src, dst, changes):
+    """Writes `src` to `dst` with the solver fields of the dict `changes` set."""
     data = open(src, "rb").read()
     n = struct.unpack("<Q", data[:8])[0]
     header = json.loads(data[8 : 8 + n])
@@ -29,25 +28,41 @@ def main():
     meta = json.loads(header["__metadata__"]["rivulet"])
     if "solver" not in meta:
         sys.exit(f"{src}: not an energy model (no solver configuration)")
-    for change in changes:
+    meta["solver"].update(changes)
+    # The notes say what changed after training, so the file explains itself.
+    notes = meta.setdefault("notes", {})
+    done = notes.get("solver_changed_after_training")
+    said = [f"{k}={json.dumps(v)} (bench/solver_variant.py)" for k, v in changes.items()]
+    notes["solver_changed_after_training"] = "; ".join(([done] if done else []) + said)
+    header["__metadata__"] = dict(header["__metadata__"], rivulet=json.dumps(meta))
+    hb = json.dumps(header).encode()
+    # safetensors keeps the tensor data 8-byte aligned after the header.
+    hb += b" " * ((8 - len(hb) % 8) % 8)
+    with open(dst, "wb") as f:
+        f.write(struct.pack("<Q", len(hb)) + hb + body)
+
+
+def solver_config(path):
+    """The solver entry of a model file (for scripts that derive values from it)."""
+    data = open(path, "rb").read()
+    n = struct.unpack("<Q", data[:8])[0]
+    return json.loads(json.loads(data[8 : 8 + n])["__metadata__"]["rivulet"])["solver"]
+
+
+def main():
+    if len(sys.argv) < 4:
+        sys.exit(__doc__)
+    src, dst = sys.argv[1], sys.argv[2]
+    changes = {}
+    for change in sys.argv[3:]:
         field, sep, value = change.partition("=")
         if not sep:
             sys.exit(f"{change}: expected FIELD=VALUE")
         try:
-            meta["solver"][field] = json.loads(value)
+            changes[field] = json.loads(value)
         except json.JSONDecodeError:
-            meta["solver"][field] = value
-    # The notes say what changed after training, so the file explains itself.
-    notes = meta.setdefault("notes", {})
-    done = notes.get("solver_changed_after_training")
-    notes["solver_changed_after_training"] = "; ".join(
-        ([done] if done else []) + [f"{c} (bench/solver_variant.py)" for c in changes]
-    )
-    header["__metadata__"] = dict(header["__metadata__"], rivulet=json.dumps(meta))
-    hb = json.dumps(header).encode()
-    hb += b" " * ((8 - len(hb) % 8) % 8)
-    with open(dst, "wb") as f:
-        f.write(struct.pack("<Q", len(hb)) + hb + body)
+            changes[field] = value
+    write_variant(src, dst, changes)
 
 
 if __name__ == "__main__":
