@@ -295,7 +295,7 @@ impl Solver {
             let c = density + boundary;
             c < cfg.c_threshold || (boundary < cfg.c_threshold && c < per_particle_bound)
         };
-        // (c, its parts, Y) of the lowest c so far.
+        // (c, its parts, Y) of the lowest c so far, for a solve that does not converge.
         let mut best: Option<(f64, (f64, f64), Vec<Vec3>)> = None;
         let mut history = Vec::new();
         let mut iterations = 0u32;
@@ -303,15 +303,14 @@ impl Solver {
         loop {
             let c = parts.0 + parts.1;
             history.push(c);
-            if best.as_ref().is_none_or(|b| c < b.0) {
-                best = Some((c, parts, y.clone()));
-            }
+            // A converged solve returns this iterate, even where an earlier one had a lower
+            // c with a wall violated beyond c_threshold.
             if met(parts) {
-                // The last iterate, even where an earlier one had a lower c with a wall
-                // violated beyond c_threshold.
-                best = Some((c, parts, y.clone()));
                 converged = true;
                 break;
+            }
+            if best.as_ref().is_none_or(|b| c < b.0) {
+                best = Some((c, parts, y.clone()));
             }
             if iterations >= cfg.max_iterations {
                 break;
@@ -375,7 +374,12 @@ impl Solver {
             (parts, cv, p, ratios, y) = (parts1, cv1, p1, ratios1, y1);
             iterations += 1;
         }
-        let (_, (density, boundary), y) = best.expect("one evaluation");
+        let ((density, boundary), y) = if converged {
+            (parts, y)
+        } else {
+            let (_, parts, y) = best.expect("recorded before N_max ends the loop");
+            (parts, y)
+        };
         check_finite("Y", &y).map_err(|_| EnergyError::Overflow("update"))?;
         // The terms with the wall pairs the solve used (they are chosen when the lists are
         // built, from the path x → x + Y at that time), so they match `history`.
