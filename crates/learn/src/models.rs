@@ -154,12 +154,16 @@ pub fn from_model(m: Model, spec: &str, path: &Path) -> Result<LoadedModel, Lear
     })
 }
 
-/// What an energy model's `solver` entry without `density_kernel` was made with: the only
-/// kernel before the cubic spline was added.
-const LEGACY_DENSITY_KERNEL: &str = "poly6";
-/// What an entry without `c_threshold_per_particle` was made with: the absolute
-/// c_threshold alone (Algorithm 2 as printed), the only stopping rule before it.
-const LEGACY_C_THRESHOLD_PER_PARTICLE: f64 = 0.0;
+/// The solver fields added after energy model files were first written, each with the value
+/// a file without it was made with (not today's default): poly6, the only kernel before the
+/// cubic spline; 0, the absolute c_threshold alone, the only stopping rule before the
+/// per-particle bound. (The skin is not here: it changes rounding only.)
+fn legacy_solver_fields() -> [(&'static str, serde_json::Value); 2] {
+    [
+        ("density_kernel", "poly6".into()),
+        ("c_threshold_per_particle", 0.0.into()),
+    ]
+}
 
 /// The checked solver configuration of an energy model (`None` for a CConv model).
 pub fn solver_config(info: &ModelInfo, path: &Path) -> Result<Option<SolverConfig>, LearnError> {
@@ -181,12 +185,9 @@ pub fn solver_config(info: &ModelInfo, path: &Path) -> Result<Option<SolverConfi
                 )
             })?;
             if let Some(entry) = value.as_object_mut() {
-                entry
-                    .entry("density_kernel")
-                    .or_insert_with(|| LEGACY_DENSITY_KERNEL.into());
-                entry
-                    .entry("c_threshold_per_particle")
-                    .or_insert_with(|| LEGACY_C_THRESHOLD_PER_PARTICLE.into());
+                for (field, made_with) in legacy_solver_fields() {
+                    entry.entry(field).or_insert(made_with);
+                }
             }
             let config: SolverConfig = serde_json::from_value(value)
                 .map_err(|e| file_error(path, format!("solver config: {e}")))?;
