@@ -2,7 +2,7 @@
 //! followed by the constraint solve with `rivulet_learn::models::energy_default_solver` (or
 //! the configuration of SOLVE.toml, `SolverConfig` fields, the rest default), not trained
 //! end to end, for ablations of the solver's knobs. The shipped `default-energy` is trained
-//! end to end (models/energy_default.toml), so OUT is required.
+//! end to end (models/energy_long.toml), so OUT is required.
 //!
 //! `cargo run --release -p rivulet-learn --example energy_default -- OUT.safetensors [SOLVE.toml]`
 

@@ -9,7 +9,7 @@ use rivulet_learn::compare::{run_compare, CompareJob};
 use rivulet_learn::eval::evaluate;
 use rivulet_learn::models::{
     self, energy_default_solver, energy_model_info, untrained_energy_default, LearnedPredictor,
-    DEFAULT_CCONV, DEFAULT_ENERGY, DEFAULT_WINNER, ENERGY_DEFAULT_MODEL, UNTRAINED_NOTE,
+    DEFAULT_CCONV, DEFAULT_ENERGY, DEFAULT_WINNER, UNTRAINED_NOTE,
 };
 use rivulet_learn::train::trained_prediction_loss_weight;
 use rivulet_learn::{Constrained, DensityKernel, Inertial, JacobiGradient, SolverConfig};
@@ -40,15 +40,19 @@ fn shipped_models_load_by_name_as_their_method() {
 }
 
 #[test]
-fn the_shipped_energy_model_is_what_its_example_writes() {
-    let (m, _) = model::decode(ENERGY_DEFAULT_MODEL, Path::new("energy"), &[]).unwrap();
-    // A model trained end to end replaces the file (same format), without the note.
-    if m.info.notes.contains_key(UNTRAINED_NOTE) {
-        assert!(
-            untrained_energy_default().unwrap() == ENERGY_DEFAULT_MODEL,
-            "the shipped energy model is stale: rerun `cargo run --release -p rivulet-learn --example energy_default`"
-        );
-    }
+fn the_untrained_energy_model_is_the_cconv_network_with_the_default_solve() {
+    // What `--example energy_default` writes for the knob ablations: the shipped CConv
+    // network unchanged, the default solver configuration, and the note saying so.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("untrained.safetensors");
+    std::fs::write(&path, untrained_energy_default().unwrap()).unwrap();
+    let u = models::load(path.to_str().unwrap()).unwrap();
+    assert!(matches!(u.predictor, LearnedPredictor::Energy(_)));
+    assert!(u.info.notes.contains_key(UNTRAINED_NOTE));
+    assert_eq!(u.solver(), Some(&energy_default_solver()));
+    let c = models::load(DEFAULT_CCONV).unwrap();
+    assert_eq!(u.net().params, c.net().params);
+    assert_eq!(u.info.iterations, c.info.iterations);
 }
 
 #[test]
