@@ -19,8 +19,9 @@ import struct
 import sys
 
 
-def write_variant(src, dst, changes):
-    """Writes `src` to `dst` with the solver fields of the dict `changes` set."""
+def write_variant(src, dst, changes, said=None):
+    """Writes `src` to `dst` with the solver fields of the dict `changes` set; `said` (the
+    FIELD=VALUE texts as given, by default made from `changes`) goes into the note."""
     data = open(src, "rb").read()
     n = struct.unpack("<Q", data[:8])[0]
     header = json.loads(data[8 : 8 + n])
@@ -32,7 +33,8 @@ def write_variant(src, dst, changes):
     # The notes say what changed after training, so the file explains itself.
     notes = meta.setdefault("notes", {})
     done = notes.get("solver_changed_after_training")
-    said = [f"{k}={json.dumps(v)} (bench/solver_variant.py)" for k, v in changes.items()]
+    said = said or [f"{k}={json.dumps(v)}" for k, v in changes.items()]
+    said = [f"{c} (bench/solver_variant.py)" for c in said]
     notes["solver_changed_after_training"] = "; ".join(([done] if done else []) + said)
     header["__metadata__"] = dict(header["__metadata__"], rivulet=json.dumps(meta))
     hb = json.dumps(header).encode()
@@ -62,7 +64,7 @@ def main():
             changes[field] = json.loads(value)
         except json.JSONDecodeError:
             changes[field] = value
-    write_variant(src, dst, changes)
+    write_variant(src, dst, changes, said=sys.argv[3:])
 
 
 if __name__ == "__main__":
