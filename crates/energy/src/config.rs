@@ -86,7 +86,9 @@ pub struct SolverConfig {
     /// c/ε blow-up of a step where the gradient nearly vanishes).
     pub max_step: f32,
     /// Verlet skin: neighbour lists are built at radius h + skin and reused until some
-    /// particle has moved skin/2 (exact, since no pair can come closer than h unlisted).
+    /// particle has moved skin/2 (exact, since no pair can come closer than h unlisted);
+    /// then the fluid lists are rebuilt, and the boundary lists of the particles that
+    /// moved more than skin/2 since theirs were made (the boundary is static).
     /// The default r/4 measured 3–6 % faster per rollout step than r/2 with the
     /// per-particle bound (a solve moves its particles little in its few iterations).
     pub skin: f32,

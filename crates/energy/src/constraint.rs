@@ -274,6 +274,13 @@ fn rest_boundary_scale(
 }
 
 /// Neighbour lists at candidate positions, built with a skin and reused while valid.
+///
+/// The fluid lists hold while no particle has moved more than skin/2 since they were built
+/// (a pair then moved together by at most the skin). The boundary is static, so a
+/// particle's boundary list holds while that particle alone stays within the skin of where
+/// the list was made: a refresh keeps the boundary lists and wall pairs of the particles
+/// that moved at most skin/2 (they then hold for the next skin/2 as well) and queries the
+/// others again, as Verlet lists against a static set are kept per particle.
 #[derive(Clone, Debug)]
 pub struct Neighborhood {
     /// Fluid neighbours of each fluid particle within h + skin (self excluded).
@@ -282,7 +289,10 @@ pub struct Neighborhood {
     pub(crate) boundary: NeighborLists,
     /// The boundary particles of each fluid particle's non-penetration constraint.
     pub(crate) walls: NeighborLists,
+    /// Where the fluid lists were built.
     built_at: Vec<Vec3>,
+    /// Where each particle's boundary list and wall pairs were made.
+    boundary_at: Vec<Vec3>,
     skin: f32,
 }
 
@@ -293,18 +303,83 @@ fn empty_lists(n: usize) -> NeighborLists {
     }
 }
 
+/// One CSR list from per-particle lists, in particle order.
+fn join_lists<'a>(n: usize, list: impl Fn(usize) -> &'a [u32]) -> NeighborLists {
+    let mut offsets = Vec::with_capacity(n + 1);
+    offsets.push(0u32);
+    let mut indices = Vec::new();
+    for i in 0..n {
+        indices.extend_from_slice(list(i));
+        offsets.push(indices.len() as u32);
+    }
+    NeighborLists { offsets, indices }
+}
+
+/// The fluid lists at `p` within `radius`, self excluded.
+fn fluid_lists(p: &[Vec3], radius: f32) -> NeighborLists {
+    if p.is_empty() {
+        empty_lists(0)
+    } else {
+        CellList::new(p, radius).neighbors(p, radius, true)
+    }
+}
+
+/// The wall pairs of a particle on its path from `x` to `p`: the boundary particles b
+/// within `boundary_search` of the path whose tangent plane x is not more than d_min
+/// behind. `candidates` are its boundary neighbours within `radius` of p.
+///
+/// Every such b lies within |p − x| + boundary_search of p, so for all but the fastest
+/// particles the pairs are a filter of `candidates`; a longer path is covered by queries
+/// along it.
+fn wall_pairs(
+    config: &SolverConfig,
+    boundary: &BoundarySet,
+    cells: &CellList,
+    (x, p): (Vec3, Vec3),
+    candidates: &[u32],
+    radius: f32,
+) -> Vec<u32> {
+    let rs = config.boundary_search;
+    let dmin = config.boundary_distance;
+    let seg = p - x;
+    let len = seg.length();
+    let near_path = |b: &u32| {
+        let q = boundary.positions[*b as usize];
+        segment_distance_squared(x, seg, q) <= rs * rs
+    };
+    let mut out: Vec<u32> = if len + rs <= radius {
+        candidates.iter().copied().filter(near_path).collect()
+    } else {
+        // Balls of radius q every 2·√(q² − rs²) along the path cover its rs-capsule
+        // (q > rs: rs ≤ h < h + skin).
+        let q = (1.25 * rs).min(radius);
+        let spacing = 2.0 * (q * q - rs * rs).sqrt();
+        let k = (len / spacing).ceil().max(1.0) as usize;
+        let mut found = Vec::new();
+        for s in 0..=k {
+            let c = x + seg * (s as f32 / k as f32);
+            cells.query(c, q, &mut found);
+        }
+        found.sort_unstable();
+        found.dedup();
+        found.retain(near_path);
+        found
+    };
+    out.sort_unstable();
+    out.retain(|&b| {
+        let b = b as usize;
+        boundary.normals[b].dot(x - boundary.positions[b]) >= -dmin
+    });
+    out
+}
+
 impl Neighborhood {
     /// Lists for fluid starting at `x` with candidate positions `p`.
     ///
-    /// The wall pairs of particle i are the boundary particles b within `boundary_search`
-    /// of its path, the segment from x_i to p_i (so a particle that would cross a wall in
-    /// one step still sees it), whose tangent plane x_i is not more than d_min behind:
-    /// boundary particles facing away (the far side of an obstacle or of a thin wall)
-    /// belong to another side and are left out.
-    ///
-    /// Every such b lies within |p_i − x_i| + boundary_search of p_i, so for all but the
-    /// fastest particles the pairs are a filter of the density's boundary list (complete
-    /// to h + skin around p_i); a longer path is covered by queries along it.
+    /// The wall pairs of particle i are those of [`wall_pairs`] on its path from x_i to p_i
+    /// (so a particle that would cross a wall in one step still sees it); boundary
+    /// particles facing away (the far side of an obstacle or of a thin wall) belong to
+    /// another side and are left out.
     pub(crate) fn build(
         config: &SolverConfig,
         boundary: &BoundarySet,
@@ -314,60 +389,17 @@ impl Neighborhood {
         let n = p.len();
         let sk = skin(config);
         let radius = config.kernel_radius + sk;
-        let fluid = if n == 0 {
-            empty_lists(0)
-        } else {
-            CellList::new(p, radius).neighbors(p, radius, true)
-        };
+        let fluid = fluid_lists(p, radius);
         let (bnd, walls) = match &boundary.cells {
             None => (empty_lists(n), empty_lists(n)),
             Some(cells) => {
                 let bnd = cells.neighbors(p, radius, false);
-                let rs = config.boundary_search;
-                let dmin = config.boundary_distance;
                 let per: Vec<Vec<u32>> = (0..n)
                     .into_par_iter()
-                    .map(|i| {
-                        let seg = p[i] - x[i];
-                        let len = seg.length();
-                        let near_path = |b: &u32| {
-                            let q = boundary.positions[*b as usize];
-                            segment_distance_squared(x[i], seg, q) <= rs * rs
-                        };
-                        let mut out: Vec<u32> = if len + rs <= radius {
-                            bnd.of(i).iter().copied().filter(near_path).collect()
-                        } else {
-                            // Balls of radius q every 2·√(q² − rs²) along the path
-                            // cover its rs-capsule (q > rs: rs ≤ h < h + skin).
-                            let q = (1.25 * rs).min(radius);
-                            let spacing = 2.0 * (q * q - rs * rs).sqrt();
-                            let k = (len / spacing).ceil().max(1.0) as usize;
-                            let mut found = Vec::new();
-                            for s in 0..=k {
-                                let c = x[i] + seg * (s as f32 / k as f32);
-                                cells.query(c, q, &mut found);
-                            }
-                            found.sort_unstable();
-                            found.dedup();
-                            found.retain(near_path);
-                            found
-                        };
-                        out.sort_unstable();
-                        out.retain(|&b| {
-                            let b = b as usize;
-                            boundary.normals[b].dot(x[i] - boundary.positions[b]) >= -dmin
-                        });
-                        out
-                    })
+                    .map(|i| wall_pairs(config, boundary, cells, (x[i], p[i]), bnd.of(i), radius))
                     .collect();
-                let mut offsets = Vec::with_capacity(n + 1);
-                offsets.push(0u32);
-                let mut indices = Vec::new();
-                for v in per {
-                    indices.extend_from_slice(&v);
-                    offsets.push(indices.len() as u32);
-                }
-                (bnd, NeighborLists { offsets, indices })
+                let walls = join_lists(n, |i| &per[i]);
+                (bnd, walls)
             }
         };
         Self {
@@ -375,7 +407,55 @@ impl Neighborhood {
             boundary: bnd,
             walls,
             built_at: p.to_vec(),
+            boundary_at: p.to_vec(),
             skin: sk,
+        }
+    }
+
+    /// Rebuilds the fluid lists at `p`, and the boundary lists and wall pairs of the
+    /// particles that moved more than skin/2 from where theirs were made (see
+    /// [`Neighborhood`]); the others keep theirs.
+    pub(crate) fn refresh(
+        &mut self,
+        config: &SolverConfig,
+        boundary: &BoundarySet,
+        x: &[Vec3],
+        p: &[Vec3],
+    ) {
+        let radius = config.kernel_radius + self.skin;
+        self.fluid = fluid_lists(p, radius);
+        self.built_at = p.to_vec();
+        let Some(cells) = &boundary.cells else {
+            return;
+        };
+        let lim = (0.5 * self.skin).powi(2);
+        let fresh: Vec<Option<(Vec<u32>, Vec<u32>)>> = (0..p.len())
+            .into_par_iter()
+            .map(|i| {
+                if (p[i] - self.boundary_at[i]).length_squared() <= lim {
+                    return None;
+                }
+                let mut near = Vec::new();
+                cells.query(p[i], radius, &mut near);
+                let walls = wall_pairs(config, boundary, cells, (x[i], p[i]), &near, radius);
+                Some((near, walls))
+            })
+            .collect();
+        if fresh.iter().all(Option::is_none) {
+            return;
+        }
+        let (old_boundary, old_walls) = (&self.boundary, &self.walls);
+        let boundary = join_lists(p.len(), |i| {
+            fresh[i].as_ref().map_or(old_boundary.of(i), |f| &f.0)
+        });
+        let walls = join_lists(p.len(), |i| {
+            fresh[i].as_ref().map_or(old_walls.of(i), |f| &f.1)
+        });
+        (self.boundary, self.walls) = (boundary, walls);
+        for (i, f) in fresh.iter().enumerate() {
+            if f.is_some() {
+                self.boundary_at[i] = p[i];
+            }
         }
     }
 

@@ -273,7 +273,7 @@ impl Solver {
          -> Result<_, EnergyError> {
             let p = add(x, y);
             let ratios = if nb.stale(&p) {
-                *nb = self.neighborhood(x, &p);
+                nb.refresh(&self.config, &self.boundary, x, &p);
                 rebuilds.set(rebuilds.get() + 1);
                 k.density_ratios(&p, nb)
             } else {
@@ -381,8 +381,9 @@ impl Solver {
             (parts, y)
         };
         check_finite("Y", &y).map_err(|_| EnergyError::Overflow("update"))?;
-        // The terms with the wall pairs the solve used (they are chosen when the lists are
-        // built, from the path x → x + Y at that time), so they match `history`.
+        // The terms with the wall pairs the solve used (a particle's are chosen when its
+        // boundary list is made, from its path x → x + Y at that time), so they match
+        // `history`.
         let terms = EnergyTerms {
             density,
             boundary,

@@ -534,6 +534,62 @@ fn wall_pairs_match_the_brute_force_capsule() {
 }
 
 #[test]
+fn a_refresh_keeps_the_boundary_lists_of_particles_that_stayed_and_remakes_the_others() {
+    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.4, 0.35, 0.4));
+    let b = container(lo, hi);
+    let cfg = SolverConfig::default();
+    let s = solver(cfg.clone(), &b);
+    let mut x = block(Vec3::splat(0.6 * R), [7, 6, 7], S);
+    jitter(&mut x, 0.3 * R, 31);
+    let mut y = zeros(x.len());
+    jitter(&mut y, 0.5 * R, 32);
+    let p1 = add(&x, &y);
+    let mut nb = s.neighborhood(&x, &p1);
+    // Every third particle moves 0.8 skin (its lists are remade), the others 0.3 skin.
+    let mut dir = zeros(x.len());
+    jitter(&mut dir, 1.0, 33);
+    let moved = |i: usize| i.is_multiple_of(3);
+    let p2: Vec<Vec3> = (0..x.len())
+        .map(|i| {
+            let d = dir[i].normalize_or(Vec3::X) * cfg.skin * if moved(i) { 0.8 } else { 0.3 };
+            p1[i] + d
+        })
+        .collect();
+    let before = nb.clone();
+    nb.refresh(s.config(), s.boundary(), &x, &p2);
+    let fresh = s.neighborhood(&x, &p2);
+    assert_eq!(nb.fluid.offsets, fresh.fluid.offsets);
+    assert_eq!(nb.fluid.indices, fresh.fluid.indices);
+    let h2 = cfg.kernel_radius * cfg.kernel_radius;
+    let (mut kept, mut remade) = (0, 0);
+    for (i, &pi) in p2.iter().enumerate() {
+        if moved(i) {
+            assert_eq!(nb.boundary.of(i), fresh.boundary.of(i), "particle {i}");
+            assert_eq!(nb.walls.of(i), fresh.walls.of(i), "particle {i}");
+            remade += usize::from(!fresh.walls.of(i).is_empty());
+        } else {
+            assert_eq!(nb.boundary.of(i), before.boundary.of(i), "particle {i}");
+            assert_eq!(nb.walls.of(i), before.walls.of(i), "particle {i}");
+            kept += usize::from(!before.walls.of(i).is_empty());
+        }
+        // Complete for the next skin/2 of motion in any direction: every boundary particle
+        // within h of p2 + d, |d| < skin/2, is listed.
+        for d in [Vec3::X, -Vec3::Y, Vec3::Z, Vec3::ONE.normalize()] {
+            let q = pi + d * (0.49 * cfg.skin);
+            for (k, bk) in s.boundary().positions().iter().enumerate() {
+                if (q - *bk).length_squared() < h2 {
+                    assert!(
+                        nb.boundary.of(i).contains(&(k as u32)),
+                        "particle {i}, boundary {k}"
+                    );
+                }
+            }
+        }
+    }
+    assert!(kept > 20 && remade > 10, "{kept} kept, {remade} remade");
+}
+
+#[test]
 fn a_fast_particle_aimed_at_a_wall_ends_on_the_fluid_side() {
     let (lo, hi) = (Vec3::ZERO, Vec3::new(0.6, 0.6, 0.6));
     let b = container(lo, hi);
