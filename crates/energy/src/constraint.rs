@@ -6,7 +6,7 @@ use rayon::prelude::*;
 use rivulet_neighbors::{CellList, NeighborLists};
 use rivulet_sph::{boundary_volumes, kernel::CubicSpline};
 
-use crate::kernel::{DensityKernelFn, Poly6, SpikyGrad};
+use crate::kernel::{DensityKernelFn, PairLanes, Poly6, SpikyGrad, LANES};
 use crate::{DensityKernel, EnergyError, JacobiGradient, SolverConfig};
 
 /// Static boundary particles: positions, unit normals pointing into the fluid, and
@@ -487,18 +487,33 @@ impl Constraints<'_> {
 
     /// Particle `i`'s density ratio at `p`: its own kernel value and its fluid and boundary
     /// neighbours'.
+    ///
+    /// The kernel is evaluated [`LANES`] pairs at a time ([`DensityKernelFn::w_lanes`]) and
+    /// summed in list order, so the result has the bits of the pair-by-pair sum.
     fn density_ratio_of(&self, i: usize, p: &[Vec3], nb: &Neighborhood) -> f32 {
         let w = &self.density.kernel;
         let b = self.boundary;
         let pi = p[i];
+        let (mut r2, mut wv) = ([0.0f32; LANES], [0.0f32; LANES]);
         let mut s = w.w(0.0);
-        for &j in nb.fluid.of(i) {
-            s += w.w((pi - p[j as usize]).length_squared());
+        for chunk in nb.fluid.of(i).chunks(LANES) {
+            for (r, &j) in r2.iter_mut().zip(chunk) {
+                *r = (pi - p[j as usize]).length_squared();
+            }
+            w.w_lanes(&r2, &mut wv);
+            for &v in &wv[..chunk.len()] {
+                s += v;
+            }
         }
         let mut sb = 0.0;
-        for &k in nb.boundary.of(i) {
-            let k = k as usize;
-            sb += b.volumes[k] * w.w((pi - b.positions[k]).length_squared());
+        for chunk in nb.boundary.of(i).chunks(LANES) {
+            for (r, &k) in r2.iter_mut().zip(chunk) {
+                *r = (pi - b.positions[k as usize]).length_squared();
+            }
+            w.w_lanes(&r2, &mut wv);
+            for (&k, &v) in chunk.iter().zip(&wv) {
+                sb += b.volumes[k as usize] * v;
+            }
         }
         self.density.fluid_volume * s + sb
     }
@@ -635,9 +650,18 @@ impl Constraints<'_> {
         let vf = self.density.fluid_volume;
         let b = self.boundary;
         let (kernel, spiky) = (self.density.kernel, self.density.spiky);
-        let grad = |x: Vec3| match self.config.jacobi_gradient {
-            JacobiGradient::Spiky => spiky.grad(x),
-            JacobiGradient::Exact => kernel.grad(x),
+        // The gradients of up to LANES pairs at once, each with the bits of its own
+        // evaluation.
+        let grads = |pairs: &PairLanes, out: &mut [Vec3; LANES], n: usize| match self
+            .config
+            .jacobi_gradient
+        {
+            JacobiGradient::Spiky => spiky.grad_lanes(pairs, out),
+            JacobiGradient::Exact => {
+                for (o, x) in out.iter_mut().zip(&pairs.offsets).take(n) {
+                    *o = kernel.grad(*x);
+                }
+            }
         };
         let eps = self.config.epsilon;
         let lambda: Vec<f32> = (0..p.len())
@@ -647,17 +671,24 @@ impl Constraints<'_> {
                     return 0.0;
                 }
                 let pi = p[i];
+                let (mut pairs, mut g) = (PairLanes::default(), [Vec3::ZERO; LANES]);
                 let mut gi = Vec3::ZERO;
                 let mut others = 0.0f64;
-                for &j in nb.fluid.of(i) {
-                    let j = j as usize;
-                    let g = grad(pi - p[j]) * vf;
-                    gi += g;
-                    others += inv_mass[j] as f64 * g.length_squared() as f64;
+                for chunk in nb.fluid.of(i).chunks(LANES) {
+                    pairs.load(pi, chunk.iter().map(|&j| p[j as usize]));
+                    grads(&pairs, &mut g, chunk.len());
+                    for (&j, g) in chunk.iter().zip(&g) {
+                        let g = *g * vf;
+                        gi += g;
+                        others += inv_mass[j as usize] as f64 * g.length_squared() as f64;
+                    }
                 }
-                for &m in nb.boundary.of(i) {
-                    let m = m as usize;
-                    gi += grad(pi - b.positions[m]) * b.volumes[m];
+                for chunk in nb.boundary.of(i).chunks(LANES) {
+                    pairs.load(pi, chunk.iter().map(|&m| b.positions[m as usize]));
+                    grads(&pairs, &mut g, chunk.len());
+                    for (&m, g) in chunk.iter().zip(&g) {
+                        gi += *g * b.volumes[m as usize];
+                    }
                 }
                 let denom = inv_mass[i] as f64 * gi.length_squared() as f64 + others + eps;
                 (-(c[i] as f64) / denom) as f32
@@ -669,18 +700,30 @@ impl Constraints<'_> {
             .map(|k| {
                 let pk = p[k];
                 let lk = lambda[k];
+                let (mut pairs, mut g) = (PairLanes::default(), [Vec3::ZERO; LANES]);
                 let mut d = Vec3::ZERO;
-                for &j in nb.fluid.of(k) {
-                    let j = j as usize;
-                    let s = lk + lambda[j];
-                    if s != 0.0 {
-                        d += grad(pk - p[j]) * (vf * s);
+                for chunk in nb.fluid.of(k).chunks(LANES) {
+                    // Most pairs have λ_k + λ_j = 0 (no violation near either): skip a
+                    // chunk that has no other.
+                    if !chunk.iter().any(|&j| lk + lambda[j as usize] != 0.0) {
+                        continue;
+                    }
+                    pairs.load(pk, chunk.iter().map(|&j| p[j as usize]));
+                    grads(&pairs, &mut g, chunk.len());
+                    for (&j, g) in chunk.iter().zip(&g) {
+                        let s = lk + lambda[j as usize];
+                        if s != 0.0 {
+                            d += *g * (vf * s);
+                        }
                     }
                 }
                 if lk != 0.0 {
-                    for &m in nb.boundary.of(k) {
-                        let m = m as usize;
-                        d += grad(pk - b.positions[m]) * (b.volumes[m] * lk);
+                    for chunk in nb.boundary.of(k).chunks(LANES) {
+                        pairs.load(pk, chunk.iter().map(|&m| b.positions[m as usize]));
+                        grads(&pairs, &mut g, chunk.len());
+                        for (&m, g) in chunk.iter().zip(&g) {
+                            d += *g * (b.volumes[m as usize] * lk);
+                        }
                     }
                 }
                 clamp_length(d * inv_mass[k], max_step)

@@ -5,6 +5,10 @@
 //! Hand-written (a few lines each) because no maintained crate ships SPH kernels in glam
 //! types; `rivulet-sph` has the cubic spline only, which [`DensityKernelFn`] wraps as the
 //! alternative density estimator.
+//!
+//! The solve's inner loops evaluate [`LANES`] pairs at a time (`w_lanes`, `grad_lanes`):
+//! the same arithmetic per pair as the scalar forms, branch-free so that it vectorises, and
+//! summed by the callers in list order, so the solve's results keep their bits.
 
 use glam::Vec3;
 use rivulet_sph::kernel::CubicSpline;
@@ -49,6 +53,58 @@ impl DensityKernelFn {
         match self {
             Self::Poly6(k) => k.grad(x),
             Self::CubicSpline(k) => k.grad_w(x),
+        }
+    }
+    /// [`Self::w`] of every lane of `r2` into `out`, with the same arithmetic per lane (so
+    /// the same bits), both branches computed and one selected: the loop has no branch per
+    /// pair and vectorises, where the scalar form mispredicts on neighbours that straddle
+    /// the spline's knots at random.
+    #[inline]
+    pub fn w_lanes(&self, r2: &[f32; LANES], out: &mut [f32; LANES]) {
+        match self {
+            Self::Poly6(k) => {
+                for (o, &r2) in out.iter_mut().zip(r2) {
+                    let d = k.h2 - r2;
+                    let v = k.k * d * d * d;
+                    *o = if r2 >= k.h2 { 0.0 } else { v };
+                }
+            }
+            Self::CubicSpline(k) => {
+                let (h, inv_h, c) = (k.support_radius(), k.inv_support_radius(), k.w_zero());
+                let h2 = h * h;
+                for (o, &r2) in out.iter_mut().zip(r2) {
+                    let q = r2.sqrt() * inv_h;
+                    let q2 = q * q;
+                    let inner = c * (6.0 * q2 * q - 6.0 * q2 + 1.0);
+                    let f = 1.0 - q;
+                    let outer = c * 2.0 * f * f * f;
+                    let v = if q <= 0.5 { inner } else { outer };
+                    *o = if r2 >= h2 || q > 1.0 { 0.0 } else { v };
+                }
+            }
+        }
+    }
+}
+
+/// Pairs evaluated together by the batched kernels ([`DensityKernelFn::w_lanes`]).
+pub const LANES: usize = 16;
+
+/// The offsets x_i − x_j of up to [`LANES`] pairs, component by component, with their
+/// squared lengths (lanes past the pairs loaded hold earlier values; they are computed
+/// and ignored).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PairLanes {
+    pub offsets: [Vec3; LANES],
+    pub r2: [f32; LANES],
+}
+
+impl PairLanes {
+    /// Loads the offsets `pi − q` of `others` (at most [`LANES`]).
+    #[inline]
+    pub fn load(&mut self, pi: Vec3, others: impl Iterator<Item = Vec3>) {
+        for ((o, r2), q) in self.offsets.iter_mut().zip(&mut self.r2).zip(others) {
+            *o = pi - q;
+            *r2 = o.length_squared();
         }
     }
 }
@@ -110,6 +166,26 @@ impl SpikyGrad {
         Self { h, k: k as f32 }
     }
 
+    /// [`Self::grad`] of every lane, with the same arithmetic per lane (the same bits),
+    /// without a branch per pair (see [`DensityKernelFn::w_lanes`]).
+    #[inline]
+    pub fn grad_lanes(&self, pairs: &PairLanes, out: &mut [Vec3; LANES]) {
+        let mut factor = [0.0f32; LANES];
+        for (f, &r2) in factor.iter_mut().zip(&pairs.r2) {
+            let r = r2.sqrt();
+            let d = self.h - r;
+            let v = -self.k * d * d / r;
+            *f = if r2 >= self.h * self.h || r <= 1e-9 * self.h {
+                0.0
+            } else {
+                v
+            };
+        }
+        for ((o, x), &f) in out.iter_mut().zip(&pairs.offsets).zip(&factor) {
+            *o = if f == 0.0 { Vec3::ZERO } else { *x * f };
+        }
+    }
+
     /// ∇W at offset `x = x_i − x_j`; zero beyond the support and at |x| = 0 (no direction).
     #[inline]
     pub fn grad(&self, x: Vec3) -> Vec3 {
@@ -165,6 +241,57 @@ mod tests {
         }
         assert_eq!(w.w(h * h), 0.0);
         assert_eq!(w.grad(Vec3::new(h, 0.0, 0.0)), Vec3::ZERO);
+    }
+
+    #[test]
+    fn the_batched_kernels_have_the_bits_of_the_pair_by_pair_ones() {
+        let h = 0.1f32;
+        // Offsets across the support: zero, tiny, the knot q = ½, just inside and outside h,
+        // beyond h + skin.
+        let mut offsets = vec![
+            Vec3::ZERO,
+            Vec3::new(1e-12, 0.0, 0.0),
+            Vec3::new(0.5 * h, 0.0, 0.0),
+            Vec3::new(0.0, h * (1.0 - f32::EPSILON), 0.0),
+            Vec3::new(0.0, 0.0, h),
+            Vec3::new(0.0, 0.0, h * 1.0001),
+            Vec3::new(0.07, -0.05, 0.04),
+        ];
+        for k in 0..100 {
+            let t = k as f32 * 0.37;
+            offsets
+                .push(Vec3::new(t.sin(), (1.3 * t).cos(), (0.7 * t).sin()) * (0.0012 * k as f32));
+        }
+        let spiky = SpikyGrad::new(h);
+        let kernels = [
+            DensityKernelFn::new(DensityKernel::Poly6, h),
+            DensityKernelFn::new(DensityKernel::CubicSpline, h),
+        ];
+        let mut pairs = PairLanes::default();
+        for chunk in offsets.chunks(LANES) {
+            pairs.load(Vec3::ZERO, chunk.iter().map(|x| -*x));
+            let mut g = [Vec3::ZERO; LANES];
+            spiky.grad_lanes(&pairs, &mut g);
+            for (x, g) in chunk.iter().zip(&g) {
+                let want = spiky.grad(*x);
+                assert_eq!(
+                    g.to_array().map(f32::to_bits),
+                    want.to_array().map(f32::to_bits),
+                    "{x}"
+                );
+            }
+            for w in &kernels {
+                let mut v = [0.0f32; LANES];
+                w.w_lanes(&pairs.r2, &mut v);
+                for (x, v) in chunk.iter().zip(&v) {
+                    assert_eq!(
+                        v.to_bits(),
+                        w.w(x.length_squared()).to_bits(),
+                        "{w:?} at {x}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]

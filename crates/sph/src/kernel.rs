@@ -29,6 +29,11 @@ impl CubicSpline {
         self.h
     }
 
+    /// 1/h, as [`Self::w`] scales distances by it.
+    pub fn inv_support_radius(&self) -> f32 {
+        self.inv_h
+    }
+
     /// W at distance `r`.
     #[inline]
     pub fn w(&self, r: f32) -> f32 {
