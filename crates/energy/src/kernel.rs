@@ -170,19 +170,17 @@ impl SpikyGrad {
     /// without a branch per pair (see [`DensityKernelFn::w_lanes`]).
     #[inline]
     pub fn grad_lanes(&self, pairs: &PairLanes, out: &mut [Vec3; LANES]) {
+        // Per lane: the factor of x and whether the scalar form returns it (not ZERO).
         let mut factor = [0.0f32; LANES];
-        for (f, &r2) in factor.iter_mut().zip(&pairs.r2) {
+        let mut inside = [false; LANES];
+        for ((f, a), &r2) in factor.iter_mut().zip(&mut inside).zip(&pairs.r2) {
             let r = r2.sqrt();
             let d = self.h - r;
-            let v = -self.k * d * d / r;
-            *f = if r2 >= self.h * self.h || r <= 1e-9 * self.h {
-                0.0
-            } else {
-                v
-            };
+            *f = -self.k * d * d / r;
+            *a = r2 < self.h * self.h && r > 1e-9 * self.h;
         }
-        for ((o, x), &f) in out.iter_mut().zip(&pairs.offsets).zip(&factor) {
-            *o = if f == 0.0 { Vec3::ZERO } else { *x * f };
+        for (((o, x), &f), &a) in out.iter_mut().zip(&pairs.offsets).zip(&factor).zip(&inside) {
+            *o = if a { *x * f } else { Vec3::ZERO };
         }
     }
 
