@@ -46,6 +46,22 @@ pub struct ConvPairs {
 }
 
 impl ConvPairs {
+    /// The neighbour lists behind the pairs (a copy).
+    pub fn lists(&self) -> NeighborLists {
+        NeighborLists {
+            offsets: self.offsets.clone(),
+            indices: self.sources.clone(),
+        }
+    }
+
+    /// The neighbour lists behind the pairs, without copying them.
+    pub fn into_lists(self) -> NeighborLists {
+        NeighborLists {
+            offsets: self.offsets,
+            indices: self.sources,
+        }
+    }
+
     /// Finds the pairs within `radius` (strictly closer) between `out_points` and
     /// `in_points`; with `exclude_self` (the same set on both sides) a point is not its
     /// own neighbour.

@@ -27,7 +27,7 @@ pub mod network;
 pub mod train;
 
 pub use conv::{ContinuousConv, ConvPairs, Dense};
-pub use network::{Architecture, BoundaryParticles, CConvNet, NetworkError};
+pub use network::{Architecture, BoundaryParticles, CConvNet, NetworkError, StepLists};
 
 #[cfg(test)]
 mod tests;

@@ -17,7 +17,7 @@ use glam::Vec3;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use rivulet_neighbors::CellList;
+use rivulet_neighbors::{CellList, NeighborLists};
 use serde::{Deserialize, Serialize};
 
 use crate::conv::{ContinuousConv, ConvPairs, Dense};
@@ -285,7 +285,18 @@ pub struct StepOutput {
     pub integrated: Vec<[f32; 3]>,
     /// The confidences a_i > 0 of the correction (see [`Architecture::confidence_output`]).
     pub confidence: Option<Vec<f32>>,
+    /// The neighbour lists the step searched at x*, for a constraint solve after it.
+    pub lists: StepLists,
     pub tape: Option<StepTape>,
+}
+
+/// The pairs a step convolved: every pair strictly closer than `radius` (the conv radius)
+/// at x*, fluid–fluid without self, and fluid–boundary.
+#[derive(Clone, Debug, Default)]
+pub struct StepLists {
+    pub radius: f32,
+    pub fluid: NeighborLists,
+    pub boundary: NeighborLists,
 }
 
 /// Gradients of a step's inputs.
@@ -549,18 +560,34 @@ impl CConvNet {
         let out_confidence = confidence
             .as_ref()
             .map(|c| c.iter().map(|&(a, _)| a).collect());
-        let tape = record.then_some(StepTape {
-            fluid_pairs,
-            boundary_pairs,
-            features0,
-            activations,
-            confidence,
-        });
+        let (lists, tape) = if record {
+            let lists = StepLists {
+                radius,
+                fluid: fluid_pairs.lists(),
+                boundary: boundary_pairs.lists(),
+            };
+            let tape = StepTape {
+                fluid_pairs,
+                boundary_pairs,
+                features0,
+                activations,
+                confidence,
+            };
+            (lists, Some(tape))
+        } else {
+            let lists = StepLists {
+                radius,
+                fluid: fluid_pairs.into_lists(),
+                boundary: boundary_pairs.into_lists(),
+            };
+            (lists, None)
+        };
         StepOutput {
             positions,
             velocities,
             integrated: x_star,
             confidence: out_confidence,
+            lists,
             tape,
         }
     }

@@ -283,17 +283,86 @@ fn rest_boundary_scale(
 /// others again, as Verlet lists against a static set are kept per particle.
 #[derive(Clone, Debug)]
 pub struct Neighborhood {
-    /// Fluid neighbours of each fluid particle within h + skin (self excluded).
+    /// Fluid neighbours of each fluid particle (self excluded): every pair closer than h
+    /// while no particle is more than skin/2 from `built_at`.
     pub(crate) fluid: NeighborLists,
-    /// Boundary neighbours of each fluid particle within h + skin.
+    /// Boundary neighbours of each fluid particle: every boundary particle closer than h
+    /// while it is within skin/2 of its `boundary_at`.
     pub(crate) boundary: NeighborLists,
     /// The boundary particles of each fluid particle's non-penetration constraint.
     pub(crate) walls: NeighborLists,
-    /// Where the fluid lists were built.
+    /// Where the fluid lists were made.
     built_at: Vec<Vec3>,
     /// Where each particle's boundary list and wall pairs were made.
     boundary_at: Vec<Vec3>,
     skin: f32,
+}
+
+/// Neighbour lists that an earlier stage already searched, for a solve to start from
+/// instead of searching again: the network's, at the positions x* it convolved (DLF's
+/// radius 4.5r is h + skin for the solve's h = 4r and skin r/2).
+///
+/// Every fluid pair, and every fluid–boundary pair, strictly closer than `radius` at `at`
+/// must be listed, the fluid lists without the particle itself (as
+/// [`CellList::neighbors`] gives them); extra pairs are allowed. The solve uses them when
+/// `radius` exceeds h by at least half the configured skin, with the smaller of the skin
+/// and radius − h as its skin; else it searches as usual.
+#[derive(Clone, Debug)]
+pub struct SearchedLists {
+    /// The fluid positions the lists were searched at.
+    pub at: Vec<Vec3>,
+    /// The search radius (m).
+    pub radius: f32,
+    /// Fluid neighbours of each fluid particle, indices into the fluid.
+    pub fluid: NeighborLists,
+    /// Boundary neighbours of each fluid particle, indices into the solver's boundary.
+    pub boundary: NeighborLists,
+}
+
+impl SearchedLists {
+    /// Refuses lists that do not match `n` fluid and `n_boundary` boundary particles, or
+    /// are not well-formed CSR.
+    pub(crate) fn check(&self, n: usize, n_boundary: usize) -> Result<(), EnergyError> {
+        let per = "fluid particle";
+        if self.at.len() != n {
+            return Err(EnergyError::Length {
+                what: "searched positions",
+                got: self.at.len(),
+                expected: n,
+                per,
+            });
+        }
+        check_finite("searched positions", &self.at)?;
+        for (what, lists, targets) in [
+            ("searched fluid lists", &self.fluid, n),
+            ("searched boundary lists", &self.boundary, n_boundary),
+        ] {
+            if lists.len() != n {
+                return Err(EnergyError::Length {
+                    what,
+                    got: lists.len(),
+                    expected: n,
+                    per,
+                });
+            }
+            let o = &lists.offsets;
+            let problem = if o[0] != 0 || o[n] as usize != lists.indices.len() {
+                Some("offsets do not span the indices".to_string())
+            } else if o.windows(2).any(|w| w[0] > w[1]) {
+                Some("offsets decrease".to_string())
+            } else {
+                lists
+                    .indices
+                    .iter()
+                    .find(|&&j| j as usize >= targets)
+                    .map(|j| format!("index {j} out of range (0..{targets})"))
+            };
+            if let Some(problem) = problem {
+                return Err(EnergyError::Lists { what, problem });
+            }
+        }
+        Ok(())
+    }
 }
 
 fn empty_lists(n: usize) -> NeighborLists {
@@ -347,28 +416,40 @@ fn wall_pairs(
         let q = boundary.positions[*b as usize];
         segment_distance_squared(x, seg, q) <= rs * rs
     };
-    let mut out: Vec<u32> = if len + rs <= radius {
-        candidates.iter().copied().filter(near_path).collect()
-    } else {
-        // Balls of radius q every 2·√(q² − rs²) along the path cover its rs-capsule
-        // (q > rs: rs ≤ h < h + skin).
-        let q = (1.25 * rs).min(radius);
-        let spacing = 2.0 * (q * q - rs * rs).sqrt();
-        let k = (len / spacing).ceil().max(1.0) as usize;
-        let mut found = Vec::new();
-        for s in 0..=k {
-            let c = x + seg * (s as f32 / k as f32);
-            cells.query(c, q, &mut found);
-        }
-        found.sort_unstable();
-        found.dedup();
-        found.retain(near_path);
-        found
-    };
+    if len + rs <= radius {
+        // One pass, the cheap test first: b is within rs of the path only if it is within
+        // len + rs of p (most candidates are not; padded against rounding, the exact test
+        // decides).
+        let reach2 = (len + rs) * (len + rs) * (1.0 + 1e-4);
+        let mut out: Vec<u32> = candidates
+            .iter()
+            .copied()
+            .filter(|&b| {
+                let k = b as usize;
+                let q = boundary.positions[k];
+                (q - p).length_squared() <= reach2
+                    && segment_distance_squared(x, seg, q) <= rs * rs
+                    && boundary.normals[k].dot(x - q) >= -dmin
+            })
+            .collect();
+        out.sort_unstable();
+        return out;
+    }
+    // Balls of radius q every 2·√(q² − rs²) along the path cover its rs-capsule
+    // (q > rs: rs ≤ h < h + skin).
+    let q = (1.25 * rs).min(radius);
+    let spacing = 2.0 * (q * q - rs * rs).sqrt();
+    let k = (len / spacing).ceil().max(1.0) as usize;
+    let mut out = Vec::new();
+    for s in 0..=k {
+        let c = x + seg * (s as f32 / k as f32);
+        cells.query(c, q, &mut out);
+    }
     out.sort_unstable();
+    out.dedup();
     out.retain(|&b| {
-        let b = b as usize;
-        boundary.normals[b].dot(x - boundary.positions[b]) >= -dmin
+        let k = b as usize;
+        near_path(&b) && boundary.normals[k].dot(x - boundary.positions[k]) >= -dmin
     });
     out
 }
@@ -412,9 +493,80 @@ impl Neighborhood {
         }
     }
 
+    /// Lists for fluid starting at `x` with candidate positions `p` that start from
+    /// `searched` (see [`SearchedLists`]; checked, with `searched.radius` − h ≥ skin/2).
+    ///
+    /// The searched fluid lists are kept unless some particle moved more than skin/2 from
+    /// where it was searched. A particle within skin/2 of that keeps its searched
+    /// boundary list, and its wall pairs are chosen from it (it holds every boundary
+    /// particle within radius − |p − at| of p); the others are queried again, as by
+    /// [`Neighborhood::refresh`].
+    pub(crate) fn from_searched(
+        config: &SolverConfig,
+        boundary: &BoundarySet,
+        x: &[Vec3],
+        p: &[Vec3],
+        searched: SearchedLists,
+    ) -> Self {
+        let n = p.len();
+        // The searched radius may fall short of h + skin by rounding (4.5r against
+        // 4r + r/2 in f32): the skin is what the lists hold.
+        let skin = skin(config).min(searched.radius - config.kernel_radius);
+        let at = searched.at;
+        let mut nb = Self {
+            fluid: searched.fluid,
+            boundary: empty_lists(n),
+            walls: empty_lists(n),
+            built_at: at.clone(),
+            boundary_at: p.to_vec(),
+            skin,
+        };
+        let radius = config.kernel_radius + skin;
+        if nb.stale(p) {
+            nb.fluid = fluid_lists(p, radius);
+            nb.built_at = p.to_vec();
+        }
+        let Some(cells) = &boundary.cells else {
+            return nb;
+        };
+        let lim = (0.5 * skin).powi(2);
+        let per: Vec<(Option<Vec<u32>>, Vec<u32>)> = (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let d2 = (p[i] - at[i]).length_squared();
+                if d2 <= lim {
+                    let reach = searched.radius - d2.sqrt();
+                    let near = searched.boundary.of(i);
+                    let walls = wall_pairs(config, boundary, cells, (x[i], p[i]), near, reach);
+                    (None, walls)
+                } else {
+                    let mut near = Vec::new();
+                    cells.query(p[i], radius, &mut near);
+                    let walls = wall_pairs(config, boundary, cells, (x[i], p[i]), &near, radius);
+                    (Some(near), walls)
+                }
+            })
+            .collect();
+        nb.boundary = join_lists(n, |i| {
+            per[i].0.as_deref().unwrap_or(searched.boundary.of(i))
+        });
+        nb.walls = join_lists(n, |i| &per[i].1);
+        for (i, (fresh, _)) in per.iter().enumerate() {
+            if fresh.is_none() {
+                nb.boundary_at[i] = at[i];
+            }
+        }
+        nb
+    }
+
     /// Rebuilds the fluid lists at `p`, and the boundary lists and wall pairs of the
     /// particles that moved more than skin/2 from where theirs were made (see
     /// [`Neighborhood`]); the others keep theirs.
+    ///
+    /// (Remaking only the moved particles' fluid lists would be exact too, queried at
+    /// h + 3·skin/2; but the others then keep older references and go stale one after
+    /// another: measured on the held-out scenes, five times as many refreshes cost more
+    /// than the full builds they replace.)
     pub(crate) fn refresh(
         &mut self,
         config: &SolverConfig,
@@ -459,7 +611,7 @@ impl Neighborhood {
         }
     }
 
-    /// Whether some particle has moved more than skin/2 since the lists were built.
+    /// Whether some particle has moved more than skin/2 since the fluid lists were made.
     pub(crate) fn stale(&self, p: &[Vec3]) -> bool {
         let lim = (0.5 * self.skin).powi(2);
         p.par_iter()

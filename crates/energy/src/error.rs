@@ -25,6 +25,9 @@ pub enum EnergyError {
         expected: usize,
         per: &'static str,
     },
+    /// Neighbour lists handed to the solve are not well-formed.
+    #[error("{what}: {problem}")]
+    Lists { what: &'static str, problem: String },
     /// A confidence a_i is negative (the metric Σ a_i‖Y_i − Ŷ_i‖² needs a_i ≥ 0).
     #[error("confidence[{index}] = {value} is negative")]
     NegativeConfidence { index: usize, value: f32 },

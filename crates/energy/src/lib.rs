@@ -47,7 +47,7 @@ mod linear;
 mod solve;
 
 pub use config::{DensityKernel, JacobiGradient, Method, SolverConfig};
-pub use constraint::{rest_lattice_sum, BoundarySet, DensityConstraint};
+pub use constraint::{rest_lattice_sum, BoundarySet, DensityConstraint, SearchedLists};
 pub use error::EnergyError;
 pub use linear::{CgStats, Linearization};
 pub use solve::{update, EnergyGradients, EnergyTerms, Solution, Solver};

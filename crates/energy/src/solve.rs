@@ -4,7 +4,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::constraint::{check_finite, Constraints, Neighborhood};
+use crate::constraint::{check_finite, Constraints, Neighborhood, SearchedLists};
 use crate::{BoundarySet, DensityConstraint, EnergyError, Method, SolverConfig};
 
 /// The pieces of the energy at one state. c, the quantity Algorithm 2 drives below
@@ -258,11 +258,36 @@ impl Solver {
         y0: &[Vec3],
         confidence: Option<&[f32]>,
     ) -> Result<Solution, EnergyError> {
+        self.solve_dynamics_from(x, y0, confidence, None)
+    }
+
+    /// [`Solver::solve_dynamics`] starting from neighbour lists an earlier stage searched
+    /// (the network's at x*; see [`SearchedLists`]) instead of searching at x + Y0. The
+    /// lists are checked; ones searched at too small a radius are not used. The result
+    /// differs from a fresh search only by the order of the sums (rounding).
+    pub fn solve_dynamics_from(
+        &self,
+        x: &[Vec3],
+        y0: &[Vec3],
+        confidence: Option<&[f32]>,
+        searched: Option<SearchedLists>,
+    ) -> Result<Solution, EnergyError> {
         let input = self.input(x, y0, y0, confidence)?;
         let k = self.constraints();
         let cfg = &self.config;
         let mut y = y0.to_vec();
-        let mut nb = self.neighborhood(x, &add(x, &y));
+        let p0 = add(x, &y);
+        let mut nb = match searched {
+            Some(s) => {
+                s.check(x.len(), self.boundary.len())?;
+                if s.radius - cfg.kernel_radius >= 0.5 * cfg.skin {
+                    Neighborhood::from_searched(cfg, &self.boundary, x, &p0, s)
+                } else {
+                    self.neighborhood(x, &p0)
+                }
+            }
+            None => self.neighborhood(x, &p0),
+        };
         // c, the density ratios and violations at Y, refreshing the neighbour lists when
         // stale. `previous` (positions and ratios with the current lists) lets the density
         // be summed again only around the particles that moved.

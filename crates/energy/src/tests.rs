@@ -987,3 +987,141 @@ fn vanishing_gradients_neither_blow_up_nor_produce_nan() {
         assert!(sol.terms.constraint() < sol.history[0]);
     }
 }
+
+/// Every fluid pair closer than `h` at `p` is listed both ways, once, and no list holds
+/// its own particle.
+fn assert_fluid_lists_complete(nb: &crate::constraint::Neighborhood, p: &[Vec3], h: f32) {
+    for i in 0..p.len() {
+        let list = nb.fluid.of(i);
+        let mut sorted = list.to_vec();
+        sorted.sort_unstable();
+        sorted.dedup();
+        assert_eq!(
+            sorted.len(),
+            list.len(),
+            "particle {i} lists a neighbour twice"
+        );
+        assert!(!list.contains(&(i as u32)), "particle {i} lists itself");
+        for (j, pj) in p.iter().enumerate() {
+            if j != i && (p[i] - *pj).length_squared() < h * h {
+                assert!(
+                    list.contains(&(j as u32)),
+                    "pair ({i}, {j}) at {} m is not listed",
+                    (p[i] - *pj).length()
+                );
+            }
+        }
+    }
+}
+
+/// Lists searched at `at` within `radius`, as the network searches them.
+fn searched_lists(s: &Solver, at: &[Vec3], radius: f32) -> SearchedLists {
+    use rivulet_neighbors::CellList;
+    let b = s.boundary().positions();
+    SearchedLists {
+        at: at.to_vec(),
+        radius,
+        fluid: CellList::new(at, radius).neighbors(at, radius, true),
+        boundary: CellList::new(b, radius).neighbors(at, radius, false),
+    }
+}
+
+#[test]
+fn lists_searched_elsewhere_give_the_lists_of_a_fresh_search() {
+    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.4, 0.35, 0.4));
+    let b = container(lo, hi);
+    let cfg = SolverConfig {
+        skin: 0.5 * R,
+        ..Default::default()
+    };
+    let (h, sk) = (cfg.kernel_radius, cfg.skin);
+    let s = solver(cfg.clone(), &b);
+    let mut x = block(Vec3::splat(0.6 * R), [7, 6, 7], S);
+    jitter(&mut x, 0.3 * R, 41);
+    // The network searched at x* = x + dt·v; the solve starts at x* + Δx with every
+    // particle within skin/2 of x* (the searched fluid lists are kept), or with every
+    // fifth further, moving fast toward a wall (the fluid lists are built again, those
+    // particles' boundary lists too, and their wall pairs come from queries along the
+    // path).
+    let mut v = zeros(x.len());
+    jitter(&mut v, 0.6 * R, 42);
+    let at = add(&x, &v);
+    let radius = 4.5 * R;
+    for far in [false, true] {
+        let mut dx = zeros(x.len());
+        jitter(&mut dx, 0.2 * sk, 43);
+        for (i, d) in dx.iter_mut().enumerate() {
+            if far && i % 5 == 0 {
+                *d = Vec3::new(-0.2, -1.5 * sk, 0.0);
+            }
+        }
+        let p = add(&at, &dx);
+        let searched = searched_lists(&s, &at, radius);
+        let nb = crate::constraint::Neighborhood::from_searched(
+            s.config(),
+            s.boundary(),
+            &x,
+            &p,
+            searched.clone(),
+        );
+        assert_eq!(nb.fluid.indices == searched.fluid.indices, !far);
+        let fresh = s.neighborhood(&x, &p);
+        assert_fluid_lists_complete(&nb, &p, h);
+        let bp = s.boundary().positions();
+        for (i, pi) in p.iter().enumerate() {
+            assert_eq!(nb.walls.of(i), fresh.walls.of(i), "particle {i}");
+            for (k, q) in bp.iter().enumerate() {
+                if (*pi - *q).length() < h + 0.49 * sk {
+                    assert!(nb.boundary.of(i).contains(&(k as u32)), "({i}, {k})");
+                }
+            }
+        }
+        let walls: usize = (0..p.len()).map(|i| fresh.walls.of(i).len()).sum();
+        assert!(walls > 100, "{walls} wall pairs");
+    }
+}
+
+#[test]
+fn a_solve_from_searched_lists_matches_one_that_searches() {
+    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.4, 0.35, 0.4));
+    let b = container(lo, hi);
+    let cfg = SolverConfig {
+        skin: 0.5 * R,
+        ..Default::default()
+    };
+    let s = solver(cfg.clone(), &b);
+    // A compressed block on the floor: the solve takes several iterations.
+    let mut x = block(Vec3::splat(0.6 * R), [7, 6, 7], 0.9 * S);
+    jitter(&mut x, 0.1 * R, 51);
+    let mut y0 = zeros(x.len());
+    jitter(&mut y0, 0.3 * R, 52);
+    let at: Vec<Vec3> = add(&x, &y0);
+    let plain = s.solve_dynamics(&x, &y0, None).unwrap();
+    let from = s
+        .solve_dynamics_from(&x, &y0, None, Some(searched_lists(&s, &at, 4.5 * R)))
+        .unwrap();
+    assert!(plain.iterations >= 2, "{:?}", plain.history);
+    assert_eq!(from.iterations, plain.iterations);
+    assert_eq!(from.converged, plain.converged);
+    let far = plain
+        .y
+        .iter()
+        .zip(&from.y)
+        .map(|(a, b)| (*a - *b).abs().max_element())
+        .fold(0.0f32, f32::max);
+    assert!(far < 1e-6, "the solves differ by {far} m");
+    // Lists searched too narrowly are not used: the very bits of the plain solve.
+    let narrow = s
+        .solve_dynamics_from(&x, &y0, None, Some(searched_lists(&s, &at, 4.1 * R)))
+        .unwrap();
+    assert_eq!(narrow.y, plain.y);
+    // Malformed lists are refused, naming them.
+    let mut bad = searched_lists(&s, &at, 4.5 * R);
+    bad.at.pop();
+    let e = s.solve_dynamics_from(&x, &y0, None, Some(bad)).unwrap_err();
+    assert!(e.to_string().contains("searched positions"), "{e}");
+    let mut bad = searched_lists(&s, &at, 4.5 * R);
+    bad.boundary.indices[0] = s.boundary().len() as u32;
+    let e = s.solve_dynamics_from(&x, &y0, None, Some(bad)).unwrap_err();
+    assert!(e.to_string().contains("searched boundary lists"), "{e}");
+}

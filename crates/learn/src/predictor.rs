@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 use glam::Vec3;
 use rivulet_cconv::{Architecture, BoundaryParticles, CConvNet};
 use rivulet_dataset::SceneRecord;
-use rivulet_energy::{update, EnergyError, Method, Solver, SolverConfig};
+use rivulet_energy::{update, EnergyError, Method, SearchedLists, Solver, SolverConfig};
 
 use crate::LearnError;
 
@@ -79,6 +79,9 @@ pub struct Step {
     pub confidence: Option<Vec<f32>>,
     /// Set by [`Constrained`].
     pub solve: Option<SolveStats>,
+    /// The neighbour lists the predictor searched (the network's, at x*), which a
+    /// constraint solve after it starts from instead of searching again.
+    pub searched: Option<SearchedLists>,
 }
 
 impl Step {
@@ -88,6 +91,7 @@ impl Step {
             velocities,
             confidence: None,
             solve: None,
+            searched: None,
         }
     }
 }
@@ -161,8 +165,15 @@ impl Predictor for CConvNet {
         b: &Boundary,
     ) -> Result<Step, LearnError> {
         let out = CConvNet::step(self, x, v, Some(nu), &b.particles, false);
+        let searched = SearchedLists {
+            at: out.integrated.iter().map(|p| Vec3::from(*p)).collect(),
+            radius: out.lists.radius,
+            fluid: out.lists.fluid,
+            boundary: out.lists.boundary,
+        };
         Ok(Step {
             confidence: out.confidence,
+            searched: Some(searched),
             ..Step::plain(out.positions, out.velocities)
         })
     }
@@ -280,7 +291,7 @@ impl<P: Predictor> Predictor for Constrained<P> {
         nu: &[f32],
         b: &Boundary,
     ) -> Result<Step, LearnError> {
-        let guess = self.inner.step(x, v, nu, b)?;
+        let mut guess = self.inner.step(x, v, nu, b)?;
         // A diverged guess is passed on as it is, for the rollout's divergence stop.
         if guess.positions.iter().flatten().any(|c| !c.is_finite()) {
             return Ok(guess);
@@ -293,7 +304,12 @@ impl<P: Predictor> Predictor for Constrained<P> {
             .zip(&xs)
             .map(|(p, q)| Vec3::from(*p) - *q)
             .collect();
-        let sol = solver.solve_dynamics(&xs, &y_hat, guess.confidence.as_deref())?;
+        let sol = solver.solve_dynamics_from(
+            &xs,
+            &y_hat,
+            guess.confidence.as_deref(),
+            guess.searched.take(),
+        )?;
         let (xn, vn) = update(&xs, &sol.y, self.architecture().dt)?;
         Ok(Step {
             positions: xn.into_iter().map(Into::into).collect(),
@@ -303,6 +319,7 @@ impl<P: Predictor> Predictor for Constrained<P> {
                 iterations: sol.iterations,
                 converged: sol.converged,
             }),
+            searched: None,
         })
     }
 }

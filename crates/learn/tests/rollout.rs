@@ -269,6 +269,7 @@ impl Predictor for Breaks {
             velocities: v,
             confidence: None,
             solve: None,
+            searched: None,
         })
     }
 }
