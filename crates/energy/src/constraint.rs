@@ -816,11 +816,13 @@ impl Constraints<'_> {
             }
         };
         let eps = self.config.epsilon;
-        let lambda: Vec<f32> = (0..p.len())
+        // λ_i, and g_i = V_f·Σ_j ∇W(p_i − p_j) + Σ_b V_b·∇W(p_i − b), of each violated
+        // constraint (zero elsewhere).
+        let own: Vec<(f32, Vec3)> = (0..p.len())
             .into_par_iter()
             .map(|i| {
                 if c[i] == 0.0 {
-                    return 0.0;
+                    return (0.0, Vec3::ZERO);
                 }
                 let pi = p[i];
                 let (mut pairs, mut g) = (PairLanes::default(), [Vec3::ZERO; LANES]);
@@ -843,42 +845,42 @@ impl Constraints<'_> {
                     }
                 }
                 let denom = inv_mass[i] as f64 * gi.length_squared() as f64 + others + eps;
-                (-(c[i] as f64) / denom) as f32
+                ((-(c[i] as f64) / denom) as f32, gi)
             })
             .collect();
         let max_step = self.config.max_step;
+        // Δp_k regrouped as w_k·[λ_k·g_k + V_f·Σ_j λ_j·∇W(p_k − p_j)]: λ_k's part is g_k
+        // from above, so only the pairs with a violated neighbour j are evaluated again,
+        // LANES at a time.
         (0..p.len())
             .into_par_iter()
             .map(|k| {
                 let pk = p[k];
-                let lk = lambda[k];
+                let (lk, gk) = own[k];
                 let (mut pairs, mut g) = (PairLanes::default(), [Vec3::ZERO; LANES]);
-                let mut d = Vec3::ZERO;
-                for chunk in nb.fluid.of(k).chunks(LANES) {
-                    // Most pairs have λ_k + λ_j = 0 (no violation near either): skip a
-                    // chunk that has no other.
-                    if !chunk.iter().any(|&j| lk + lambda[j as usize] != 0.0) {
-                        continue;
+                let mut sum = Vec3::ZERO;
+                let mut add_lanes = |js: &[u32], sum: &mut Vec3| {
+                    pairs.load(pk, js.iter().map(|&j| p[j as usize]));
+                    grads(&pairs, &mut g, js.len());
+                    for (&j, g) in js.iter().zip(&g) {
+                        *sum += *g * own[j as usize].0;
                     }
-                    pairs.load(pk, chunk.iter().map(|&j| p[j as usize]));
-                    grads(&pairs, &mut g, chunk.len());
-                    for (&j, g) in chunk.iter().zip(&g) {
-                        let s = lk + lambda[j as usize];
-                        if s != 0.0 {
-                            d += *g * (vf * s);
+                };
+                let (mut violated, mut m) = ([0u32; LANES], 0);
+                for &j in nb.fluid.of(k) {
+                    if own[j as usize].0 != 0.0 {
+                        violated[m] = j;
+                        m += 1;
+                        if m == LANES {
+                            add_lanes(&violated, &mut sum);
+                            m = 0;
                         }
                     }
                 }
-                if lk != 0.0 {
-                    for chunk in nb.boundary.of(k).chunks(LANES) {
-                        pairs.load(pk, chunk.iter().map(|&m| b.positions[m as usize]));
-                        grads(&pairs, &mut g, chunk.len());
-                        for (&m, g) in chunk.iter().zip(&g) {
-                            d += *g * (b.volumes[m as usize] * lk);
-                        }
-                    }
+                if m > 0 {
+                    add_lanes(&violated[..m], &mut sum);
                 }
-                clamp_length(d * inv_mass[k], max_step)
+                clamp_length((gk * lk + sum * vf) * inv_mass[k], max_step)
             })
             .collect()
     }

@@ -1125,3 +1125,109 @@ fn a_solve_from_searched_lists_matches_one_that_searches() {
     let e = s.solve_dynamics_from(&x, &y0, None, Some(bad)).unwrap_err();
     assert!(e.to_string().contains("searched boundary lists"), "{e}");
 }
+
+/// The spiky gradient in f64 from its textbook form, −45/(π h⁶)·(h − r)²·x/r.
+fn spiky_grad(h: f64, x: DVec3) -> DVec3 {
+    let r = x.length();
+    if r >= h || r <= 1e-9 * h {
+        DVec3::ZERO
+    } else {
+        x * (-45.0 / (std::f64::consts::PI * h.powi(6)) * (h - r).powi(2) / r)
+    }
+}
+
+#[test]
+fn the_jacobi_step_matches_eq_9_summed_over_all_pairs() {
+    // A compressed, jittered block on the floor of a container, with unequal inverse
+    // masses: eq. 7–9 written out over every pair in f64, with no neighbour lists.
+    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.4, 0.35, 0.4));
+    let b = container(lo, hi);
+    for kernel in [DensityKernel::Poly6, DensityKernel::CubicSpline] {
+        let cfg = SolverConfig {
+            density_kernel: kernel,
+            ..Default::default()
+        };
+        let s = solver(cfg.clone(), &b);
+        let mut x = block(Vec3::splat(0.6 * R), [6, 5, 6], 0.85 * S);
+        jitter(&mut x, 0.25 * R, 61);
+        let mut w: Vec<f32> = zeros(x.len()).iter().map(|_| 0.0).collect();
+        let mut noise = zeros(x.len());
+        jitter(&mut noise, 1.0, 62);
+        for (w, n) in w.iter_mut().zip(&noise) {
+            *w = 1.0 + 0.5 * n.x;
+        }
+        let nb = s.neighborhood(&x, &x);
+        let k = s.constraints();
+        let c = k.violations(&k.density_ratios(&x, &nb));
+        let violated = c.iter().filter(|&&c| c > 0.0).count();
+        assert!(
+            violated > 20 && violated < x.len(),
+            "{violated} of {} violated",
+            x.len()
+        );
+        let step = k.jacobi_density(&x, &nb, &c, &w);
+
+        let h = cfg.kernel_radius as f64;
+        let vf = s.density_constraint().fluid_volume() as f64;
+        let bd = s.boundary();
+        let p = to_d(&x);
+        // ∇_i C_i, then λ_i = −C_i / (Σ_k w_k‖∇_k C_i‖² + ε).
+        let own: Vec<DVec3> = p
+            .iter()
+            .enumerate()
+            .map(|(i, &pi)| {
+                let fluid: DVec3 = (0..p.len())
+                    .filter(|&j| j != i)
+                    .map(|j| spiky_grad(h, pi - p[j]) * vf)
+                    .sum();
+                let wall: DVec3 = bd
+                    .positions()
+                    .iter()
+                    .zip(bd.volumes())
+                    .map(|(q, &v)| spiky_grad(h, pi - q.as_dvec3()) * v as f64)
+                    .sum();
+                fluid + wall
+            })
+            .collect();
+        let lambda: Vec<f64> = (0..p.len())
+            .map(|i| {
+                if c[i] == 0.0 {
+                    return 0.0;
+                }
+                let others: f64 = (0..p.len())
+                    .filter(|&j| j != i)
+                    .map(|j| w[j] as f64 * (spiky_grad(h, p[i] - p[j]) * vf).length_squared())
+                    .sum();
+                let denom = w[i] as f64 * own[i].length_squared() + others + cfg.epsilon;
+                -(c[i] as f64) / denom
+            })
+            .collect();
+        // Δp_k = w_k·Σ_i λ_i·∇_k C_i, with ∇_k C_i = −V_f·∇W(p_i − p_k) for i ≠ k.
+        let mut largest = 0.0f64;
+        let mut worst = 0.0f64;
+        for kk in 0..p.len() {
+            let mut d = own[kk] * lambda[kk];
+            for i in 0..p.len() {
+                if i != kk {
+                    d -= spiky_grad(h, p[i] - p[kk]) * (vf * lambda[i]);
+                }
+            }
+            let d = d * w[kk] as f64;
+            let d = if d.length() > cfg.max_step as f64 {
+                d * (cfg.max_step as f64 / d.length())
+            } else {
+                d
+            };
+            largest = largest.max(d.length());
+            worst = worst.max((d - step[kk].as_dvec3()).length());
+        }
+        assert!(
+            largest > 1e-3 * R as f64,
+            "{kernel:?}: the step is {largest} m"
+        );
+        assert!(
+            worst < 1e-4 * largest,
+            "{kernel:?}: off by {worst} m of {largest} m"
+        );
+    }
+}
