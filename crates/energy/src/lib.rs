@@ -28,6 +28,8 @@
 //!   The learned term acts as the metric: steps are weighted by inverse masses
 //!   w_i = 1/a_i, so the solve is the projection of Ŷ onto the constraints in the
 //!   a-weighted norm rather than a sum that cannot reach zero.
+//!   [`Solver::solve_dynamics_from`] starts from neighbour lists an earlier stage searched
+//!   ([`SearchedLists`]: the network's, at x*) instead of searching again.
 //! - [`update`]: UPDATE (eq. 10), x' = x + Y, v' = Y/dt.
 //! - [`Solver::linearize`]: the active constraints at a solve's end state as matrix-free
 //!   J·v and Jᵀ·λ, and the solve's vector-Jacobian product by implicit differentiation
