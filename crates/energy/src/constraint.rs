@@ -300,7 +300,8 @@ pub struct Neighborhood {
 
 /// Neighbour lists that an earlier stage already searched, for a solve to start from
 /// instead of searching again: the network's, at the positions x* it convolved (DLF's
-/// radius 4.5r is h + skin for the solve's h = 4r and skin r/2).
+/// radius 4.5r = h + r/2 for the solve's h = 4r: as wide as the solve's own search with
+/// a skin of r/2, wider with the default r/4).
 ///
 /// Every fluid pair, and every fluid–boundary pair, strictly closer than `radius` at `at`
 /// must be listed, the fluid lists without the particle itself (as

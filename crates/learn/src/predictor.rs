@@ -80,7 +80,9 @@ pub struct Step {
     /// Set by [`Constrained`].
     pub solve: Option<SolveStats>,
     /// The neighbour lists the predictor searched (the network's, at x*), which a
-    /// constraint solve after it starts from instead of searching again.
+    /// constraint solve after it starts from instead of searching again. They index the
+    /// step's input particles in their order: a wrapper that changes the particles
+    /// drops them (positions may change; the lists keep where they were searched).
     pub searched: Option<SearchedLists>,
 }
 
