@@ -46,14 +46,6 @@ pub struct ConvPairs {
 }
 
 impl ConvPairs {
-    /// The neighbour lists behind the pairs (a copy).
-    pub fn lists(&self) -> NeighborLists {
-        NeighborLists {
-            offsets: self.offsets.clone(),
-            indices: self.sources.clone(),
-        }
-    }
-
     /// The neighbour lists behind the pairs, without copying them.
     pub fn into_lists(self) -> NeighborLists {
         NeighborLists {

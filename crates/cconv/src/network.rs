@@ -285,8 +285,9 @@ pub struct StepOutput {
     pub integrated: Vec<[f32; 3]>,
     /// The confidences a_i > 0 of the correction (see [`Architecture::confidence_output`]).
     pub confidence: Option<Vec<f32>>,
-    /// The neighbour lists the step searched at x*, for a constraint solve after it.
-    pub lists: StepLists,
+    /// The neighbour lists the step searched at x*, for a constraint solve after it; none
+    /// when a tape is kept (training: the tape holds the pairs).
+    pub lists: Option<StepLists>,
     pub tape: Option<StepTape>,
 }
 
@@ -561,11 +562,6 @@ impl CConvNet {
             .as_ref()
             .map(|c| c.iter().map(|&(a, _)| a).collect());
         let (lists, tape) = if record {
-            let lists = StepLists {
-                radius,
-                fluid: fluid_pairs.lists(),
-                boundary: boundary_pairs.lists(),
-            };
             let tape = StepTape {
                 fluid_pairs,
                 boundary_pairs,
@@ -573,14 +569,14 @@ impl CConvNet {
                 activations,
                 confidence,
             };
-            (lists, Some(tape))
+            (None, Some(tape))
         } else {
             let lists = StepLists {
                 radius,
                 fluid: fluid_pairs.into_lists(),
                 boundary: boundary_pairs.into_lists(),
             };
-            (lists, None)
+            (Some(lists), None)
         };
         StepOutput {
             positions,

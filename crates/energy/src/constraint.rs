@@ -338,15 +338,15 @@ impl SearchedLists {
             ("searched fluid lists", &self.fluid, n),
             ("searched boundary lists", &self.boundary, n_boundary),
         ] {
-            if lists.len() != n {
+            let o = &lists.offsets;
+            if o.len() != n + 1 {
                 return Err(EnergyError::Length {
                     what,
-                    got: lists.len(),
+                    got: o.len().saturating_sub(1),
                     expected: n,
                     per,
                 });
             }
-            let o = &lists.offsets;
             let problem = if o[0] != 0 || o[n] as usize != lists.indices.len() {
                 Some("offsets do not span the indices".to_string())
             } else if o.windows(2).any(|w| w[0] > w[1]) {
@@ -455,6 +455,21 @@ fn wall_pairs(
     out
 }
 
+/// A particle's boundary list searched again at `p` within `radius`, with its wall pairs
+/// on its path from `x`.
+fn requery_boundary(
+    config: &SolverConfig,
+    boundary: &BoundarySet,
+    cells: &CellList,
+    (x, p): (Vec3, Vec3),
+    radius: f32,
+) -> (Vec<u32>, Vec<u32>) {
+    let mut near = Vec::new();
+    cells.query(p, radius, &mut near);
+    let walls = wall_pairs(config, boundary, cells, (x, p), &near, radius);
+    (near, walls)
+}
+
 impl Neighborhood {
     /// Lists for fluid starting at `x` with candidate positions `p`.
     ///
@@ -541,9 +556,8 @@ impl Neighborhood {
                     let walls = wall_pairs(config, boundary, cells, (x[i], p[i]), near, reach);
                     (None, walls)
                 } else {
-                    let mut near = Vec::new();
-                    cells.query(p[i], radius, &mut near);
-                    let walls = wall_pairs(config, boundary, cells, (x[i], p[i]), &near, radius);
+                    let (near, walls) =
+                        requery_boundary(config, boundary, cells, (x[i], p[i]), radius);
                     (Some(near), walls)
                 }
             })
@@ -585,13 +599,8 @@ impl Neighborhood {
         let fresh: Vec<Option<(Vec<u32>, Vec<u32>)>> = (0..p.len())
             .into_par_iter()
             .map(|i| {
-                if (p[i] - self.boundary_at[i]).length_squared() <= lim {
-                    return None;
-                }
-                let mut near = Vec::new();
-                cells.query(p[i], radius, &mut near);
-                let walls = wall_pairs(config, boundary, cells, (x[i], p[i]), &near, radius);
-                Some((near, walls))
+                ((p[i] - self.boundary_at[i]).length_squared() > lim)
+                    .then(|| requery_boundary(config, boundary, cells, (x[i], p[i]), radius))
             })
             .collect();
         if fresh.iter().all(Option::is_none) {

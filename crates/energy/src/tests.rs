@@ -1110,6 +1110,26 @@ fn a_solve_from_searched_lists_matches_one_that_searches() {
         .map(|(a, b)| (*a - *b).abs().max_element())
         .fold(0.0f32, f32::max);
     assert!(far < 1e-6, "the solves differ by {far} m");
+    // Each searched list reversed: the same pairs summed in another order, so a solve that
+    // uses them rounds differently from one that searches, by little.
+    let mut reversed = searched_lists(&s, &at, 4.5 * R);
+    for lists in [&mut reversed.fluid, &mut reversed.boundary] {
+        for w in lists.offsets.windows(2) {
+            lists.indices[w[0] as usize..w[1] as usize].reverse();
+        }
+    }
+    let other = s
+        .solve_dynamics_from(&x, &y0, None, Some(reversed))
+        .unwrap();
+    assert_ne!(other.y, plain.y, "the searched lists were not used");
+    assert_eq!(other.iterations, plain.iterations);
+    let far = plain
+        .y
+        .iter()
+        .zip(&other.y)
+        .map(|(a, b)| (*a - *b).abs().max_element())
+        .fold(0.0f32, f32::max);
+    assert!(far < 1e-5, "the solves differ by {far} m");
     // Lists searched too narrowly are not used: the very bits of the plain solve.
     let narrow = s
         .solve_dynamics_from(&x, &y0, None, Some(searched_lists(&s, &at, 4.1 * R)))
@@ -1124,6 +1144,21 @@ fn a_solve_from_searched_lists_matches_one_that_searches() {
     bad.boundary.indices[0] = s.boundary().len() as u32;
     let e = s.solve_dynamics_from(&x, &y0, None, Some(bad)).unwrap_err();
     assert!(e.to_string().contains("searched boundary lists"), "{e}");
+    let mut bad = searched_lists(&s, &at, 4.5 * R);
+    bad.fluid.offsets[3] = bad.fluid.offsets[2] - 1;
+    let e = s.solve_dynamics_from(&x, &y0, None, Some(bad)).unwrap_err();
+    assert!(e.to_string().contains("offsets decrease"), "{e}");
+    // No fluid, and lists without their one offset: refused, not a panic.
+    let empty = SearchedLists {
+        at: Vec::new(),
+        radius: 4.5 * R,
+        fluid: Default::default(),
+        boundary: Default::default(),
+    };
+    let e = s
+        .solve_dynamics_from(&[], &[], None, Some(empty))
+        .unwrap_err();
+    assert!(e.to_string().contains("searched fluid lists"), "{e}");
 }
 
 /// The spiky gradient in f64 from its textbook form, −45/(π h⁶)·(h − r)²·x/r.

@@ -167,15 +167,16 @@ impl Predictor for CConvNet {
         b: &Boundary,
     ) -> Result<Step, LearnError> {
         let out = CConvNet::step(self, x, v, Some(nu), &b.particles, false);
-        let searched = SearchedLists {
-            at: out.integrated.iter().map(|p| Vec3::from(*p)).collect(),
-            radius: out.lists.radius,
-            fluid: out.lists.fluid,
-            boundary: out.lists.boundary,
-        };
+        let integrated = &out.integrated;
+        let searched = out.lists.map(|l| SearchedLists {
+            at: integrated.iter().map(|p| Vec3::from(*p)).collect(),
+            radius: l.radius,
+            fluid: l.fluid,
+            boundary: l.boundary,
+        });
         Ok(Step {
             confidence: out.confidence,
-            searched: Some(searched),
+            searched,
             ..Step::plain(out.positions, out.velocities)
         })
     }

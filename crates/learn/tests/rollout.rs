@@ -427,3 +427,42 @@ fn the_cubic_spline_constraint_measures_the_density_the_evaluation_reports() {
     let poly6 = worst(&ratios(DensityKernel::Poly6));
     assert!(poly6 > 0.02, "poly6: largest difference {poly6}");
 }
+
+#[test]
+fn the_network_step_hands_the_solve_the_pairs_it_searched() {
+    // What `Constrained` passes to the solve after a network step: the pairs within the
+    // conv radius at x*, for the step's particles in their order (brute force here).
+    let net = model::load("default").unwrap().net;
+    let s = setup(&tank(-2.0), &net.architecture);
+    let step = Predictor::step(&net, &s.x, &s.v, &s.nu, &s.boundary).unwrap();
+    let l = step.searched.expect("the network's step carries its lists");
+    let (x_star, _) = net.integrate(&s.x, &s.v);
+    let radius = net.architecture.conv_radius;
+    assert_eq!(l.radius, radius);
+    assert_eq!(l.at.len(), s.x.len());
+    let bp = &s.boundary.particles().positions;
+    let (mut fluid_pairs, mut boundary_pairs) = (0, 0);
+    for (i, a) in l.at.iter().enumerate() {
+        assert_eq!(a.to_array(), x_star[i], "particle {i}");
+        let mut got = l.fluid.of(i).to_vec();
+        got.sort_unstable();
+        let want: Vec<u32> = (0..l.at.len())
+            .filter(|&j| j != i && (l.at[j] - *a).length() < radius)
+            .map(|j| j as u32)
+            .collect();
+        assert_eq!(got, want, "fluid neighbours of {i}");
+        fluid_pairs += want.len();
+        let mut got = l.boundary.of(i).to_vec();
+        got.sort_unstable();
+        let want: Vec<u32> = (0..bp.len())
+            .filter(|&k| (glam::Vec3::from(bp[k]) - *a).length() < radius)
+            .map(|k| k as u32)
+            .collect();
+        assert_eq!(got, want, "boundary neighbours of {i}");
+        boundary_pairs += want.len();
+    }
+    assert!(
+        fluid_pairs > 0 && boundary_pairs > 0,
+        "{fluid_pairs}, {boundary_pairs}"
+    );
+}
