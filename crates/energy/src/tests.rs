@@ -50,6 +50,21 @@ fn solver(config: SolverConfig, b: &(Vec<Vec3>, Vec<Vec3>)) -> Solver {
     Solver::new(config, &b.0, &b.1).unwrap()
 }
 
+/// The solver for `config` in a 0.4 × 0.35 × 0.4 m box, and a 7 × 6 × 7 block of fluid at
+/// `spacing` in its corner, jittered by up to `amplitude` (seeded): the setting of the
+/// neighbour-list tests.
+fn block_in_box(
+    config: SolverConfig,
+    spacing: f32,
+    amplitude: f32,
+    seed: u64,
+) -> (Solver, Vec<Vec3>) {
+    let b = container(Vec3::ZERO, Vec3::new(0.4, 0.35, 0.4));
+    let mut x = block(Vec3::splat(0.6 * R), [7, 6, 7], spacing);
+    jitter(&mut x, amplitude, seed);
+    (solver(config, &b), x)
+}
+
 fn free_solver(config: SolverConfig) -> Solver {
     Solver::new(config, &[], &[]).unwrap()
 }
@@ -535,12 +550,8 @@ fn wall_pairs_match_the_brute_force_capsule() {
 
 #[test]
 fn a_refresh_keeps_the_boundary_lists_of_particles_that_stayed_and_remakes_the_others() {
-    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.4, 0.35, 0.4));
-    let b = container(lo, hi);
     let cfg = SolverConfig::default();
-    let s = solver(cfg.clone(), &b);
-    let mut x = block(Vec3::splat(0.6 * R), [7, 6, 7], S);
-    jitter(&mut x, 0.3 * R, 31);
+    let (s, x) = block_in_box(cfg.clone(), S, 0.3 * R, 31);
     let mut y = zeros(x.len());
     jitter(&mut y, 0.5 * R, 32);
     let p1 = add(&x, &y);
@@ -1028,16 +1039,12 @@ fn searched_lists(s: &Solver, at: &[Vec3], radius: f32) -> SearchedLists {
 
 #[test]
 fn lists_searched_elsewhere_give_the_lists_of_a_fresh_search() {
-    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.4, 0.35, 0.4));
-    let b = container(lo, hi);
     let cfg = SolverConfig {
         skin: 0.5 * R,
         ..Default::default()
     };
     let (h, sk) = (cfg.kernel_radius, cfg.skin);
-    let s = solver(cfg.clone(), &b);
-    let mut x = block(Vec3::splat(0.6 * R), [7, 6, 7], S);
-    jitter(&mut x, 0.3 * R, 41);
+    let (s, x) = block_in_box(cfg, S, 0.3 * R, 41);
     // The network searched at x* = x + dt·v; the solve starts at x* + Δx with every
     // particle within skin/2 of x* (the searched fluid lists are kept), or with every
     // fifth further, moving fast toward a wall (the fluid lists are built again, those
@@ -1083,16 +1090,12 @@ fn lists_searched_elsewhere_give_the_lists_of_a_fresh_search() {
 
 #[test]
 fn a_solve_from_searched_lists_matches_one_that_searches() {
-    let (lo, hi) = (Vec3::ZERO, Vec3::new(0.4, 0.35, 0.4));
-    let b = container(lo, hi);
     let cfg = SolverConfig {
         skin: 0.5 * R,
         ..Default::default()
     };
-    let s = solver(cfg.clone(), &b);
     // A compressed block on the floor: the solve takes several iterations.
-    let mut x = block(Vec3::splat(0.6 * R), [7, 6, 7], 0.9 * S);
-    jitter(&mut x, 0.1 * R, 51);
+    let (s, x) = block_in_box(cfg, 0.9 * S, 0.1 * R, 51);
     let mut y0 = zeros(x.len());
     jitter(&mut y0, 0.3 * R, 52);
     let at: Vec<Vec3> = add(&x, &y0);
@@ -1103,12 +1106,13 @@ fn a_solve_from_searched_lists_matches_one_that_searches() {
     assert!(plain.iterations >= 2, "{:?}", plain.history);
     assert_eq!(from.iterations, plain.iterations);
     assert_eq!(from.converged, plain.converged);
-    let far = plain
-        .y
-        .iter()
-        .zip(&from.y)
-        .map(|(a, b)| (*a - *b).abs().max_element())
-        .fold(0.0f32, f32::max);
+    // The largest coordinate difference from the plain solve's Y.
+    let gap = |y: &[Vec3]| {
+        (plain.y.iter().zip(y))
+            .map(|(a, b)| (*a - *b).abs().max_element())
+            .fold(0.0f32, f32::max)
+    };
+    let far = gap(&from.y);
     assert!(far < 1e-6, "the solves differ by {far} m");
     // Each searched list reversed: the same pairs summed in another order, so a solve that
     // uses them rounds differently from one that searches, by little.
@@ -1123,12 +1127,7 @@ fn a_solve_from_searched_lists_matches_one_that_searches() {
         .unwrap();
     assert_ne!(other.y, plain.y, "the searched lists were not used");
     assert_eq!(other.iterations, plain.iterations);
-    let far = plain
-        .y
-        .iter()
-        .zip(&other.y)
-        .map(|(a, b)| (*a - *b).abs().max_element())
-        .fold(0.0f32, f32::max);
+    let far = gap(&other.y);
     assert!(far < 1e-5, "the solves differ by {far} m");
     // Lists searched too narrowly are not used: the very bits of the plain solve.
     let narrow = s
