@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use glam::{Mat3, Vec3};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use rivulet_dataset::SceneRecord;
 use serde::{Deserialize, Serialize};
 
@@ -802,18 +803,33 @@ pub fn train_with<C: StepConstraint>(
         let it = state.iteration;
         grad.fill(0.0);
         let weight = config.loss_scale / config.batch_size as f32;
+        // The batch's samples in parallel, each into a gradient of its own, summed in
+        // sample order (so the result does not depend on the thread count). The
+        // convolutions split their own work too, so a thread that finishes a small scene
+        // helps with a large one.
+        let samples = draw_samples(train, config, it);
+        let per_sample: Vec<Result<(f64, Vec<f32>), TrainError>> = samples
+            .par_iter()
+            .map(|&s| {
+                let mut g = vec![0.0f32; n];
+                let net = &state.net;
+                let l = sample_gradient_with(
+                    constraint,
+                    net,
+                    &train[s.scene],
+                    s,
+                    config,
+                    weight,
+                    &mut g,
+                )?;
+                Ok((l, g))
+            })
+            .collect();
         let mut loss = 0.0;
-        for s in draw_samples(train, config, it) {
-            loss += sample_gradient_with(
-                constraint,
-                &state.net,
-                &train[s.scene],
-                s,
-                config,
-                weight,
-                &mut grad,
-            )
-            .map_err(|e| with_iteration(e, it))?;
+        for r in per_sample {
+            let (l, g) = r.map_err(|e| with_iteration(e, it))?;
+            loss += l;
+            grad.par_iter_mut().zip(&g).for_each(|(a, b)| *a += b);
         }
         if !loss.is_finite() {
             return Err(TrainError::NonFinite {

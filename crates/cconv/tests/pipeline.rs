@@ -304,34 +304,46 @@ fn reads_the_deeplagrangianfluids_layout() {
         .contains("not zstd"));
 }
 
-/// The checkpoints of short runs (with and without position gradients), pinned: training
-/// over the `StepConstraint` extension point with the identity (plain CConv) must write the
-/// bytes the code before it wrote.
+/// The checkpoints of short runs (with and without position gradients), pinned, and the
+/// same on one thread and on three: training over the `StepConstraint` extension point
+/// with the identity (plain CConv) must write the bytes it wrote when pinned, and the
+/// batch's samples, trained in parallel, are summed in an order no thread count changes.
 #[test]
 fn plain_cconv_training_writes_the_pinned_checkpoints() {
     use sha2::Digest;
     let data = vec![falling_block(8, 0.0), falling_block(8, 0.1)];
     let mut hashes = Vec::new();
     for position_gradients in [false, true] {
-        let dir = tempfile::tempdir().unwrap();
         let c = TrainConfig {
             position_gradients,
             ..tiny_config()
         };
-        let ckpt = dir.path().join("g.ckpt");
-        one_thread(|| {
-            let mut s = fresh_state(&c);
-            train::train(&mut s, &data, &[], &c, 4, "h", &ckpt, |_| {}).unwrap();
-        });
-        let hash = sha2::Sha256::digest(std::fs::read(&ckpt).unwrap());
-        hashes.push(hash.iter().map(|b| format!("{b:02x}")).collect::<String>());
+        let mut per_pool = Vec::new();
+        for threads in [1, 3] {
+            let dir = tempfile::tempdir().unwrap();
+            let ckpt = dir.path().join("g.ckpt");
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| {
+                    let mut s = fresh_state(&c);
+                    train::train(&mut s, &data, &[], &c, 4, "h", &ckpt, |_| {}).unwrap();
+                });
+            let hash = sha2::Sha256::digest(std::fs::read(&ckpt).unwrap());
+            per_pool.push(hash.iter().map(|b| format!("{b:02x}")).collect::<String>());
+        }
+        assert_eq!(per_pool[0], per_pool[1], "one thread against three");
+        hashes.push(per_pool.remove(0));
     }
-    // Computed with the training loop before the extension point existed (commit 012c337).
+    // Pinned when the batch's samples became parallel, each with a gradient of its own
+    // summed in sample order; until then the pins were those of the training loop before
+    // the extension point existed (commit 012c337), which the summation order changed.
     assert_eq!(
         hashes,
         [
-            "728b5a592cf4975e0c067892f915bbc72ed19cf56fd53be0e01312b09258f39b",
-            "eed1e18a2ea7c94fa3d74b3735ee6dbecc2329fc53f5ec7c6857430b0799306d"
+            "0f975e64c582304ba2ff3dbe35962843a35693b6732b0fdcf6391da016ad31d4",
+            "9507c47b2b72135dd5f0e69020aa250fcd54c8596cb7253196a45775b46f9e73"
         ]
     );
 }
