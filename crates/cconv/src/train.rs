@@ -13,6 +13,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use rivulet_dataset::SceneRecord;
+use rivulet_neighbors::CellList;
 use serde::{Deserialize, Serialize};
 
 use crate::eval;
@@ -314,10 +315,27 @@ pub fn sample_gradient_with<C: StepConstraint>(
 ) -> Result<f64, TrainError> {
     let rot = Mat3::from_rotation_y(sample.angle);
     let k = sample.frame;
-    let x0 = rotate(&rot, record.frame_positions(k));
-    let v0 = rotate(&rot, record.frame_velocities(k));
-    let x1 = rotate(&rot, record.frame_positions(k + 1));
-    let x2 = rotate(&rot, record.frame_positions(k + 2));
+    // The particles in the cell order of x0: a scene's particles keep the order of its
+    // first frame, which splashing scrambles, and the convolutions gather each particle's
+    // neighbours' features (the loss and the network do not depend on the order).
+    let order: Vec<usize> = CellList::new(
+        &record
+            .frame_positions(k)
+            .iter()
+            .map(|p| Vec3::from(*p))
+            .collect::<Vec<_>>(),
+        net.architecture.conv_radius,
+    )
+    .order()
+    .iter()
+    .map(|&i| i as usize)
+    .collect();
+    let sorted = |v: &[[f32; 3]]| -> Vec<[f32; 3]> { order.iter().map(|&i| v[i]).collect() };
+    let x0 = rotate(&rot, &sorted(record.frame_positions(k)));
+    let v0 = rotate(&rot, &sorted(record.frame_velocities(k)));
+    let x1 = rotate(&rot, &sorted(record.frame_positions(k + 1)));
+    let x2 = rotate(&rot, &sorted(record.frame_positions(k + 2)));
+    let viscosity: Vec<f32> = order.iter().map(|&i| record.viscosity[i]).collect();
     let boundary = BoundaryParticles::new(
         rotate(&rot, &record.boundary_positions),
         rotate(&rot, &record.boundary_normals),
@@ -330,7 +348,7 @@ pub fn sample_gradient_with<C: StepConstraint>(
         boundary: &boundary,
     };
     let dt = net.architecture.dt;
-    let nu = Some(record.viscosity.as_slice());
+    let nu = Some(viscosity.as_slice());
     let s1 = net.step(&x0, &v0, nu, &boundary, true);
     let tape1 = s1.tape.as_ref().expect("recorded");
     finite_prediction(&s1, 1, &sample)?;

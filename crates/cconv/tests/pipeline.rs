@@ -336,15 +336,64 @@ fn plain_cconv_training_writes_the_pinned_checkpoints() {
         assert_eq!(per_pool[0], per_pool[1], "one thread against three");
         hashes.push(per_pool.remove(0));
     }
-    // Pinned when the batch's samples became parallel, each with a gradient of its own
-    // summed in sample order; until then the pins were those of the training loop before
-    // the extension point existed (commit 012c337), which the summation order changed.
+    // Pinned when the batch's samples became parallel (each with a gradient of its own,
+    // summed in sample order) and each sample's particles were sorted into cell order,
+    // which change the order of the sums; until then the pins were those of the training
+    // loop before the extension point existed (commit 012c337).
     assert_eq!(
         hashes,
         [
-            "0f975e64c582304ba2ff3dbe35962843a35693b6732b0fdcf6391da016ad31d4",
-            "9507c47b2b72135dd5f0e69020aa250fcd54c8596cb7253196a45775b46f9e73"
+            "7c76d3898579d5586c4a2276cb8957333dcf6fa1fbbf2e4fae20f507bfe90510",
+            "dd6ed243665784b4c249ca8341b776a7c04e69b4e9cd5d9f6c8328b04219dd6e"
         ]
+    );
+}
+
+/// Training sorts each sample's particles into cell order: the same scene with its
+/// particles listed in another order (every per-particle array permuted alike, the
+/// viscosity varying per particle) gives the same loss and gradient up to the order of the
+/// sums.
+#[test]
+fn a_sample_gradient_does_not_depend_on_the_order_of_the_particles() {
+    let c = tiny_config();
+    let net = fresh_state(&c).net;
+    let mut record = falling_block(6, 0.0);
+    let n = record.particles;
+    record.viscosity = (0..n).map(|i| 0.002 + 0.001 * i as f32).collect();
+    // A splash-like scramble: particle i of the copy is particle 37·i mod 64.
+    assert_eq!(n, 64);
+    let perm: Vec<usize> = (0..n).map(|i| (37 * i) % n).collect();
+    let mut shuffled = record.clone();
+    for f in 0..record.frames {
+        for (i, &j) in perm.iter().enumerate() {
+            shuffled.positions[f * n + i] = record.positions[f * n + j];
+            shuffled.velocities[f * n + i] = record.velocities[f * n + j];
+        }
+    }
+    shuffled.viscosity = perm.iter().map(|&j| record.viscosity[j]).collect();
+    shuffled.rest_density = perm.iter().map(|&j| record.rest_density[j]).collect();
+    let sample = train::Sample {
+        scene: 0,
+        frame: 2,
+        angle: 0.7,
+    };
+    let gradient = |r: &SceneRecord| {
+        let mut g = vec![0.0f32; net.parameter_count()];
+        let loss =
+            train::sample_gradient_with(&train::Unconstrained, &net, r, sample, &c, 1.0, &mut g)
+                .unwrap();
+        (loss, g)
+    };
+    let ((la, ga), (lb, gb)) = (gradient(&record), gradient(&shuffled));
+    assert!((la - lb).abs() <= 1e-5 * la.abs(), "loss {la} against {lb}");
+    let norm = |g: &[f32]| g.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
+    let diff: Vec<f32> = ga.iter().zip(&gb).map(|(a, b)| a - b).collect();
+    assert!(norm(&ga) > 0.0);
+    assert!(
+        norm(&diff) <= 1e-4 * norm(&ga),
+        "gradient differs by {} of {}",
+        norm(&diff),
+        norm(&ga)
     );
 }
 
