@@ -466,3 +466,47 @@ fn the_network_step_hands_the_solve_the_pairs_it_searched() {
         "{fluid_pairs}, {boundary_pairs}"
     );
 }
+
+#[test]
+fn constrained_solves_from_the_lists_its_network_searched() {
+    // `Constrained` over the network: its step must be the network's step, then the solve
+    // started from the lists that step searched (bit for bit), not a solve that searches
+    // for itself (which sums the same pairs in another order).
+    let net = model::load("default").unwrap().net;
+    let mut s = setup(&tank(-2.0), &net.architecture);
+    // The block squeezed by 7 % about its centre, so that the solve has work to do.
+    let n = s.x.len() as f32;
+    let c = s.x.iter().fold([0.0f32; 3], |a, p| {
+        [a[0] + p[0] / n, a[1] + p[1] / n, a[2] + p[2] / n]
+    });
+    for p in &mut s.x {
+        for k in 0..3 {
+            p[k] = c[k] + 0.93 * (p[k] - c[k]);
+        }
+    }
+    let config = SolverConfig::default();
+    let constrained = Constrained::new(&net, config.clone()).unwrap();
+    let got = Predictor::step(&constrained, &s.x, &s.v, &s.nu, &s.boundary).unwrap();
+    let guess = Predictor::step(&net, &s.x, &s.v, &s.nu, &s.boundary).unwrap();
+    let solver = s.boundary.energy_solver(&config).unwrap();
+    let xs: Vec<glam::Vec3> = s.x.iter().map(|p| glam::Vec3::from(*p)).collect();
+    let y_hat: Vec<glam::Vec3> = guess
+        .positions
+        .iter()
+        .zip(&xs)
+        .map(|(p, q)| glam::Vec3::from(*p) - *q)
+        .collect();
+    let a = guess.confidence.as_deref();
+    let from_lists = solver
+        .solve_dynamics_from(&xs, &y_hat, a, guess.searched.clone())
+        .unwrap();
+    let searching = solver.solve_dynamics(&xs, &y_hat, a).unwrap();
+    assert!(from_lists.iterations > 0, "the solve has work to do");
+    let dt = net.architecture.dt;
+    let (by_hand, _) = rivulet_energy::update(&xs, &from_lists.y, dt).unwrap();
+    let by_hand: Vec<[f32; 3]> = by_hand.into_iter().map(Into::into).collect();
+    assert_eq!(got.positions, by_hand);
+    let (other, _) = rivulet_energy::update(&xs, &searching.y, dt).unwrap();
+    let other: Vec<[f32; 3]> = other.into_iter().map(Into::into).collect();
+    assert_ne!(got.positions, other, "the searched lists were not used");
+}
