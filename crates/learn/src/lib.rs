@@ -35,4 +35,4 @@ pub use predictor::{
     method_name, Boundary, Constrained, Inertial, Predictor, Projected, SolveStats, Step,
 };
 pub use rivulet_energy::{DensityKernel, JacobiGradient, Method, SolverConfig};
-pub use rollout::{rollout, step_in_cell_order, Frame, Rollout, RolloutSummary, Stop};
+pub use rollout::{rollout, Frame, Rollout, RolloutSummary, Stop};

@@ -2,11 +2,9 @@
 
 use std::time::Instant;
 
-use glam::Vec3;
 use rivulet_cconv::eval::Solids;
-use rivulet_neighbors::CellList;
 
-use crate::{Boundary, LearnError, Predictor, SolveStats, Step};
+use crate::{Boundary, LearnError, Predictor, SolveStats};
 
 /// One frame of a rollout, as the callback sees it.
 pub struct Frame<'a> {
@@ -86,58 +84,8 @@ pub struct Rollout<'a> {
     pub max_speed: Option<f32>,
 }
 
-/// One step of `predictor` with the particles handed to it in the order of their cells
-/// (of the conv radius), and its positions, velocities and confidences put back in the
-/// scene's order. A scene keeps its first frame's particle order, which the flow scrambles;
-/// the network and the constraint solve gather every particle's neighbours, which in
-/// cell order lie close in memory. Predictors do not depend on the order of the particles
-/// (up to the order of their sums). The lists a step searched index the sorted particles
-/// and are dropped.
-pub fn step_in_cell_order<P: Predictor + ?Sized>(
-    predictor: &P,
-    positions: &[[f32; 3]],
-    velocities: &[[f32; 3]],
-    viscosity: &[f32],
-    boundary: &Boundary,
-) -> Result<Step, LearnError> {
-    let n = positions.len();
-    if velocities.len() != n || viscosity.len() != n {
-        // The predictor names the mismatch.
-        return predictor.step(positions, velocities, viscosity, boundary);
-    }
-    let points: Vec<Vec3> = positions.iter().map(|p| Vec3::from(*p)).collect();
-    if n == 0 || points.iter().any(|p| !p.is_finite()) {
-        return predictor.step(positions, velocities, viscosity, boundary);
-    }
-    let cells = CellList::new(&points, predictor.architecture().conv_radius);
-    let order = cells.order();
-    let sorted =
-        |v: &[[f32; 3]]| -> Vec<[f32; 3]> { order.iter().map(|&i| v[i as usize]).collect() };
-    let nu: Vec<f32> = order.iter().map(|&i| viscosity[i as usize]).collect();
-    let mut step = predictor.step(&sorted(positions), &sorted(velocities), &nu, boundary)?;
-    let back = |v: &[[f32; 3]]| {
-        let mut out = vec![[0.0f32; 3]; n];
-        for (k, &i) in order.iter().enumerate() {
-            out[i as usize] = v[k];
-        }
-        out
-    };
-    step.positions = back(&step.positions);
-    step.velocities = back(&step.velocities);
-    if let Some(a) = &step.confidence {
-        let mut out = vec![0.0f32; n];
-        for (k, &i) in order.iter().enumerate() {
-            out[i as usize] = a[k];
-        }
-        step.confidence = Some(out);
-    }
-    step.searched = None;
-    Ok(step)
-}
-
 /// Rolls `predictor` out from `start` in `boundary`, counting penetrations of `solids`,
-/// and calls `on_frame` for the initial state and for every frame taken. Each step is
-/// [`step_in_cell_order`].
+/// and calls `on_frame` for the initial state and for every frame taken.
 pub fn rollout<P: Predictor + ?Sized>(
     predictor: &P,
     boundary: &Boundary,
@@ -167,13 +115,7 @@ pub fn rollout<P: Predictor + ?Sized>(
     })?;
     for k in 1..=start.frames {
         let t = Instant::now();
-        let step = step_in_cell_order(
-            predictor,
-            &s.positions,
-            &s.velocities,
-            start.viscosity,
-            boundary,
-        )?;
+        let step = predictor.step(&s.positions, &s.velocities, start.viscosity, boundary)?;
         s.step_seconds += t.elapsed().as_secs_f64();
         if step.positions.iter().flatten().any(|c| !c.is_finite()) {
             s.stop = Some(Stop::NonFinite { frame: k });

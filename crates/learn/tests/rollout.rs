@@ -80,71 +80,27 @@ fn bits(x: &[[f32; 3]]) -> Vec<u32> {
     x.iter().flatten().map(|c| c.to_bits()).collect()
 }
 
-/// `net.step` with the particles in the cell order of `x` (as [`CellList::order`]), the
-/// result put back in the scene's order.
-fn step_sorted(
-    net: &CConvNet,
-    x: &[[f32; 3]],
-    v: &[[f32; 3]],
-    nu: &[f32],
-    b: &BoundaryParticles,
-) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
-    let pts: Vec<glam::Vec3> = x.iter().map(|p| glam::Vec3::from(*p)).collect();
-    let order: Vec<usize> = rivulet_neighbors::CellList::new(&pts, net.architecture.conv_radius)
-        .order()
-        .iter()
-        .map(|&i| i as usize)
-        .collect();
-    let gather = |a: &[[f32; 3]]| -> Vec<[f32; 3]> { order.iter().map(|&i| a[i]).collect() };
-    let nu_sorted: Vec<f32> = order.iter().map(|&i| nu[i]).collect();
-    let out = net.step(&gather(x), &gather(v), Some(&nu_sorted), b, false);
-    let (mut xs, mut vs) = (vec![[0.0; 3]; x.len()], vec![[0.0; 3]; x.len()]);
-    for (k, &i) in order.iter().enumerate() {
-        xs[i] = out.positions[k];
-        vs[i] = out.velocities[k];
-    }
-    (xs, vs)
-}
-
 #[test]
 fn the_trait_rollout_is_bit_identical_to_the_loop_it_replaced() {
     let net = model::load("default").unwrap().net;
-    // Thrown at the floor, so that the projection has work to do; its particles listed
-    // out of spatial order (as a flow leaves them), so that the cell order differs.
-    let mut s = setup(&tank(-6.0), &net.architecture);
-    let m = s.x.len();
-    let stride = (m / 3..m).find(|k| gcd(*k, m) == 1).unwrap();
-    let perm: Vec<usize> = (0..m).map(|i| (stride * i) % m).collect();
-    s.x = perm.iter().map(|&i| s.x[i]).collect();
-    s.v = perm.iter().map(|&i| s.v[i]).collect();
-    s.nu = perm
-        .iter()
-        .map(|&i| s.nu[i] * (1.0 + 0.1 * (i % 7) as f32))
-        .collect();
+    // Thrown at the floor, so that the projection has work to do.
+    let s = setup(&tank(-6.0), &net.architecture);
     let n = 8;
     let (got, stop, _) = frames(&net, &s, n);
     let (got_p, _, _) = frames(&Projected(&net), &s, n);
     assert_eq!(stop, None);
-    // The loop of `predict` before the trait: `net.step` (since then with the particles in
-    // cell order, and back), and for --project-boundary `project_out` at r/2 with
-    // v' = (x' − x)·(1/dt).
+    // The loop of `predict` before the trait: `net.step`, and for --project-boundary
+    // `project_out` at r/2 with v' = (x' − x)·(1/dt).
     let (mut x, mut v) = (s.x.clone(), s.v.clone());
     let (mut xp, mut vp) = (s.x.clone(), s.v.clone());
-    // The same loop in the scene's order: the same up to the order of the sums.
-    let (mut xu, mut vu) = (s.x.clone(), s.v.clone());
     assert_eq!(bits(&got[0]), bits(&x));
-    let mut largest = 0.0f32;
     for k in 1..=n {
-        (x, v) = step_sorted(&net, &x, &v, &s.nu, &s.cconv_boundary);
+        let out = net.step(&x, &v, Some(&s.nu), &s.cconv_boundary, false);
+        (x, v) = (out.positions, out.velocities);
         assert_eq!(bits(&got[k]), bits(&x), "network, frame {k}");
-        let out = net.step(&xu, &vu, Some(&s.nu), &s.cconv_boundary, false);
-        (xu, vu) = (out.positions, out.velocities);
-        for (a, b) in x.iter().zip(&xu) {
-            for c in 0..3 {
-                largest = largest.max((a[c] - b[c]).abs());
-            }
-        }
-        let (mut p, _) = step_sorted(&net, &xp, &vp, &s.nu, &s.cconv_boundary);
+        let mut p = net
+            .step(&xp, &vp, Some(&s.nu), &s.cconv_boundary, false)
+            .positions;
         s.cconv_boundary
             .project_out(&mut p, 0.5 * net.architecture.particle_radius);
         let inv_dt = 1.0 / net.architecture.dt;
@@ -163,18 +119,6 @@ fn the_trait_rollout_is_bit_identical_to_the_loop_it_replaced() {
         assert_eq!(bits(&got_p[k]), bits(&xp), "projected, frame {k}");
     }
     assert!(bits(&x) != bits(&xp), "the projection must move something");
-    assert!(
-        largest > 0.0 && largest < 1e-5,
-        "cell order against scene order: {largest} m"
-    );
-}
-
-fn gcd(a: usize, b: usize) -> usize {
-    if b == 0 {
-        a
-    } else {
-        gcd(b, a % b)
-    }
 }
 
 /// A record of the tank whose "truth" is the inertial guess, so that the network's errors
