@@ -188,9 +188,9 @@ pub struct ConvInputGradients {
 }
 
 /// Rows per im2col block: about 2 MiB of buffer, which stays in cache between the
-/// scatter and the GEMM, in whole multiples of 96 rows where that is at least one (the
-/// height of faer's AVX-512 f32 micro-kernel; 85 rows left a tenth of each pass empty:
-/// 1.05× training iterations per second).
+/// scatter and the GEMM; from 64 rows up, rounded to the nearest whole multiple of 96 (at
+/// least 96: the height of faer's AVX-512 f32 micro-kernel; 85 rows left a tenth of each
+/// pass empty: 1.05× training iterations per second).
 fn block_rows(row_len: usize) -> usize {
     let rows = ((1usize << 19) / row_len.max(1)).clamp(16, 1024);
     if rows >= 64 {

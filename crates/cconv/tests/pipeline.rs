@@ -72,9 +72,9 @@ fn fresh_state(c: &TrainConfig) -> TrainState {
     TrainState::start(CConvNet::new(c.architecture.clone(), c.seed).unwrap())
 }
 
-fn one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+fn with_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
     rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
+        .num_threads(threads)
         .build()
         .unwrap()
         .install(f)
@@ -87,7 +87,7 @@ fn resume_continues_bit_for_bit() {
     let c = tiny_config();
     let straight = dir.path().join("a.ckpt");
     let split = dir.path().join("b.ckpt");
-    one_thread(|| {
+    with_threads(1, || {
         let mut s = fresh_state(&c);
         train::train(&mut s, &data, &data, &c, 4, "h", &straight, |_| {}).unwrap();
         let mut s = fresh_state(&c);
@@ -322,14 +322,10 @@ fn plain_cconv_training_writes_the_pinned_checkpoints() {
         for threads in [1, 3] {
             let dir = tempfile::tempdir().unwrap();
             let ckpt = dir.path().join("g.ckpt");
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap()
-                .install(|| {
-                    let mut s = fresh_state(&c);
-                    train::train(&mut s, &data, &[], &c, 4, "h", &ckpt, |_| {}).unwrap();
-                });
+            with_threads(threads, || {
+                let mut s = fresh_state(&c);
+                train::train(&mut s, &data, &[], &c, 4, "h", &ckpt, |_| {}).unwrap();
+            });
             let hash = sha2::Sha256::digest(std::fs::read(&ckpt).unwrap());
             per_pool.push(hash.iter().map(|b| format!("{b:02x}")).collect::<String>());
         }

@@ -502,11 +502,15 @@ fn constrained_solves_from_the_lists_its_network_searched() {
         .unwrap();
     let searching = solver.solve_dynamics(&xs, &y_hat, a).unwrap();
     assert!(from_lists.iterations > 0, "the solve has work to do");
-    let dt = net.architecture.dt;
-    let (by_hand, _) = rivulet_energy::update(&xs, &from_lists.y, dt).unwrap();
-    let by_hand: Vec<[f32; 3]> = by_hand.into_iter().map(Into::into).collect();
-    assert_eq!(got.positions, by_hand);
-    let (other, _) = rivulet_energy::update(&xs, &searching.y, dt).unwrap();
-    let other: Vec<[f32; 3]> = other.into_iter().map(Into::into).collect();
-    assert_ne!(got.positions, other, "the searched lists were not used");
+    // UPDATE (eq. 10) after a solve, as `Constrained` takes it.
+    let positions = |y: &[glam::Vec3]| -> Vec<[f32; 3]> {
+        let (x1, _) = rivulet_energy::update(&xs, y, net.architecture.dt).unwrap();
+        x1.into_iter().map(Into::into).collect()
+    };
+    assert_eq!(got.positions, positions(&from_lists.y));
+    assert_ne!(
+        got.positions,
+        positions(&searching.y),
+        "the searched lists were not used"
+    );
 }
