@@ -65,7 +65,8 @@ pub struct RunArgs {
     /// water), as `reconstruct --segment`.
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
-    /// The learned segmenter: `default` (shipped) or a file from `train-segment`.
+    /// The learned segmenter: `default` (shipped: a convolutional and a per-pixel network,
+    /// averaged), a file from `train-segment`, or several, comma-separated, averaged.
     #[arg(long, default_value = "default")]
     pub segment_model: String,
     /// Without --depth: `inflation` or `learned`, as `reconstruct --recon`.

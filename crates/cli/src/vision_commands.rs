@@ -13,9 +13,9 @@ use rivulet_vision::outlier::OutlierOptions;
 use rivulet_vision::render::{render_simulation, SimulationRender};
 use rivulet_vision::request::{MlsOverrides, ReconstructRequest};
 use rivulet_vision::segment::{SegmentMethod, SegmentOptions};
-use rivulet_vision::segment_net;
 use rivulet_vision::sequence::{reconstruct_sequence, Event, FrameSource};
 use rivulet_vision::Camera;
+use rivulet_vision::{segment_net, segment_unet};
 
 use crate::commands::bar;
 
@@ -171,11 +171,12 @@ pub struct ReconstructArgs {
     pub outlier_std: f32,
     /// Segmentation: `colour` (the colour difference to the background; opaque liquid),
     /// `structure` (also the change of local structure that refraction causes, shadows
-    /// excepted, holes and fragment hulls filled; clear or tinted water) or `learned` (a
-    /// per-pixel network trained on path-traced footage; see --segment-model).
+    /// excepted, holes and fragment hulls filled; clear or tinted water) or `learned`
+    /// (networks trained on path-traced footage; clear water; see --segment-model).
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
-    /// The learned segmenter: `default` (shipped) or a file from `train-segment`.
+    /// The learned segmenter: `default` (shipped: a convolutional and a per-pixel network,
+    /// averaged), a file from `train-segment`, or several, comma-separated, averaged.
     #[arg(long, default_value = "default")]
     pub segment_model: String,
     /// Without --depth: `inflation` (silhouette inflation about the mid-plane) or `learned`
@@ -319,7 +320,8 @@ pub struct EvalReconArgs {
     /// --segment`).
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
-    /// The learned segmenter: `default` (shipped) or a file from `train-segment`.
+    /// The learned segmenter: `default` (shipped: a convolutional and a per-pixel network,
+    /// averaged), a file from `train-segment`, or several, comma-separated, averaged.
     #[arg(long, default_value = "default")]
     pub segment_model: String,
     /// The learned reconstruction's model for the `learned` rows: `default` (shipped) or a
@@ -480,6 +482,15 @@ pub fn train_recon(args: &TrainReconArgs) -> Result<()> {
 
 // ─────────────────────────── train-segment ───────────────────────────
 
+/// Which network `train-segment` trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum SegmenterNetwork {
+    /// The convolutional U-Net (`rivulet_vision::segment_unet`).
+    Unet,
+    /// The per-pixel network over hand-made cues (`rivulet_vision::segment_net`).
+    Pixel,
+}
+
 #[derive(clap::Args)]
 pub struct TrainSegmentArgs {
     /// Clip folders with true masks and a clean plate (e.g. `bench/pathtraced/clips/*`).
@@ -488,13 +499,21 @@ pub struct TrainSegmentArgs {
     /// The model file to write (safetensors).
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, default_value_t = segment_net::TrainOptions::default().iterations)]
-    pub iterations: usize,
-    #[arg(long, default_value_t = segment_net::TrainOptions::default().learning_rate)]
-    pub lr: f32,
-    /// Pixels per step.
-    #[arg(long, default_value_t = segment_net::TrainOptions::default().batch)]
-    pub batch: usize,
+    /// The network to train.
+    #[arg(long, value_enum, default_value_t = SegmenterNetwork::Unet)]
+    pub network: SegmenterNetwork,
+    /// Steps (default: 1500 for unet, 8000 for pixel).
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// The learning rate (default: 0.002 for unet, decayed by a cosine; 0.003 for pixel).
+    #[arg(long)]
+    pub lr: Option<f32>,
+    /// Crops per step (unet, default 8) or pixels per step (pixel, default 1024).
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// The side of the square training crops, a multiple of 8 (unet only).
+    #[arg(long, default_value_t = segment_unet::TrainOptions::default().crop)]
+    pub crop: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Replace an existing model file.
@@ -505,37 +524,71 @@ pub struct TrainSegmentArgs {
 /// `rivulet train-segment`: the learned segmenter trained on clip folders.
 pub fn train_segment(args: &TrainSegmentArgs) -> Result<()> {
     refuse_existing_file(&args.out, args.force)?;
-    if args.iterations == 0 || args.batch == 0 {
+    if args.iterations == Some(0) || args.batch == Some(0) {
         bail!("--iterations and --batch must be positive");
     }
-    let opts = segment_net::TrainOptions {
-        iterations: args.iterations,
-        learning_rate: args.lr,
-        batch: args.batch,
-        seed: args.seed,
-    };
-    let pb = bar(
-        opts.iterations as u64,
-        "{bar:40} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
-    );
-    let (net, log) =
-        rivulet_pipeline::recon_train::train_segmenter(&args.clips, &opts, |it, line| {
-            pb.set_position(it as u64);
-            if let Some(l) = line {
-                pb.set_message(format!("cross-entropy {:.4}", l.loss));
-            }
-        })?;
-    pb.finish_and_clear();
-    net.save(&args.out)?;
-    let last = log.last().expect("iterations");
-    println!(
-        "{} iterations on {} pixels of {} frames in {} s: cross-entropy {:.4} → {}",
-        opts.iterations,
-        net.metadata.get("pixels").map_or("?", String::as_str),
-        net.metadata.get("frames").map_or("?", String::as_str),
-        net.metadata.get("wall_s").map_or("?", String::as_str),
-        last.loss,
-        args.out.display()
-    );
+    let template = "{bar:40} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]";
+    match args.network {
+        SegmenterNetwork::Unet => {
+            let d = segment_unet::TrainOptions::default();
+            let opts = segment_unet::TrainOptions {
+                iterations: args.iterations.unwrap_or(d.iterations),
+                learning_rate: args.lr.unwrap_or(d.learning_rate),
+                batch: args.batch.unwrap_or(d.batch),
+                crop: args.crop,
+                seed: args.seed,
+            };
+            let pb = bar(opts.iterations as u64, template);
+            let (net, log) = rivulet_pipeline::recon_train::train_unet_segmenter(
+                &args.clips,
+                &opts,
+                |it, line| {
+                    pb.set_position(it as u64);
+                    if let Some(l) = line {
+                        pb.set_message(format!("loss {:.4}", l.loss));
+                    }
+                },
+            )?;
+            pb.finish_and_clear();
+            net.save(&args.out)?;
+            println!(
+                "{} iterations of {} crops of {} frames in {} s: loss {:.4} → {}",
+                opts.iterations,
+                opts.batch,
+                net.metadata.get("frames").map_or("?", String::as_str),
+                net.metadata.get("wall_s").map_or("?", String::as_str),
+                log.last().expect("iterations").loss,
+                args.out.display()
+            );
+        }
+        SegmenterNetwork::Pixel => {
+            let d = segment_net::TrainOptions::default();
+            let opts = segment_net::TrainOptions {
+                iterations: args.iterations.unwrap_or(d.iterations),
+                learning_rate: args.lr.unwrap_or(d.learning_rate),
+                batch: args.batch.unwrap_or(d.batch),
+                seed: args.seed,
+            };
+            let pb = bar(opts.iterations as u64, template);
+            let (net, log) =
+                rivulet_pipeline::recon_train::train_segmenter(&args.clips, &opts, |it, line| {
+                    pb.set_position(it as u64);
+                    if let Some(l) = line {
+                        pb.set_message(format!("cross-entropy {:.4}", l.loss));
+                    }
+                })?;
+            pb.finish_and_clear();
+            net.save(&args.out)?;
+            println!(
+                "{} iterations on {} pixels of {} frames in {} s: cross-entropy {:.4} → {}",
+                opts.iterations,
+                net.metadata.get("pixels").map_or("?", String::as_str),
+                net.metadata.get("frames").map_or("?", String::as_str),
+                net.metadata.get("wall_s").map_or("?", String::as_str),
+                log.last().expect("iterations").loss,
+                args.out.display()
+            );
+        }
+    }
     Ok(())
 }

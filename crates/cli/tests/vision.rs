@@ -466,3 +466,112 @@ fn a_frame_without_any_site_repeats_the_previous_one() {
         read_ply(&out.join("fluid_00000.ply"))
     );
 }
+
+/// `train-segment` trains either network; `--segment-model` takes the file, or several,
+/// comma-separated, averaged; a wrong crop side is refused.
+#[test]
+fn train_segment_then_segment_with_the_model_and_an_ensemble() {
+    let tmp = tempfile::tempdir().unwrap();
+    let clip =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/pathtraced/clips/opaque_wedge");
+    let unet = tmp.path().join("unet.safetensors");
+    let pixel = tmp.path().join("pixel.safetensors");
+    let (ok, text) = run(&[
+        "train-segment",
+        "--clips",
+        s(&clip),
+        "--iterations",
+        "3",
+        "--batch",
+        "2",
+        "--crop",
+        "32",
+        "--out",
+        s(&unet),
+    ]);
+    assert!(
+        ok && text.contains("3 iterations of 2 crops of 20 frames"),
+        "{text}"
+    );
+    let (ok, text) = run(&[
+        "train-segment",
+        "--network",
+        "pixel",
+        "--clips",
+        s(&clip),
+        "--iterations",
+        "20",
+        "--out",
+        s(&pixel),
+    ]);
+    assert!(ok && text.contains("cross-entropy"), "{text}");
+    // An existing model is not replaced without --force.
+    fails_with(
+        run(&[
+            "train-segment",
+            "--clips",
+            s(&clip),
+            "--iterations",
+            "3",
+            "--out",
+            s(&unet),
+        ]),
+        &["unet.safetensors", "--force"],
+    );
+    fails_with(
+        run(&[
+            "train-segment",
+            "--clips",
+            s(&clip),
+            "--iterations",
+            "3",
+            "--crop",
+            "30",
+            "--out",
+            s(&tmp.path().join("x.safetensors")),
+        ]),
+        &["crop side 30"],
+    );
+    // Both files are segmentation models of their kind.
+    for m in [&unet, &pixel] {
+        rivulet_vision::segment::load_segmenter(m).unwrap();
+    }
+    // The shipped files by name, alone and averaged (three steps of training see nothing
+    // yet): the average is what `default` is.
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    let unet_file = models.join("segment_unet.safetensors");
+    let both = format!(
+        "{},{}",
+        s(&unet_file),
+        s(&models.join("segment.safetensors"))
+    );
+    let mut iou = Vec::new();
+    for (model, name) in [(s(&unet_file), "u"), (both.as_str(), "e"), ("default", "d")] {
+        let json = tmp.path().join(format!("{name}.json"));
+        let (ok, text) = run(&[
+            "eval-recon",
+            "--clips",
+            s(&clip),
+            "--segment",
+            "learned",
+            "--segment-model",
+            model,
+            "--no-emd",
+            "--no-learned",
+            "--work",
+            s(&tmp.path().join(name)),
+            "--json",
+            s(&json),
+        ]);
+        assert!(ok, "{text}");
+        let rows: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        iou.push(rows[0]["mask_iou"].as_f64().unwrap());
+    }
+    // In-sample (opaque_wedge is a tune clip): measured when written 0.956, 0.953, 0.953.
+    assert!(iou[0] > 0.85 && iou[1] > 0.85, "{iou:?}");
+    assert_eq!(
+        iou[1], iou[2],
+        "default is the average of the two shipped models"
+    );
+}

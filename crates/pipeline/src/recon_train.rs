@@ -13,6 +13,7 @@ use rivulet_vision::images;
 use rivulet_vision::learned::{self, DepthNet, Geometry, TrainLog, TrainOptions, TrainingFrame};
 use rivulet_vision::segment::{segment, SegmentMethod, SegmentOptions};
 use rivulet_vision::segment_net::{self, SegmentNet};
+use rivulet_vision::segment_unet::{self, SegmentUNet};
 use rivulet_vision::Camera;
 
 use crate::{file_error, PipelineError};
@@ -241,6 +242,50 @@ pub fn train_segmenter(
         ("wall_s", format!("{:.1}", started.elapsed().as_secs_f64())),
         ("threads", rayon::current_num_threads().to_string()),
         ("final_cross_entropy", format!("{:.4}", last.loss)),
+    ] {
+        net.metadata.insert(k.into(), v);
+    }
+    Ok((net, log))
+}
+
+/// Trains the convolutional segmenter ([`rivulet_vision::segment_unet`]) on every frame of
+/// `clips` (frames, `masks/` and `background/background.png`; nothing else is read) against
+/// their true masks and clean plates, and returns the model, with its provenance (clips and
+/// the SHA-256 of their files, frames, iterations, batch, crop, seed, wall time, final loss)
+/// in its metadata, and the log. Deterministic for a seed, whatever the thread count.
+pub fn train_unet_segmenter(
+    clips: &[PathBuf],
+    opts: &segment_unet::TrainOptions,
+    tick: impl FnMut(usize, Option<&segment_unet::TrainLog>),
+) -> Result<(SegmentUNet, Vec<segment_unet::TrainLog>), PipelineError> {
+    let started = Instant::now();
+    let mut frames = Vec::new();
+    for dir in clips {
+        let files = ClipFiles::of(dir, ClipNeeds::Masks)?;
+        let plate = std::sync::Arc::new(images::read_rgb(&files.plate)?);
+        for (f, m) in files.frames.iter().zip(&files.masks) {
+            let (frame, mask) = read_frame_and_mask(f, m, &plate)?;
+            frames.push(segment_unet::TrainFrame {
+                frame,
+                plate: plate.clone(),
+                mask,
+            });
+        }
+    }
+    let (mut net, log) = segment_unet::train(&frames, opts, tick)?;
+    let last = log.last().expect("at least one iteration");
+    for (k, v) in [
+        ("data_sha256", files_sha256(clips, ClipNeeds::Masks)?),
+        ("clips", clip_names(clips).join(",")),
+        ("frames", frames.len().to_string()),
+        ("iterations", opts.iterations.to_string()),
+        ("batch", opts.batch.to_string()),
+        ("crop", opts.crop.to_string()),
+        ("learning_rate", opts.learning_rate.to_string()),
+        ("seed", opts.seed.to_string()),
+        ("wall_s", format!("{:.1}", started.elapsed().as_secs_f64())),
+        ("threads", rayon::current_num_threads().to_string()),
+        ("final_loss", format!("{:.4}", last.loss)),
     ] {
         net.metadata.insert(k.into(), v);
     }

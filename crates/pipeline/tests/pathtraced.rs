@@ -196,3 +196,55 @@ fn the_segmenter_trains_deterministically_records_its_data_and_refuses_a_clip_wi
         "{err}"
     );
 }
+
+#[test]
+fn the_convolutional_segmenter_trains_deterministically_and_records_its_data() {
+    use rivulet_pipeline::recon_train::train_unet_segmenter;
+    use rivulet_vision::segment_unet::TrainOptions;
+    let opts = TrainOptions {
+        iterations: 4,
+        batch: 2,
+        crop: 32,
+        ..Default::default()
+    };
+    let clips = vec![clip("opaque_wedge")];
+    let (a, log) = train_unet_segmenter(&clips, &opts, |_, _| {}).unwrap();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let (b, _) = one
+        .install(|| train_unet_segmenter(&clips, &opts, |_, _| {}))
+        .unwrap();
+    assert!(
+        a.layers == b.layers,
+        "the same seed gives the same weights on any thread count"
+    );
+    assert_eq!(log.last().unwrap().iteration, 4);
+    assert_eq!(a.metadata["frames"], "20");
+    assert_eq!(a.metadata["crop"], "32");
+    assert_eq!(a.metadata["clips"], "opaque_wedge");
+    assert_eq!(a.metadata["data_sha256"].len(), 64);
+    // A clip whose plate has another size than its frames is refused, naming the frame.
+    let work = tempfile::tempdir().unwrap();
+    let broken = work.path().join("small_plate");
+    for sub in ["", "background", "masks"] {
+        std::fs::create_dir_all(broken.join(sub)).unwrap();
+        for e in std::fs::read_dir(clip("opaque_wedge").join(sub)).unwrap() {
+            let e = e.unwrap();
+            if e.file_type().unwrap().is_file() {
+                std::fs::copy(e.path(), broken.join(sub).join(e.file_name())).unwrap();
+            }
+        }
+    }
+    image::RgbImage::new(64, 48)
+        .save(broken.join("background/background.png"))
+        .unwrap();
+    let err = train_unet_segmenter(&[broken], &opts, |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("frame_00000.png") && err.contains("differ in size"),
+        "{err}"
+    );
+}

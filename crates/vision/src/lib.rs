@@ -43,6 +43,7 @@ pub mod render;
 pub mod request;
 pub mod segment;
 pub mod segment_net;
+pub mod segment_unet;
 pub mod sequence;
 
 pub use camera::Camera;

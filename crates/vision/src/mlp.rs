@@ -183,6 +183,11 @@ impl Adam {
         }
     }
 
+    /// Sets the learning rate of the following updates (a schedule).
+    pub(crate) fn set_learning_rate(&mut self, learning_rate: f32) {
+        self.learning_rate = learning_rate;
+    }
+
     /// One update of `params` (in the order given to [`Adam::new`]) by `grads`.
     pub(crate) fn update(&mut self, params: &mut [&mut Vec<f32>], grads: &[&Vec<f32>]) {
         let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
@@ -224,6 +229,12 @@ pub(crate) struct ModelKind {
     pub format: &'static str,
     /// "a reconstruction depth model", as errors say it.
     pub what: &'static str,
+}
+
+/// The `format` metadata of a model file, if it is a safetensors file with one.
+pub(crate) fn model_format(bytes: &[u8]) -> Option<String> {
+    let (_, meta) = SafeTensors::read_metadata(bytes).ok()?;
+    meta.metadata().as_ref()?.get("format").cloned()
 }
 
 /// Reads the f32 tensors `names` (each with its number of values) of a model file of `kind`

@@ -2,7 +2,7 @@
 //! per-pixel median of the frames, or a clean plate), a per-pixel difference to it, an Otsu
 //! threshold, morphological opening and closing, and the largest connected components.
 //!
-//! Two [`SegmentMethod`]s give the difference:
+//! Three [`SegmentMethod`]s give the difference:
 //! * [`SegmentMethod::Colour`]: the colour difference alone. Right for opaque liquid; clear
 //!   water, which shows the background through it, comes out full of holes.
 //! * [`SegmentMethod::Structure`]: also the change of local structure. Refraction distorts
@@ -11,10 +11,12 @@
 //!   highlights where it is flat. Shadows (darker, same chromaticity, same structure) are
 //!   not fluid. The mask's enclosed holes are filled, and each cluster of fragments by its
 //!   convex hull: a transparent body is often seen only by its outline.
-//! * [`SegmentMethod::Learned`]: the probability of liquid from
-//!   [`crate::segment_net::SegmentNet`], a per-pixel network over the same kind of cues at
-//!   several scales, trained on path-traced footage; pixels above ½ are liquid, the mask's
-//!   holes are filled.
+//! * [`SegmentMethod::Learned`]: the probability of liquid from a [`LiquidProbability`]
+//!   model trained on path-traced footage: by default the mean of
+//!   [`crate::segment_unet::SegmentUNet`], a small convolutional network over the frame and
+//!   the plate, and [`crate::segment_net::SegmentNet`], a per-pixel network over the same
+//!   kind of cues as `Structure` at several scales ([`SegmentEnsemble`]); pixels above ½
+//!   are liquid, the mask's holes are filled.
 
 use std::str::FromStr;
 use std::sync::Arc;
@@ -30,6 +32,92 @@ use imageproc::region_labelling::{connected_components, Connectivity};
 use rayon::prelude::*;
 
 use crate::segment_net::SegmentNet;
+use crate::segment_unet::SegmentUNet;
+
+/// A learned model of where a frame shows liquid, given the clean plate: what
+/// [`SegmentMethod::Learned`] thresholds. [`SegmentUNet`] (the shipped one) and
+/// [`SegmentNet`] implement it; another model plugs in through [`SegmentOptions::learned`].
+pub trait LiquidProbability: Send + Sync + std::fmt::Debug {
+    /// The probability that each pixel of `frame` shows liquid, 0–255; `plate` has the
+    /// frame's size.
+    fn probability_map(&self, frame: &RgbImage, plate: &RgbImage) -> GrayImage;
+}
+
+impl LiquidProbability for SegmentNet {
+    fn probability_map(&self, frame: &RgbImage, plate: &RgbImage) -> GrayImage {
+        SegmentNet::probability_map(self, frame, plate)
+    }
+}
+
+impl LiquidProbability for SegmentUNet {
+    fn probability_map(&self, frame: &RgbImage, plate: &RgbImage) -> GrayImage {
+        SegmentUNet::probability_map(self, frame, plate)
+    }
+}
+
+/// Several models' probabilities, averaged. The convolutional and the per-pixel networks
+/// err in different places (the first misses faint spray, the second makes blocky
+/// outlines), so their mean is better than either: on the five tune clips left out of
+/// both trainings, mask IoU 0.711 against 0.658 and 0.648 (bench/pathtraced/results.md).
+#[derive(Clone, Debug)]
+pub struct SegmentEnsemble {
+    pub members: Vec<Arc<dyn LiquidProbability>>,
+}
+
+impl LiquidProbability for SegmentEnsemble {
+    fn probability_map(&self, frame: &RgbImage, plate: &RgbImage) -> GrayImage {
+        let maps: Vec<GrayImage> = self
+            .members
+            .iter()
+            .map(|m| m.probability_map(frame, plate))
+            .collect();
+        let n = maps.len().max(1) as u32;
+        let mut out = GrayImage::new(frame.width(), frame.height());
+        for (i, q) in out.as_mut().iter_mut().enumerate() {
+            let sum: u32 = maps.iter().map(|m| m.as_raw()[i] as u32).sum();
+            *q = ((sum + n / 2) / n) as u8;
+        }
+        out
+    }
+}
+
+impl SegmentEnsemble {
+    /// The segmenter shipped in the binary: the mean of [`SegmentUNet::shipped`] and
+    /// [`SegmentNet::shipped`].
+    pub fn shipped() -> &'static SegmentEnsemble {
+        static SHIPPED: std::sync::OnceLock<SegmentEnsemble> = std::sync::OnceLock::new();
+        SHIPPED.get_or_init(|| SegmentEnsemble {
+            members: vec![
+                Arc::new(SegmentUNet::shipped().clone()),
+                Arc::new(SegmentNet::shipped().clone()),
+            ],
+        })
+    }
+}
+
+/// Reads a segmentation model file written by `train-segment`, of either network (told
+/// apart by the file's `format` metadata); errors name the file.
+pub fn load_segmenter(
+    path: &std::path::Path,
+) -> Result<Arc<dyn LiquidProbability>, crate::VisionError> {
+    use crate::{segment_net, segment_unet};
+    let bytes = std::fs::read(path).map_err(|e| crate::VisionError::io(path, e))?;
+    match crate::mlp::model_format(&bytes) {
+        Some(f) if f == segment_net::MODEL_FORMAT => {
+            Ok(Arc::new(SegmentNet::from_bytes(&bytes, path)?))
+        }
+        Some(f) if f != segment_unet::MODEL_FORMAT => Err(crate::VisionError::invalid(
+            path,
+            format!(
+                "a `{f}` model, not a segmentation model ({} or {})",
+                segment_unet::MODEL_FORMAT,
+                segment_net::MODEL_FORMAT
+            ),
+        )),
+        // Without a format, the convolutional network's reader says what is wrong.
+        _ => Ok(Arc::new(SegmentUNet::from_bytes(&bytes, path)?)),
+    }
+}
 
 /// What makes a pixel differ from the background (see the module doc).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -70,22 +158,24 @@ pub struct SegmentOptions {
     /// Components smaller than this many pixels are dropped.
     pub min_component_pixels: u32,
     /// [`SegmentMethod::Learned`]'s network; `None` is the one shipped in the binary.
-    pub learned: Option<Arc<SegmentNet>>,
+    pub learned: Option<Arc<dyn LiquidProbability>>,
 }
 
 impl SegmentOptions {
     /// The settings for `method`: [`SegmentMethod::Structure`] closes over 11×11, since a
     /// transparent body's outline comes in fragments, and counts differences from 14 of 255
-    /// (its faint edges are the evidence); [`SegmentMethod::Learned`] closes over 5×5 (its
-    /// masks have few gaps) and does not use `min_difference`.
+    /// (its faint edges are the evidence); [`SegmentMethod::Learned`] does not open (an
+    /// opening erases spray droplets, which the networks see), closes over 3×3 (its masks
+    /// have few gaps) and does not use `min_difference`.
     pub fn for_method(method: SegmentMethod) -> Self {
-        let (close_radius, min_difference) = match method {
-            SegmentMethod::Colour => (3, 20),
-            SegmentMethod::Structure => (5, 14),
-            SegmentMethod::Learned => (2, 20),
+        let (open_radius, close_radius, min_difference) = match method {
+            SegmentMethod::Colour => (1, 3, 20),
+            SegmentMethod::Structure => (1, 5, 14),
+            SegmentMethod::Learned => (0, 1, 20),
         };
         Self {
             method,
+            open_radius,
             close_radius,
             min_difference,
             ..Self::default()
@@ -95,9 +185,10 @@ impl SegmentOptions {
 
 impl SegmentOptions {
     /// [`SegmentOptions::for_method`] with the learned segmenter named by `model`: `default`
-    /// (the one shipped in the binary, unless a file of that name exists) or a file written
-    /// by `train-segment`. A model file with another method is refused, naming the file: it
-    /// would be ignored.
+    /// (the one shipped in the binary, unless a file of that name exists), a file written
+    /// by `train-segment`, or several such files separated by commas, whose probabilities
+    /// are averaged ([`SegmentEnsemble`]). A model file with another method is refused,
+    /// naming the file: it would be ignored.
     pub fn for_method_with_model(
         method: SegmentMethod,
         model: &str,
@@ -113,7 +204,15 @@ impl SegmentOptions {
                 "a learned segmenter's model: it needs the `learned` segmentation method (--segment learned)",
             ));
         }
-        opts.learned = Some(Arc::new(SegmentNet::load(path)?));
+        let members = model
+            .split(',')
+            .map(|m| load_segmenter(std::path::Path::new(m)))
+            .collect::<Result<Vec<_>, _>>()?;
+        opts.learned = Some(if members.len() == 1 {
+            members.into_iter().next().expect("one member")
+        } else {
+            Arc::new(SegmentEnsemble { members })
+        });
         Ok(opts)
     }
 }
@@ -338,11 +437,10 @@ pub fn segment(frame: &RgbImage, background: &RgbImage, opts: &SegmentOptions) -
     let diff = match opts.method {
         SegmentMethod::Colour => difference(frame, background),
         SegmentMethod::Structure => structure_difference(frame, background),
-        SegmentMethod::Learned => opts
-            .learned
-            .as_deref()
-            .unwrap_or_else(|| SegmentNet::shipped())
-            .probability_map(frame, background),
+        SegmentMethod::Learned => match opts.learned.as_deref() {
+            Some(model) => model.probability_map(frame, background),
+            None => SegmentEnsemble::shipped().probability_map(frame, background),
+        },
     };
     let threshold = match opts.method {
         SegmentMethod::Learned => 127,

@@ -475,13 +475,13 @@ pub fn train(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use image::{Luma, Rgb};
 
     /// A textured plate and a frame that shows it through a "lens" (the texture shifted
     /// inside a disc of radius 10 about `centre`), with its true mask.
-    fn lens(centre: (f32, f32), shift: f32) -> (RgbImage, RgbImage, GrayImage) {
+    pub(crate) fn lens(centre: (f32, f32), shift: f32) -> (RgbImage, RgbImage, GrayImage) {
         let tex = |x: f32, y: f32| (128.0 + 60.0 * (x * 0.7).sin() * (y * 0.5).cos()) as u8;
         let inside =
             |x: u32, y: u32| (x as f32 - centre.0).powi(2) + (y as f32 - centre.1).powi(2) < 100.0;

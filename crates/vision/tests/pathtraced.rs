@@ -57,11 +57,13 @@ fn the_shipped_learned_segmenter_sees_clear_water_that_the_hand_made_cues_miss()
     let dir = clip("clear_hemisphere");
     let structure = mean_iou(&dir, SegmentMethod::Structure);
     let learned = mean_iou(&dir, SegmentMethod::Learned);
-    // Measured when written: structure 0.69, learned 0.75.
+    // Measured when written: structure 0.69, learned 0.91 (0.75 with the per-pixel network
+    // alone).
     assert!(
-        learned >= structure + 0.03,
+        learned >= structure + 0.15,
         "learned {learned:.3}, structure {structure:.3}"
     );
     let opaque = mean_iou(&clip("opaque_wedge"), SegmentMethod::Learned);
-    assert!(opaque >= 0.8, "opaque_wedge {opaque:.3}");
+    // Measured when written: 0.95.
+    assert!(opaque >= 0.9, "opaque_wedge {opaque:.3}");
 }
