@@ -1,6 +1,6 @@
 //! `rivulet train-recon` and `rivulet train-segment`: train the learned monocular
-//! reconstruction ([`rivulet_vision::learned`]) and the learned segmenter
-//! ([`rivulet_vision::segment_net`]) on clip folders (the layout of `rivulet render --depth
+//! reconstruction ([`rivulet_vision::learned`]) and the learned segmenter's two networks
+//! ([`rivulet_vision::segment_unet`], [`rivulet_vision::segment_net`]) on clip folders (the layout of `rivulet render --depth
 //! --masks` plus `camera.toml` and `scene.toml`, as `bench/pathtraced/make_clips.py`
 //! writes), and records what it cost in the model's metadata.
 

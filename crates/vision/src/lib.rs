@@ -8,9 +8,9 @@
 //!   16-bit depth (millimetres, planar camera z) and fluid masks.
 //! * [`segment`]: frames → fluid masks without downloaded weights: background model (median
 //!   of frames or a clean plate), the colour difference or (for clear water) the change of
-//!   local structure, Otsu, morphology, connected components; or the learned segmenter
-//!   ([`segment_net`]), a per-pixel network trained on path-traced footage, shipped in the
-//!   binary.
+//!   local structure, Otsu, morphology, connected components; or the learned segmenter:
+//!   the mean of a convolutional U-Net ([`segment_unet`]) and a per-pixel network
+//!   ([`segment_net`]), both trained on path-traced footage and shipped in the binary.
 //! * [`reconstruct`]: masks (and optional depth or a learned mid-surface) → a volumetric
 //!   particle cloud at spacing 2r, with the same particle count in every frame.
 //! * [`learned`]: the learned monocular reconstruction (eq. 12–14): a per-pixel network

@@ -1,7 +1,7 @@
 //! The pieces of the small per-pixel networks of this crate ([`crate::learned`]'s depth
 //! network and [`crate::segment_net`]'s segmenter): dense layers over rows of features, their
-//! exact backpropagation, Adam, and model files (safetensors with a `format` key in the
-//! metadata). Written by hand because the networks are a few thousand weights evaluated on
+//! exact backpropagation, Adam (also used by [`crate::segment_unet`]), and model files
+//! (safetensors with a `format` key in the metadata). Written by hand because the networks are a few thousand weights evaluated on
 //! the CPU: a tensor framework would add a large dependency for three matrix products.
 
 use std::collections::BTreeMap;

@@ -1237,6 +1237,17 @@ mod tests {
             e.contains("junk.safetensors") && e.contains("not a safetensors"),
             "{e}"
         );
+        // The right format with another architecture (a narrower first layer).
+        let narrow = dir.path().join("narrow.safetensors");
+        let mut tensors: Vec<(String, &[f32], Vec<usize>)> = Vec::new();
+        let small = vec![0.0f32; 8 * INPUTS * 9];
+        tensors.push(("enc1a.weight".into(), &small, vec![8, INPUTS, 3, 3]));
+        write_model(&narrow, &UNET_MODEL, &BTreeMap::new(), &tensors).unwrap();
+        let e = SegmentUNet::load(&narrow).unwrap_err().to_string();
+        assert!(
+            e.contains("narrow.safetensors") && e.contains("another architecture"),
+            "{e}"
+        );
         assert_eq!(SegmentUNet::shipped().layers.len(), LAYERS.len());
     }
 }
