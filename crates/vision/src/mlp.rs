@@ -163,6 +163,37 @@ pub(crate) fn dense_backward(
     d_in
 }
 
+/// The segmenters' training log: every 100 steps and at the last, a line with the mean loss
+/// of the steps since the line before.
+#[derive(Default)]
+pub(crate) struct LossLog {
+    sum: f64,
+    count: usize,
+    pub lines: Vec<crate::segment_net::TrainLog>,
+}
+
+impl LossLog {
+    /// Adds the loss of step `it` of `iterations`; returns the line when one is due.
+    pub(crate) fn add(
+        &mut self,
+        it: usize,
+        iterations: usize,
+        loss: f64,
+    ) -> Option<&crate::segment_net::TrainLog> {
+        self.sum += loss;
+        self.count += 1;
+        if !it.is_multiple_of(100) && it != iterations {
+            return None;
+        }
+        self.lines.push(crate::segment_net::TrainLog {
+            iteration: it,
+            loss: (self.sum / self.count as f64) as f32,
+        });
+        (self.sum, self.count) = (0.0, 0);
+        self.lines.last()
+    }
+}
+
 /// Adam (β₁ = 0.9, β₂ = 0.999, ε = 1e-8) over a list of parameter vectors.
 pub(crate) struct Adam {
     learning_rate: f32,

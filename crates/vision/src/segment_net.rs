@@ -30,8 +30,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::mlp::{
-    backward, dense_gemm, forward, glorot, read_model, write_model, Activations, Adam, ModelKind,
-    Shapes,
+    backward, dense_gemm, forward, glorot, read_model, write_model, Activations, Adam, LossLog,
+    ModelKind, Shapes,
 };
 use crate::segment::box_means;
 use crate::VisionError;
@@ -402,7 +402,7 @@ impl Default for TrainOptions {
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct TrainLog {
     pub iteration: usize,
-    /// The mean cross-entropy over the steps since the last line.
+    /// The mean loss over the steps since the last line (the cross-entropy here).
     pub loss: f32,
 }
 
@@ -437,8 +437,7 @@ pub fn train(
         opts.learning_rate,
         SHAPES.iter().flat_map(|(o, i)| [o * i, *o]),
     );
-    let mut log = Vec::new();
-    let (mut sum, mut count) = (0.0f64, 0usize);
+    let mut log = LossLog::default();
     let (mut x, mut y) = (Vec::new(), Vec::new());
     for it in 1..=opts.iterations {
         x.clear();
@@ -455,23 +454,10 @@ pub fn train(
                 message: format!("the loss became non-finite at iteration {it}"),
             });
         }
-        sum += g.loss;
-        count += 1;
         adam.update_layers((&mut net.w, &mut net.b), (&g.gw, &g.gb));
-        let line = (it % 100 == 0 || it == opts.iterations).then(|| {
-            let l = TrainLog {
-                iteration: it,
-                loss: (sum / count as f64) as f32,
-            };
-            (sum, count) = (0.0, 0);
-            l
-        });
-        tick(it, line.as_ref());
-        if let Some(l) = line {
-            log.push(l);
-        }
+        tick(it, log.add(it, opts.iterations, g.loss));
     }
-    Ok((net, log))
+    Ok((net, log.lines))
 }
 
 #[cfg(test)]

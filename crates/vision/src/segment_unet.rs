@@ -33,7 +33,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::mlp::{read_model, write_model, Adam, ModelKind};
+use crate::mlp::{read_model, write_model, Adam, LossLog, ModelKind};
 use crate::VisionError;
 
 /// Input channels per pixel.
@@ -789,13 +789,8 @@ impl Default for TrainOptions {
     }
 }
 
-/// One line of the training log.
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct TrainLog {
-    pub iteration: usize,
-    /// The mean loss (cross-entropy plus Dice) over the steps since the last line.
-    pub loss: f32,
-}
+/// One line of the training log (the loss is the cross-entropy plus the Dice loss).
+pub use crate::segment_net::TrainLog;
 
 /// The crops of step `it`: each draws its frame, place, flip, channel order and gain from a
 /// generator seeded by (seed, step, crop), so that a run's steps do not depend on each other
@@ -895,8 +890,7 @@ pub fn train(
             .iter()
             .flat_map(|&(_, cin, cout, k)| [cout * cin * k * k, cout]),
     );
-    let mut log = Vec::new();
-    let (mut sum, mut count) = (0.0f64, 0usize);
+    let mut log = LossLog::default();
     for it in 1..=opts.iterations {
         let (crops, labels): (Vec<_>, Vec<_>) = (0..opts.batch)
             .into_par_iter()
@@ -916,8 +910,6 @@ pub fn train(
                 message: format!("the loss became non-finite at iteration {it}"),
             });
         }
-        sum += loss;
-        count += 1;
         let progress = (it - 1) as f32 / opts.iterations as f32;
         adam.set_learning_rate(
             opts.learning_rate
@@ -930,20 +922,9 @@ pub fn train(
             .collect();
         let grads: Vec<&Vec<f32>> = grad.iter().flat_map(|l| [&l.w, &l.b]).collect();
         adam.update(&mut params, &grads);
-        let line = (it % 100 == 0 || it == opts.iterations).then(|| {
-            let l = TrainLog {
-                iteration: it,
-                loss: (sum / count as f64) as f32,
-            };
-            (sum, count) = (0.0, 0);
-            l
-        });
-        tick(it, line.as_ref());
-        if let Some(l) = line {
-            log.push(l);
-        }
+        tick(it, log.add(it, opts.iterations, loss));
     }
-    Ok((net, log))
+    Ok((net, log.lines))
 }
 
 #[cfg(test)]
