@@ -516,7 +516,11 @@ pub struct TrainSegmentArgs {
     pub crop: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Replace an existing model file.
+    /// Continue a killed run from its checkpoint (unet: `OUT.checkpoint`, written every 100
+    /// steps); the result is the same as an uninterrupted run's.
+    #[arg(long)]
+    pub resume: bool,
+    /// Replace an existing model file (and start afresh over an existing checkpoint).
     #[arg(long)]
     pub force: bool,
 }
@@ -538,10 +542,16 @@ pub fn train_segment(args: &TrainSegmentArgs) -> Result<()> {
                 crop: args.crop,
                 seed: args.seed,
             };
+            let checkpoint = rivulet_pipeline::recon_train::CheckpointRequest::beside(
+                &args.out,
+                args.resume,
+                args.force,
+            );
             let pb = bar(opts.iterations as u64, template);
             let (net, log) = rivulet_pipeline::recon_train::train_unet_segmenter(
                 &args.clips,
                 &opts,
+                Some(&checkpoint),
                 |it, line| {
                     pb.set_position(it as u64);
                     if let Some(l) = line {
@@ -562,6 +572,9 @@ pub fn train_segment(args: &TrainSegmentArgs) -> Result<()> {
             );
         }
         SegmenterNetwork::Pixel => {
+            if args.resume {
+                bail!("--resume: the per-pixel network trains in seconds and keeps no checkpoint");
+            }
             let d = segment_net::TrainOptions::default();
             let opts = segment_net::TrainOptions {
                 iterations: args.iterations.unwrap_or(d.iterations),

@@ -493,6 +493,21 @@ fn train_segment_then_segment_with_the_model_and_an_ensemble() {
         ok && text.contains("3 iterations of 2 crops of 20 frames"),
         "{text}"
     );
+    // Its checkpoint is kept beside it; there is none to resume for another output.
+    assert!(tmp.path().join("unet.safetensors.checkpoint").is_file());
+    fails_with(
+        run(&[
+            "train-segment",
+            "--clips",
+            s(&clip),
+            "--iterations",
+            "3",
+            "--resume",
+            "--out",
+            s(&tmp.path().join("other.safetensors")),
+        ]),
+        &["other.safetensors.checkpoint", "no checkpoint to resume"],
+    );
     let (ok, text) = run(&[
         "train-segment",
         "--network",

@@ -248,17 +248,43 @@ pub fn train_segmenter(
     Ok((net, log))
 }
 
+/// Where [`train_unet_segmenter`] keeps its checkpoint, and whether it resumes from it or
+/// may replace it ([`segment_unet::Checkpoint`]).
+#[derive(Clone, Debug)]
+pub struct CheckpointRequest {
+    pub path: PathBuf,
+    pub resume: bool,
+    pub replace: bool,
+}
+
+impl CheckpointRequest {
+    /// The checkpoint of a model written to `model`: `model` with `.checkpoint` appended.
+    pub fn beside(model: &Path, resume: bool, replace: bool) -> CheckpointRequest {
+        let mut path = model.as_os_str().to_owned();
+        path.push(".checkpoint");
+        CheckpointRequest {
+            path: path.into(),
+            resume,
+            replace,
+        }
+    }
+}
+
 /// Trains the convolutional segmenter ([`rivulet_vision::segment_unet`]) on every frame of
 /// `clips` (frames, `masks/` and `background/background.png`; nothing else is read) against
 /// their true masks and clean plates, and returns the model, with its provenance (clips and
-/// the SHA-256 of their files, frames, iterations, batch, crop, seed, wall time, final loss)
-/// in its metadata, and the log. Deterministic for a seed, whatever the thread count.
+/// the SHA-256 of their files, frames, iterations, batch, crop, seed, wall time of this run
+/// and of all runs, final loss) in its metadata, and the log. Deterministic for a seed,
+/// whatever the thread count; with a checkpoint, a killed run resumes bit for bit, and a
+/// checkpoint of other clips or options is refused.
 pub fn train_unet_segmenter(
     clips: &[PathBuf],
     opts: &segment_unet::TrainOptions,
+    checkpoint: Option<&CheckpointRequest>,
     tick: impl FnMut(usize, Option<&segment_unet::TrainLog>),
 ) -> Result<(SegmentUNet, Vec<segment_unet::TrainLog>), PipelineError> {
     let started = Instant::now();
+    let data_sha256 = files_sha256(clips, ClipNeeds::Masks)?;
     let mut frames = Vec::new();
     for dir in clips {
         let files = ClipFiles::of(dir, ClipNeeds::Masks)?;
@@ -272,10 +298,16 @@ pub fn train_unet_segmenter(
             });
         }
     }
-    let (mut net, log) = segment_unet::train(&frames, opts, tick)?;
+    let checkpoint = checkpoint.map(|c| segment_unet::Checkpoint {
+        path: c.path.clone(),
+        resume: c.resume,
+        replace: c.replace,
+        metadata: [("data_sha256".to_string(), data_sha256.clone())].into(),
+    });
+    let (mut net, log) = segment_unet::train(&frames, opts, checkpoint.as_ref(), tick)?;
     let last = log.last().expect("at least one iteration");
     for (k, v) in [
-        ("data_sha256", files_sha256(clips, ClipNeeds::Masks)?),
+        ("data_sha256", data_sha256),
         ("clips", clip_names(clips).join(",")),
         ("frames", frames.len().to_string()),
         ("iterations", opts.iterations.to_string()),

@@ -208,13 +208,13 @@ fn the_convolutional_segmenter_trains_deterministically_and_records_its_data() {
         ..Default::default()
     };
     let clips = vec![clip("opaque_wedge")];
-    let (a, log) = train_unet_segmenter(&clips, &opts, |_, _| {}).unwrap();
+    let (a, log) = train_unet_segmenter(&clips, &opts, None, |_, _| {}).unwrap();
     let one = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()
         .unwrap();
     let (b, _) = one
-        .install(|| train_unet_segmenter(&clips, &opts, |_, _| {}))
+        .install(|| train_unet_segmenter(&clips, &opts, None, |_, _| {}))
         .unwrap();
     assert!(
         a.layers == b.layers,
@@ -240,7 +240,7 @@ fn the_convolutional_segmenter_trains_deterministically_and_records_its_data() {
     image::RgbImage::new(64, 48)
         .save(broken.join("background/background.png"))
         .unwrap();
-    let err = train_unet_segmenter(&[broken], &opts, |_, _| {})
+    let err = train_unet_segmenter(&[broken], &opts, None, |_, _| {})
         .unwrap_err()
         .to_string();
     assert!(

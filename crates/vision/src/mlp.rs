@@ -214,6 +214,26 @@ impl Adam {
         }
     }
 
+    /// The step count and the first and second moments, for a checkpoint.
+    pub(crate) fn moments(&self) -> (i32, &[Vec<f32>], &[Vec<f32>]) {
+        (self.step, &self.m, &self.v)
+    }
+
+    /// An optimiser that continues from [`Adam::moments`].
+    pub(crate) fn from_moments(
+        learning_rate: f32,
+        step: i32,
+        m: Vec<Vec<f32>>,
+        v: Vec<Vec<f32>>,
+    ) -> Adam {
+        Adam {
+            learning_rate,
+            step,
+            m,
+            v,
+        }
+    }
+
     /// Sets the learning rate of the following updates (a schedule).
     pub(crate) fn set_learning_rate(&mut self, learning_rate: f32) {
         self.learning_rate = learning_rate;

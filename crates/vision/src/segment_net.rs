@@ -399,7 +399,7 @@ impl Default for TrainOptions {
 }
 
 /// One line of the training log.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrainLog {
     pub iteration: usize,
     /// The mean loss over the steps since the last line (the cross-entropy here).

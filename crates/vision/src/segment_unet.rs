@@ -836,13 +836,167 @@ fn labels(mask: &GrayImage, crop: &Crop) -> Vec<f32> {
     y
 }
 
-/// Trains a fresh network with Adam on random crops of `frames`; `tick` is called after
-/// every step with the log line when one is due (every 100 steps). The crops of a step are
+/// Where a training is kept between runs: a checkpoint file, written atomically every 100
+/// steps and after the last, from which a run killed midway resumes bit for bit (each
+/// step's crops are drawn from the seed and the step alone). `metadata` is what the
+/// checkpoint must match to be resumed, beside the options (e.g. the data's hash).
+#[derive(Clone, Debug)]
+pub struct Checkpoint {
+    pub path: std::path::PathBuf,
+    /// Continue from the file; without it an existing file is an error unless `replace`.
+    pub resume: bool,
+    pub replace: bool,
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// The checkpoint file's `format` metadata.
+pub const CHECKPOINT_FORMAT: &str = "rivulet-segment-unet-checkpoint-1";
+const CHECKPOINT: ModelKind = ModelKind {
+    format: CHECKPOINT_FORMAT,
+    what: "a convolutional segmenter's training checkpoint",
+};
+
+/// What a checkpoint records of the options: a resumed run must have the same.
+fn option_metadata(opts: &TrainOptions) -> BTreeMap<String, String> {
+    [
+        ("iterations", opts.iterations.to_string()),
+        ("learning_rate", opts.learning_rate.to_string()),
+        ("batch", opts.batch.to_string()),
+        ("crop", opts.crop.to_string()),
+        ("seed", opts.seed.to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect()
+}
+
+/// The tensors of a checkpoint: each layer's weights and biases, then Adam's moments of
+/// each, in the order of [`LAYERS`].
+fn checkpoint_names() -> Vec<(String, usize)> {
+    let mut names = Vec::new();
+    for part in ["", "adam_m.", "adam_v."] {
+        for &(name, cin, cout, k) in &LAYERS {
+            names.push((format!("{part}{name}.weight"), cout * cin * k * k));
+            names.push((format!("{part}{name}.bias"), cout));
+        }
+    }
+    names
+}
+
+/// Network, optimiser and log after `iteration` steps.
+struct TrainState {
+    net: SegmentUNet,
+    adam: Adam,
+    iteration: usize,
+    log: Vec<TrainLog>,
+    /// Wall time and runs of the training so far (the earlier runs' for a resumed one).
+    wall_s: f64,
+    runs: usize,
+}
+
+impl TrainState {
+    fn save(&self, c: &Checkpoint, opts: &TrainOptions) -> Result<(), VisionError> {
+        let (step, m, v) = self.adam.moments();
+        let mut tensors: Vec<(String, &[f32], Vec<usize>)> = Vec::new();
+        let names = checkpoint_names();
+        let values = self
+            .net
+            .layers
+            .iter()
+            .flat_map(|l| [&l.w, &l.b])
+            .chain(m)
+            .chain(v);
+        for ((name, len), values) in names.into_iter().zip(values) {
+            tensors.push((name, &values[..], vec![len]));
+        }
+        let mut meta = c.metadata.clone();
+        meta.extend(option_metadata(opts));
+        meta.insert("iteration".into(), self.iteration.to_string());
+        meta.insert("adam_step".into(), step.to_string());
+        meta.insert("train_wall_s".into(), format!("{:.1}", self.wall_s));
+        meta.insert("train_runs".into(), self.runs.to_string());
+        meta.insert(
+            "log".into(),
+            serde_json::to_string(&self.log).expect("a log serialises"),
+        );
+        write_model(&c.path, &CHECKPOINT, &meta, &tensors)
+    }
+
+    /// Reads `c`'s file, refusing one whose options or metadata differ from this run's.
+    fn load(c: &Checkpoint, opts: &TrainOptions) -> Result<TrainState, VisionError> {
+        let bytes = std::fs::read(&c.path).map_err(|e| VisionError::io(&c.path, e))?;
+        let (t, meta) = read_model(&bytes, &c.path, &CHECKPOINT, &checkpoint_names())?;
+        let bad = |m: String| VisionError::invalid(&c.path, m);
+        let mut expected = c.metadata.clone();
+        expected.extend(option_metadata(opts));
+        for (k, v) in &expected {
+            match meta.get(k) {
+                Some(found) if found == v => {}
+                found => {
+                    return Err(bad(format!(
+                        "a checkpoint of another run: `{k}` is {} here, {v} in this run (pass --force to start again)",
+                        found.map_or("missing", String::as_str)
+                    )))
+                }
+            }
+        }
+        let number = |k: &str| -> Result<usize, VisionError> {
+            meta.get(k)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| bad(format!("metadata `{k}` is missing or not a number")))
+        };
+        let (iteration, step) = (number("iteration")?, number("adam_step")?);
+        let runs = number("train_runs")?;
+        let wall_s: f64 = meta
+            .get("train_wall_s")
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| bad("metadata `train_wall_s` is missing or not a number".to_string()))?;
+        if iteration > opts.iterations || step != iteration {
+            return Err(bad(format!(
+                "step {iteration} (optimiser step {step}) does not fit a run of {} steps",
+                opts.iterations
+            )));
+        }
+        let log: Vec<TrainLog> = meta
+            .get("log")
+            .and_then(|l| serde_json::from_str(l).ok())
+            .ok_or_else(|| bad("metadata `log` is missing or unreadable".to_string()))?;
+        let mut t = t.into_iter();
+        let mut take =
+            |n: usize| -> Vec<Vec<f32>> { (0..n).map(|_| t.next().expect("named")).collect() };
+        let params = take(2 * LAYERS.len());
+        let (m, v) = (take(2 * LAYERS.len()), take(2 * LAYERS.len()));
+        let mut params = params.into_iter();
+        let layers = LAYERS
+            .iter()
+            .map(|_| ConvWeights {
+                w: params.next().expect("named"),
+                b: params.next().expect("named"),
+            })
+            .collect();
+        Ok(TrainState {
+            net: SegmentUNet {
+                layers,
+                metadata: BTreeMap::new(),
+            },
+            adam: Adam::from_moments(opts.learning_rate, step as i32, m, v),
+            iteration,
+            log,
+            wall_s,
+            runs,
+        })
+    }
+}
+
+/// Trains a network with Adam on random crops of `frames`, from scratch or, with a
+/// [`Checkpoint`] to resume, from where an earlier run stopped; `tick` is called after every
+/// step with the log line when one is due (every 100 steps). The crops of a step are
 /// computed in parallel and their gradients summed in order, so the result does not depend
-/// on the thread count.
+/// on the thread count, nor on where a run was interrupted.
 pub fn train(
     frames: &[TrainFrame],
     opts: &TrainOptions,
+    checkpoint: Option<&Checkpoint>,
     mut tick: impl FnMut(usize, Option<&TrainLog>),
 ) -> Result<(SegmentUNet, Vec<TrainLog>), VisionError> {
     let bad = |message: String| VisionError::Invalid {
@@ -883,15 +1037,43 @@ pub fn train(
     {
         return Err(bad("no training frame shows liquid".to_string()));
     }
-    let mut net = SegmentUNet::new(opts.seed);
-    let mut adam = Adam::new(
-        opts.learning_rate,
-        LAYERS
-            .iter()
-            .flat_map(|&(_, cin, cout, k)| [cout * cin * k * k, cout]),
-    );
+    let fresh = || TrainState {
+        net: SegmentUNet::new(opts.seed),
+        adam: Adam::new(
+            opts.learning_rate,
+            LAYERS
+                .iter()
+                .flat_map(|&(_, cin, cout, k)| [cout * cin * k * k, cout]),
+        ),
+        iteration: 0,
+        log: Vec::new(),
+        wall_s: 0.0,
+        runs: 0,
+    };
+    let mut state = match checkpoint {
+        Some(c) if c.resume => {
+            if !c.path.exists() {
+                return Err(VisionError::invalid(
+                    &c.path,
+                    "no checkpoint to resume from (run without --resume)",
+                ));
+            }
+            TrainState::load(c, opts)?
+        }
+        Some(c) if c.path.exists() && !c.replace => {
+            return Err(VisionError::invalid(
+                &c.path,
+                "a checkpoint of an earlier run exists: pass --resume to continue it or --force to start again",
+            ))
+        }
+        _ => fresh(),
+    };
+    let started = std::time::Instant::now();
+    let earlier_wall_s = state.wall_s;
+    state.runs += 1;
     let mut log = LossLog::default();
-    for it in 1..=opts.iterations {
+    log.lines = std::mem::take(&mut state.log);
+    for it in state.iteration + 1..=opts.iterations {
         let (crops, labels): (Vec<_>, Vec<_>) = (0..opts.batch)
             .into_par_iter()
             .map(|k| {
@@ -903,7 +1085,7 @@ pub fn train(
                 )
             })
             .unzip();
-        let (loss, grad) = net.batch_loss_and_gradient(crops, &labels);
+        let (loss, grad) = state.net.batch_loss_and_gradient(crops, &labels);
         if !loss.is_finite() {
             return Err(VisionError::Invalid {
                 path: std::path::PathBuf::from("training"),
@@ -911,20 +1093,37 @@ pub fn train(
             });
         }
         let progress = (it - 1) as f32 / opts.iterations as f32;
-        adam.set_learning_rate(
+        state.adam.set_learning_rate(
             opts.learning_rate
                 * (0.05 + 0.95 * 0.5 * (1.0 + (std::f32::consts::PI * progress).cos())),
         );
-        let mut params: Vec<&mut Vec<f32>> = net
+        let mut params: Vec<&mut Vec<f32>> = state
+            .net
             .layers
             .iter_mut()
             .flat_map(|l| [&mut l.w, &mut l.b])
             .collect();
         let grads: Vec<&Vec<f32>> = grad.iter().flat_map(|l| [&l.w, &l.b]).collect();
-        adam.update(&mut params, &grads);
-        tick(it, log.add(it, opts.iterations, loss));
+        state.adam.update(&mut params, &grads);
+        let line = log.add(it, opts.iterations, loss).is_some();
+        if let (Some(c), true) = (checkpoint, line) {
+            state.iteration = it;
+            state.log = log.lines.clone();
+            state.wall_s = earlier_wall_s + started.elapsed().as_secs_f64();
+            state.save(c, opts)?;
+        }
+        tick(it, line.then(|| log.lines.last()).flatten());
     }
-    Ok((net, log.lines))
+    let wall_s = earlier_wall_s + started.elapsed().as_secs_f64();
+    state
+        .net
+        .metadata
+        .insert("train_wall_s".into(), format!("{wall_s:.1}"));
+    state
+        .net
+        .metadata
+        .insert("train_runs".into(), state.runs.to_string());
+    Ok((state.net, log.lines))
 }
 
 #[cfg(test)]
@@ -1141,7 +1340,7 @@ mod tests {
             learning_rate: 3e-3,
             seed: 1,
         };
-        let (net, log) = train(&frames, &opts, |_, _| {}).unwrap();
+        let (net, log) = train(&frames, &opts, None, |_, _| {}).unwrap();
         assert_eq!(log.last().unwrap().iteration, 150);
         assert!(log.last().unwrap().loss < log[0].loss, "{log:?}");
         // A frame 64 × 40 is padded to 64 × 40 (a multiple of 8); one 61 × 37 too.
@@ -1168,9 +1367,11 @@ mod tests {
             iterations: 3,
             ..opts
         };
-        let (a, _) = train(&frames, &short, |_, _| {}).unwrap();
-        let (b, _) = one.install(|| train(&frames, &short, |_, _| {})).unwrap();
-        assert!(a == b, "the thread count changed the weights");
+        let (a, _) = train(&frames, &short, None, |_, _| {}).unwrap();
+        let (b, _) = one
+            .install(|| train(&frames, &short, None, |_, _| {}))
+            .unwrap();
+        assert!(a.layers == b.layers, "the thread count changed the weights");
     }
 
     #[test]
@@ -1230,5 +1431,85 @@ mod tests {
             "{e}"
         );
         assert_eq!(SegmentUNet::shipped().layers.len(), LAYERS.len());
+    }
+
+    #[test]
+    fn a_killed_training_resumes_bit_for_bit_from_its_checkpoint() {
+        use crate::segment_net::tests::lens;
+        let frames: Vec<TrainFrame> = [(18.0, 14.0), (40.0, 24.0)]
+            .iter()
+            .map(|c| {
+                let (plate, frame, mask) = lens(*c, 2.0);
+                TrainFrame {
+                    frame,
+                    plate: std::sync::Arc::new(plate),
+                    mask,
+                }
+            })
+            .collect();
+        let opts = TrainOptions {
+            iterations: 230,
+            batch: 1,
+            crop: 16,
+            ..Default::default()
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let checkpoint = |name: &str, resume: bool| Checkpoint {
+            path: dir.path().join(name),
+            resume,
+            replace: false,
+            metadata: [("data_sha256".to_string(), "abc".to_string())].into(),
+        };
+        let (straight, straight_log) = train(&frames, &opts, None, |_, _| {}).unwrap();
+        // Killed at step 150: the checkpoint of step 100 remains.
+        let killed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            train(&frames, &opts, Some(&checkpoint("c", false)), |it, _| {
+                assert!(it < 150, "killed");
+            })
+        }));
+        assert!(killed.is_err());
+        // Without --resume an existing checkpoint is not overwritten.
+        let e = train(&frames, &opts, Some(&checkpoint("c", false)), |_, _| {})
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--resume") && e.contains("c"), "{e}");
+        let mut steps = Vec::new();
+        let (resumed, resumed_log) =
+            train(&frames, &opts, Some(&checkpoint("c", true)), |it, _| {
+                steps.push(it)
+            })
+            .unwrap();
+        assert_eq!(steps.first(), Some(&101));
+        assert!(
+            resumed.layers == straight.layers,
+            "resuming changed the weights"
+        );
+        assert_eq!(resumed_log, straight_log);
+        assert_eq!(resumed.metadata["train_runs"], "2");
+        // A checkpoint of other options or data is refused, naming the difference.
+        let other = TrainOptions {
+            seed: 9,
+            ..opts.clone()
+        };
+        let e = train(&frames, &other, Some(&checkpoint("c", true)), |_, _| {})
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`seed` is 0 here, 9 in this run"), "{e}");
+        let mut changed = checkpoint("c", true);
+        changed.metadata.insert("data_sha256".into(), "def".into());
+        let e = train(&frames, &opts, Some(&changed), |_, _| {})
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`data_sha256` is abc here"), "{e}");
+        // Resuming a finished run gives its network at once.
+        let (again, _) = train(&frames, &opts, Some(&checkpoint("c", true)), |_, _| {
+            panic!("no step is left")
+        })
+        .unwrap();
+        assert!(again.layers == straight.layers);
+        let e = train(&frames, &opts, Some(&checkpoint("none", true)), |_, _| {})
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no checkpoint to resume"), "{e}");
     }
 }
