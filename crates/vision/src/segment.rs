@@ -35,8 +35,9 @@ use crate::segment_net::SegmentNet;
 use crate::segment_unet::SegmentUNet;
 
 /// A learned model of where a frame shows liquid, given the clean plate: what
-/// [`SegmentMethod::Learned`] thresholds. [`SegmentUNet`] (the shipped one) and
-/// [`SegmentNet`] implement it; another model plugs in through [`SegmentOptions::learned`].
+/// [`SegmentMethod::Learned`] thresholds. [`SegmentUNet`] and [`SegmentNet`] implement it,
+/// and [`SegmentEnsemble`] averages several (the shipped segmenter averages those two);
+/// another model plugs in through [`SegmentOptions::learned`].
 pub trait LiquidProbability: Send + Sync + std::fmt::Debug {
     /// The probability that each pixel of `frame` shows liquid, 0–255; `plate` has the
     /// frame's size.
@@ -157,7 +158,8 @@ pub struct SegmentOptions {
     pub min_component_fraction: f32,
     /// Components smaller than this many pixels are dropped.
     pub min_component_pixels: u32,
-    /// [`SegmentMethod::Learned`]'s network; `None` is the one shipped in the binary.
+    /// [`SegmentMethod::Learned`]'s model; `None` is the one shipped in the binary
+    /// ([`SegmentEnsemble::shipped`]).
     pub learned: Option<Arc<dyn LiquidProbability>>,
 }
 

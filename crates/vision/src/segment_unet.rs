@@ -16,9 +16,11 @@
 //! random crops of the training frames, flipped, with their colour channels permuted and a
 //! common gain on frame and plate (so that tints and exposure seen in training do not
 //! become the cue); the loss is the pixels' mean binary cross-entropy plus the soft Dice
-//! loss of each crop (the Dice term weighs a thin sheet or a spray of droplets as much as a
-//! large body); Adam with a cosine-decayed learning rate; every gradient is exact
-//! (hand-written, checked against finite differences in the tests).
+//! loss of the batch (the Dice term weighs a thin sheet or a spray of droplets as much as a
+//! large body; a Dice loss per crop, tried first, pushed crops without liquid to nothing
+//! and lost 0.05 of mask IoU); Adam with a cosine-decayed learning rate; every gradient is
+//! exact (hand-written, checked against finite differences in the tests). A [`Checkpoint`]
+//! lets a killed training resume bit for bit.
 //!
 //! Written by hand over faer's GEMM (im2col convolutions) because the network is 15
 //! convolutions evaluated on the CPU: a tensor framework would add a large dependency to
@@ -547,6 +549,9 @@ impl SegmentUNet {
     /// row-major.
     pub fn logits(&self, frame: &RgbImage, plate: &RgbImage) -> Vec<f32> {
         let (w, h) = (frame.width() as usize, frame.height() as usize);
+        if w == 0 || h == 0 {
+            return Vec::new();
+        }
         let (hp, wp) = (
             h.div_ceil(MULTIPLE) * MULTIPLE,
             w.div_ceil(MULTIPLE) * MULTIPLE,
@@ -1354,6 +1359,11 @@ mod tests {
         let cut = |img: &RgbImage| image::imageops::crop_imm(img, 0, 0, 61, 37).to_image();
         let small = net.probability_map(&cut(&frame), &cut(&plate));
         assert_eq!(small.dimensions(), (61, 37));
+        assert_eq!(
+            net.probability_map(&RgbImage::new(0, 0), &RgbImage::new(0, 0))
+                .dimensions(),
+            (0, 0)
+        );
         // Nothing is seen where the frame is the plate.
         let empty = net.probability_map(&plate, &plate);
         let fp = empty.pixels().filter(|q| q.0[0] > 127).count();
