@@ -7,8 +7,10 @@
 //! ```
 //!
 //! Several comma-separated models are averaged, as `--segment-model` averages them, and
-//! `default` is the shipped pair. "raw"
-//! thresholds the probability at ½; "clean" is `--segment learned`'s whole mask.
+//! `default` is the shipped pair. "raw" thresholds the probability at ½; "clean" is
+//! `--segment learned`'s whole mask; "temporal" thresholds a three-frame mean of the
+//! probabilities, the neighbours weighted `TEMPORAL` each (default 0.25), to see whether
+//! masks made consistent over time would gain.
 
 use std::path::Path;
 
@@ -34,33 +36,61 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .learned
         .clone()
         .unwrap_or_else(|| std::sync::Arc::new(SegmentEnsemble::shipped().clone()));
-    let (mut raw_sum, mut clean_sum) = (0.0, 0.0);
+    let side: f32 = std::env::var("TEMPORAL")
+        .ok()
+        .map_or(0.25, |v| v.parse().expect("a weight"));
+    let (mut raw_sum, mut clean_sum, mut temporal_sum) = (0.0, 0.0, 0.0);
     for clip in clips {
         let dir = Path::new(clip);
         let plate = read_rgb(&dir.join("background/background.png"))?;
         let frames = rivulet_vision::images::list_frames(dir)?;
         let masks = rivulet_vision::images::list_frames(&dir.join("masks"))?;
-        let (mut raw, mut clean) = (0.0, 0.0);
-        for (f, m) in frames.iter().zip(&masks) {
-            let (frame, truth) = (read_rgb(f)?, read_mask(m)?);
-            let p = probability.probability_map(&frame, &plate);
-            let half = image::GrayImage::from_fn(p.width(), p.height(), |x, y| {
+        let (mut raw, mut clean, mut temporal) = (0.0, 0.0, 0.0);
+        let mut maps = Vec::new();
+        for f in &frames {
+            let frame = read_rgb(f)?;
+            maps.push(probability.probability_map(&frame, &plate));
+            clean += mask_iou(
+                &segment(&frame, &plate, &opts).mask,
+                &read_mask(&masks[maps.len() - 1])?,
+            );
+        }
+        let half = |p: &image::GrayImage| {
+            image::GrayImage::from_fn(p.width(), p.height(), |x, y| {
                 image::Luma([if p.get_pixel(x, y).0[0] > 127 { 255 } else { 0 }])
+            })
+        };
+        for (k, p) in maps.iter().enumerate() {
+            let truth = read_mask(&masks[k])?;
+            raw += mask_iou(&half(p), &truth);
+            let (a, b) = (
+                &maps[k.saturating_sub(1)],
+                &maps[(k + 1).min(maps.len() - 1)],
+            );
+            let mean = image::GrayImage::from_fn(p.width(), p.height(), |x, y| {
+                let v = |m: &image::GrayImage| m.get_pixel(x, y).0[0] as f32;
+                image::Luma([((1.0 - 2.0 * side) * v(p) + side * (v(a) + v(b))).round() as u8])
             });
-            raw += mask_iou(&half, &truth);
-            clean += mask_iou(&segment(&frame, &plate, &opts).mask, &truth);
+            temporal += mask_iou(&half(&mean), &truth);
         }
         let n = frames.len().max(1) as f64;
         println!(
-            "{} raw {:.3} clean {:.3}",
+            "{} raw {:.3} clean {:.3} temporal {:.3}",
             dir.file_name().unwrap_or_default().to_string_lossy(),
             raw / n,
-            clean / n
+            clean / n,
+            temporal / n
         );
         raw_sum += raw / n;
         clean_sum += clean / n;
+        temporal_sum += temporal / n;
     }
     let n = clips.len().max(1) as f64;
-    println!("mean raw {:.3} clean {:.3}", raw_sum / n, clean_sum / n);
+    println!(
+        "mean raw {:.3} clean {:.3} temporal {:.3}",
+        raw_sum / n,
+        clean_sum / n,
+        temporal_sum / n
+    );
     Ok(())
 }
