@@ -502,7 +502,7 @@ pub struct TrainSegmentArgs {
     /// The network to train.
     #[arg(long, value_enum, default_value_t = SegmenterNetwork::Unet)]
     pub network: SegmenterNetwork,
-    /// Steps (default: 1500 for unet, 8000 for pixel).
+    /// Steps (default: 4000 for unet, the shipped model's, and 8000 for pixel).
     #[arg(long)]
     pub iterations: Option<usize>,
     /// The learning rate (default: 0.002 for unet, decayed by a cosine; 0.003 for pixel).

@@ -785,10 +785,10 @@ pub struct TrainOptions {
 impl Default for TrainOptions {
     fn default() -> Self {
         Self {
-            iterations: 1500,
+            iterations: 4000,
             learning_rate: 2e-3,
             batch: 8,
-            crop: 96,
+            crop: 128,
             seed: 0,
         }
     }
