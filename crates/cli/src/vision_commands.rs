@@ -531,7 +531,19 @@ pub fn train_segment(args: &TrainSegmentArgs) -> Result<()> {
     if args.iterations == Some(0) || args.batch == Some(0) {
         bail!("--iterations and --batch must be positive");
     }
-    let template = "{bar:40} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]";
+    let progress = |iterations: usize| {
+        bar(
+            iterations as u64,
+            "{bar:40} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
+        )
+    };
+    // Both networks log the same lines (`segment_unet::TrainLog` is `segment_net`'s).
+    let tick = |pb: &indicatif::ProgressBar, it: usize, line: Option<&segment_net::TrainLog>| {
+        pb.set_position(it as u64);
+        if let Some(l) = line {
+            pb.set_message(format!("loss {:.4}", l.loss));
+        }
+    };
     match args.network {
         SegmenterNetwork::Unet => {
             let d = segment_unet::TrainOptions::default();
@@ -542,22 +554,13 @@ pub fn train_segment(args: &TrainSegmentArgs) -> Result<()> {
                 crop: args.crop,
                 seed: args.seed,
             };
-            let checkpoint = rivulet_pipeline::recon_train::CheckpointRequest::beside(
-                &args.out,
-                args.resume,
-                args.force,
-            );
-            let pb = bar(opts.iterations as u64, template);
+            let checkpoint = segment_unet::Checkpoint::beside(&args.out, args.resume, args.force);
+            let pb = progress(opts.iterations);
             let (net, log) = rivulet_pipeline::recon_train::train_unet_segmenter(
                 &args.clips,
                 &opts,
-                Some(&checkpoint),
-                |it, line| {
-                    pb.set_position(it as u64);
-                    if let Some(l) = line {
-                        pb.set_message(format!("loss {:.4}", l.loss));
-                    }
-                },
+                Some(checkpoint),
+                |it, line| tick(&pb, it, line),
             )?;
             pb.finish_and_clear();
             net.save(&args.out)?;
@@ -582,13 +585,10 @@ pub fn train_segment(args: &TrainSegmentArgs) -> Result<()> {
                 batch: args.batch.unwrap_or(d.batch),
                 seed: args.seed,
             };
-            let pb = bar(opts.iterations as u64, template);
+            let pb = progress(opts.iterations);
             let (net, log) =
                 rivulet_pipeline::recon_train::train_segmenter(&args.clips, &opts, |it, line| {
-                    pb.set_position(it as u64);
-                    if let Some(l) = line {
-                        pb.set_message(format!("cross-entropy {:.4}", l.loss));
-                    }
+                    tick(&pb, it, line)
                 })?;
             pb.finish_and_clear();
             net.save(&args.out)?;

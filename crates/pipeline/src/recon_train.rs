@@ -216,24 +216,24 @@ pub fn train_segmenter(
 ) -> Result<(SegmentNet, Vec<segment_net::TrainLog>), PipelineError> {
     use rand::SeedableRng;
     let started = Instant::now();
+    let frames = masked_frames(clips)?;
     let mut samples = segment_net::Samples::default();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
-    let mut frames = 0usize;
-    for dir in clips {
-        let files = ClipFiles::of(dir, ClipNeeds::Masks)?;
-        let plate = images::read_rgb(&files.plate)?;
-        for (f, m) in files.frames.iter().zip(&files.masks) {
-            let (rgb, mask) = read_frame_and_mask(f, m, &plate)?;
-            samples.add_frame(&rgb, &plate, &mask, SEGMENT_PIXELS_PER_CLASS, &mut rng);
-            frames += 1;
-        }
+    for f in &frames {
+        samples.add_frame(
+            &f.frame,
+            &f.plate,
+            &f.mask,
+            SEGMENT_PIXELS_PER_CLASS,
+            &mut rng,
+        );
     }
     let (mut net, log) = segment_net::train(&samples, opts, tick)?;
     let last = log.last().expect("at least one iteration");
     for (k, v) in [
         ("data_sha256", files_sha256(clips, ClipNeeds::Masks)?),
         ("clips", clip_names(clips).join(",")),
-        ("frames", frames.to_string()),
+        ("frames", frames.len().to_string()),
         ("pixels", samples.len().to_string()),
         ("iterations", opts.iterations.to_string()),
         ("batch", opts.batch.to_string()),
@@ -248,28 +248,6 @@ pub fn train_segmenter(
     Ok((net, log))
 }
 
-/// Where [`train_unet_segmenter`] keeps its checkpoint, and whether it resumes from it or
-/// may replace it ([`segment_unet::Checkpoint`]).
-#[derive(Clone, Debug)]
-pub struct CheckpointRequest {
-    pub path: PathBuf,
-    pub resume: bool,
-    pub replace: bool,
-}
-
-impl CheckpointRequest {
-    /// The checkpoint of a model written to `model`: `model` with `.checkpoint` appended.
-    pub fn beside(model: &Path, resume: bool, replace: bool) -> CheckpointRequest {
-        let mut path = model.as_os_str().to_owned();
-        path.push(".checkpoint");
-        CheckpointRequest {
-            path: path.into(),
-            resume,
-            replace,
-        }
-    }
-}
-
 /// Trains the convolutional segmenter ([`rivulet_vision::segment_unet`]) on every frame of
 /// `clips` (frames, `masks/` and `background/background.png`; nothing else is read) against
 /// their true masks and clean plates, and returns the model, with its provenance (clips and
@@ -280,29 +258,17 @@ impl CheckpointRequest {
 pub fn train_unet_segmenter(
     clips: &[PathBuf],
     opts: &segment_unet::TrainOptions,
-    checkpoint: Option<&CheckpointRequest>,
+    checkpoint: Option<segment_unet::Checkpoint>,
     tick: impl FnMut(usize, Option<&segment_unet::TrainLog>),
 ) -> Result<(SegmentUNet, Vec<segment_unet::TrainLog>), PipelineError> {
     let started = Instant::now();
     let data_sha256 = files_sha256(clips, ClipNeeds::Masks)?;
-    let mut frames = Vec::new();
-    for dir in clips {
-        let files = ClipFiles::of(dir, ClipNeeds::Masks)?;
-        let plate = std::sync::Arc::new(images::read_rgb(&files.plate)?);
-        for (f, m) in files.frames.iter().zip(&files.masks) {
-            let (frame, mask) = read_frame_and_mask(f, m, &plate)?;
-            frames.push(segment_unet::TrainFrame {
-                frame,
-                plate: plate.clone(),
-                mask,
-            });
-        }
-    }
-    let checkpoint = checkpoint.map(|c| segment_unet::Checkpoint {
-        path: c.path.clone(),
-        resume: c.resume,
-        replace: c.replace,
-        metadata: [("data_sha256".to_string(), data_sha256.clone())].into(),
+    let frames = masked_frames(clips)?;
+    // A checkpoint of other clips is not resumed.
+    let checkpoint = checkpoint.map(|mut c| {
+        c.metadata
+            .insert("data_sha256".to_string(), data_sha256.clone());
+        c
     });
     let (mut net, log) = segment_unet::train(&frames, opts, checkpoint.as_ref(), tick)?;
     let last = log.last().expect("at least one iteration");
@@ -322,6 +288,25 @@ pub fn train_unet_segmenter(
         net.metadata.insert(k.into(), v);
     }
     Ok((net, log))
+}
+
+/// Every frame of the clip folders `clips` with its true mask and its clip's clean plate,
+/// in order (checked to be one size, one mask per frame).
+fn masked_frames(clips: &[PathBuf]) -> Result<Vec<segment_unet::TrainFrame>, PipelineError> {
+    let mut frames = Vec::new();
+    for dir in clips {
+        let files = ClipFiles::of(dir, ClipNeeds::Masks)?;
+        let plate = std::sync::Arc::new(images::read_rgb(&files.plate)?);
+        for (f, m) in files.frames.iter().zip(&files.masks) {
+            let (frame, mask) = read_frame_and_mask(f, m, &plate)?;
+            frames.push(segment_unet::TrainFrame {
+                frame,
+                plate: plate.clone(),
+                mask,
+            });
+        }
+    }
+    Ok(frames)
 }
 
 /// A clip's frame and its true mask, both the size of the clean plate `plate` (checked).

@@ -854,6 +854,21 @@ pub struct Checkpoint {
     pub metadata: BTreeMap<String, String>,
 }
 
+impl Checkpoint {
+    /// The checkpoint of a model written to `model` (`model` with `.checkpoint` appended),
+    /// with no metadata to match beyond the options.
+    pub fn beside(model: &Path, resume: bool, replace: bool) -> Checkpoint {
+        let mut path = model.as_os_str().to_owned();
+        path.push(".checkpoint");
+        Checkpoint {
+            path: path.into(),
+            resume,
+            replace,
+            metadata: BTreeMap::new(),
+        }
+    }
+}
+
 /// The checkpoint file's `format` metadata.
 pub const CHECKPOINT_FORMAT: &str = "rivulet-segment-unet-checkpoint-1";
 const CHECKPOINT: ModelKind = ModelKind {
