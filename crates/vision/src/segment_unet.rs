@@ -17,8 +17,8 @@
 //! common gain on frame and plate (so that tints and exposure seen in training do not
 //! become the cue); the loss is the pixels' mean binary cross-entropy plus the soft Dice
 //! loss of the batch (the Dice term weighs a thin sheet or a spray of droplets as much as a
-//! large body; a Dice loss per crop, tried first, pushed crops without liquid to nothing
-//! and lost 0.05 of mask IoU); Adam with a cosine-decayed learning rate; every gradient is
+//! large body; taken per batch, not per crop, so that a crop without liquid is not pushed
+//! to see nothing at all); Adam with a cosine-decayed learning rate; every gradient is
 //! exact (hand-written, checked against finite differences in the tests). A [`Checkpoint`]
 //! lets a killed training resume bit for bit.
 //!
@@ -117,17 +117,22 @@ fn band_rows(s: Shape, w: usize) -> usize {
     ((1usize << 20) / (s.cin * s.k * s.k * w).max(1)).max(1)
 }
 
-/// The im2col matrix ((cin·k·k) × (rows·w), row-major) of output rows `r0..r1` of a
-/// convolution with zero padding k/2 over `x` (cin × h × w).
-fn im2col(x: &[f32], s: Shape, (h, w): (usize, usize), (r0, r1): (usize, usize)) -> Vec<f32> {
+/// The runs of pixels that im2col copies for output rows `r0..r1` of a convolution with
+/// zero padding k/2 over cin planes of h × w: `f(col, image, len)` for each run of `len`
+/// values, starting at `col` in the im2col matrix ((cin·k·k) × (rows·w), row-major) and at
+/// `image` in the planes. Entries of no run are the zero padding.
+fn im2col_runs(
+    s: Shape,
+    (h, w): (usize, usize),
+    (r0, r1): (usize, usize),
+    mut f: impl FnMut(usize, usize, usize),
+) {
     let pad = (s.k / 2) as isize;
     let bp = (r1 - r0) * w;
-    let mut col = vec![0.0f32; s.cin * s.k * s.k * bp];
     for ci in 0..s.cin {
-        let plane = &x[ci * h * w..(ci + 1) * h * w];
         for ky in 0..s.k {
             for kx in 0..s.k {
-                let row = &mut col[((ci * s.k + ky) * s.k + kx) * bp..][..bp];
+                let row = ((ci * s.k + ky) * s.k + kx) * bp;
                 let dx = kx as isize - pad;
                 // The output columns whose source column x + dx is inside the image.
                 let lo = (-dx).max(0) as usize;
@@ -137,53 +142,32 @@ fn im2col(x: &[f32], s: Shape, (h, w): (usize, usize), (r0, r1): (usize, usize))
                     if sy < 0 || sy >= h as isize || lo >= hi {
                         continue;
                     }
-                    let src = &plane[sy as usize * w..][..w];
-                    let dst = &mut row[(y - r0) * w..][..w];
-                    dst[lo..hi].copy_from_slice(
-                        &src[(lo as isize + dx) as usize..(hi as isize + dx) as usize],
-                    );
+                    let image = ci * h * w + sy as usize * w + (lo as isize + dx) as usize;
+                    f(row + (y - r0) * w + lo, image, hi - lo);
                 }
             }
         }
     }
+}
+
+/// The im2col matrix ((cin·k·k) × (rows·w), row-major) of output rows `r0..r1` of a
+/// convolution with zero padding k/2 over `x` (cin × h × w).
+fn im2col(x: &[f32], s: Shape, size: (usize, usize), (r0, r1): (usize, usize)) -> Vec<f32> {
+    let mut col = vec![0.0f32; s.cin * s.k * s.k * (r1 - r0) * size.1];
+    im2col_runs(s, size, (r0, r1), |c, i, n| {
+        col[c..c + n].copy_from_slice(&x[i..i + n])
+    });
     col
 }
 
 /// Adds the im2col-shaped gradient `dcol` of output rows `r0..r1` back onto `dx`
 /// (cin × h × w): the adjoint of [`im2col`].
-fn col2im_add(
-    dcol: &[f32],
-    dx: &mut [f32],
-    s: Shape,
-    (h, w): (usize, usize),
-    (r0, r1): (usize, usize),
-) {
-    let pad = (s.k / 2) as isize;
-    let bp = (r1 - r0) * w;
-    for ci in 0..s.cin {
-        let plane = &mut dx[ci * h * w..(ci + 1) * h * w];
-        for ky in 0..s.k {
-            for kx in 0..s.k {
-                let row = &dcol[((ci * s.k + ky) * s.k + kx) * bp..][..bp];
-                let dxo = kx as isize - pad;
-                let lo = (-dxo).max(0) as usize;
-                let hi = (w as isize - dxo).min(w as isize).max(0) as usize;
-                for y in r0..r1 {
-                    let sy = y as isize + ky as isize - pad;
-                    if sy < 0 || sy >= h as isize || lo >= hi {
-                        continue;
-                    }
-                    let dst = &mut plane[sy as usize * w..][..w];
-                    let src = &row[(y - r0) * w..][..w];
-                    let shifted =
-                        &mut dst[(lo as isize + dxo) as usize..(hi as isize + dxo) as usize];
-                    for (d, v) in shifted.iter_mut().zip(&src[lo..hi]) {
-                        *d += v;
-                    }
-                }
-            }
+fn col2im_add(dcol: &[f32], dx: &mut [f32], s: Shape, size: (usize, usize), rows: (usize, usize)) {
+    im2col_runs(s, size, rows, |c, i, n| {
+        for (d, v) in dx[i..i + n].iter_mut().zip(&dcol[c..c + n]) {
+            *d += v;
         }
-    }
+    });
 }
 
 fn view(a: &[f32], rows: usize, cols: usize) -> MatRef<'_, f32> {
@@ -446,58 +430,53 @@ impl SegmentUNet {
             inputs: Vec::new(),
             outputs: Vec::new(),
         };
-        // Convolution `i` of `input` (or of the last output) at `level`: returns its output.
-        let conv = |tape: &mut Tape, input: Option<Vec<f32>>, level: usize| -> Vec<f32> {
+        // Convolution `i` of `input` (or of the last output) at `level`; its output becomes
+        // the tape's last.
+        let conv = |tape: &mut Tape, input: Option<Vec<f32>>, level: usize| {
             let i = tape.inputs.len();
-            let y = {
-                let x = match &input {
-                    Some(x) => &x[..],
-                    None => &tape.outputs[tape.outputs.len() - 1][..],
-                };
-                conv_forward(
-                    &self.layers[i],
-                    shape(i),
-                    x,
-                    sizes[level],
-                    i + 1 < LAYERS.len(),
-                )
+            let x = match &input {
+                Some(x) => &x[..],
+                None => &tape.outputs[tape.outputs.len() - 1][..],
             };
-            tape.inputs.push(if keep { input } else { None });
-            if keep {
-                tape.outputs.push(y.clone());
-            } else {
+            let y = conv_forward(
+                &self.layers[i],
+                shape(i),
+                x,
+                sizes[level],
+                i + 1 < LAYERS.len(),
+            );
+            if !keep {
                 tape.outputs.clear();
-                tape.outputs.push(y.clone());
             }
-            y
+            tape.inputs.push(if keep { input } else { None });
+            tape.outputs.push(y);
         };
-        // Encoder: two convolutions per level, then a pooling.
-        let mut next = Some(x);
+        // Encoder: two convolutions per level, then a pooling; the decoder needs each
+        // level's output again (the skips).
         let mut skips = Vec::new();
+        let mut pooled = Some(x);
         for (level, &level_size) in sizes.iter().enumerate() {
-            conv(&mut tape, next.take(), level);
-            let e = conv(&mut tape, None, level);
+            conv(&mut tape, pooled.take(), level);
+            conv(&mut tape, None, level);
             if level < 3 {
-                next = Some(pool(&e, shape(2 * level + 1).cout, level_size));
+                let e = Self::last_output(&tape).to_vec();
+                pooled = Some(pool(&e, shape(2 * level + 1).cout, level_size));
                 skips.push(e);
-            } else {
-                next = Some(e);
             }
         }
-        // Decoder: upsample, concatenate the skip, two convolutions.
+        // Decoder: upsample the level below, concatenate the skip, two convolutions.
         for level in (0..3).rev() {
-            let below = next.take().expect("the level below's output");
             let c = shape(tape.inputs.len() - 1).cout;
-            let up = upsample(&below, c, sizes[level + 1]);
+            let up = upsample(Self::last_output(&tape), c, sizes[level + 1]);
             conv(&mut tape, Some(concat(up, &skips[level])), level);
-            next = Some(conv(&mut tape, None, level));
+            conv(&mut tape, None, level);
         }
-        conv(&mut tape, next, 0);
+        conv(&mut tape, None, 0);
         tape
     }
 
-    /// The logits of a forward pass.
-    fn tape_logits(tape: &Tape) -> &[f32] {
+    /// The last output of a forward pass: the logits once it is complete.
+    fn last_output(tape: &Tape) -> &[f32] {
         tape.outputs.last().expect("a logit layer")
     }
 
@@ -558,7 +537,7 @@ impl SegmentUNet {
         );
         let x = inputs(frame, plate, Crop::whole(h, w, hp, wp));
         let tape = self.forward(x, (hp, wp), false);
-        let z = Self::tape_logits(&tape);
+        let z = Self::last_output(&tape);
         (0..h)
             .flat_map(|y| z[y * wp..y * wp + w].iter().copied())
             .collect()
@@ -589,7 +568,7 @@ impl SegmentUNet {
             .collect();
         let z: Vec<f32> = tapes
             .iter()
-            .flat_map(|t| Self::tape_logits(t).iter().copied())
+            .flat_map(|t| Self::last_output(t).iter().copied())
             .collect();
         let y: Vec<f32> = labels.iter().flatten().copied().collect();
         let (loss, dz) = bce_dice(&z, &y);
