@@ -4,7 +4,7 @@
 # tune clips and scored, alone and averaged, on the other five, before and after the mask
 # clean-up, and for several openings and closings.
 #   bench/pathtraced/segment_split.sh OUT_DIR
-# About 15 minutes on 2 cores (the convolutional training).
+# About 20 minutes on 2 cores (the convolutional trainings).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${1:?usage: segment_split.sh OUT_DIR}
@@ -18,11 +18,15 @@ train=(); for c in $TRAIN; do train+=("$C/$c"); done
 test=(); for c in $TEST; do test+=("$C/$c"); done
 mkdir -p "$OUT"
 "$RIVULET" train-segment --network pixel --clips "${train[@]}" --out "$OUT/pixel.safetensors" --force
+"$RIVULET" train-segment --network unet --clips "${train[@]}" --iterations 1500 --crop 96 \
+    --out "$OUT/unet_1500.safetensors" --force
 "$RIVULET" train-segment --network unet --clips "${train[@]}" --iterations 4000 --crop 128 \
     --out "$OUT/unet.safetensors" --force
-for m in "$OUT/pixel.safetensors" "$OUT/unet.safetensors" "$OUT/unet.safetensors,$OUT/pixel.safetensors"; do
+# The table's columns, with the clean-up of the time (an opening of radius 1, a closing of 2).
+for m in "$OUT/pixel.safetensors" "$OUT/unet_1500.safetensors" "$OUT/unet.safetensors" \
+    "$OUT/unet.safetensors,$OUT/pixel.safetensors"; do
   echo "== $m"
-  "$IOU" "$m" "${test[@]}"
+  OPEN=1 CLOSE=2 "$IOU" "$m" "${test[@]}"
 done
 for oc in "1 2" "1 1" "1 3" "0 0" "0 1" "0 2"; do
   set -- $oc

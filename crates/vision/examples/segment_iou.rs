@@ -46,23 +46,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let frames = rivulet_vision::images::list_frames(dir)?;
         let masks = rivulet_vision::images::list_frames(&dir.join("masks"))?;
         let (mut raw, mut clean, mut temporal) = (0.0, 0.0, 0.0);
-        let mut maps = Vec::new();
-        for f in &frames {
-            let frame = read_rgb(f)?;
+        let (mut maps, mut truths) = (Vec::new(), Vec::new());
+        for (f, m) in frames.iter().zip(&masks) {
+            let (frame, truth) = (read_rgb(f)?, read_mask(m)?);
             maps.push(probability.probability_map(&frame, &plate));
-            clean += mask_iou(
-                &segment(&frame, &plate, &opts).mask,
-                &read_mask(&masks[maps.len() - 1])?,
-            );
+            clean += mask_iou(&segment(&frame, &plate, &opts).mask, &truth);
+            truths.push(truth);
         }
         let half = |p: &image::GrayImage| {
             image::GrayImage::from_fn(p.width(), p.height(), |x, y| {
                 image::Luma([if p.get_pixel(x, y).0[0] > 127 { 255 } else { 0 }])
             })
         };
-        for (k, p) in maps.iter().enumerate() {
-            let truth = read_mask(&masks[k])?;
-            raw += mask_iou(&half(p), &truth);
+        for (k, (p, truth)) in maps.iter().zip(&truths).enumerate() {
+            raw += mask_iou(&half(p), truth);
             let (a, b) = (
                 &maps[k.saturating_sub(1)],
                 &maps[(k + 1).min(maps.len() - 1)],
@@ -71,7 +68,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let v = |m: &image::GrayImage| m.get_pixel(x, y).0[0] as f32;
                 image::Luma([((1.0 - 2.0 * side) * v(p) + side * (v(a) + v(b))).round() as u8])
             });
-            temporal += mask_iou(&half(&mean), &truth);
+            temporal += mask_iou(&half(&mean), truth);
         }
         let n = frames.len().max(1) as f64;
         println!(
