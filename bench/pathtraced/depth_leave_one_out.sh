@@ -4,7 +4,8 @@
 # the other tune clips plus rivulet's own renders (OWN, from `make_clips.py --renderer
 # rivulet`) reconstructs the one left out, with the masks of --segment SEGMENT.
 #   bench/pathtraced/depth_leave_one_out.sh OUT_DIR OWN_CLIPS_DIR [SEGMENT]
-# RIVULET=path/to/binary picks the build (to compare training recipes side by side).
+# RIVULET=path/to/binary picks the build (to compare training recipes side by side);
+# EXTRA="clip ..." adds more tune clips to every training.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${1:?usage: depth_leave_one_out.sh OUT_DIR OWN_CLIPS_DIR [SEGMENT]}
@@ -17,7 +18,7 @@ TUNE=${TUNE:-"clear_donut clear_wedge clear_lob tinted_throw opaque_block"}
 mkdir -p "$OUT"
 for out in $TUNE; do
   train=("$OWN"/*)
-  for c in $ALL; do [ "$c" != "$out" ] && train+=("$C/$c"); done
+  for c in $ALL ${EXTRA:-}; do [ "$c" != "$out" ] && train+=("$C/$c"); done
   "$RIVULET" train-recon --clips "${train[@]}" --out "$OUT/without_$out.safetensors" --force > /dev/null
   "$RIVULET" eval-recon --clips "$C/$out" --segment "$SEGMENT" --recon-model "$OUT/without_$out.safetensors" \
       --no-emd --work "$OUT/work" --json "$OUT/$out.json" --force > /dev/null

@@ -5,6 +5,10 @@
 # clean-up, and for several openings and closings.
 #   bench/pathtraced/segment_split.sh OUT_DIR
 # About 20 minutes on 2 cores (the convolutional trainings).
+#   EXTRA="clip ..." bench/pathtraced/segment_split.sh OUT_DIR
+# adds those tune clips to the training half (the same five scored clips) and trains and
+# scores only the shipped recipe: the per-pixel network, the 4,000-step U-Net and their mean,
+# with the shipped clean-up (no opening, a closing of radius 1). About 25 minutes.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${1:?usage: segment_split.sh OUT_DIR}
@@ -17,6 +21,16 @@ TEST="clear_lob clear_throw clear_donut tinted_throw opaque_block"
 train=(); for c in $TRAIN; do train+=("$C/$c"); done
 test=(); for c in $TEST; do test+=("$C/$c"); done
 mkdir -p "$OUT"
+if [[ -n "${EXTRA:-}" ]]; then
+  for c in $EXTRA; do train+=("$C/$c"); done
+  "$RIVULET" train-segment --network pixel --clips "${train[@]}" --out "$OUT/pixel.safetensors" --force
+  "$RIVULET" train-segment --network unet --clips "${train[@]}" --out "$OUT/unet.safetensors" --force
+  for m in "$OUT/pixel.safetensors" "$OUT/unet.safetensors" "$OUT/unet.safetensors,$OUT/pixel.safetensors"; do
+    echo "== $m"
+    OPEN=0 CLOSE=1 "$IOU" "$m" "${test[@]}"
+  done
+  exit 0
+fi
 "$RIVULET" train-segment --network pixel --clips "${train[@]}" --out "$OUT/pixel.safetensors" --force
 "$RIVULET" train-segment --network unet --clips "${train[@]}" --iterations 1500 --crop 96 \
     --out "$OUT/unet_1500.safetensors" --force
