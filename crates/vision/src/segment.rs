@@ -59,7 +59,8 @@ impl LiquidProbability for SegmentUNet {
 /// Several models' probabilities, averaged. The convolutional and the per-pixel networks
 /// err in different places (the first misses faint spray, the second makes blocky
 /// outlines), so their mean is better than either: on five tune clips left out of both
-/// trainings, mask IoU 0.704 against 0.658 and 0.648 (bench/pathtraced/results.md).
+/// trainings, mask IoU 0.821 against 0.798 and 0.646 with sixteen training clips, 0.714
+/// against 0.662 and 0.613 with five (bench/pathtraced/results.md).
 #[derive(Clone, Debug)]
 pub struct SegmentEnsemble {
     pub members: Vec<Arc<dyn LiquidProbability>>,
