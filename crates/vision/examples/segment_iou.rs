@@ -16,7 +16,7 @@ use std::path::Path;
 
 use rivulet_vision::images::{read_mask, read_rgb};
 use rivulet_vision::metrics::mask_iou;
-use rivulet_vision::segment::{segment, SegmentEnsemble, SegmentMethod, SegmentOptions};
+use rivulet_vision::segment::{segment_map, SegmentEnsemble, SegmentMethod, SegmentOptions};
 
 fn radius(var: &str, default: u8) -> u8 {
     std::env::var(var)
@@ -49,8 +49,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let (mut maps, mut truths) = (Vec::new(), Vec::new());
         for (f, m) in frames.iter().zip(&masks) {
             let (frame, truth) = (read_rgb(f)?, read_mask(m)?);
-            maps.push(probability.probability_map(&frame, &plate));
-            clean += mask_iou(&segment(&frame, &plate, &opts).mask, &truth);
+            let map = probability.probability_map(&frame, &plate);
+            clean += mask_iou(&segment_map(&map, &opts).mask, &truth);
+            maps.push(map);
             truths.push(truth);
         }
         let half = |p: &image::GrayImage| {

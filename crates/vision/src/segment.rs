@@ -445,9 +445,15 @@ pub fn segment(frame: &RgbImage, background: &RgbImage, opts: &SegmentOptions) -
             None => SegmentEnsemble::shipped().probability_map(frame, background),
         },
     };
+    segment_map(&diff, opts)
+}
+
+/// The mask of [`segment`] from its per-pixel map: the difference of `opts.method`, or the
+/// learned probability, already computed (thresholded, cleaned up, small components dropped).
+pub fn segment_map(diff: &GrayImage, opts: &SegmentOptions) -> Segmentation {
     let threshold = match opts.method {
         SegmentMethod::Learned => 127,
-        _ => otsu_level(&diff).max(opts.min_difference),
+        _ => otsu_level(diff).max(opts.min_difference),
     };
     let mut mask = GrayImage::from_fn(diff.width(), diff.height(), |x, y| {
         Luma([if diff.get_pixel(x, y).0[0] > threshold {

@@ -600,24 +600,11 @@ impl SegmentUNet {
 
     /// [`SegmentUNet::load`] on bytes in memory; `path` names them in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<SegmentUNet, VisionError> {
-        let names: Vec<(String, usize)> = LAYERS
-            .iter()
-            .flat_map(|&(name, cin, cout, k)| {
-                [
-                    (format!("{name}.weight"), cout * cin * k * k),
-                    (format!("{name}.bias"), cout),
-                ]
-            })
+        let names: Vec<(String, usize)> = layer_tensors("")
+            .map(|(name, shape)| (name, shape.iter().product()))
             .collect();
         let (t, metadata) = read_model(bytes, path, &UNET_MODEL, &names)?;
-        let mut t = t.into_iter();
-        let layers = LAYERS
-            .iter()
-            .map(|_| ConvWeights {
-                w: t.next().expect("one tensor per name"),
-                b: t.next().expect("one tensor per name"),
-            })
-            .collect();
+        let layers = layers_from(&mut t.into_iter());
         Ok(SegmentUNet { layers, metadata })
     }
 
@@ -632,15 +619,9 @@ impl SegmentUNet {
 
     /// Writes the model (with its metadata) atomically.
     pub fn save(&self, path: &Path) -> Result<(), VisionError> {
-        let tensors: Vec<(String, &[f32], Vec<usize>)> = LAYERS
-            .iter()
-            .zip(&self.layers)
-            .flat_map(|(&(name, cin, cout, k), l)| {
-                [
-                    (format!("{name}.weight"), &l.w[..], vec![cout, cin, k, k]),
-                    (format!("{name}.bias"), &l.b[..], vec![cout]),
-                ]
-            })
+        let tensors: Vec<(String, &[f32], Vec<usize>)> = layer_tensors("")
+            .zip(self.layers.iter().flat_map(|l| [&l.w[..], &l.b[..]]))
+            .map(|((name, shape), values)| (name, values, shape))
             .collect();
         write_model(path, &UNET_MODEL, &self.metadata, &tensors)
     }
@@ -872,14 +853,34 @@ fn option_metadata(opts: &TrainOptions) -> BTreeMap<String, String> {
 /// The tensors of a checkpoint: each layer's weights and biases, then Adam's moments of
 /// each, in the order of [`LAYERS`].
 fn checkpoint_names() -> Vec<(String, usize)> {
-    let mut names = Vec::new();
-    for part in ["", "adam_m.", "adam_v."] {
-        for &(name, cin, cout, k) in &LAYERS {
-            names.push((format!("{part}{name}.weight"), cout * cin * k * k));
-            names.push((format!("{part}{name}.bias"), cout));
-        }
-    }
-    names
+    ["", "adam_m.", "adam_v."]
+        .into_iter()
+        .flat_map(layer_tensors)
+        .map(|(name, shape)| (name, shape.iter().product()))
+        .collect()
+}
+
+/// Each layer's weight and bias tensor, in the order of [`LAYERS`]: name (after `prefix`)
+/// and shape (weights OIHW, as PyTorch).
+fn layer_tensors(prefix: &str) -> impl Iterator<Item = (String, Vec<usize>)> + '_ {
+    LAYERS.iter().flat_map(move |&(name, cin, cout, k)| {
+        [
+            (format!("{prefix}{name}.weight"), vec![cout, cin, k, k]),
+            (format!("{prefix}{name}.bias"), vec![cout]),
+        ]
+    })
+}
+
+/// The layers from their tensors in the order of [`layer_tensors`] (already checked by
+/// name and length).
+fn layers_from(t: &mut impl Iterator<Item = Vec<f32>>) -> Vec<ConvWeights> {
+    LAYERS
+        .iter()
+        .map(|_| ConvWeights {
+            w: t.next().expect("one tensor per name"),
+            b: t.next().expect("one tensor per name"),
+        })
+        .collect()
 }
 
 /// Network, optimiser and log after `iteration` steps.
@@ -961,18 +962,10 @@ impl TrainState {
             .and_then(|l| serde_json::from_str(l).ok())
             .ok_or_else(|| bad("metadata `log` is missing or unreadable".to_string()))?;
         let mut t = t.into_iter();
+        let layers = layers_from(&mut t);
         let mut take =
             |n: usize| -> Vec<Vec<f32>> { (0..n).map(|_| t.next().expect("named")).collect() };
-        let params = take(2 * LAYERS.len());
         let (m, v) = (take(2 * LAYERS.len()), take(2 * LAYERS.len()));
-        let mut params = params.into_iter();
-        let layers = LAYERS
-            .iter()
-            .map(|_| ConvWeights {
-                w: params.next().expect("named"),
-                b: params.next().expect("named"),
-            })
-            .collect();
         Ok(TrainState {
             net: SegmentUNet {
                 layers,
