@@ -10,13 +10,15 @@ use rand_chacha::ChaCha8Rng;
 use rivulet_geometry::{sample_surface, TriMesh};
 use serde::Serialize;
 
-use crate::conv::{ContinuousConv, ConvPairs};
+use crate::conv::{ContinuousConv, ConvPairs, MatmulPrecision};
 use crate::network::{Architecture, BoundaryParticles, CConvNet};
 
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchReport {
     pub layer_96_64_forward_ms: f64,
     pub layer_96_64_forward_backward_ms: f64,
+    /// The same with bf16 products ([`MatmulPrecision::Bf16`], as training runs).
+    pub layer_96_64_forward_backward_bf16_ms: f64,
     pub layer_4_32_forward_ms: f64,
     pub network_forward_ms: f64,
     pub mean_neighbors: f64,
@@ -122,6 +124,13 @@ pub fn run(repeats: usize) -> BenchReport {
             &pairs, &filter, &feats, &grad_out, &mut gf, &mut gb, true, false,
         ));
     });
+    let big_bf16 = big.with_precision(MatmulPrecision::Bf16);
+    let fwd_bwd_bf16 = time_ms(repeats, || {
+        std::hint::black_box(big_bf16.forward(&pairs, &filter, &bias, &feats));
+        std::hint::black_box(big_bf16.backward(
+            &pairs, &filter, &feats, &grad_out, &mut gf, &mut gb, true, false,
+        ));
+    });
     let small = ContinuousConv::new(4, 32);
     let filter4 = rand_vec(small.filter_len());
     let bias4 = rand_vec(32);
@@ -140,6 +149,7 @@ pub fn run(repeats: usize) -> BenchReport {
     BenchReport {
         layer_96_64_forward_ms: fwd,
         layer_96_64_forward_backward_ms: fwd_bwd,
+        layer_96_64_forward_backward_bf16_ms: fwd_bwd_bf16,
         layer_4_32_forward_ms: fwd4,
         network_forward_ms: network,
         mean_neighbors,
@@ -161,6 +171,7 @@ impl BenchReport {
              |---|---|\n\
              | 96→64 layer forward, {} points, {:.1} neighbours | {:.1} |\n\
              | 96→64 layer forward + backward (filter and feature gradients) | {:.1} |\n\
+             | the same with bf16 products (training's default) | {:.1} |\n\
              | 4→32 layer forward | {:.1} |\n\
              | neighbour search and filter taps of the 10k cloud | {:.1} |\n\
              | network forward, {} fluid + {} box particles, with neighbour search | {:.1} |\n\
@@ -170,6 +181,7 @@ impl BenchReport {
             r.mean_neighbors,
             r.layer_96_64_forward_ms,
             r.layer_96_64_forward_backward_ms,
+            r.layer_96_64_forward_backward_bf16_ms,
             r.layer_4_32_forward_ms,
             r.pair_search_ms,
             r.network_fluid_particles,

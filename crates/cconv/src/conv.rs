@@ -17,6 +17,7 @@ use rayon::prelude::*;
 use rivulet_neighbors::{split_by_offsets, CellList, NeighborLists};
 
 use crate::gemm;
+use crate::gemm_bf16;
 use crate::mapping::{taps, taps_with_gradient, Taps, FILTER_CELLS};
 
 /// The neighbour pairs of one convolution and their filter taps, computed once per point
@@ -175,6 +176,21 @@ impl ConvPairs {
 pub struct ContinuousConv {
     pub cin: usize,
     pub cout: usize,
+    /// How this layer's matrix products round their inputs (f32 unless set).
+    pub precision: MatmulPrecision,
+}
+
+/// The precision of a convolution's matrix products (the im2col product and its two
+/// gradients).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MatmulPrecision {
+    /// Single precision throughout.
+    #[default]
+    F32,
+    /// Inputs rounded to bfloat16, products summed in f32 (mixed-precision training):
+    /// about 1.7× the product rate on CPUs with AVX512-BF16, emulated elsewhere.
+    Bf16,
 }
 
 /// Gradients a backward pass may return besides the filter's and the bias'.
@@ -240,9 +256,55 @@ fn add_in_order(dst: &mut [f32], parts: &[Vec<f32>]) {
     });
 }
 
+/// The right-hand side B (k×n) of a layer's products `A · B`, at the layer's precision:
+/// f32 as given, or rounded and packed for the bf16 kernels once per call.
+enum Rhs<'a> {
+    F32 { b: &'a [f32], k: usize, n: usize },
+    Bf16(gemm_bf16::PackedRhs),
+}
+
+impl<'a> Rhs<'a> {
+    fn new(precision: MatmulPrecision, b: &'a [f32], k: usize, n: usize) -> Self {
+        match precision {
+            MatmulPrecision::F32 => Rhs::F32 { b, k, n },
+            MatmulPrecision::Bf16 => Rhs::Bf16(gemm_bf16::PackedRhs::new(b, k, n)),
+        }
+    }
+
+    /// C (m×n) = [C +] A (m×k) · B.
+    fn a_b(&self, c: &mut [f32], a: &[f32], m: usize, add: bool) {
+        match self {
+            Rhs::F32 { b, k, n } => gemm::a_b(c, a, b, m, *k, *n, add),
+            Rhs::Bf16(b) => gemm_bf16::a_b(c, a, b, m, add),
+        }
+    }
+}
+
 impl ContinuousConv {
     pub fn new(cin: usize, cout: usize) -> Self {
-        ContinuousConv { cin, cout }
+        ContinuousConv {
+            cin,
+            cout,
+            precision: MatmulPrecision::F32,
+        }
+    }
+
+    /// This layer with its products at `precision`.
+    pub fn with_precision(self, precision: MatmulPrecision) -> Self {
+        ContinuousConv { precision, ..self }
+    }
+
+    fn bf16(&self) -> bool {
+        self.precision == MatmulPrecision::Bf16
+    }
+
+    /// C (k×n) += Aᵀ · B (A m×k, B m×n) at this layer's precision.
+    #[allow(clippy::too_many_arguments)]
+    fn at_b(&self, c: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize) {
+        match self.precision {
+            MatmulPrecision::F32 => gemm::at_b(c, a, b, m, k, n, true),
+            MatmulPrecision::Bf16 => gemm_bf16::at_b(c, a, b, m, k, n, true),
+        }
     }
 
     pub fn filter_len(&self) -> usize {
@@ -288,7 +350,7 @@ impl ContinuousConv {
             }
         }
         let mut g = vec![0.0f32; pairs.n_in * width];
-        gemm::a_b(&mut g, features, &k, pairs.n_in, cin, width, false);
+        Rhs::new(self.precision, &k, cin, width).a_b(&mut g, features, pairs.n_in, false);
         let mut out = vec![0.0f32; pairs.n_out * cout];
         out.par_chunks_mut(cout).enumerate().for_each(|(i, row)| {
             row.copy_from_slice(bias);
@@ -324,6 +386,7 @@ impl ContinuousConv {
         }
         let (cout, row_len) = (self.cout, FILTER_CELLS * self.cin);
         let block = block_rows(row_len);
+        let filter = Rhs::new(self.precision, filter, row_len, cout);
         let mut out = vec![0.0f32; pairs.n_out * cout];
         out.par_chunks_mut(block * cout)
             .enumerate()
@@ -334,7 +397,7 @@ impl ContinuousConv {
                     for row in out_block.chunks_mut(cout) {
                         row.copy_from_slice(bias);
                     }
-                    gemm::a_b(out_block, buf, filter, rows, row_len, cout, true);
+                    filter.a_b(out_block, buf, rows, true);
                 })
             });
         out
@@ -408,7 +471,7 @@ impl ContinuousConv {
                     with_scratch(rows * row_len, |buf| {
                         self.im2col(pairs, features, start, buf);
                         let dy = &grad_out[start * cout..(start + rows) * cout];
-                        gemm::at_b(&mut acc, buf, dy, rows, row_len, cout, true);
+                        self.at_b(&mut acc, buf, dy, rows, row_len, cout);
                     });
                 }
                 acc
@@ -446,6 +509,7 @@ impl ContinuousConv {
                 }
             }
         }
+        let filter_t = want_features.then(|| Rhs::new(self.precision, &filter_t, width, cin));
         let block = block_rows(width);
         let blocks = n_in.div_ceil(block);
         let per_group = blocks.div_ceil(GRADIENT_GROUPS).max(1);
@@ -473,13 +537,15 @@ impl ContinuousConv {
                             rows: buf,
                             transposed: true,
                         });
-                        if let Some(chunk) = grad_chunk.as_deref_mut() {
+                        if let (Some(chunk), Some(filter_t)) =
+                            (grad_chunk.as_deref_mut(), &filter_t)
+                        {
                             let local = (start - g * group_rows) * cin;
                             let dst = &mut chunk[local..local + rows * cin];
-                            gemm::a_b(dst, buf, &filter_t, rows, width, cin, false);
+                            filter_t.a_b(dst, buf, rows, false);
                         }
                         let f = &features[start * cin..(start + rows) * cin];
-                        gemm::at_b(&mut acc, f, buf, rows, cin, width, true);
+                        self.at_b(&mut acc, f, buf, rows, cin, width);
                     });
                 }
                 acc
@@ -520,6 +586,16 @@ impl ContinuousConv {
         let inv_r = 1.0 / pairs.radius;
         let mut pair_grad = vec![[0.0f32; 3]; pairs.len()];
         let mut d_out = vec![[0.0f32; 3]; n_out];
+        // With bf16 products, filterᵀ (cout × 64·cin) packed once.
+        let packed = self.bf16().then(|| {
+            let mut ft = vec![0.0f32; row_len * cout];
+            for (r, row) in filter.chunks(cout).enumerate() {
+                for (o, &v) in row.iter().enumerate() {
+                    ft[o * row_len + r] = v;
+                }
+            }
+            gemm_bf16::PackedRhs::new(&ft, cout, row_len)
+        });
         // Pair gradients split at block boundaries, so each task owns its pairs.
         let jobs: Vec<_> = split_by_offsets(&pairs.offsets, &mut pair_grad, block)
             .into_iter()
@@ -531,7 +607,10 @@ impl ContinuousConv {
             let rows = end - start;
             with_scratch(rows * row_len, |da| {
                 let dy = &grad_out[start * cout..end * cout];
-                gemm::a_bt(da, dy, filter, rows, cout, row_len, false);
+                match &packed {
+                    Some(ft) => gemm_bf16::a_b(da, dy, ft, rows, false),
+                    None => gemm::a_bt(da, dy, filter, rows, cout, row_len, false),
+                }
                 let base = pairs.offsets[start] as usize;
                 for i in start..end {
                     let row = &da[(i - start) * row_len..(i - start + 1) * row_len];

@@ -5,7 +5,8 @@
 //! - [`mapping`]: the filter coordinates of a neighbour (ball-to-cube map, poly6 window,
 //!   trilinear taps) and their exact derivatives;
 //! - [`conv`]: the [`ContinuousConv`] operator and [`Dense`] layers, forward and backward
-//!   (filters, features and positions), parallel with rayon, GEMM through faer;
+//!   (filters, features and positions), parallel with rayon, GEMM through faer, or
+//!   with bfloat16 inputs ([`MatmulPrecision`]) through AVX512-BF16 kernels of its own;
 //! - [`network`]: the [`CConvNet`] of DLF's `default_torch.py`, one step forward and backward;
 //! - [`model`]: model files (safetensors with metadata) and the shipped default model;
 //! - [`data`]: training scenes from rivulet datasets and DeepLagrangianFluids'
@@ -20,13 +21,14 @@ pub mod conv;
 pub mod data;
 pub mod eval;
 mod gemm;
+mod gemm_bf16;
 pub mod mapping;
 pub mod model;
 pub mod msgpack_numpy;
 pub mod network;
 pub mod train;
 
-pub use conv::{ContinuousConv, ConvPairs, Dense};
+pub use conv::{ContinuousConv, ConvPairs, Dense, MatmulPrecision};
 pub use network::{Architecture, BoundaryParticles, CConvNet, NetworkError, StepLists};
 
 #[cfg(test)]

@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use rivulet_neighbors::{CellList, NeighborLists};
 use serde::{Deserialize, Serialize};
 
-use crate::conv::{ContinuousConv, ConvPairs, Dense};
+use crate::conv::{ContinuousConv, ConvPairs, Dense, MatmulPrecision};
 
 /// Why an architecture was refused.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
@@ -412,6 +412,18 @@ impl CConvNet {
             convs: [convs[0], convs[1], convs[2]],
             denses: [denses[0], denses[1], denses[2]],
         }
+    }
+
+    /// A copy whose two hidden convolutions (conv1 and conv2, 64·96×64 and 64·64×64
+    /// filters: nearly all of a step's flops) multiply at `precision`. The first layer,
+    /// which sees the raw velocities, viscosity and normals, the output layer and the
+    /// dense layers stay f32, as mixed-precision training keeps its first and last layers.
+    pub fn with_matmul_precision(&self, precision: MatmulPrecision) -> CConvNet {
+        let mut net = self.clone();
+        for slot in &mut net.convs[..2] {
+            slot.op = slot.op.with_precision(precision);
+        }
+        net
     }
 
     /// This network with a confidence output added (see

@@ -125,6 +125,59 @@ fn conv_matches_explicit_reference() {
     }
 }
 
+/// A layer with bf16 products agrees with its f32 twin to bf16 precision, forward and
+/// in every gradient (filter, bias, features, positions), and does differ from it (the
+/// products are rounded). 32 outputs and 48-wide im2col rows take the AVX512-BF16
+/// kernels where the CPU has them.
+#[test]
+fn bf16_layers_agree_with_f32_to_bf16_precision() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (cin, cout, radius) = (24, 32, 0.3);
+    let pts = random_points(&mut rng, 160, 1.0);
+    let exact = ContinuousConv::new(cin, cout);
+    let rounded = exact.with_precision(crate::MatmulPrecision::Bf16);
+    let filter = random_vec(&mut rng, exact.filter_len(), 1.0);
+    let bias = random_vec(&mut rng, cout, 1.0);
+    let feats = random_vec(&mut rng, pts.len() * cin, 1.0);
+    let g = random_vec(&mut rng, pts.len() * cout, 1.0);
+    let pairs = ConvPairs::search(&pts, &pts, radius, true);
+    // ‖a − b‖ / ‖b‖ over a whole output.
+    let relative = |a: &[f32], b: &[f32]| {
+        let d: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+        let n: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+        (d / n).sqrt()
+    };
+    let flat = |v: Vec<[f32; 3]>| v.into_iter().flatten().collect::<Vec<f32>>();
+    let run = |conv: &ContinuousConv| {
+        let out = conv.forward(&pairs, &filter, &bias, &feats);
+        let (mut gf, mut gb) = (vec![0.0; conv.filter_len()], vec![0.0; cout]);
+        let r = conv.backward(&pairs, &filter, &feats, &g, &mut gf, &mut gb, true, true);
+        let (gx, gy) = (
+            flat(r.out_positions.unwrap()),
+            flat(r.in_positions.unwrap()),
+        );
+        [out, gf, gb, r.features.unwrap(), gx, gy]
+    };
+    let (a, b) = (run(&rounded), run(&exact));
+    for (k, what) in [
+        "output",
+        "filter",
+        "bias",
+        "features",
+        "out positions",
+        "in positions",
+    ]
+    .iter()
+    .enumerate()
+    {
+        let e = relative(&a[k], &b[k]);
+        // bf16 keeps 8 significant bits: 2⁻⁹ relative per input, averaging over the sums.
+        assert!(e < 4e-3, "{what}: relative difference {e}");
+        // The bias gradient is Σ grad_out, no product; everything else is rounded.
+        assert!(k == 2 || e > 1e-6, "{what}: bf16 left it unchanged ({e})");
+    }
+}
+
 /// L = Σ out · G for a fixed random G, so ∂L/∂out = G.
 #[allow(clippy::too_many_arguments)]
 fn loss_of(

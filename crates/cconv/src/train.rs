@@ -16,6 +16,7 @@ use rivulet_dataset::SceneRecord;
 use rivulet_neighbors::CellList;
 use serde::{Deserialize, Serialize};
 
+use crate::conv::MatmulPrecision;
 use crate::eval;
 use crate::model::{self, ModelInfo, CCONV_METHOD, MODEL_FORMAT};
 use crate::network::{Architecture, BoundaryParticles, CConvNet, NetworkError, StepOutput};
@@ -51,6 +52,10 @@ pub struct TrainConfig {
     pub validate_every: usize,
     pub validation_scenes: usize,
     pub validation_frame_stride: usize,
+    /// The precision of the hidden convolutions' products in training (see
+    /// [`CConvNet::with_matmul_precision`]); validation and every use of the trained model
+    /// run in f32. Checkpoints written before this field existed were trained in f32.
+    pub matmul_precision: MatmulPrecision,
     pub architecture: Architecture,
 }
 
@@ -79,6 +84,7 @@ impl Default for TrainConfig {
             validate_every: 200,
             validation_scenes: 4,
             validation_frame_stride: 20,
+            matmul_precision: MatmulPrecision::Bf16,
             architecture: Architecture::default(),
         }
     }
@@ -659,8 +665,14 @@ pub fn load_checkpoint(
 ) -> Result<TrainState, TrainError> {
     let bytes = std::fs::read(path).map_err(|e| file_error(path, e))?;
     let (m, mut extras) = model::decode(&bytes, path, &["adam_m", "adam_v"])?;
-    let stored: TrainConfig = toml::from_str(&m.info.training)
-        .map_err(|e| file_error(path, format!("bad stored configuration: {e}")))?;
+    let bad = |e: String| file_error(path, format!("bad stored configuration: {e}"));
+    let mut table: toml::Table =
+        toml::from_str(&m.info.training).map_err(|e| bad(e.to_string()))?;
+    // Written before the field existed: those runs multiplied in f32.
+    table
+        .entry("matmul_precision")
+        .or_insert_with(|| "f32".into());
+    let stored: TrainConfig = table.try_into().map_err(|e| bad(format!("{e}")))?;
     if &stored != config {
         let field = first_difference(&stored, config);
         return Err(file_error(
@@ -826,14 +838,14 @@ pub fn train_with<C: StepConstraint>(
         // convolutions split their own work too, so a thread that finishes a small scene
         // helps with a large one.
         let samples = draw_samples(train, config, it);
+        let net = state.net.with_matmul_precision(config.matmul_precision);
         let per_sample: Vec<Result<(f64, Vec<f32>), TrainError>> = samples
             .par_iter()
             .map(|&s| {
                 let mut g = vec![0.0f32; n];
-                let net = &state.net;
                 let l = sample_gradient_with(
                     constraint,
-                    net,
+                    &net,
                     &train[s.scene],
                     s,
                     config,

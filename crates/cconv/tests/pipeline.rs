@@ -7,7 +7,7 @@ use std::path::Path;
 use rivulet_cconv::data::{load_split, read_dlf_file, write_dlf_file, DlfFrame, Split};
 use rivulet_cconv::model::{self, ModelInfo, MODEL_FORMAT};
 use rivulet_cconv::train::{self, TrainConfig, TrainError, TrainState};
-use rivulet_cconv::{Architecture, CConvNet};
+use rivulet_cconv::{Architecture, CConvNet, MatmulPrecision};
 use rivulet_dataset::SceneRecord;
 
 /// A 4×4×4 block falling ballistically above a floor of boundary particles.
@@ -127,6 +127,51 @@ fn resume_continues_bit_for_bit() {
         .unwrap_err()
         .to_string()
         .contains("dataset"));
+}
+
+/// A checkpoint written before `matmul_precision` existed (its stored configuration has
+/// no such key) was trained with f32 products: it resumes under an f32 configuration and
+/// is refused under the bf16 default.
+#[test]
+fn checkpoints_without_a_precision_resume_as_f32() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = vec![falling_block(8, 0.0)];
+    let f32_config = TrainConfig {
+        matmul_precision: MatmulPrecision::F32,
+        ..tiny_config()
+    };
+    let ckpt = dir.path().join("old.ckpt");
+    with_threads(1, || {
+        let mut s = fresh_state(&f32_config);
+        train::train(&mut s, &data, &[], &f32_config, 1, "h", &ckpt, |_| {}).unwrap();
+    });
+    // Rewrite it as an older build would have: the same tensors, no precision key.
+    let bytes = std::fs::read(&ckpt).unwrap();
+    let (mut m, extras) = model::decode(&bytes, &ckpt, &["adam_m", "adam_v"]).unwrap();
+    let before = m.info.training.clone();
+    m.info.training = before
+        .lines()
+        .filter(|l| !l.starts_with("matmul_precision"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    assert_ne!(m.info.training, before);
+    model::save(
+        &ckpt,
+        &m.net,
+        &m.info,
+        &[("adam_m", &extras[0]), ("adam_v", &extras[1])],
+    )
+    .unwrap();
+    assert_eq!(
+        train::load_checkpoint(&ckpt, &f32_config, "h")
+            .unwrap()
+            .iteration,
+        1
+    );
+    let e = train::load_checkpoint(&ckpt, &tiny_config(), "h")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("`matmul_precision` differs"), "{e}");
 }
 
 #[test]
@@ -308,41 +353,48 @@ fn reads_the_deeplagrangianfluids_layout() {
 /// same on one thread and on three: training over the `StepConstraint` extension point
 /// with the identity (plain CConv) must write the bytes it wrote when pinned, and the
 /// batch's samples, trained in parallel, are summed in an order no thread count changes.
+/// The f32 runs are pinned; the bf16 runs (the default) must not depend on the thread
+/// count either, and must differ from f32 (their sums' order depends on whether the CPU
+/// has AVX512-BF16, so they are not pinned).
 #[test]
 fn plain_cconv_training_writes_the_pinned_checkpoints() {
     use sha2::Digest;
     let data = vec![falling_block(8, 0.0), falling_block(8, 0.1)];
     let mut hashes = Vec::new();
-    for position_gradients in [false, true] {
-        let c = TrainConfig {
-            position_gradients,
-            ..tiny_config()
-        };
-        let mut per_pool = Vec::new();
-        for threads in [1, 3] {
-            let dir = tempfile::tempdir().unwrap();
-            let ckpt = dir.path().join("g.ckpt");
-            with_threads(threads, || {
-                let mut s = fresh_state(&c);
-                train::train(&mut s, &data, &[], &c, 4, "h", &ckpt, |_| {}).unwrap();
-            });
-            let hash = sha2::Sha256::digest(std::fs::read(&ckpt).unwrap());
-            per_pool.push(hash.iter().map(|b| format!("{b:02x}")).collect::<String>());
+    for matmul_precision in [MatmulPrecision::F32, MatmulPrecision::Bf16] {
+        for position_gradients in [false, true] {
+            let c = TrainConfig {
+                position_gradients,
+                matmul_precision,
+                ..tiny_config()
+            };
+            let mut per_pool = Vec::new();
+            for threads in [1, 3] {
+                let dir = tempfile::tempdir().unwrap();
+                let ckpt = dir.path().join("g.ckpt");
+                with_threads(threads, || {
+                    let mut s = fresh_state(&c);
+                    train::train(&mut s, &data, &[], &c, 4, "h", &ckpt, |_| {}).unwrap();
+                });
+                let hash = sha2::Sha256::digest(std::fs::read(&ckpt).unwrap());
+                per_pool.push(hash.iter().map(|b| format!("{b:02x}")).collect::<String>());
+            }
+            assert_eq!(per_pool[0], per_pool[1], "one thread against three");
+            hashes.push(per_pool.remove(0));
         }
-        assert_eq!(per_pool[0], per_pool[1], "one thread against three");
-        hashes.push(per_pool.remove(0));
     }
-    // Pinned when the batch's samples became parallel (each with a gradient of its own,
-    // summed in sample order) and each sample's particles were sorted into cell order,
-    // which change the order of the sums; until then the pins were those of the training
-    // loop before the extension point existed (commit 012c337).
+    // Pinned when the configuration gained `matmul_precision` (the stored configuration
+    // is part of the file); the f32 products are those pinned since the batch's samples
+    // became parallel and each sample's particles were sorted into cell order.
     assert_eq!(
-        hashes,
+        hashes[..2],
         [
-            "7c76d3898579d5586c4a2276cb8957333dcf6fa1fbbf2e4fae20f507bfe90510",
-            "dd6ed243665784b4c249ca8341b776a7c04e69b4e9cd5d9f6c8328b04219dd6e"
+            "62a15172d8e0d49fa01329385e99b7d91135d7549594f89610d41229a6029093".to_string(),
+            "efbf136aa3aac78bfdfe680a238bd5576b30242de654ac453c80e183a5e50616".to_string()
         ]
     );
+    assert_ne!(hashes[0], hashes[2]);
+    assert_ne!(hashes[1], hashes[3]);
 }
 
 /// Training sorts each sample's particles into cell order: the same scene with its
