@@ -66,7 +66,8 @@ pub struct RunArgs {
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
     /// The learned segmenter: `default` (shipped: a convolutional and a per-pixel network,
-    /// averaged), a file from `train-segment`, or several, comma-separated, averaged.
+    /// averaged), a file from `train-segment`, or several of these (`default` too),
+    /// comma-separated, averaged.
     #[arg(long, default_value = "default")]
     pub segment_model: String,
     /// Without --depth: `inflation` or `learned`, as `reconstruct --recon`.

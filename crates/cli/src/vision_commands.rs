@@ -176,7 +176,8 @@ pub struct ReconstructArgs {
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
     /// The learned segmenter: `default` (shipped: a convolutional and a per-pixel network,
-    /// averaged), a file from `train-segment`, or several, comma-separated, averaged.
+    /// averaged), a file from `train-segment`, or several of these (`default` too),
+    /// comma-separated, averaged.
     #[arg(long, default_value = "default")]
     pub segment_model: String,
     /// Without --depth: `inflation` (silhouette inflation about the mid-plane) or `learned`
@@ -321,7 +322,8 @@ pub struct EvalReconArgs {
     #[arg(long, default_value = "colour")]
     pub segment: SegmentMethod,
     /// The learned segmenter: `default` (shipped: a convolutional and a per-pixel network,
-    /// averaged), a file from `train-segment`, or several, comma-separated, averaged.
+    /// averaged), a file from `train-segment`, or several of these (`default` too),
+    /// comma-separated, averaged.
     #[arg(long, default_value = "default")]
     pub segment_model: String,
     /// The learned reconstruction's model for the `learned` rows: `default` (shipped) or a

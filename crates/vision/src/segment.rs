@@ -189,9 +189,10 @@ impl SegmentOptions {
 impl SegmentOptions {
     /// [`SegmentOptions::for_method`] with the learned segmenter named by `model`: `default`
     /// (the one shipped in the binary, unless a file of that name exists), a file written
-    /// by `train-segment`, or several such files separated by commas, whose probabilities
-    /// are averaged ([`SegmentEnsemble`]). A model file with another method is refused,
-    /// naming the file: it would be ignored.
+    /// by `train-segment`, or several of these separated by commas, whose probabilities
+    /// are averaged ([`SegmentEnsemble`]; `default,FILE` averages the shipped segmenter, as
+    /// one member, with FILE). A model file with another method is refused, naming the
+    /// file: it would be ignored.
     pub fn for_method_with_model(
         method: SegmentMethod,
         model: &str,
@@ -209,7 +210,16 @@ impl SegmentOptions {
         }
         let members = model
             .split(',')
-            .map(|m| load_segmenter(std::path::Path::new(m)))
+            .map(|m| {
+                let path = std::path::Path::new(m);
+                if m == "default" && !path.exists() {
+                    let shipped: Arc<dyn LiquidProbability> =
+                        Arc::new(SegmentEnsemble::shipped().clone());
+                    Ok(shipped)
+                } else {
+                    load_segmenter(path)
+                }
+            })
             .collect::<Result<Vec<_>, _>>()?;
         opts.learned = Some(if members.len() == 1 {
             members.into_iter().next().expect("one member")
@@ -510,6 +520,34 @@ fn keep_large_components(mask: &GrayImage, opts: &SegmentOptions) -> (GrayImage,
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `default` may be a member of a comma-separated list: `default,default` averages the
+    /// shipped segmenter with itself, which is the shipped segmenter; a missing file beside
+    /// it is named.
+    #[test]
+    fn default_is_a_member_of_an_ensemble() {
+        let opts = SegmentOptions::for_method_with_model(SegmentMethod::Learned, "default,default")
+            .unwrap();
+        let plate = RgbImage::from_pixel(40, 32, image::Rgb([120, 120, 120]));
+        let mut frame = plate.clone();
+        for y in 8..24 {
+            for x in 10..30 {
+                frame.put_pixel(x, y, image::Rgb([90, 130, 170]));
+            }
+        }
+        let ensemble = opts.learned.expect("an ensemble");
+        assert_eq!(
+            ensemble.probability_map(&frame, &plate),
+            SegmentEnsemble::shipped().probability_map(&frame, &plate)
+        );
+        let e = SegmentOptions::for_method_with_model(
+            SegmentMethod::Learned,
+            "default,/nonexistent/seg.safetensors",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("/nonexistent/seg.safetensors"), "{e}");
+    }
 
     #[test]
     fn finds_a_disc_and_drops_specks() {
