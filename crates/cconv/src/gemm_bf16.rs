@@ -157,16 +157,10 @@ mod native {
         static RHS: RefCell<Vec<u16>> = const { RefCell::new(Vec::new()) };
     }
 
-    /// One MR × 16·NV tile: C[i][16v..16v+16] (+)= Σ_p A[i, pair p] · B[pair p, cols].
-    /// `a` holds, per row i, `pairs` u32 pairs at stride `lda`; `b` holds, per pair p,
-    /// 2·`ldb` u16 (the pairs of every column) of which this tile reads 32·NV.
-    ///
-    /// # Safety
-    /// AVX512F and AVX512-BF16; `a` readable at i·lda + p, `b` at 2·(p·ldb) + 32·NV, `c`
-    /// writable at i·ldc + 16·NV, for i < MR and p < pairs.
-    #[target_feature(enable = "avx512f,avx512bf16")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn tile<const MR: usize, const NV: usize>(
+    /// Where tiles read and write: `pairs` reduction pairs; A's pairs (u32) at a + i·lda + p
+    /// for C's row i; B's at b + 2·(p·ldb + j) (u16) for column j; C at c + i·ldc + j.
+    #[derive(Clone, Copy)]
+    struct Operands {
         pairs: usize,
         a: *const u32,
         lda: usize,
@@ -174,8 +168,42 @@ mod native {
         ldb: usize,
         c: *mut f32,
         ldc: usize,
+        /// Add to C instead of overwriting it.
         add: bool,
-    ) {
+    }
+
+    impl Operands {
+        /// The same operands from C's row i and column j on.
+        ///
+        /// # Safety
+        /// The offsets stay inside the three buffers.
+        unsafe fn from(self, i: usize, j: usize) -> Operands {
+            Operands {
+                a: self.a.add(i * self.lda),
+                b: self.b.add(2 * j),
+                c: self.c.add(i * self.ldc + j),
+                ..self
+            }
+        }
+    }
+
+    /// One MR × 16·NV tile: C[i][16v..16v+16] (+)= Σ_p A[i, pair p] · B[pair p, cols].
+    ///
+    /// # Safety
+    /// AVX512F and AVX512-BF16; for i < MR and p < pairs, A readable at i·lda + p, B at
+    /// 2·(p·ldb) + 32·NV, C writable at i·ldc + 16·NV.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn tile<const MR: usize, const NV: usize>(o: Operands) {
+        let Operands {
+            pairs,
+            a,
+            lda,
+            b,
+            ldb,
+            c,
+            ldc,
+            add,
+        } = o;
         let mut acc = [[_mm512_setzero_ps(); NV]; MR];
         for p in 0..pairs {
             let mut bv = [_mm512_setzero_si512(); NV];
@@ -211,24 +239,12 @@ mod native {
     ///
     /// # Safety
     /// As [`tile`], with MR = mr and NV = nv.
-    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    unsafe fn tile_dyn(
-        mr: usize,
-        nv: usize,
-        pairs: usize,
-        a: *const u32,
-        lda: usize,
-        b: *const u16,
-        ldb: usize,
-        c: *mut f32,
-        ldc: usize,
-        add: bool,
-    ) {
+    unsafe fn tile_dyn(mr: usize, nv: usize, o: Operands) {
         macro_rules! go {
             ($($m:literal)*; $nv:literal) => {
                 match mr {
-                    $($m => tile::<$m, $nv>(pairs, a, lda, b, ldb, c, ldc, add),)*
+                    $($m => tile::<$m, $nv>(o),)*
                     _ => unreachable!("tile height {mr}"),
                 }
             };
@@ -262,40 +278,17 @@ mod native {
         passes
     }
 
-    /// Runs the tiles of rows `0..rows` (rows ≤ ROW_GROUP) for every column pass.
+    /// Runs the tiles of C's rows `0..rows` for every column pass.
     ///
     /// # Safety
     /// As [`tile`] for each tile.
-    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    unsafe fn row_group(
-        rows: usize,
-        passes: &[(usize, usize, usize)],
-        pairs: usize,
-        a: *const u32,
-        lda: usize,
-        b: *const u16,
-        ldb: usize,
-        c: *mut f32,
-        ldc: usize,
-        add: bool,
-    ) {
+    unsafe fn row_group(rows: usize, passes: &[(usize, usize, usize)], o: Operands) {
         for &(j, nv, mr) in passes {
             let mut i = 0;
             while i < rows {
                 let h = mr.min(rows - i);
-                tile_dyn(
-                    h,
-                    nv,
-                    pairs,
-                    a.add(i * lda),
-                    lda,
-                    b.add(2 * j),
-                    ldb,
-                    c.add(i * ldc + j),
-                    ldc,
-                    add,
-                );
+                tile_dyn(h, nv, o.from(i, j));
                 i += h;
             }
         }
@@ -389,18 +382,17 @@ mod native {
                             *dst.add(k1 - k0) = 0;
                         }
                     }
-                    row_group(
-                        rows,
-                        &passes,
+                    let o = Operands {
                         pairs,
-                        abuf,
-                        KC_PAIRS,
-                        b.as_ptr().add(2 * p0 * n),
-                        n,
-                        c.as_mut_ptr().add(i0 * n),
-                        n,
-                        add || p0 > 0,
-                    );
+                        a: abuf,
+                        lda: KC_PAIRS,
+                        b: b.as_ptr().add(2 * p0 * n),
+                        ldb: n,
+                        c: c.as_mut_ptr().add(i0 * n),
+                        ldc: n,
+                        add: add || p0 > 0,
+                    };
+                    row_group(rows, &passes, o);
                     i0 += rows;
                 }
                 p0 += pairs;
@@ -440,26 +432,18 @@ mod native {
                     }
                 }
                 pack_row_pairs(b, m, n, &mut bbuf);
-                let (ap, bp) = (abuf.as_ptr(), bbuf.as_ptr());
-                for &(j, nv, mr) in &passes {
-                    let mut i = 0;
-                    while i < k {
-                        let h = mr.min(k - i);
-                        tile_dyn(
-                            h,
-                            nv,
-                            mp,
-                            ap.add(i * mp),
-                            mp,
-                            bp.add(2 * j),
-                            n,
-                            c.as_mut_ptr().add(i * n + j),
-                            n,
-                            add,
-                        );
-                        i += h;
-                    }
-                }
+                // C's k rows against the mp row pairs of the reduction.
+                let o = Operands {
+                    pairs: mp,
+                    a: abuf.as_ptr(),
+                    lda: mp,
+                    b: bbuf.as_ptr(),
+                    ldb: n,
+                    c: c.as_mut_ptr(),
+                    ldc: n,
+                    add,
+                };
+                row_group(k, &passes, o);
             })
         });
     }
@@ -595,51 +579,55 @@ mod tests {
 #[cfg(test)]
 mod gemm_rates {
     use super::*;
+
+    /// Prints the GFLOP/s of `faer` and `bf16` (each run `reps` times) for an m×k×n product.
+    fn compare(
+        what: &str,
+        (m, k, n): (usize, usize, usize),
+        mut faer: impl FnMut(),
+        mut bf16: impl FnMut(),
+    ) {
+        let reps = 200;
+        let rate = |f: &mut dyn FnMut()| {
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                f();
+            }
+            2.0 * (m * k * n * reps) as f64 / t.elapsed().as_secs_f64() / 1e9
+        };
+        let (f, g) = (rate(&mut faer), rate(&mut bf16));
+        println!(
+            "{what} {m}x{k}x{n}: faer {f:.1} GF/s bf16 {g:.1} GF/s ratio {:.2}",
+            g / f
+        );
+    }
+
     #[test]
     #[ignore]
     fn print_gemm_rates() {
-        let reps = 200;
-        for &(m, k, n) in &[(96, 6144, 64), (96, 4096, 64), (96, 4096, 96)] {
-            let a: Vec<f32> = (0..m * k).map(|i| (i % 17) as f32 * 0.1).collect();
-            let b: Vec<f32> = (0..k * n).map(|i| (i % 13) as f32 * 0.1).collect();
-            let mut c = vec![0.0f32; m * n];
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                gemm::a_b(&mut c, &a, &b, m, k, n, true);
-            }
-            let f = t.elapsed().as_secs_f64();
+        let fill =
+            |len: usize, q: usize| -> Vec<f32> { (0..len).map(|i| (i % q) as f32 * 0.1).collect() };
+        for shape @ (m, k, n) in [(96, 6144, 64), (96, 4096, 64), (96, 4096, 96)] {
+            let (a, b) = (fill(m * k, 17), fill(k * n, 13));
             let p = PackedRhs::new(&b, k, n);
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                a_b(&mut c, &a, &p, m, true);
-            }
-            let g = t.elapsed().as_secs_f64();
-            println!(
-                "a_b {m}x{k}x{n}: faer {:.1} GF/s bf16 {:.1} GF/s ratio {:.2}",
-                2.0 * (m * k * n * reps) as f64 / f / 1e9,
-                2.0 * (m * k * n * reps) as f64 / g / 1e9,
-                f / g
+            let mut c = vec![0.0f32; m * n];
+            let mut c2 = c.clone();
+            compare(
+                "a_b",
+                shape,
+                || gemm::a_b(&mut c, &a, &b, m, k, n, true),
+                || a_b(&mut c2, &a, &p, m, true),
             );
         }
-        for &(m, k, n) in &[(96, 96, 4096), (96, 64, 4096), (96, 320, 32)] {
-            let a: Vec<f32> = (0..m * k).map(|i| (i % 17) as f32 * 0.1).collect();
-            let b: Vec<f32> = (0..m * n).map(|i| (i % 13) as f32 * 0.1).collect();
+        for shape @ (m, k, n) in [(96, 96, 4096), (96, 64, 4096), (96, 320, 32)] {
+            let (a, b) = (fill(m * k, 17), fill(m * n, 13));
             let mut c = vec![0.0f32; k * n];
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                gemm::at_b(&mut c, &a, &b, m, k, n, true);
-            }
-            let f = t.elapsed().as_secs_f64();
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                at_b(&mut c, &a, &b, m, k, n, true);
-            }
-            let g = t.elapsed().as_secs_f64();
-            println!(
-                "at_b {m}x{k}x{n}: faer {:.1} GF/s bf16 {:.1} GF/s ratio {:.2}",
-                2.0 * (m * k * n * reps) as f64 / f / 1e9,
-                2.0 * (m * k * n * reps) as f64 / g / 1e9,
-                f / g
+            let mut c2 = c.clone();
+            compare(
+                "at_b",
+                shape,
+                || gemm::at_b(&mut c, &a, &b, m, k, n, true),
+                || at_b(&mut c2, &a, &b, m, k, n, true),
             );
         }
     }
