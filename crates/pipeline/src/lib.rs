@@ -151,6 +151,10 @@ pub struct FinetuneParams {
     /// estimate (clamped to the network's training range, [`ViscosityFit::network_input`])
     /// then replaces `PredictParams::viscosity` as the network's input.
     pub fit_viscosity: Option<ViscosityFitMethod>,
+    /// The hidden convolutions' products ([`rivulet_cconv::MatmulPrecision`]). f32 here,
+    /// unlike `rivulet train`'s bf16: a few iterations gain little from bf16, and f32 keeps
+    /// a run's figures and its `--resume` those of earlier versions.
+    pub matmul_precision: rivulet_cconv::MatmulPrecision,
 }
 
 impl Default for FinetuneParams {
@@ -163,6 +167,7 @@ impl Default for FinetuneParams {
             learning_rate: 1e-4,
             seed: 0,
             fit_viscosity: None,
+            matmul_precision: rivulet_cconv::MatmulPrecision::F32,
         }
     }
 }
@@ -876,6 +881,7 @@ fn finetune_stage(
         seed: f.seed,
         checkpoint_every: f.iterations,
         validate_every: 0,
+        matmul_precision: f.matmul_precision,
         architecture: model.net().architecture.clone(),
         ..TrainConfig::default()
     };
