@@ -46,7 +46,9 @@ pub fn round_bf16(x: f32) -> f32 {
 pub fn has_native_bf16() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
+        // BW for the 16-bit permutes of the packing (every AVX512-BF16 CPU has it).
         std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
             && std::arch::is_x86_feature_detected!("avx512bf16")
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -86,7 +88,7 @@ impl PackedRhs {
         #[cfg(target_arch = "x86_64")]
         let pairs = {
             let mut pairs = Vec::new();
-            // SAFETY: `native` means AVX512F, AVX512-BF16 and n a multiple of 16; b is k×n.
+            // SAFETY: `native` means AVX512F, BW and BF16 and n a multiple of 16; b is k×n.
             unsafe { native::pack_row_pairs(b, k, n, &mut pairs) };
             pairs
         };
@@ -111,7 +113,7 @@ pub fn a_b(c: &mut [f32], a: &[f32], b: &PackedRhs, m: usize, add: bool) {
     }
     #[cfg(target_arch = "x86_64")]
     if b.native {
-        // SAFETY: `native` is set only when the CPU has AVX512F and AVX512-BF16 and n is
+        // SAFETY: `native` is set only when the CPU has AVX512F, BW and BF16 and n is
         // a multiple of 16; the slices hold m×k, the packed k×n and m×n values (asserted).
         unsafe { native::a_b(c, a, &b.pairs, m, k, n, add) };
         return;
@@ -129,7 +131,7 @@ pub fn at_b(c: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize, a
     }
     #[cfg(target_arch = "x86_64")]
     if has_native_bf16() && n.is_multiple_of(16) {
-        // SAFETY: the CPU has AVX512F and AVX512-BF16, n is a multiple of 16, and the
+        // SAFETY: the CPU has AVX512F, BW and BF16, n is a multiple of 16, and the
         // slices hold m×k, m×n and k×n values (asserted).
         unsafe { native::at_b(c, a, b, m, k, n, add) };
         return;
@@ -190,9 +192,9 @@ mod native {
     /// One MR × 16·NV tile: C[i][16v..16v+16] (+)= Σ_p A[i, pair p] · B[pair p, cols].
     ///
     /// # Safety
-    /// AVX512F and AVX512-BF16; for i < MR and p < pairs, A readable at i·lda + p, B at
+    /// AVX512F, BW and BF16; for i < MR and p < pairs, A readable at i·lda + p, B at
     /// 2·(p·ldb) + 32·NV, C writable at i·ldc + 16·NV.
-    #[target_feature(enable = "avx512f,avx512bf16")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
     unsafe fn tile<const MR: usize, const NV: usize>(o: Operands) {
         let Operands {
             pairs,
@@ -295,7 +297,7 @@ mod native {
     }
 
     /// Rounds 16 f32 to bf16 (`vcvtneps2bf16`).
-    #[target_feature(enable = "avx512f,avx512bf16")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
     #[inline]
     unsafe fn convert16(src: *const f32) -> __m256i {
         // SAFETY: 256-bit bf16 vector to 256-bit integer vector, same bits.
@@ -306,8 +308,8 @@ mod native {
     /// src[2p + t, j] (a zero row pads an odd count), the layout the tiles read B in.
     ///
     /// # Safety
-    /// AVX512F and AVX512-BF16; n a multiple of 16; `src` holds rows×n values.
-    #[target_feature(enable = "avx512f,avx512bf16")]
+    /// AVX512F, BW and BF16; n a multiple of 16; `src` holds rows×n values.
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
     pub unsafe fn pack_row_pairs(src: &[f32], rows: usize, n: usize, dst: &mut Vec<u16>) {
         assert!(src.len() >= rows * n && n.is_multiple_of(16));
         let pairs = rows.div_ceil(2);
@@ -338,8 +340,8 @@ mod native {
     /// C (m×n) = [C +] bf16(A) · B with B packed by `PackedRhs`.
     ///
     /// # Safety
-    /// AVX512F and AVX512-BF16; n a multiple of 16; `a` m×k, `b` ⌈k/2⌉·2n, `c` m×n.
-    #[target_feature(enable = "avx512f,avx512bf16")]
+    /// AVX512F, BW and BF16; n a multiple of 16; `a` m×k, `b` ⌈k/2⌉·2n, `c` m×n.
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
     pub unsafe fn a_b(
         c: &mut [f32],
         a: &[f32],
@@ -403,8 +405,8 @@ mod native {
     /// C (k×n) = [C +] bf16(A)ᵀ · bf16(B), A (m×k), B (m×n): the m rows are the reduction.
     ///
     /// # Safety
-    /// AVX512F and AVX512-BF16; n a multiple of 16; `a` m×k, `b` m×n, `c` k×n.
-    #[target_feature(enable = "avx512f,avx512bf16")]
+    /// AVX512F, BW and BF16; n a multiple of 16; `a` m×k, `b` m×n, `c` k×n.
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
     pub unsafe fn at_b(
         c: &mut [f32],
         a: &[f32],
