@@ -532,4 +532,28 @@ fn end_to_end_training_from_a_cconv_model() {
         !ok && text.contains("train.toml") && text.contains("max_step"),
         "{text}"
     );
+    // So does an unknown product precision.
+    std::fs::write(
+        &cfg,
+        format!(
+            "{TINY_TRAINING}
+matmul_precision = \"fp8\"\n"
+        ),
+    )
+    .unwrap();
+    let (ok, text) = run(&[
+        "train",
+        "--data",
+        p(&data),
+        "--out",
+        p(&d.join("f.safetensors")),
+        "--config",
+        p(&cfg),
+    ]);
+    assert!(
+        !ok && text.contains("train.toml")
+            && text.contains("matmul_precision")
+            && text.contains("`f32` or `bf16`"),
+        "{text}"
+    );
 }
