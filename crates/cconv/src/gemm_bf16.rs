@@ -75,6 +75,7 @@ impl PackedRhs {
     }
 
     fn with_native(b: &[f32], k: usize, n: usize, native: bool) -> PackedRhs {
+        let native = native && has_native_bf16() && n.is_multiple_of(16);
         let b = &b[..k * n];
         if !native {
             return PackedRhs {
@@ -519,6 +520,45 @@ mod tests {
             let x = bf16_value(h);
             if x == 0.0 || x.is_normal() {
                 assert_eq!(bf16_bits(x), h);
+            }
+        }
+    }
+
+    /// The hardware's rounding (`vcvtne2ps2bf16`, in the packing) is the emulation's, on
+    /// ties, subnormals, overflow, infinities and NaN.
+    #[test]
+    fn the_kernels_round_as_the_emulation_does() {
+        if !has_native_bf16() {
+            return;
+        }
+        let special = [
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+            -(1.0 + 3.0 / 256.0),
+            1e-40,
+            -1e-40,
+            f32::MIN_POSITIVE,
+            f32::MAX,
+            -f32::MAX,
+            f32::INFINITY,
+            f32::NAN,
+            3.0e38,
+            0.1,
+            -0.0,
+        ];
+        let mut b = values(32, 9);
+        b[..special.len()].copy_from_slice(&special);
+        let packed = PackedRhs::with_native(&b, 2, 16, true);
+        assert!(packed.native);
+        for j in 0..16 {
+            for t in 0..2 {
+                let (got, want) = (packed.pairs[2 * j + t], bf16_bits(b[t * 16 + j]));
+                assert_eq!(
+                    got,
+                    want,
+                    "{} rounded to {got:#06x}, not {want:#06x}",
+                    b[t * 16 + j]
+                );
             }
         }
     }
