@@ -60,8 +60,9 @@ pub struct TrainConfig {
 }
 
 impl Default for TrainConfig {
-    /// The CPU default: 1,800 iterations at batch 4 (about an hour on 2 cores with the
-    /// default dataset's 650–4,600-particle scenes), against the reference's 50,000 at
+    /// The CPU default: 1,800 iterations at batch 4 (about 22 minutes on the 2-core
+    /// development machine with bf16 products, 1.4 iterations per second on the default
+    /// dataset's scenes of 3,582 particles on average), against the reference's 50,000 at
     /// batch 16 on a GPU (about 110× fewer samples); the schedule is the reference's
     /// scaled to the run.
     fn default() -> Self {
