@@ -515,45 +515,32 @@ fn end_to_end_training_from_a_cconv_model() {
         !ok && text.contains("e.safetensors.ckpt.safetensors") && text.contains("method"),
         "{text}"
     );
-    // An out-of-range solver field names the file and the field.
-    std::fs::write(&cfg, format!("{TINY_TRAINING}\n[solver]\nmax_step = -1\n")).unwrap();
-    let (ok, text) = run(&[
-        "train",
-        "--data",
-        p(&data),
-        "--out",
-        p(&d.join("f.safetensors")),
-        "--config",
-        p(&cfg),
-        "--method",
-        "energy",
-    ]);
-    assert!(
-        !ok && text.contains("train.toml") && text.contains("max_step"),
-        "{text}"
-    );
-    // So does an unknown product precision.
-    std::fs::write(
-        &cfg,
-        format!(
-            "{TINY_TRAINING}
-matmul_precision = \"fp8\"\n"
+    // An out-of-range solver field, or an unknown product precision, names the file and
+    // the field (and the precision's choices).
+    let bad: [(&str, &str, &[&str]); 2] = [
+        ("[solver]\nmax_step = -1\n", "energy", &["max_step"]),
+        (
+            "matmul_precision = \"fp8\"\n",
+            "cconv",
+            &["matmul_precision", "`f32` or `bf16`"],
         ),
-    )
-    .unwrap();
-    let (ok, text) = run(&[
-        "train",
-        "--data",
-        p(&data),
-        "--out",
-        p(&d.join("f.safetensors")),
-        "--config",
-        p(&cfg),
-    ]);
-    assert!(
-        !ok && text.contains("train.toml")
-            && text.contains("matmul_precision")
-            && text.contains("`f32` or `bf16`"),
-        "{text}"
-    );
+    ];
+    for (extra, method, needles) in bad {
+        std::fs::write(&cfg, format!("{TINY_TRAINING}\n{extra}")).unwrap();
+        let (ok, text) = run(&[
+            "train",
+            "--data",
+            p(&data),
+            "--out",
+            p(&d.join("f.safetensors")),
+            "--config",
+            p(&cfg),
+            "--method",
+            method,
+        ]);
+        assert!(!ok && text.contains("train.toml"), "{text}");
+        for needle in needles {
+            assert!(text.contains(needle), "{needle}: {text}");
+        }
+    }
 }
