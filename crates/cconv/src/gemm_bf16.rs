@@ -57,51 +57,49 @@ pub fn has_native_bf16() -> bool {
     }
 }
 
-/// The right-hand side B (k×n) of `C = A · B`, rounded to bf16 once and laid out for the
-/// kernel: the pairs (B[2p, j], B[2p + 1, j]) side by side, row pair by row pair
-/// (`vdpbf16ps` sums adjacent pairs). Without native bf16 it holds B rounded, row-major.
+/// Whether the `vdpbf16ps` kernels take a product with n output columns: the CPU has
+/// them and n is a whole number of 16-lane vectors.
+fn kernel_takes(n: usize) -> bool {
+    has_native_bf16() && n.is_multiple_of(16)
+}
+
+/// The right-hand side B (k×n) of `C = A · B`, rounded to bf16 once and laid out for
+/// whichever product will use it.
 pub struct PackedRhs {
     k: usize,
     n: usize,
-    native: bool,
-    pairs: Vec<u16>,
-    rounded: Vec<f32>,
+    layout: Layout,
+}
+
+enum Layout {
+    /// For the kernels: the pairs (B[2p, j], B[2p + 1, j]) side by side, row pair by row
+    /// pair (`vdpbf16ps` sums adjacent pairs).
+    Pairs(Vec<u16>),
+    /// For the emulation: B rounded, row-major.
+    Rounded(Vec<f32>),
 }
 
 impl PackedRhs {
     /// Packs B given row-major (k×n).
     pub fn new(b: &[f32], k: usize, n: usize) -> PackedRhs {
-        Self::with_native(b, k, n, has_native_bf16() && n.is_multiple_of(16))
+        Self::with_native(b, k, n, true)
     }
 
+    /// As [`PackedRhs::new`], for the emulation when `native` is false.
     fn with_native(b: &[f32], k: usize, n: usize, native: bool) -> PackedRhs {
-        let native = native && has_native_bf16() && n.is_multiple_of(16);
         let b = &b[..k * n];
-        if !native {
-            return PackedRhs {
-                k,
-                n,
-                native,
-                pairs: Vec::new(),
-                rounded: b.iter().map(|&x| round_bf16(x)).collect(),
-            };
-        }
-        #[cfg(target_arch = "x86_64")]
-        let pairs = {
-            let mut pairs = Vec::new();
-            // SAFETY: `native` means AVX512F, BW and BF16 and n a multiple of 16; b is k×n.
-            unsafe { native::pack_row_pairs(b, k, n, &mut pairs) };
-            pairs
+        let layout = match native && kernel_takes(n) {
+            #[cfg(target_arch = "x86_64")]
+            true => {
+                let mut pairs = Vec::new();
+                // SAFETY: `kernel_takes`: AVX512F, BW and BF16, and n a multiple of 16;
+                // b is k×n.
+                unsafe { native::pack_row_pairs(b, k, n, &mut pairs) };
+                Layout::Pairs(pairs)
+            }
+            _ => Layout::Rounded(b.iter().map(|&x| round_bf16(x)).collect()),
         };
-        #[cfg(not(target_arch = "x86_64"))]
-        let pairs = Vec::new();
-        PackedRhs {
-            k,
-            n,
-            native,
-            pairs,
-            rounded: Vec::new(),
-        }
+        PackedRhs { k, n, layout }
     }
 }
 
@@ -112,15 +110,18 @@ pub fn a_b(c: &mut [f32], a: &[f32], b: &PackedRhs, m: usize, add: bool) {
     if m == 0 || n == 0 {
         return;
     }
-    #[cfg(target_arch = "x86_64")]
-    if b.native {
-        // SAFETY: `native` is set only when the CPU has AVX512F, BW and BF16 and n is
-        // a multiple of 16; the slices hold m×k, the packed k×n and m×n values (asserted).
-        unsafe { native::a_b(c, a, &b.pairs, m, k, n, add) };
-        return;
+    match &b.layout {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `Pairs` is made only when `kernel_takes(n)`; the slices hold m×k, the
+        // packed k×n and m×n values (asserted).
+        Layout::Pairs(pairs) => unsafe { native::a_b(c, a, pairs, m, k, n, add) },
+        #[cfg(not(target_arch = "x86_64"))]
+        Layout::Pairs(_) => unreachable!("no kernels on this architecture"),
+        Layout::Rounded(rounded) => {
+            let ra: Vec<f32> = a[..m * k].iter().map(|&x| round_bf16(x)).collect();
+            gemm::a_b(c, &ra, rounded, m, k, n, add);
+        }
     }
-    let rounded: Vec<f32> = a[..m * k].iter().map(|&x| round_bf16(x)).collect();
-    gemm::a_b(c, &rounded, &b.rounded, m, k, n, add);
 }
 
 /// C (k×n) = [C +] bf16(A)ᵀ · bf16(B) with A (m×k) and B (m×n) row-major: a sum over
@@ -131,7 +132,7 @@ pub fn at_b(c: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize, a
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if has_native_bf16() && n.is_multiple_of(16) {
+    if kernel_takes(n) {
         // SAFETY: the CPU has AVX512F, BW and BF16, n is a multiple of 16, and the
         // slices hold m×k, m×n and k×n values (asserted).
         unsafe { native::at_b(c, a, b, m, k, n, add) };
@@ -548,11 +549,12 @@ mod tests {
         ];
         let mut b = values(32, 9);
         b[..special.len()].copy_from_slice(&special);
-        let packed = PackedRhs::with_native(&b, 2, 16, true);
-        assert!(packed.native);
+        let Layout::Pairs(pairs) = PackedRhs::new(&b, 2, 16).layout else {
+            panic!("the kernels' layout on a CPU that has them");
+        };
         for j in 0..16 {
             for t in 0..2 {
-                let (got, want) = (packed.pairs[2 * j + t], bf16_bits(b[t * 16 + j]));
+                let (got, want) = (pairs[2 * j + t], bf16_bits(b[t * 16 + j]));
                 assert_eq!(
                     got,
                     want,
