@@ -9,11 +9,16 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+# (rivulet's key, Open3D's key, row). The bf16 row is rivulet's training product (bf16
+# inputs, f32 sums) against Open3D's f32 layer, the precision DeepLagrangianFluids trains in.
 KEYS = [
-    ("layer_96_64_forward_ms", "96→64 layer forward (10k points)"),
-    ("layer_96_64_forward_backward_ms", "96→64 layer forward + backward"),
-    ("layer_4_32_forward_ms", "4→32 layer forward"),
-    ("network_forward_ms", "network forward, 10k fluid + ~10k box, with searches"),
+    ("layer_96_64_forward_ms", "layer_96_64_forward_ms", "96→64 layer forward (10k points)"),
+    ("layer_96_64_forward_backward_ms", "layer_96_64_forward_backward_ms",
+     "96→64 layer forward + backward"),
+    ("layer_96_64_forward_backward_bf16_ms", "layer_96_64_forward_backward_ms",
+     "96→64 layer forward + backward, rivulet with bf16 products (training's default)"),
+    ("layer_4_32_forward_ms", "layer_4_32_forward_ms", "4→32 layer forward"),
+    ("network_forward_ms", "network_forward_ms", "network forward, 10k fluid + ~10k box, with searches"),
 ]
 
 
@@ -43,9 +48,9 @@ def main():
         "| measurement | rivulet ms | Open3D ms | rivulet / Open3D | per-run ratios |",
         "|---|---|---|---|---|",
     ]
-    for key, name in KEYS:
+    for key, o3d_key, name in KEYS:
         a = [x[key] for x in runs["rivulet"]]
-        b = [x[key] for x in runs["open3d"]]
+        b = [x[o3d_key] for x in runs["open3d"]]
         ratios = " / ".join(f"{x / y:.2f}" for x, y in zip(a, b))
         lines.append(f"| {name} | {statistics.median(a):.1f} | {statistics.median(b):.1f} | "
                      f"**{statistics.median(a) / statistics.median(b):.2f}** | {ratios} |")
