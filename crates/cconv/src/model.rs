@@ -4,7 +4,8 @@
 //! the training configuration, the dataset hash and the iteration count.
 //!
 //! Checkpoints are model files with the Adam moments as extra tensors (`adam_m/…`,
-//! `adam_v/…`) and the iteration in the metadata.
+//! `adam_v/…`) and the iteration in the metadata; [`load`] and [`decode_weights`] read
+//! either kind of file as a model.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -242,12 +243,29 @@ pub fn decode(
     Ok((Model { net, info }, extras))
 }
 
-/// Loads a model file, or the shipped model for `default`.
+/// The extra tensors of a training checkpoint: Adam's first and second moments.
+pub const CHECKPOINT_EXTRAS: [&str; 2] = ["adam_m", "adam_v"];
+
+/// Parses a model file or a training checkpoint, whose Adam moments are checked and
+/// dropped, so that a run's checkpoint can be evaluated or fine-tuned from while it trains
+/// (as DeepLagrangianFluids evaluates its checkpoints).
+pub fn decode_weights(bytes: &[u8], path: &Path) -> Result<Model, ModelError> {
+    let checkpoint = SafeTensors::deserialize(bytes).is_ok_and(|t| {
+        t.names()
+            .iter()
+            .any(|n| n.starts_with(&format!("{}/", CHECKPOINT_EXTRAS[0])))
+    });
+    let prefixes: &[&str] = if checkpoint { &CHECKPOINT_EXTRAS } else { &[] };
+    decode(bytes, path, prefixes).map(|(m, _)| m)
+}
+
+/// Loads a model file or a training checkpoint ([`decode_weights`]), or the shipped model
+/// for `default`.
 pub fn load(spec: &str) -> Result<Model, ModelError> {
     if spec == "default" {
         return decode(DEFAULT_MODEL, Path::new("<built-in default model>"), &[]).map(|(m, _)| m);
     }
     let path = Path::new(spec);
     let bytes = std::fs::read(path).map_err(|e| err(path, e.to_string()))?;
-    decode(&bytes, path, &[]).map(|(m, _)| m)
+    decode_weights(&bytes, path)
 }

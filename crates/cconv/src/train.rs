@@ -665,7 +665,7 @@ pub fn load_checkpoint(
     dataset_hash: &str,
 ) -> Result<TrainState, TrainError> {
     let bytes = std::fs::read(path).map_err(|e| file_error(path, e))?;
-    let (m, mut extras) = model::decode(&bytes, path, &["adam_m", "adam_v"])?;
+    let (m, mut extras) = model::decode(&bytes, path, &model::CHECKPOINT_EXTRAS)?;
     let bad = |e: String| file_error(path, format!("bad stored configuration: {e}"));
     let mut table: toml::Table =
         toml::from_str(&m.info.training).map_err(|e| bad(e.to_string()))?;

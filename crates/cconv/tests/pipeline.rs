@@ -241,6 +241,29 @@ fn model_files_round_trip_and_reject_other_architectures() {
     let back = model::load(path.to_str().unwrap()).unwrap();
     assert_eq!(back.net.params, net.params);
 
+    // A checkpoint (the Adam moments as extra tensors) loads as its weights; one with a
+    // moment missing is refused, naming the tensor.
+    let moments: Vec<f32> = (0..net.params.len()).map(|i| i as f32).collect();
+    let ckpt = dir.path().join("m.ckpt.safetensors");
+    model::save(
+        &ckpt,
+        &net,
+        &info,
+        &[("adam_m", &moments), ("adam_v", &moments)],
+    )
+    .unwrap();
+    let back = model::load(ckpt.to_str().unwrap()).unwrap();
+    assert_eq!(back.net.params, net.params);
+    let half = model::encode(&net, &info, &[("adam_m", &moments)]).unwrap();
+    let e = model::decode_weights(&half, Path::new("h.safetensors"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("h.safetensors") && e.contains("no tensor `adam_v/"),
+        "{e}"
+    );
+
     // The metadata claims the reference architecture but the tensors have a viscosity row.
     let mut wrong = info.clone();
     wrong.architecture = Architecture::reference();

@@ -214,7 +214,8 @@ impl From<ConstrainMethod> for Method {
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
-    /// A model file, or a shipped model: `default-cconv`, `default-energy`, or `default`
+    /// A model file or training checkpoint, or a shipped model: `default-cconv`,
+    /// `default-energy`, or `default`
     /// (the one of the two that wins on the validation set, see the README).
     #[arg(long, default_value = "default")]
     pub model: String,
@@ -291,7 +292,8 @@ pub fn eval(args: EvalArgs) -> Result<()> {
 
 #[derive(clap::Args)]
 pub struct PredictArgs {
-    /// A model file, or a shipped model: `default-cconv`, `default-energy`, or `default`
+    /// A model file or training checkpoint, or a shipped model: `default-cconv`,
+    /// `default-energy`, or `default`
     /// (the one of the two that wins on the validation set, see the README).
     #[arg(long, default_value = "default")]
     pub model: String,

@@ -42,7 +42,7 @@ pub struct RunArgs {
     pub predict: usize,
     #[arg(long)]
     pub out: PathBuf,
-    /// A model file, or `default` for the shipped model.
+    /// A model file or training checkpoint, or `default` for the shipped model.
     #[arg(long, default_value = "default")]
     pub model: String,
     /// Continue an interrupted run in --out from its last finished stage.

@@ -117,8 +117,8 @@ fn builtin_path(name: &str) -> PathBuf {
     PathBuf::from(format!("<built-in model {name}>"))
 }
 
-/// Loads `default` (= [`DEFAULT_WINNER`]), `default-cconv`, `default-energy` or a model
-/// file, as the predictor its `method` declares.
+/// Loads `default` (= [`DEFAULT_WINNER`]), `default-cconv`, `default-energy`, a model
+/// file or a training checkpoint, as the predictor its `method` declares.
 pub fn load(spec: &str) -> Result<LoadedModel, LearnError> {
     let name = if spec == "default" {
         DEFAULT_WINNER
@@ -134,7 +134,8 @@ pub fn load(spec: &str) -> Result<LoadedModel, LearnError> {
             (bytes, path)
         }
     };
-    let (m, _) = model::decode(&bytes, &path, &[])?;
+    // A training checkpoint loads as its weights (its Adam moments are dropped).
+    let m = model::decode_weights(&bytes, &path)?;
     from_model(m, spec, &path)
 }
 

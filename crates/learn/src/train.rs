@@ -359,8 +359,7 @@ fn init_weights(
 ) -> Result<(rivulet_cconv::CConvNet, ModelInfo), TrainRunError> {
     let bytes = std::fs::read(path).map_err(|e| file_error(path, e))?;
     // A checkpoint carries the Adam moments as extra tensors; a model file does not.
-    let (m, _) = model::decode(&bytes, path, &["adam_m", "adam_v"])
-        .or_else(|_| model::decode(&bytes, path, &[]))?;
+    let m = model::decode_weights(&bytes, path)?;
     // A network without a confidence output starts a run that learns one: the new
     // channel begins at a_i = 1, so the start is the given model's prediction.
     let widen = config.architecture.confidence_output && !m.info.architecture.confidence_output;
@@ -525,7 +524,7 @@ pub fn run_training(
         let s = train::load_checkpoint(&ckpt, &config, &hash)?;
         // The checkpoint's method and solver must be this run's too.
         let bytes = std::fs::read(&ckpt).map_err(|e| file_error(&ckpt, e))?;
-        let (m, _) = model::decode(&bytes, &ckpt, &["adam_m", "adam_v"])?;
+        let (m, _) = model::decode(&bytes, &ckpt, &model::CHECKPOINT_EXTRAS)?;
         let mut expected = ModelInfo::default();
         energy_info(&mut expected, job.method, &energy_training, &None);
         if energy_settings(&m.info) != energy_settings(&expected) {

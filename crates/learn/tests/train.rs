@@ -142,8 +142,6 @@ fn energy_training_resumes_bit_for_bit_and_records_its_solver() {
     let m = model::decode(&a, &straight, &["adam_m", "adam_v"])
         .unwrap()
         .0;
-    let p = model::load(plain.to_str().unwrap());
-    assert!(p.is_err(), "a checkpoint is not a plain model file");
     let p = model::decode(
         &std::fs::read(&plain).unwrap(),
         &plain,
@@ -151,6 +149,10 @@ fn energy_training_resumes_bit_for_bit_and_records_its_solver() {
     )
     .unwrap()
     .0;
+    // A checkpoint also loads as a model: its weights, the Adam moments dropped.
+    let loaded = model::load(plain.to_str().unwrap()).unwrap();
+    assert_eq!(loaded.net.params, p.net.params);
+    assert_eq!(loaded.info.iterations, p.info.iterations);
     assert_ne!(m.net.params, p.net.params);
     assert_eq!(m.info.method, "energy");
     let stored: SolverConfig = serde_json::from_value(m.info.solver.unwrap()).unwrap();
