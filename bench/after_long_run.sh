@@ -17,7 +17,8 @@
 #   rivulet dataset --out unseen --scenes bench/unseen/blob_ramp.toml \
 #       bench/unseen/round_tank.toml bench/unseen/double_dam.toml
 # Each training step resumes its own checkpoint when rerun, so the script can be killed and
-# started again. About 3-4 hours of the 2-core machine after the run itself.
+# started again. About an hour of the 2-core machine after the run itself (estimated from
+# the times of the same steps for cconv_next; not run end to end yet).
 set -euo pipefail
 BIN=${BIN:-target/release/rivulet}
 DATA=${DATA:-data/default}
