@@ -149,15 +149,11 @@ pub fn save(
         .map_err(|e| err(path, e.to_string()))
 }
 
-/// Parses a model (or checkpoint) file; returns also the extra tensors with `prefixes`.
-pub fn decode(
-    bytes: &[u8],
-    path: &Path,
-    prefixes: &[&str],
-) -> Result<(Model, Vec<Vec<f32>>), ModelError> {
-    let tensors = SafeTensors::deserialize(bytes)
+/// The metadata of a model or checkpoint file (format and architecture checked), from its
+/// header alone: for what a file says about its training without reading its tensors.
+pub fn read_info(bytes: &[u8], path: &Path) -> Result<ModelInfo, ModelError> {
+    let (_, header) = SafeTensors::read_metadata(bytes)
         .map_err(|e| err(path, format!("not a safetensors file: {e}")))?;
-    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| err(path, e.to_string()))?;
     let meta = header
         .metadata()
         .as_ref()
@@ -179,6 +175,18 @@ pub fn decode(
     info.architecture
         .validate()
         .map_err(|m| err(path, format!("architecture: {m}")))?;
+    Ok(info)
+}
+
+/// Parses a model (or checkpoint) file; returns also the extra tensors with `prefixes`.
+pub fn decode(
+    bytes: &[u8],
+    path: &Path,
+    prefixes: &[&str],
+) -> Result<(Model, Vec<Vec<f32>>), ModelError> {
+    let tensors = SafeTensors::deserialize(bytes)
+        .map_err(|e| err(path, format!("not a safetensors file: {e}")))?;
+    let info = read_info(bytes, path)?;
     let mut net = CConvNet::zeros(info.architecture.clone());
     let mut extras = vec![vec![0.0f32; net.params.len()]; prefixes.len()];
     let mut expected = 0;

@@ -147,7 +147,7 @@ fn checkpoints_without_a_precision_resume_as_f32() {
     });
     // Rewrite it as an older build would have: the same tensors, no precision key.
     let bytes = std::fs::read(&ckpt).unwrap();
-    let (mut m, extras) = model::decode(&bytes, &ckpt, &["adam_m", "adam_v"]).unwrap();
+    let (mut m, extras) = model::decode(&bytes, &ckpt, &model::CHECKPOINT_EXTRAS).unwrap();
     let before = m.info.training.clone();
     m.info.training = before
         .lines()

@@ -522,23 +522,24 @@ pub fn run_training(
     let mut init = None;
     let mut state = if resume {
         let s = train::load_checkpoint(&ckpt, &config, &hash)?;
-        // The checkpoint's method and solver must be this run's too.
+        // The checkpoint's method and solver must be this run's too (its metadata: the
+        // tensors were read and checked by load_checkpoint).
         let bytes = std::fs::read(&ckpt).map_err(|e| file_error(&ckpt, e))?;
-        let (m, _) = model::decode(&bytes, &ckpt, &model::CHECKPOINT_EXTRAS)?;
+        let info = model::read_info(&bytes, &ckpt)?;
         let mut expected = ModelInfo::default();
         energy_info(&mut expected, job.method, &energy_training, &None);
-        if energy_settings(&m.info) != energy_settings(&expected) {
+        if energy_settings(&info) != energy_settings(&expected) {
             return Err(file_error(
                 &ckpt,
                 format!(
                     "the checkpoint was trained with {}, this run asks for {}; rerun with \
                      the same --method and --config",
-                    energy_settings(&m.info),
+                    energy_settings(&info),
                     energy_settings(&expected)
                 ),
             ));
         }
-        if let Some(i) = m.info.notes.get("init") {
+        if let Some(i) = info.notes.get("init") {
             init = Some(i.clone());
         }
         events(TrainEvent::Note(format!(

@@ -139,13 +139,13 @@ fn energy_training_resumes_bit_for_bit_and_records_its_solver() {
         "{totals:?}"
     );
     assert!(totals.cg_iterations > 0, "{totals:?}");
-    let m = model::decode(&a, &straight, &["adam_m", "adam_v"])
+    let m = model::decode(&a, &straight, &model::CHECKPOINT_EXTRAS)
         .unwrap()
         .0;
     let p = model::decode(
         &std::fs::read(&plain).unwrap(),
         &plain,
-        &["adam_m", "adam_v"],
+        &model::CHECKPOINT_EXTRAS,
     )
     .unwrap()
     .0;
