@@ -2,7 +2,8 @@
 # What follows the longer CConv run of models/cconv_long.toml, in order, before its models
 # may replace the shipped ones (the README's "A longer run, in progress"):
 #
-#   1. finish the run (it resumes bit for bit from the committed checkpoint);
+#   1. finish the run (it resumes bit for bit from the committed checkpoint), and compare it
+#      with the shipped models;
 #   2. fine-tune it end to end with default-energy's recipe (models/energy_long.toml: 200
 #      iterations, f32 products, the solver it was trained with), then set the copy's
 #      stopping rule and skin to today's defaults as the shipped energy model's were; and
@@ -38,6 +39,13 @@ train() { # OUT_FILE INIT ARGS...: trains from INIT, or resumes the checkpoint i
 # 1.
 "$BIN" train --data "$DATA" --out models/cconv_long.safetensors \
   --config models/cconv_long.toml --resume
+
+# The finished run beside the shipped models first, on both sets of scenes: a few minutes,
+# and enough to tell whether it may replace default-cconv.
+for set in val:"$DATA" unseen:"$UNSEEN"; do
+  "$BIN" compare --models default-cconv models/cconv_long.safetensors default-energy \
+    --data "${set#*:}" --json "$OUT/cconv_${set%%:*}.json" | tee "$OUT/cconv_${set%%:*}.md"
+done
 
 # 2.
 if [ ! -e "$OUT/energy.safetensors" ]; then
