@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reruns every measurement in README.md, one run at a time (they must not overlap on a 2-core box).
+# Reruns every measurement in docs/reference-solver.md, one run at a time (they must not overlap on a 2-core box).
 # Usage: bash bench/splishsplash/run_all.sh [REPEATS]     results go to bench/splishsplash/results/
 # Before each run it waits (up to QUIET_WAIT_S, default 900 s) until the machine is >= 90 % idle,
 # because other jobs (e.g. cargo builds) on the same cores distort the timings; each result JSON

@@ -21,7 +21,7 @@ pub const METADATA_KEY: &str = "rivulet";
 
 /// The shipped default model: `models/cconv_next.safetensors`, trained by `rivulet train
 /// --config models/cconv_next.toml` (the default configuration, 10,000 iterations) on the
-/// default dataset; its metadata records the cost, and the README the command.
+/// default dataset; its metadata records the cost, and docs/learned-solvers.md the command.
 pub static DEFAULT_MODEL: &[u8] = include_bytes!("../../../models/cconv_next.safetensors");
 
 /// A model error, naming the file.

@@ -23,7 +23,7 @@ pub struct TrainArgs {
     /// The model file to write (.safetensors); the checkpoint goes beside it.
     #[arg(long)]
     pub out: PathBuf,
-    /// Training configuration TOML (default: the CPU configuration, see the README).
+    /// Training configuration TOML (default: the CPU configuration, see docs/learned-solvers.md).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Continue from the checkpoint beside --out.
@@ -216,7 +216,7 @@ impl From<ConstrainMethod> for Method {
 pub struct EvalArgs {
     /// A model file or training checkpoint, or a shipped model: `default-cconv`,
     /// `default-energy`, or `default`
-    /// (the one of the two that wins on the validation set, see the README).
+    /// (the one of the two that wins on the validation set, see docs/learned-solvers.md).
     #[arg(long, default_value = "default")]
     pub model: String,
     /// Dataset folder (its validation scenes are evaluated: rivulet's `val`, DLF's `valid/`,
@@ -294,7 +294,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
 pub struct PredictArgs {
     /// A model file or training checkpoint, or a shipped model: `default-cconv`,
     /// `default-energy`, or `default`
-    /// (the one of the two that wins on the validation set, see the README).
+    /// (the one of the two that wins on the validation set, see docs/learned-solvers.md).
     #[arg(long, default_value = "default")]
     pub model: String,
     /// The scene (TOML file or built-in name) whose boundaries the fluid moves in.

@@ -87,7 +87,7 @@ fn main() {
         .max(1);
     // Optional: c_threshold per particle (c_threshold = n × this), instead of the default.
     // Either way the absolute rule alone decides (c_threshold_per_particle = 0), with the
-    // skin of r/2, as when the README's table was measured.
+    // skin of r/2, as when the table of docs/learned-solvers.md was measured.
     let per_particle: Option<f64> = std::env::args().nth(2).and_then(|s| s.parse().ok());
     println!(
         "threads {}, medians of {repeats}, c_threshold {}; baselines in the same loop: one neighbour search \

@@ -210,7 +210,7 @@ fn the_constraint_keeps_a_block_thrown_at_the_floor_out_of_it() {
     // Not the cubic spline with the global step: its one λ for the whole state is
     // dominated by the density of the layer the reference solver's Akinci volumes read as
     // compressed, and after N_max = 50 (or 400) steps 11–16 of these particles are still
-    // below the floor (the README's solver ablation).
+    // below the floor (the solver ablation of docs/learned-solvers.md).
     for (kernel, method) in [
         (DensityKernel::CubicSpline, Method::Jacobi),
         (DensityKernel::Poly6, Method::Jacobi),
