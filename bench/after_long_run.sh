@@ -1,6 +1,6 @@
 #!/bin/bash
 # What follows the longer CConv run of models/cconv_long.toml, in order, before its models
-# may replace the shipped ones (docs/learned-solvers.md, "A longer run, in progress"):
+# may replace the shipped ones (docs/learned-solvers.md, "The longer run"):
 #
 #   1. finish the run (it resumes bit for bit from the committed checkpoint), and compare it
 #      with the shipped models;
