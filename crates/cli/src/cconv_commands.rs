@@ -23,7 +23,8 @@ pub struct TrainArgs {
     /// The model file to write (.safetensors); the checkpoint goes beside it.
     #[arg(long)]
     pub out: PathBuf,
-    /// Training configuration TOML (default: the CPU configuration, see docs/learned-solvers.md).
+    /// Training configuration TOML (default: the CPU configuration, see
+    /// docs/learned-solvers.md).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Continue from the checkpoint beside --out.

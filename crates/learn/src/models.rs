@@ -226,10 +226,11 @@ pub fn energy_model_info(base: &ModelInfo, config: &SolverConfig) -> Result<Mode
 /// The solver configuration of the shipped energy model: `SolverConfig`'s defaults (the
 /// Jacobi step of eq. 9 on the cubic-spline density, h = 4r, c_threshold 1e-4 with
 /// c_threshold_per_particle 1e-6, N_max 50, ε 1e-6, unit weights), the setting that
-/// measured best on `data/default`'s validation scenes and `bench/unseen/` (docs/learned-solvers.md,
-/// "Table 3": poly6, the global step, c_threshold 1e-3, N_max 10 and h = 3r lost; 1e-3 lets
-/// particles a few mm deep into the solids stay there; the per-particle bound halves the
-/// iterations on the larger held-out scenes at the same errors).
+/// measured best on `data/default`'s validation scenes and `bench/unseen/`
+/// (docs/learned-solvers.md, "Table 3": poly6, the global step, c_threshold 1e-3, N_max 10
+/// and h = 3r lost; 1e-3 lets particles a few mm deep into the solids stay there; the
+/// per-particle bound halves the iterations on the larger held-out scenes at the same
+/// errors).
 pub fn energy_default_solver() -> SolverConfig {
     SolverConfig::default()
 }

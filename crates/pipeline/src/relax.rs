@@ -29,8 +29,8 @@ impl Relaxation {
             // A reconstruction is further from the constraints than a network step.
             max_iterations: 100,
             // The viscosity fit's starts were measured with PBF's poly6 and spiky
-            // directions (docs/pipeline.md, viscosity from video); the prediction's solve uses the
-            // reference solver's cubic spline instead.
+            // directions (docs/pipeline.md, viscosity from video); the prediction's solve
+            // uses the reference solver's cubic spline instead.
             density_kernel: DensityKernel::Poly6,
             jacobi_gradient: JacobiGradient::Spiky,
             ..Default::default()
